@@ -1,0 +1,105 @@
+//! One error type for all liploc libraries. Every variant that concerns a file names it,
+//! and a frame where one is involved, so a user can go straight to the culprit.
+
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file exists but its content is wrong (truncated, corrupt, inconsistent).
+    #[error("{path}{}: {message}", frame_suffix(*.frame))]
+    Invalid {
+        path: PathBuf,
+        frame: Option<u64>,
+        message: String,
+    },
+    /// A dataset root does not have the layout that was asked for.
+    #[error("{root}: not a {layout} layout: missing {missing}{}", hint_suffix(.hint))]
+    Layout {
+        root: PathBuf,
+        layout: String,
+        missing: String,
+        hint: Option<String>,
+    },
+    /// An artifact of another format or a version this build cannot read.
+    #[error("{path}: expected format {expected}, found {found}")]
+    Format {
+        path: PathBuf,
+        expected: String,
+        found: String,
+    },
+    /// A request that does not fit the data (unknown sequence, frame out of range, ...).
+    #[error("{0}")]
+    Usage(String),
+}
+
+fn frame_suffix(frame: Option<u64>) -> String {
+    frame.map(|f| format!(" (frame {f})")).unwrap_or_default()
+}
+
+fn hint_suffix(hint: &Option<String>) -> String {
+    hint.as_ref().map(|h| format!(" ({h})")).unwrap_or_default()
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
+    }
+
+    pub fn invalid(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Invalid {
+            path: path.as_ref().to_path_buf(),
+            frame: None,
+            message: message.into(),
+        }
+    }
+
+    pub fn invalid_frame(path: impl AsRef<Path>, frame: u64, message: impl Into<String>) -> Self {
+        Error::Invalid {
+            path: path.as_ref().to_path_buf(),
+            frame: Some(frame),
+            message: message.into(),
+        }
+    }
+
+    /// Attach a frame number to an error that lacks one.
+    pub fn with_frame(self, frame: u64) -> Self {
+        match self {
+            Error::Invalid {
+                path,
+                frame: None,
+                message,
+            } => Error::Invalid {
+                path,
+                frame: Some(frame),
+                message,
+            },
+            Error::Io { path, source } => Error::Invalid {
+                path,
+                frame: Some(frame),
+                message: source.to_string(),
+            },
+            other => other,
+        }
+    }
+}
+
+/// `std::fs::read` with the path in the error.
+pub fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
+/// `std::fs::read_to_string` with the path in the error.
+pub fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}

@@ -1,0 +1,244 @@
+//! The Foxglove SDK message types liploc writes (`foxglove.RawImage`,
+//! `foxglove.PoseInFrame`), protobuf-encoded, with the schema (a serialized
+//! `FileDescriptorSet`) that MCAP stores so the files open in Foxglove unchanged.
+//! Field numbers and types follow the Foxglove SDK's `.proto` files.
+
+use prost::Message;
+use prost_types::field_descriptor_proto::{Label, Type};
+use prost_types::{DescriptorProto, FieldDescriptorProto, FileDescriptorProto, FileDescriptorSet};
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Timestamp {
+    #[prost(int64, tag = "1")]
+    pub seconds: i64,
+    #[prost(int32, tag = "2")]
+    pub nanos: i32,
+}
+
+impl Timestamp {
+    pub fn from_nanos(ns: u64) -> Self {
+        Self {
+            seconds: (ns / 1_000_000_000) as i64,
+            nanos: (ns % 1_000_000_000) as i32,
+        }
+    }
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct RawImage {
+    #[prost(message, optional, tag = "1")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(string, tag = "7")]
+    pub frame_id: String,
+    #[prost(fixed32, tag = "2")]
+    pub width: u32,
+    #[prost(fixed32, tag = "3")]
+    pub height: u32,
+    #[prost(string, tag = "4")]
+    pub encoding: String,
+    #[prost(fixed32, tag = "5")]
+    pub step: u32,
+    #[prost(bytes = "vec", tag = "6")]
+    pub data: Vec<u8>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Vector3 {
+    #[prost(double, tag = "1")]
+    pub x: f64,
+    #[prost(double, tag = "2")]
+    pub y: f64,
+    #[prost(double, tag = "3")]
+    pub z: f64,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Quaternion {
+    #[prost(double, tag = "1")]
+    pub x: f64,
+    #[prost(double, tag = "2")]
+    pub y: f64,
+    #[prost(double, tag = "3")]
+    pub z: f64,
+    #[prost(double, tag = "4")]
+    pub w: f64,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct FoxglovePose {
+    #[prost(message, optional, tag = "1")]
+    pub position: Option<Vector3>,
+    #[prost(message, optional, tag = "2")]
+    pub orientation: Option<Quaternion>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PoseInFrame {
+    #[prost(message, optional, tag = "1")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(string, tag = "2")]
+    pub frame_id: String,
+    #[prost(message, optional, tag = "3")]
+    pub pose: Option<FoxglovePose>,
+}
+
+fn field(name: &str, number: i32, ty: Type, type_name: Option<&str>) -> FieldDescriptorProto {
+    FieldDescriptorProto {
+        name: Some(name.into()),
+        number: Some(number),
+        label: Some(Label::Optional as i32),
+        r#type: Some(ty as i32),
+        type_name: type_name.map(|t| t.to_string()),
+        json_name: Some(name.into()),
+        ..Default::default()
+    }
+}
+
+fn message(name: &str, fields: Vec<FieldDescriptorProto>) -> DescriptorProto {
+    DescriptorProto {
+        name: Some(name.into()),
+        field: fields,
+        ..Default::default()
+    }
+}
+
+fn file(name: &str, package: &str, deps: &[&str], msgs: Vec<DescriptorProto>) -> FileDescriptorProto {
+    FileDescriptorProto {
+        name: Some(name.into()),
+        package: Some(package.into()),
+        dependency: deps.iter().map(|d| d.to_string()).collect(),
+        message_type: msgs,
+        syntax: Some("proto3".into()),
+        ..Default::default()
+    }
+}
+
+fn timestamp_file() -> FileDescriptorProto {
+    file(
+        "google/protobuf/timestamp.proto",
+        "google.protobuf",
+        &[],
+        vec![message(
+            "Timestamp",
+            vec![
+                field("seconds", 1, Type::Int64, None),
+                field("nanos", 2, Type::Int32, None),
+            ],
+        )],
+    )
+}
+
+/// Serialized `FileDescriptorSet` for `foxglove.RawImage`.
+pub fn raw_image_schema() -> Vec<u8> {
+    let raw = file(
+        "foxglove/RawImage.proto",
+        "foxglove",
+        &["google/protobuf/timestamp.proto"],
+        vec![message(
+            "RawImage",
+            vec![
+                field("timestamp", 1, Type::Message, Some(".google.protobuf.Timestamp")),
+                field("frame_id", 7, Type::String, None),
+                field("width", 2, Type::Fixed32, None),
+                field("height", 3, Type::Fixed32, None),
+                field("encoding", 4, Type::String, None),
+                field("step", 5, Type::Fixed32, None),
+                field("data", 6, Type::Bytes, None),
+            ],
+        )],
+    );
+    FileDescriptorSet {
+        file: vec![timestamp_file(), raw],
+    }
+    .encode_to_vec()
+}
+
+/// Serialized `FileDescriptorSet` for `foxglove.PoseInFrame` and its dependencies.
+pub fn pose_in_frame_schema() -> Vec<u8> {
+    let vector3 = file(
+        "foxglove/Vector3.proto",
+        "foxglove",
+        &[],
+        vec![message(
+            "Vector3",
+            vec![
+                field("x", 1, Type::Double, None),
+                field("y", 2, Type::Double, None),
+                field("z", 3, Type::Double, None),
+            ],
+        )],
+    );
+    let quaternion = file(
+        "foxglove/Quaternion.proto",
+        "foxglove",
+        &[],
+        vec![message(
+            "Quaternion",
+            vec![
+                field("x", 1, Type::Double, None),
+                field("y", 2, Type::Double, None),
+                field("z", 3, Type::Double, None),
+                field("w", 4, Type::Double, None),
+            ],
+        )],
+    );
+    let pose = file(
+        "foxglove/Pose.proto",
+        "foxglove",
+        &["foxglove/Quaternion.proto", "foxglove/Vector3.proto"],
+        vec![message(
+            "Pose",
+            vec![
+                field("position", 1, Type::Message, Some(".foxglove.Vector3")),
+                field("orientation", 2, Type::Message, Some(".foxglove.Quaternion")),
+            ],
+        )],
+    );
+    let pose_in_frame = file(
+        "foxglove/PoseInFrame.proto",
+        "foxglove",
+        &["foxglove/Pose.proto", "google/protobuf/timestamp.proto"],
+        vec![message(
+            "PoseInFrame",
+            vec![
+                field("timestamp", 1, Type::Message, Some(".google.protobuf.Timestamp")),
+                field("frame_id", 2, Type::String, None),
+                field("pose", 3, Type::Message, Some(".foxglove.Pose")),
+            ],
+        )],
+    );
+    FileDescriptorSet {
+        file: vec![timestamp_file(), vector3, quaternion, pose, pose_in_frame],
+    }
+    .encode_to_vec()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schemas_decode_and_name_the_messages() {
+        let set = FileDescriptorSet::decode(raw_image_schema().as_slice()).unwrap();
+        let raw = set.file.iter().find(|f| f.name() == "foxglove/RawImage.proto").unwrap();
+        let fields: Vec<_> = raw.message_type[0]
+            .field
+            .iter()
+            .map(|f| (f.name().to_string(), f.number()))
+            .collect();
+        assert!(fields.contains(&("data".to_string(), 6)));
+        assert!(fields.contains(&("frame_id".to_string(), 7)));
+        let set = FileDescriptorSet::decode(pose_in_frame_schema().as_slice()).unwrap();
+        assert_eq!(set.file.len(), 5);
+    }
+
+    #[test]
+    fn raw_image_wire_format_uses_fixed32_width() {
+        let m = RawImage {
+            width: 3,
+            ..Default::default()
+        };
+        // tag 2, wire type 5 (fixed32) = 0x15, then 4 little-endian bytes.
+        assert_eq!(m.encode_to_vec(), vec![0x15, 3, 0, 0, 0]);
+    }
+}

@@ -1,0 +1,31 @@
+//! liploc-core: the artifact formats every liploc stage reads and writes, and the
+//! shared pieces around them.
+//!
+//! - [`frames`]: the frames MCAP (`liploc.frames/1`), writer and reader (random access
+//!   by frame through the MCAP index, and a streaming iterator).
+//! - [`format`]: format tags (`name/version`) and the version check every reader runs.
+//! - [`provenance`]: tool name/version, parameters and content hashes of inputs.
+//! - [`atomic`]: write-to-temporary-then-rename, so no stage leaves half a file.
+//! - [`error`]: one error type that names the file and frame.
+//!
+//! This crate never prints or exits; binaries own the terminal.
+//!
+//! ```no_run
+//! use liploc_core::frames::FramesReader;
+//! let reader = FramesReader::open("frames/kitti-08.mcap".as_ref()).unwrap();
+//! for frame in reader.iter() {
+//!     let frame = frame.unwrap();
+//!     println!("{} {}x{}", frame.index, frame.range.width, frame.range.height);
+//! }
+//! ```
+
+pub mod atomic;
+pub mod error;
+pub mod format;
+pub mod foxglove;
+pub mod frames;
+pub mod pose;
+pub mod provenance;
+
+pub use error::{Error, Result};
+pub use pose::Pose;
