@@ -60,7 +60,10 @@ mod tests {
         let p = Path::new("x.mcap");
         assert_eq!(tag.check(p, "liploc.frames", "1").unwrap(), 1);
         let newer = tag.check(p, "liploc.frames", "2").unwrap_err().to_string();
-        assert!(newer.contains("x.mcap") && newer.contains("newer"), "{newer}");
+        assert!(
+            newer.contains("x.mcap") && newer.contains("newer"),
+            "{newer}"
+        );
         assert!(tag.check(p, "liploc.embeddings", "1").is_err());
         assert!(tag.check(p, "liploc.frames", "abc").is_err());
         assert!(tag.check(p, "liploc.frames", "0").is_err());

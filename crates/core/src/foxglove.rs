@@ -102,7 +102,12 @@ fn message(name: &str, fields: Vec<FieldDescriptorProto>) -> DescriptorProto {
     }
 }
 
-fn file(name: &str, package: &str, deps: &[&str], msgs: Vec<DescriptorProto>) -> FileDescriptorProto {
+fn file(
+    name: &str,
+    package: &str,
+    deps: &[&str],
+    msgs: Vec<DescriptorProto>,
+) -> FileDescriptorProto {
     FileDescriptorProto {
         name: Some(name.into()),
         package: Some(package.into()),
@@ -137,7 +142,12 @@ pub fn raw_image_schema() -> Vec<u8> {
         vec![message(
             "RawImage",
             vec![
-                field("timestamp", 1, Type::Message, Some(".google.protobuf.Timestamp")),
+                field(
+                    "timestamp",
+                    1,
+                    Type::Message,
+                    Some(".google.protobuf.Timestamp"),
+                ),
                 field("frame_id", 7, Type::String, None),
                 field("width", 2, Type::Fixed32, None),
                 field("height", 3, Type::Fixed32, None),
@@ -190,7 +200,12 @@ pub fn pose_in_frame_schema() -> Vec<u8> {
             "Pose",
             vec![
                 field("position", 1, Type::Message, Some(".foxglove.Vector3")),
-                field("orientation", 2, Type::Message, Some(".foxglove.Quaternion")),
+                field(
+                    "orientation",
+                    2,
+                    Type::Message,
+                    Some(".foxglove.Quaternion"),
+                ),
             ],
         )],
     );
@@ -201,7 +216,12 @@ pub fn pose_in_frame_schema() -> Vec<u8> {
         vec![message(
             "PoseInFrame",
             vec![
-                field("timestamp", 1, Type::Message, Some(".google.protobuf.Timestamp")),
+                field(
+                    "timestamp",
+                    1,
+                    Type::Message,
+                    Some(".google.protobuf.Timestamp"),
+                ),
                 field("frame_id", 2, Type::String, None),
                 field("pose", 3, Type::Message, Some(".foxglove.Pose")),
             ],
@@ -220,7 +240,11 @@ mod tests {
     #[test]
     fn schemas_decode_and_name_the_messages() {
         let set = FileDescriptorSet::decode(raw_image_schema().as_slice()).unwrap();
-        let raw = set.file.iter().find(|f| f.name() == "foxglove/RawImage.proto").unwrap();
+        let raw = set
+            .file
+            .iter()
+            .find(|f| f.name() == "foxglove/RawImage.proto")
+            .unwrap();
         let fields: Vec<_> = raw.message_type[0]
             .field
             .iter()

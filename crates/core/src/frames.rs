@@ -97,6 +97,9 @@ pub struct FramesMeta {
     pub pose_frame: String,
     /// `[I, N]` when this file is shard I of N.
     pub shard: Option<[u32; 2]>,
+    /// Counts gathered while making the file (points read, non-finite points dropped, ...).
+    #[serde(default)]
+    pub stats: serde_json::Value,
     pub provenance: Provenance,
 }
 
@@ -180,7 +183,11 @@ impl FramesWriter {
             .create(file)
             .map_err(|e| mcap_err(path, e))?;
         let raw_schema = mcap
-            .add_schema("foxglove.RawImage", "protobuf", &foxglove::raw_image_schema())
+            .add_schema(
+                "foxglove.RawImage",
+                "protobuf",
+                &foxglove::raw_image_schema(),
+            )
             .map_err(|e| mcap_err(path, e))?;
         let pose_schema = mcap
             .add_schema(
@@ -604,14 +611,19 @@ mod tests {
             ground_axes: [0, 2],
             pose_frame: "camera 0 in first camera 0".into(),
             shard: None,
+            stats: serde_json::Value::Null,
             provenance: Provenance::new("test", "0", serde_json::json!({})),
         }
     }
 
     fn test_frame(index: u64, with_pose: bool) -> Frame {
         let (w, h) = (30u32, 8u32);
-        let range_m = (0..w * h).map(|i| (i as f32 * 0.37 + index as f32) % 50.0).collect();
-        let data = (0..16 * 12 * 3).map(|i| ((i as u64 * 7 + index) % 251) as u8).collect();
+        let range_m = (0..w * h)
+            .map(|i| (i as f32 * 0.37 + index as f32) % 50.0)
+            .collect();
+        let data = (0..16 * 12 * 3)
+            .map(|i| ((i as u64 * 7 + index) % 251) as u8)
+            .collect();
         Frame {
             index,
             timestamp_ns: 1_000_000_000 + index * 100_000_000,
@@ -700,7 +712,11 @@ mod tests {
         }
         w.finish(test_meta()).unwrap();
         let reader = FramesReader::open(&path).unwrap();
-        assert!(reader.chunks.len() > 3, "only {} chunks", reader.chunks.len());
+        assert!(
+            reader.chunks.len() > 3,
+            "only {} chunks",
+            reader.chunks.len()
+        );
         let read: Vec<Frame> = reader.iter().map(|f| f.unwrap()).collect();
         assert_eq!(read, frames);
         assert_eq!(reader.frame(17).unwrap(), frames[17]);
@@ -726,7 +742,11 @@ mod tests {
             results.iter().any(|r| r.is_err()),
             "corruption went unnoticed"
         );
-        let err = results.into_iter().find_map(|r| r.err()).unwrap().to_string();
+        let err = results
+            .into_iter()
+            .find_map(|r| r.err())
+            .unwrap()
+            .to_string();
         assert!(err.contains("f.mcap"), "{err}");
     }
 
@@ -738,7 +758,10 @@ mod tests {
         w.write_frame(&test_frame(0, true)).unwrap();
         w.finish(test_meta()).unwrap();
         let err = FramesReader::open(&path).err().unwrap().to_string();
-        assert!(err.contains("liploc.frames/2") && err.contains("new.mcap"), "{err}");
+        assert!(
+            err.contains("liploc.frames/2") && err.contains("new.mcap"),
+            "{err}"
+        );
 
         let junk = dir.path().join("junk.mcap");
         std::fs::write(&junk, b"definitely not an mcap file").unwrap();

@@ -91,7 +91,10 @@ mod tests {
         let p = Pose::from_rows([0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0]);
         let q = p.quaternion_xyzw();
         let s = std::f64::consts::FRAC_1_SQRT_2;
-        assert!((q[2] - s).abs() < 1e-12 && (q[3] - s).abs() < 1e-12, "{q:?}");
+        assert!(
+            (q[2] - s).abs() < 1e-12 && (q[3] - s).abs() < 1e-12,
+            "{q:?}"
+        );
         let back = Pose::from_translation_quaternion(p.translation(), q);
         for (a, b) in back.rows.iter().zip(p.rows.iter()) {
             assert!((a - b).abs() < 1e-12);

@@ -1,1 +1,123 @@
-//! liploc-datasets
+//! liploc-datasets: readers for the on-disk layouts of KITTI odometry, SemanticKITTI,
+//! KITTI-360 and KITTI raw (and so for the synthetic world, which writes the same
+//! layouts). A reader lists a sequence's frames (scan file, image file, timestamp, pose)
+//! and checks the layout up front; [`read_scan`] and [`read_image`] load one frame.
+//!
+//! Poses keep each dataset's own convention, recorded in [`Sequence::pose_frame`], with the
+//! two ground-plane axes in [`Sequence::ground_axes`]:
+//! - KITTI odometry / SemanticKITTI: camera 0 in the first camera-0 frame (ground x, z).
+//! - KITTI-360: IMU/GPS in the world frame of `data_poses` (ground x, y).
+//! - KITTI raw: IMU from OXTS, relative to the first OXTS frame, as the KITTI devkit
+//!   computes it (Mercator scale from the first frame's latitude; ground x, y).
+//!
+//! ```no_run
+//! use liploc_datasets::{open_sequence, DatasetKind};
+//! let seq = open_sequence(DatasetKind::Kitti, "/data/kitti".as_ref(), "08").unwrap();
+//! println!("{} frames, {} without pose", seq.frames.len(), seq.frames_without_pose());
+//! ```
+
+pub mod calib;
+mod files;
+mod kitti;
+mod kitti360;
+mod kitti_raw;
+pub mod poses;
+mod scan;
+pub mod timestamps;
+
+pub use scan::{decode_image, parse_scan, read_image, read_image_size, read_scan, Scan};
+
+use liploc_core::{Error, Pose, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DatasetKind {
+    Kitti,
+    #[serde(rename = "semantickitti")]
+    SemanticKitti,
+    #[serde(rename = "kitti360")]
+    Kitti360,
+    KittiRaw,
+}
+
+impl DatasetKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            DatasetKind::Kitti => "kitti",
+            DatasetKind::SemanticKitti => "semantickitti",
+            DatasetKind::Kitti360 => "kitti360",
+            DatasetKind::KittiRaw => "kitti-raw",
+        }
+    }
+}
+
+impl std::str::FromStr for DatasetKind {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "kitti" => Ok(DatasetKind::Kitti),
+            "semantickitti" => Ok(DatasetKind::SemanticKitti),
+            "kitti360" => Ok(DatasetKind::Kitti360),
+            "kitti-raw" => Ok(DatasetKind::KittiRaw),
+            other => Err(format!(
+                "unknown dataset '{other}' (expected kitti, semantickitti, kitti360 or kitti-raw)"
+            )),
+        }
+    }
+}
+
+/// One frame of a sequence on disk, before loading.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameSource {
+    /// The dataset's frame number (file stem).
+    pub index: u64,
+    pub scan_path: PathBuf,
+    pub image_path: PathBuf,
+    pub timestamp_ns: u64,
+    /// `None` for a frame the dataset gives no pose for.
+    pub pose: Option<Pose>,
+}
+
+/// A calibration file that travels with the preprocessed frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationFile {
+    pub name: String,
+    pub path: PathBuf,
+}
+
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    pub kind: DatasetKind,
+    pub root: PathBuf,
+    /// Normalised sequence name (`08`, `2013_05_28_drive_0000_sync`, `2011_09_26_drive_0001_sync`).
+    pub id: String,
+    pub frames: Vec<FrameSource>,
+    pub calibration: Vec<CalibrationFile>,
+    pub ground_axes: [usize; 2],
+    pub pose_frame: String,
+}
+
+impl Sequence {
+    pub fn frames_without_pose(&self) -> usize {
+        self.frames.iter().filter(|f| f.pose.is_none()).count()
+    }
+}
+
+/// Open one sequence of a dataset, checking its layout and listing its frames.
+pub fn open_sequence(kind: DatasetKind, root: &Path, sequence: &str) -> Result<Sequence> {
+    if !root.is_dir() {
+        return Err(Error::Layout {
+            root: root.to_path_buf(),
+            layout: kind.name().into(),
+            missing: "the directory itself".into(),
+            hint: None,
+        });
+    }
+    match kind {
+        DatasetKind::Kitti | DatasetKind::SemanticKitti => kitti::open(kind, root, sequence),
+        DatasetKind::Kitti360 => kitti360::open(root, sequence),
+        DatasetKind::KittiRaw => kitti_raw::open(root, sequence),
+    }
+}

@@ -97,7 +97,10 @@ impl ProjectionParams {
                 || c.row_end > self.height
                 || c.col_end > self.width
             {
-                return Err(format!("crop {c:?} does not fit a {}x{} image", self.width, self.height));
+                return Err(format!(
+                    "crop {c:?} does not fit a {}x{} image",
+                    self.width, self.height
+                ));
             }
         }
         Ok(())
@@ -271,22 +274,34 @@ mod tests {
     #[test]
     fn max_range_and_threshold_drop_points() {
         let p = ProjectionParams::uncropped();
-        assert!(project(&[[50.0, 0.0, 0.0, 0.0]], &p).range_m.iter().all(|&r| r == 0.0));
-        assert!(project(&[[0.0, 0.0, 0.0, 0.0]], &p).range_m.iter().all(|&r| r == 0.0));
+        assert!(project(&[[50.0, 0.0, 0.0, 0.0]], &p)
+            .range_m
+            .iter()
+            .all(|&r| r == 0.0));
+        assert!(project(&[[0.0, 0.0, 0.0, 0.0]], &p)
+            .range_m
+            .iter()
+            .all(|&r| r == 0.0));
         let (_, _, r) = only_pixel(&project(&[[49.9, 0.0, 0.0, 0.0]], &p));
         assert!((r - 49.9).abs() < 1e-5);
         let t30 = ProjectionParams {
             distance_threshold_m: Some(30.0),
             ..p
         };
-        assert!(project(&[[30.0, 0.0, 0.0, 0.0]], &t30).range_m.iter().all(|&r| r == 0.0));
+        assert!(project(&[[30.0, 0.0, 0.0, 0.0]], &t30)
+            .range_m
+            .iter()
+            .all(|&r| r == 0.0));
         assert_eq!(only_pixel(&project(&[[29.0, 0.0, 0.0, 0.0]], &t30)).2, 29.0);
         // A threshold above the cap does not lift the release's 50 m cap.
         let t80 = ProjectionParams {
             distance_threshold_m: Some(80.0),
             ..p
         };
-        assert!(project(&[[60.0, 0.0, 0.0, 0.0]], &t80).range_m.iter().all(|&r| r == 0.0));
+        assert!(project(&[[60.0, 0.0, 0.0, 0.0]], &t80)
+            .range_m
+            .iter()
+            .all(|&r| r == 0.0));
     }
 
     #[test]
@@ -309,7 +324,10 @@ mod tests {
             height: 1,
             range_m: vec![10.0, 49.99, 0.0, 1.0],
         };
-        assert_eq!(render_u8(&img, EmptyPixel::ReleaseCompat), vec![51, 254, 251, 5]);
+        assert_eq!(
+            render_u8(&img, EmptyPixel::ReleaseCompat),
+            vec![51, 254, 251, 5]
+        );
         assert_eq!(render_u8(&img, EmptyPixel::Zero), vec![51, 254, 0, 5]);
     }
 }

@@ -1,0 +1,123 @@
+//! KITTI odometry (`sequences/XX/{velodyne,image_2,calib.txt,times.txt}`, poses in
+//! `poses/XX.txt`) and SemanticKITTI (poses in `sequences/XX/poses.txt`).
+
+use crate::files::{list_dirs, numbered_files, pair, require_dir};
+use crate::{poses, timestamps, CalibrationFile, DatasetKind, FrameSource, Sequence};
+use liploc_core::{Error, Result};
+use std::path::Path;
+
+/// `8` -> `08`; other names unchanged.
+fn normalise(sequence: &str) -> String {
+    match sequence.parse::<u32>() {
+        Ok(n) if sequence.len() <= 2 => format!("{n:02}"),
+        _ => sequence.to_string(),
+    }
+}
+
+pub(crate) fn open(kind: DatasetKind, root: &Path, sequence: &str) -> Result<Sequence> {
+    let layout = kind.name();
+    let id = normalise(sequence);
+    let sequences = root.join("sequences");
+    require_dir(
+        root,
+        layout,
+        &sequences,
+        Some("is --root the folder that contains sequences/?".into()),
+    )?;
+    let seq_dir = sequences.join(&id);
+    let available = list_dirs(&sequences).join(", ");
+    require_dir(
+        root,
+        layout,
+        &seq_dir,
+        Some(format!("unknown sequence '{id}'; found: {available}")),
+    )?;
+    let scan_dir = seq_dir.join("velodyne");
+    let image_dir = seq_dir.join("image_2");
+    require_dir(root, layout, &scan_dir, None)?;
+    require_dir(root, layout, &image_dir, None)?;
+    let paired = pair(
+        numbered_files(&scan_dir, "bin")?,
+        numbered_files(&image_dir, "png")?,
+        &image_dir,
+        &scan_dir,
+    )?;
+    if let Some((pos, (n, p, _))) = paired
+        .iter()
+        .enumerate()
+        .find(|(pos, (n, _, _))| *n != *pos as u64)
+    {
+        return Err(Error::invalid_frame(
+            p,
+            *n,
+            format!("KITTI odometry frames are numbered 0..N-1 without gaps; expected frame {pos}"),
+        ));
+    }
+
+    let times_path = seq_dir.join("times.txt");
+    let times = if times_path.is_file() {
+        let t = timestamps::read_seconds(&times_path)?;
+        if t.len() != paired.len() {
+            return Err(Error::invalid(
+                &times_path,
+                format!(
+                    "{} lines, but the sequence has {} frames",
+                    t.len(),
+                    paired.len()
+                ),
+            ));
+        }
+        t
+    } else {
+        // KITTI records at 10 Hz.
+        (0..paired.len() as u64).map(|i| i * 100_000_000).collect()
+    };
+
+    let pose_path = match kind {
+        DatasetKind::SemanticKitti => seq_dir.join("poses.txt"),
+        _ => root.join("poses").join(format!("{id}.txt")),
+    };
+    // Sequences 11-21 have no public poses: frames are kept without pose.
+    let poses = if pose_path.is_file() {
+        poses::read_kitti_poses(&pose_path, paired.len())?
+            .into_iter()
+            .map(Some)
+            .collect()
+    } else {
+        vec![None; paired.len()]
+    };
+
+    let calib_path = seq_dir.join("calib.txt");
+    let calibration = calib_path
+        .is_file()
+        .then(|| CalibrationFile {
+            name: "calib.txt".into(),
+            path: calib_path,
+        })
+        .into_iter()
+        .collect();
+
+    let frames = paired
+        .into_iter()
+        .zip(times)
+        .zip(poses)
+        .map(
+            |(((index, scan_path, image_path), timestamp_ns), pose)| FrameSource {
+                index,
+                scan_path,
+                image_path,
+                timestamp_ns,
+                pose,
+            },
+        )
+        .collect();
+    Ok(Sequence {
+        kind,
+        root: root.to_path_buf(),
+        id,
+        frames,
+        calibration,
+        ground_axes: [0, 2],
+        pose_frame: "camera 0 (x right, y down, z forward) in the first camera-0 frame".into(),
+    })
+}
