@@ -20,12 +20,14 @@
 //! ```
 
 pub mod atomic;
+pub mod embeddings;
 pub mod error;
 pub mod format;
 pub mod foxglove;
 pub mod frames;
 pub mod pose;
 pub mod provenance;
+pub mod tensorfile;
 
 pub use error::{Error, Result};
 pub use pose::Pose;

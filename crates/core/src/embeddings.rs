@@ -1,0 +1,267 @@
+//! Embeddings (`liploc.embeddings/1`): one modality of one sequence (or shard).
+//! Tensors `embeddings` [N, D] f32, `frame` [N] i64, `position` [N, 3] f64 (NaN without
+//! pose); header metadata: modality, dataset, sequence, normalised, ground axes,
+//! checkpoint hash, frames-file hash, provenance.
+
+use crate::error::{Error, Result};
+use crate::format::FormatTag;
+use crate::provenance::Provenance;
+use crate::tensorfile::{write_tensor_file, TensorData, TensorFile};
+use std::collections::HashMap;
+use std::path::Path;
+
+pub const EMBEDDINGS_FORMAT: FormatTag = FormatTag::new("liploc.embeddings", 1);
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Modality {
+    Camera,
+    Lidar,
+}
+
+impl Modality {
+    pub fn name(self) -> &'static str {
+        match self {
+            Modality::Camera => "camera",
+            Modality::Lidar => "lidar",
+        }
+    }
+}
+
+impl std::str::FromStr for Modality {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "camera" => Ok(Modality::Camera),
+            "lidar" => Ok(Modality::Lidar),
+            _ => Err(format!("unknown modality '{s}' (camera, lidar)")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Embeddings {
+    pub modality: Modality,
+    pub dataset: String,
+    pub sequence: String,
+    pub dim: usize,
+    /// Row-major [N, dim].
+    pub vectors: Vec<f32>,
+    pub frames: Vec<i64>,
+    /// [N] positions (x, y, z) in the sequence's world frame; NaN without pose.
+    pub positions: Vec<[f64; 3]>,
+    pub normalized: bool,
+    pub ground_axes: [usize; 2],
+    /// blake3 of the checkpoint's model weights.
+    pub checkpoint_hash: String,
+    /// blake3 of each frames file embedded.
+    pub frames_hashes: Vec<String>,
+    pub provenance: Provenance,
+}
+
+impl Embeddings {
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.vectors[i * self.dim..(i + 1) * self.dim]
+    }
+
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let n = self.len();
+        let positions: Vec<f64> = self.positions.iter().flatten().copied().collect();
+        let mut meta = HashMap::new();
+        meta.insert("modality".into(), self.modality.name().into());
+        meta.insert("dataset".into(), self.dataset.clone());
+        meta.insert("sequence".into(), self.sequence.clone());
+        meta.insert("normalized".into(), self.normalized.to_string());
+        meta.insert("ground_axes".into(), format!("{},{}", self.ground_axes[0], self.ground_axes[1]));
+        meta.insert("checkpoint_hash".into(), self.checkpoint_hash.clone());
+        meta.insert("frames_hashes".into(), self.frames_hashes.join(","));
+        meta.insert("provenance".into(), serde_json::to_string(&self.provenance).expect("serialises"));
+        write_tensor_file(
+            path,
+            EMBEDDINGS_FORMAT,
+            vec![
+                ("embeddings", vec![n, self.dim], TensorData::F32(&self.vectors)),
+                ("frame", vec![n], TensorData::I64(&self.frames)),
+                ("position", vec![n, 3], TensorData::F64(&positions)),
+            ],
+            meta,
+        )
+    }
+
+    pub fn read(path: &Path) -> Result<Self> {
+        let f = TensorFile::open(path, EMBEDDINGS_FORMAT)?;
+        let (shape, vectors) = f.f32("embeddings")?;
+        let (fshape, frames) = f.i64("frame")?;
+        let (pshape, pos) = f.f64("position")?;
+        if shape.len() != 2 || fshape != [shape[0]] || pshape != [shape[0], 3] {
+            return Err(Error::invalid(path, format!("inconsistent shapes: embeddings {shape:?}, frame {fshape:?}, position {pshape:?}")));
+        }
+        let axes: Vec<usize> = f.meta("ground_axes")?.split(',').filter_map(|s| s.parse().ok()).collect();
+        if axes.len() != 2 || axes.iter().any(|&a| a > 2) {
+            return Err(Error::invalid(path, "bad ground_axes"));
+        }
+        let modality = f.meta("modality")?.parse().map_err(|e: String| Error::invalid(path, e))?;
+        let provenance = serde_json::from_str(f.meta("provenance")?).map_err(|e| Error::invalid(path, format!("bad provenance: {e}")))?;
+        let hashes = f.meta("frames_hashes")?;
+        Ok(Embeddings {
+            modality,
+            dataset: f.meta("dataset")?.into(),
+            sequence: f.meta("sequence")?.into(),
+            dim: shape[1],
+            vectors,
+            frames,
+            positions: pos.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            normalized: f.meta("normalized")? == "true",
+            ground_axes: [axes[0], axes[1]],
+            checkpoint_hash: f.meta("checkpoint_hash")?.into(),
+            frames_hashes: if hashes.is_empty() { vec![] } else { hashes.split(',').map(String::from).collect() },
+            provenance,
+        })
+    }
+
+    /// Concatenate shards of one sequence and modality (from one checkpoint), sorted by frame.
+    pub fn merge(parts: Vec<(std::path::PathBuf, Embeddings)>) -> Result<Embeddings> {
+        let mut iter = parts.into_iter();
+        let (first_path, mut out) = iter.next().ok_or_else(|| Error::Usage("nothing to merge".into()))?;
+        for (path, e) in iter {
+            for (what, a, b) in [
+                ("modality", out.modality.name().to_string(), e.modality.name().to_string()),
+                ("sequence", out.sequence.clone(), e.sequence.clone()),
+                ("checkpoint", out.checkpoint_hash.clone(), e.checkpoint_hash.clone()),
+                ("dimension", out.dim.to_string(), e.dim.to_string()),
+            ] {
+                if a != b {
+                    return Err(Error::invalid(&path, format!("cannot merge with {}: {what} {b} vs {a}", first_path.display())));
+                }
+            }
+            out.vectors.extend_from_slice(&e.vectors);
+            out.frames.extend_from_slice(&e.frames);
+            out.positions.extend_from_slice(&e.positions);
+            out.frames_hashes.extend(e.frames_hashes);
+        }
+        let mut order: Vec<usize> = (0..out.len()).collect();
+        order.sort_by_key(|&i| out.frames[i]);
+        if order.windows(2).any(|w| out.frames[w[0]] == out.frames[w[1]]) {
+            return Err(Error::Usage("shards overlap: a frame appears twice".into()));
+        }
+        let d = out.dim;
+        out.vectors = order.iter().flat_map(|&i| out.vectors[i * d..(i + 1) * d].to_vec()).collect();
+        out.frames = order.iter().map(|&i| out.frames[i]).collect();
+        out.positions = order.iter().map(|&i| out.positions[i]).collect();
+        Ok(out)
+    }
+}
+
+pub const TOPK_FORMAT: FormatTag = FormatTag::new("liploc.topk", 1);
+
+/// Retrievals (`liploc.topk/1`): `index` [Q, K] i64 (rows of the database file) and
+/// `score` [Q, K] f32, best first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TopK {
+    pub queries: usize,
+    pub k: usize,
+    pub index: Vec<i64>,
+    pub score: Vec<f32>,
+    pub query_hash: String,
+    pub database_hash: String,
+    pub similarity: String,
+    pub method: String,
+    pub exclude_self: bool,
+    pub provenance: Provenance,
+}
+
+impl TopK {
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let mut meta = HashMap::new();
+        meta.insert("query_hash".into(), self.query_hash.clone());
+        meta.insert("database_hash".into(), self.database_hash.clone());
+        meta.insert("similarity".into(), self.similarity.clone());
+        meta.insert("method".into(), self.method.clone());
+        meta.insert("k".into(), self.k.to_string());
+        meta.insert("exclude_self".into(), self.exclude_self.to_string());
+        meta.insert("provenance".into(), serde_json::to_string(&self.provenance).expect("serialises"));
+        write_tensor_file(
+            path,
+            TOPK_FORMAT,
+            vec![
+                ("index", vec![self.queries, self.k], TensorData::I64(&self.index)),
+                ("score", vec![self.queries, self.k], TensorData::F32(&self.score)),
+            ],
+            meta,
+        )
+    }
+
+    pub fn read(path: &Path) -> Result<Self> {
+        let f = TensorFile::open(path, TOPK_FORMAT)?;
+        let (shape, index) = f.i64("index")?;
+        let (sshape, score) = f.f32("score")?;
+        if shape.len() != 2 || shape != sshape {
+            return Err(Error::invalid(path, format!("index {shape:?} and score {sshape:?} disagree")));
+        }
+        Ok(TopK {
+            queries: shape[0],
+            k: shape[1],
+            index,
+            score,
+            query_hash: f.meta("query_hash")?.into(),
+            database_hash: f.meta("database_hash")?.into(),
+            similarity: f.meta("similarity")?.into(),
+            method: f.meta("method")?.into(),
+            exclude_self: f.meta("exclude_self")? == "true",
+            provenance: serde_json::from_str(f.meta("provenance")?).map_err(|e| Error::invalid(path, format!("bad provenance: {e}")))?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(frames: Vec<i64>) -> Embeddings {
+        let n = frames.len();
+        Embeddings {
+            modality: Modality::Lidar,
+            dataset: "kitti".into(),
+            sequence: "08".into(),
+            dim: 3,
+            vectors: (0..n * 3).map(|i| i as f32 * 0.5).collect(),
+            positions: frames.iter().map(|&f| if f == 2 { [f64::NAN; 3] } else { [f as f64, 0.0, 1.0] }).collect(),
+            frames,
+            normalized: true,
+            ground_axes: [0, 2],
+            checkpoint_hash: "abc".into(),
+            frames_hashes: vec!["h1".into()],
+            provenance: Provenance::new("t", "0", serde_json::json!({})),
+        }
+    }
+
+    #[test]
+    fn embeddings_round_trip_and_merge() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("e.safetensors");
+        let e = sample(vec![0, 2, 4]);
+        e.write(&p).unwrap();
+        let back = Embeddings::read(&p).unwrap();
+        assert_eq!(back.vectors, e.vectors);
+        assert_eq!(back.frames, e.frames);
+        assert!(back.positions[1][0].is_nan());
+        assert_eq!(back.positions[2], [4.0, 0.0, 1.0]);
+        assert_eq!(back.ground_axes, [0, 2]);
+        let merged = Embeddings::merge(vec![(p.clone(), sample(vec![1, 3])), (p.clone(), e)]).unwrap();
+        assert_eq!(merged.frames, vec![0, 1, 2, 3, 4]);
+        assert_eq!(merged.row(1), &[0.0, 0.5, 1.0]);
+        // A top-K file is not an embeddings file.
+        let t = dir.path().join("t.safetensors");
+        TopK { queries: 1, k: 1, index: vec![0], score: vec![1.0], query_hash: "q".into(), database_hash: "d".into(),
+            similarity: "cosine".into(), method: "exact".into(), exclude_self: false,
+            provenance: Provenance::new("t", "0", serde_json::json!({})) }.write(&t).unwrap();
+        let err = Embeddings::read(&t).unwrap_err().to_string();
+        assert!(err.contains("liploc.topk/1") && err.contains("liploc.embeddings/1"), "{err}");
+        assert_eq!(TopK::read(&t).unwrap().index, vec![0]);
+    }
+}

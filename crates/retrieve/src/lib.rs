@@ -1,0 +1,245 @@
+//! Exact top-K retrieval: a blocked matrix product (queries x database^T, sgemm per
+//! block) over all cores, with a running top-K per query, so the Q x N score matrix never
+//! exists in memory. Ties are broken by the lower database row, so results do not
+//! depend on blocking or thread count.
+
+use rayon::prelude::*;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Similarity {
+    /// Dot product of L2-normalised vectors.
+    Cosine,
+    /// Raw dot product (the release's similarity).
+    Dot,
+}
+
+impl std::str::FromStr for Similarity {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cosine" => Ok(Similarity::Cosine),
+            "dot" => Ok(Similarity::Dot),
+            _ => Err(format!("unknown similarity '{s}' (cosine, dot)")),
+        }
+    }
+}
+
+impl Similarity {
+    pub fn name(self) -> &'static str {
+        match self {
+            Similarity::Cosine => "cosine",
+            Similarity::Dot => "dot",
+        }
+    }
+}
+
+/// Row-major [n, dim] matrix of vectors.
+#[derive(Debug, Clone, Copy)]
+pub struct Rows<'a> {
+    pub data: &'a [f32],
+    pub dim: usize,
+}
+
+impl Rows<'_> {
+    pub fn len(&self) -> usize {
+        self.data.len() / self.dim.max(1)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+pub fn l2_normalized(data: &[f32], dim: usize) -> Vec<f32> {
+    let mut out = data.to_vec();
+    for row in out.chunks_exact_mut(dim) {
+        let n = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if n > 0.0 {
+            row.iter_mut().for_each(|v| *v /= n);
+        }
+    }
+    out
+}
+
+/// Best-first list of (score, row) of bounded length.
+#[derive(Debug, Clone)]
+struct RunningTopK {
+    k: usize,
+    items: Vec<(f32, u32)>,
+}
+
+/// `a` ranks before `b`: higher score, then lower row.
+#[inline]
+fn better(a: (f32, u32), b: (f32, u32)) -> bool {
+    a.0 > b.0 || (a.0 == b.0 && a.1 < b.1)
+}
+
+impl RunningTopK {
+    fn new(k: usize) -> Self {
+        Self { k, items: Vec::with_capacity(k + 1) }
+    }
+    #[inline]
+    fn push(&mut self, score: f32, row: u32) {
+        if self.items.len() == self.k && !better((score, row), self.items[self.k - 1]) {
+            return;
+        }
+        let pos = self.items.partition_point(|&it| better(it, (score, row)));
+        self.items.insert(pos, (score, row));
+        self.items.truncate(self.k);
+    }
+}
+
+/// Result of a search: for each query, `k` database rows and scores, best first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Neighbours {
+    pub k: usize,
+    pub index: Vec<i64>,
+    pub score: Vec<f32>,
+}
+
+const QUERY_BLOCK: usize = 64;
+const DB_BLOCK: usize = 2048;
+
+/// Exact search. `allowed` masks database rows (false = never returned, e.g. frames
+/// without a pose); `exclude` gives, per query, a database row to skip (self-match).
+pub fn search(
+    queries: Rows,
+    database: Rows,
+    k: usize,
+    similarity: Similarity,
+    allowed: Option<&[bool]>,
+    exclude: Option<&[Option<usize>]>,
+) -> Neighbours {
+    assert_eq!(queries.dim, database.dim, "dimensions differ");
+    let dim = queries.dim;
+    let (qn, dn);
+    let (q, d) = match similarity {
+        Similarity::Cosine => {
+            qn = l2_normalized(queries.data, dim);
+            dn = l2_normalized(database.data, dim);
+            (qn.as_slice(), dn.as_slice())
+        }
+        Similarity::Dot => (queries.data, database.data),
+    };
+    let nq = queries.len();
+    let nd = database.len();
+    let blocks: Vec<Vec<RunningTopK>> = (0..nq.div_ceil(QUERY_BLOCK))
+        .into_par_iter()
+        .map(|b| {
+            let q0 = b * QUERY_BLOCK;
+            let qb = QUERY_BLOCK.min(nq - q0);
+            let mut tops = vec![RunningTopK::new(k); qb];
+            let mut scores = vec![0f32; qb * DB_BLOCK];
+            for d0 in (0..nd).step_by(DB_BLOCK) {
+                let db = DB_BLOCK.min(nd - d0);
+                // scores[qb x db] = Q[qb x dim] * D[db x dim]^T
+                unsafe {
+                    // SAFETY: the slices hold qb*dim, db*dim and qb*db elements with the
+                    // strides given; matrixmultiply reads and writes only within them.
+                    matrixmultiply::sgemm(
+                        qb, dim, db, 1.0,
+                        q[q0 * dim..].as_ptr(), dim as isize, 1,
+                        d[d0 * dim..].as_ptr(), 1, dim as isize,
+                        0.0, scores.as_mut_ptr(), db as isize, 1,
+                    );
+                }
+                for (i, top) in tops.iter_mut().enumerate() {
+                    let skip = exclude.and_then(|e| e[q0 + i]);
+                    for (j, &s) in scores[i * db..(i + 1) * db].iter().enumerate() {
+                        let row = d0 + j;
+                        if Some(row) == skip || allowed.is_some_and(|a| !a[row]) {
+                            continue;
+                        }
+                        top.push(s, row as u32);
+                    }
+                }
+            }
+            tops
+        })
+        .collect();
+    let mut index = Vec::with_capacity(nq * k);
+    let mut score = Vec::with_capacity(nq * k);
+    for top in blocks.into_iter().flatten() {
+        for &(s, r) in &top.items {
+            index.push(r as i64);
+            score.push(s);
+        }
+        // Fewer candidates than k (only possible with masks): pad with -1 / -inf.
+        for _ in top.items.len()..k {
+            index.push(-1);
+            score.push(f32::NEG_INFINITY);
+        }
+    }
+    Neighbours { k, index, score }
+}
+
+/// The plain reference: one query at a time, every score, full sort. Used by the tests
+/// and as the benchmark's baseline.
+pub fn search_naive(queries: Rows, database: Rows, k: usize, similarity: Similarity) -> Neighbours {
+    let dim = queries.dim;
+    let (q, d) = match similarity {
+        Similarity::Cosine => (l2_normalized(queries.data, dim), l2_normalized(database.data, dim)),
+        Similarity::Dot => (queries.data.to_vec(), database.data.to_vec()),
+    };
+    let mut index = Vec::new();
+    let mut score = Vec::new();
+    for qi in q.chunks_exact(dim) {
+        let mut all: Vec<(f32, u32)> = d
+            .chunks_exact(dim)
+            .enumerate()
+            .map(|(j, dj)| (qi.iter().zip(dj).map(|(a, b)| a * b).sum::<f32>(), j as u32))
+            .collect();
+        all.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        for &(s, j) in all.iter().take(k) {
+            index.push(j as i64);
+            score.push(s);
+        }
+    }
+    Neighbours { k, index, score }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n * dim)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    #[test]
+    fn equals_brute_force_in_both_modes() {
+        let (dim, nq, nd, k) = (24, 150, 5000, 25);
+        let q = random(nq, dim, 1);
+        let d = random(nd, dim, 2);
+        for sim in [Similarity::Cosine, Similarity::Dot] {
+            let fast = search(Rows { data: &q, dim }, Rows { data: &d, dim }, k, sim, None, None);
+            let slow = search_naive(Rows { data: &q, dim }, Rows { data: &d, dim }, k, sim);
+            assert_eq!(fast.index, slow.index, "{sim:?}");
+            for (a, b) in fast.score.iter().zip(&slow.score) {
+                assert!((a - b).abs() < 1e-4, "{sim:?}: {a} vs {b}");
+            }
+            for row in fast.score.chunks_exact(k) {
+                assert!(row.windows(2).all(|w| w[0] >= w[1]), "top-K not sorted");
+            }
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lower_row_and_masks_apply() {
+        let dim = 2;
+        // Database rows 0..6: rows 1, 3 and 4 are identical best matches for the query.
+        let d = vec![0.0, 1.0, 1.0, 0.0, 0.5, 0.5, 1.0, 0.0, 1.0, 0.0, -1.0, 0.0];
+        let q = vec![1.0, 0.0];
+        let r = search(Rows { data: &q, dim }, Rows { data: &d, dim }, 3, Similarity::Dot, None, None);
+        assert_eq!(r.index, vec![1, 3, 4]);
+        let allowed = [true, false, true, true, true, true];
+        let r = search(Rows { data: &q, dim }, Rows { data: &d, dim }, 3, Similarity::Dot, Some(&allowed), Some(&[Some(3)]));
+        assert_eq!(r.index, vec![4, 2, 0]);
+        assert_eq!(r.score, vec![1.0, 0.5, 0.0]);
+    }
+}

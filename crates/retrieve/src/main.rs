@@ -1,0 +1,129 @@
+//! `liploc-retrieve`: top-K database rows for every query embedding.
+
+use anyhow::{bail, Context};
+use clap::Parser;
+use liploc_core::embeddings::{Embeddings, TopK};
+use liploc_core::provenance::{hash_file, Provenance};
+use liploc_retrieve::{search, Rows, Similarity};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "liploc-retrieve",
+    version,
+    about = "Exact nearest-neighbour retrieval: query embeddings against a database of embeddings",
+    after_help = "Example (2D->3D: camera queries in a LiDAR map):\n  \
+liploc-retrieve --query emb/08.camera.emb.safetensors --database emb/08.lidar.emb.safetensors \\\n      \
+--k 25 --out topk/08.2d3d.topk.safetensors\n\n\
+Database frames without a pose are never returned (they cannot be scored)."
+)]
+struct Args {
+    #[arg(long)]
+    query: PathBuf,
+    #[arg(long)]
+    database: PathBuf,
+    #[arg(long, default_value_t = 25)]
+    k: usize,
+    #[arg(long)]
+    out: PathBuf,
+    /// cosine (normalise, then dot) or dot (raw dot product, the release's).
+    #[arg(long, default_value = "cosine")]
+    similarity: Similarity,
+    /// Skip the database row with the query's own frame number (same-modality search).
+    #[arg(long)]
+    exclude_self: bool,
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+fn run(a: &Args) -> anyhow::Result<String> {
+    if let Some(n) = a.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global()?;
+    }
+    let started = Instant::now();
+    let q = Embeddings::read(&a.query)?;
+    let d = Embeddings::read(&a.database)?;
+    if q.dim != d.dim {
+        bail!("{} has {}-d embeddings but {} has {}-d", a.query.display(), q.dim, a.database.display(), d.dim);
+    }
+    if q.checkpoint_hash != d.checkpoint_hash {
+        bail!(
+            "{} and {} come from different checkpoints ({} vs {}); embed both with the same one",
+            a.query.display(),
+            a.database.display(),
+            q.checkpoint_hash,
+            d.checkpoint_hash
+        );
+    }
+    if a.k == 0 {
+        bail!("--k must be at least 1");
+    }
+    let allowed: Vec<bool> = d.positions.iter().map(|p| p.iter().all(|v| v.is_finite())).collect();
+    let usable = allowed.iter().filter(|&&b| b).count();
+    if usable == 0 {
+        bail!("{}: the database has no frame with a pose ({} frames)", a.database.display(), d.len());
+    }
+    let limit = usable - usize::from(a.exclude_self);
+    if a.k > limit {
+        bail!("--k {} is larger than the database ({} frames with a pose{})", a.k, usable,
+            if a.exclude_self { ", one excluded per query" } else { "" });
+    }
+    if q.is_empty() {
+        bail!("{}: no query embeddings", a.query.display());
+    }
+    let exclude: Option<Vec<Option<usize>>> = a.exclude_self.then(|| {
+        let row_of: std::collections::HashMap<i64, usize> = d.frames.iter().enumerate().map(|(i, &f)| (f, i)).collect();
+        q.frames.iter().map(|f| row_of.get(f).copied()).collect()
+    });
+    let result = search(
+        Rows { data: &q.vectors, dim: q.dim },
+        Rows { data: &d.vectors, dim: d.dim },
+        a.k,
+        a.similarity,
+        Some(&allowed),
+        exclude.as_deref(),
+    );
+    let mut provenance = Provenance::new(
+        "liploc-retrieve",
+        env!("CARGO_PKG_VERSION"),
+        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": "exact"}),
+    );
+    provenance.add_input_file(&a.query)?;
+    provenance.add_input_file(&a.database)?;
+    let topk = TopK {
+        queries: q.len(),
+        k: a.k,
+        index: result.index,
+        score: result.score,
+        query_hash: hash_file(&a.query)?,
+        database_hash: hash_file(&a.database)?,
+        similarity: a.similarity.name().into(),
+        method: "exact".into(),
+        exclude_self: a.exclude_self,
+        provenance,
+    };
+    topk.write(&a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    let secs = started.elapsed().as_secs_f64();
+    Ok(format!(
+        "wrote {}: {} {} queries x {} {} database frames ({} without pose skipped), k = {}, {:.2} s ({:.0} queries/s)",
+        a.out.display(), q.len(), q.modality.name(), usable, d.modality.name(), d.len() - usable, a.k, secs, q.len() as f64 / secs
+    ))
+}
+
+fn main() {
+    let a = Args::parse();
+    match run(&a) {
+        Ok(line) => {
+            if !a.quiet {
+                eprintln!("{line}");
+            }
+        }
+        Err(e) => {
+            eprintln!("liploc-retrieve: error: {e:#}");
+            std::process::exit(1);
+        }
+    }
+}
