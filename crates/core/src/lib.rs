@@ -27,6 +27,7 @@ pub mod foxglove;
 pub mod frames;
 pub mod pose;
 pub mod provenance;
+pub mod rng;
 pub mod tensorfile;
 
 pub use error::{Error, Result};

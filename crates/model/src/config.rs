@@ -1,0 +1,171 @@
+//! Model configuration: architecture by name, input sizes, projection head, loss and
+//! temperature. Defaults are liploc's recipe; [`ModelConfig::release`] is the authors'.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct VitConfig {
+    pub patch: usize,
+    pub width: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub mlp_ratio: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResNetConfig {
+    /// Bottleneck blocks per stage (ResNet-50: 3, 4, 6, 3).
+    pub layers: [usize; 4],
+    /// Width of the stem and the first stage (ResNet-50: 64).
+    pub base_width: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Backbone {
+    Vit(VitConfig),
+    Resnet(ResNetConfig),
+}
+
+impl Backbone {
+    /// Known architectures: timm's names, and small ones for CPU tests and the demo.
+    pub fn by_name(name: &str) -> Option<Backbone> {
+        let vit = |patch, width, depth, heads| Backbone::Vit(VitConfig { patch, width, depth, heads, mlp_ratio: 4 });
+        Some(match name {
+            "vit_tiny_patch16_224" => vit(16, 192, 12, 3),
+            "vit_small_patch16_224" => vit(16, 384, 12, 6),
+            "vit_base_patch16_224" => vit(16, 768, 12, 12),
+            "vit_micro" => vit(8, 96, 4, 3),
+            "vit_nano" => vit(8, 32, 1, 2),
+            "resnet50" => Backbone::Resnet(ResNetConfig { layers: [3, 4, 6, 3], base_width: 64 }),
+            "resnet101" => Backbone::Resnet(ResNetConfig { layers: [3, 4, 23, 3], base_width: 64 }),
+            "resnet_micro" => Backbone::Resnet(ResNetConfig { layers: [1, 1, 1, 1], base_width: 16 }),
+            "resnet_nano" => Backbone::Resnet(ResNetConfig { layers: [1, 1, 1, 1], base_width: 4 }),
+            _ => return None,
+        })
+    }
+
+    pub const NAMES: [&'static str; 9] = [
+        "vit_tiny_patch16_224", "vit_small_patch16_224", "vit_base_patch16_224", "vit_micro", "vit_nano",
+        "resnet50", "resnet101", "resnet_micro", "resnet_nano",
+    ];
+
+    /// Width of the pooled / CLS feature.
+    pub fn feature_dim(&self) -> usize {
+        match self {
+            Backbone::Vit(v) => v.width,
+            Backbone::Resnet(r) => r.base_width * 8 * 4,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossKind {
+    /// Paper: symmetric cross-entropy with the diagonal as target.
+    Infonce,
+    /// Release: soft targets from the mean of the two self-similarity matrices.
+    SoftClip,
+    /// Baseline: triplet margin loss with one random negative per anchor.
+    Triplet,
+}
+
+impl std::str::FromStr for LossKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "infonce" => Ok(LossKind::Infonce),
+            "soft-clip" => Ok(LossKind::SoftClip),
+            "triplet" => Ok(LossKind::Triplet),
+            _ => Err(format!("unknown loss '{s}' (infonce, soft-clip, triplet)")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Temperature {
+    /// logits = similarity / t (release: t = 1).
+    Fixed { t: f32 },
+    /// CLIP's learnable logit scale, initial 1/0.07, clamped at 100.
+    Learnable { init: f32, max: f32 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub arch: String,
+    pub backbone: Backbone,
+    /// Model input (height, width) of each encoder.
+    pub camera_input: [usize; 2],
+    pub lidar_input: [usize; 2],
+    /// The release's ViT adds Linear(width -> 2048) before the head; ResNets feed 2048-d
+    /// pooled features directly. `None` = no extra layer.
+    pub encoder_fc: Option<usize>,
+    pub projection_dim: usize,
+    pub dropout: f32,
+    /// L2-normalise embeddings (cosine similarity).
+    pub normalize: bool,
+    pub loss: LossKind,
+    pub temperature: Temperature,
+    pub triplet_margin: f32,
+}
+
+impl ModelConfig {
+    /// liploc's recipe for an architecture: InfoNCE, normalised, learnable temperature.
+    pub fn new(arch: &str) -> Option<Self> {
+        let backbone = Backbone::by_name(arch)?;
+        let encoder_fc = match backbone {
+            Backbone::Vit(_) => Some(2048),
+            Backbone::Resnet(_) => None,
+        };
+        Some(ModelConfig {
+            arch: arch.into(),
+            backbone,
+            camera_input: [224, 224],
+            lidar_input: [224, 224],
+            encoder_fc,
+            projection_dim: 256,
+            dropout: 0.1,
+            normalize: true,
+            loss: LossKind::Infonce,
+            temperature: Temperature::Learnable { init: 1.0 / 0.07, max: 100.0 },
+            triplet_margin: 0.2,
+        })
+    }
+
+    /// The authors' recipe: soft targets, temperature 1, unnormalised embeddings.
+    pub fn release(arch: &str) -> Option<Self> {
+        Some(ModelConfig {
+            normalize: false,
+            loss: LossKind::SoftClip,
+            temperature: Temperature::Fixed { t: 1.0 },
+            ..Self::new(arch)?
+        })
+    }
+
+    pub fn head_input_dim(&self) -> usize {
+        self.encoder_fc.unwrap_or_else(|| self.backbone.feature_dim())
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        for (what, [h, w]) in [("camera", self.camera_input), ("lidar", self.lidar_input)] {
+            if h == 0 || w == 0 {
+                return Err(format!("{what} input size must be positive"));
+            }
+            if let Backbone::Vit(v) = &self.backbone {
+                if h % v.patch != 0 || w % v.patch != 0 {
+                    return Err(format!("{what} input {h}x{w} is not a multiple of the patch size {}", v.patch));
+                }
+                if v.width % v.heads != 0 {
+                    return Err("ViT width must divide by the head count".into());
+                }
+            }
+            if let Backbone::Resnet(_) = &self.backbone {
+                if h < 32 || w < 32 {
+                    return Err(format!("{what} input {h}x{w} is below the ResNet minimum of 32x32"));
+                }
+            }
+        }
+        Ok(())
+    }
+}

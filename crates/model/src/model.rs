@@ -1,0 +1,128 @@
+//! The LIP-Loc model: two encoders of the same architecture (no shared weights), each
+//! with the release's optional Linear(width -> 2048) and a projection head
+//! (Linear -> GELU -> Linear -> Dropout -> residual -> LayerNorm) into a shared space.
+//! Field names equal the release's `state_dict` keys (`encoder_camera.model.blocks.0...`).
+
+use crate::config::{Backbone, ModelConfig, Temperature};
+use crate::resnet::ResNet;
+use crate::vit::Vit;
+use burn::module::{Module, Param};
+use burn::nn::{Dropout, DropoutConfig, Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::backend::Backend;
+use burn::tensor::Tensor;
+
+/// timm's `model` attribute: exactly one of the two is present. Both map to the key
+/// prefix `model.` (see `weights`).
+#[derive(Module, Debug)]
+pub struct ImageEncoder<B: Backend> {
+    pub model_vit: Option<Vit<B>>,
+    pub model_resnet: Option<ResNet<B>>,
+    pub fc: Option<Linear<B>>,
+}
+
+#[derive(Module, Debug)]
+pub struct ProjectionHead<B: Backend> {
+    pub projection: Linear<B>,
+    pub fc: Linear<B>,
+    pub layer_norm: LayerNorm<B>,
+    gelu: Gelu,
+    dropout: Dropout,
+}
+
+#[derive(Module, Debug)]
+pub struct LipLoc<B: Backend> {
+    pub encoder_camera: ImageEncoder<B>,
+    pub encoder_lidar: ImageEncoder<B>,
+    pub projection_camera: ProjectionHead<B>,
+    pub projection_lidar: ProjectionHead<B>,
+    /// log of CLIP's logit scale (learnable temperature); unused with a fixed temperature.
+    pub logit_scale: Param<Tensor<B, 1>>,
+}
+
+impl<B: Backend> ImageEncoder<B> {
+    fn new(cfg: &ModelConfig, input: [usize; 2], device: &B::Device) -> Self {
+        let (model_vit, model_resnet) = match &cfg.backbone {
+            Backbone::Vit(v) => (Some(Vit::new(v, input, device)), None),
+            Backbone::Resnet(r) => (None, Some(ResNet::new(r, device))),
+        };
+        ImageEncoder {
+            model_vit,
+            model_resnet,
+            fc: cfg.encoder_fc.map(|out| LinearConfig::new(cfg.backbone.feature_dim(), out).init(device)),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
+        let features = match (&self.model_vit, &self.model_resnet) {
+            (Some(v), _) => v.forward(x),
+            (_, Some(r)) => r.forward(x),
+            _ => unreachable!("an encoder has a backbone"),
+        };
+        match &self.fc {
+            Some(fc) => fc.forward(features),
+            None => features,
+        }
+    }
+}
+
+impl<B: Backend> ProjectionHead<B> {
+    fn new(input: usize, dim: usize, dropout: f32, device: &B::Device) -> Self {
+        ProjectionHead {
+            projection: LinearConfig::new(input, dim).init(device),
+            fc: LinearConfig::new(dim, dim).init(device),
+            layer_norm: LayerNormConfig::new(dim).init(device),
+            gelu: Gelu::new(),
+            dropout: DropoutConfig::new(dropout as f64).init(),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
+        let projected = self.projection.forward(x);
+        let x = self.dropout.forward(self.fc.forward(self.gelu.forward(projected.clone())));
+        self.layer_norm.forward(x + projected)
+    }
+}
+
+pub fn l2_normalize<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
+    let norm = x.clone().powf_scalar(2.0).sum_dim(1).sqrt().clamp_min(1e-12);
+    x / norm
+}
+
+impl<B: Backend> LipLoc<B> {
+    pub fn new(cfg: &ModelConfig, device: &B::Device) -> Self {
+        let init = match cfg.temperature {
+            Temperature::Learnable { init, .. } => init.ln(),
+            Temperature::Fixed { t } => (1.0 / t).ln(),
+        };
+        LipLoc {
+            encoder_camera: ImageEncoder::new(cfg, cfg.camera_input, device),
+            encoder_lidar: ImageEncoder::new(cfg, cfg.lidar_input, device),
+            projection_camera: ProjectionHead::new(cfg.head_input_dim(), cfg.projection_dim, cfg.dropout, device),
+            projection_lidar: ProjectionHead::new(cfg.head_input_dim(), cfg.projection_dim, cfg.dropout, device),
+            logit_scale: Param::from_tensor(Tensor::from_floats([init], device)),
+        }
+    }
+
+    pub fn embed_camera(&self, x: Tensor<B, 4>, normalize: bool) -> Tensor<B, 2> {
+        let e = self.projection_camera.forward(self.encoder_camera.forward(x));
+        if normalize { l2_normalize(e) } else { e }
+    }
+
+    pub fn embed_lidar(&self, x: Tensor<B, 4>, normalize: bool) -> Tensor<B, 2> {
+        let e = self.projection_lidar.forward(self.encoder_lidar.forward(x));
+        if normalize { l2_normalize(e) } else { e }
+    }
+
+    /// The multiplier applied to similarities: 1/t, or exp(logit_scale) clamped.
+    pub fn logit_multiplier(&self, t: &Temperature) -> Tensor<B, 1> {
+        match *t {
+            Temperature::Fixed { t } => Tensor::from_floats([1.0 / t], &self.logit_scale.device()),
+            Temperature::Learnable { max, .. } => self.logit_scale.val().exp().clamp_max(max),
+        }
+    }
+}
+
+/// Parameter count of a module.
+pub fn num_params<B: Backend, M: Module<B>>(m: &M) -> usize {
+    m.num_params()
+}

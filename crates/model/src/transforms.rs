@@ -1,0 +1,325 @@
+//! Input transforms, on plain buffers (worker threads run them, not the device):
+//! resize to the model input, scale to [0, 1], ImageNet mean/std; range images through
+//! the release's 8-bit rendering first. Training augmentation: the release's coarse
+//! dropout on both modalities, liploc's camera set (colour jitter, gamma, greyscale,
+//! small affine) and LiDAR options (azimuth roll, range jitter, point dropout).
+
+use liploc_core::frames::{RangeImage, RgbImage};
+use liploc_core::rng::Rng;
+use liploc_lidar::{render_u8, EmptyPixel};
+use serde::{Deserialize, Serialize};
+
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RangeRendering {
+    /// The release: uint8(range * 5.1), empty pixels as the release writes them (251).
+    Release,
+    /// uint8(range * 5.1) with empty pixels 0.
+    ReleaseZeroEmpty,
+    /// Metres / 50 as a float, no 8-bit rounding; empty 0.
+    Metres,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraAugment {
+    /// Brightness, contrast, saturation jitter amplitude (0.5: factors in [0.5, 1.5]).
+    pub jitter: f32,
+    /// Hue shift amplitude in turns (0.05 = +-18 deg).
+    pub hue: f32,
+    /// Gamma drawn from [1/g, g].
+    pub gamma: f32,
+    pub greyscale_p: f32,
+    /// Affine: scale in [1 - s, 1 + s], shift up to `shift` of the size.
+    pub scale: f32,
+    pub shift: f32,
+}
+
+impl CameraAugment {
+    pub const NONE: CameraAugment = CameraAugment { jitter: 0.0, hue: 0.0, gamma: 1.0, greyscale_p: 0.0, scale: 0.0, shift: 0.0 };
+    /// liploc's strong camera set (lighting is what fails to transfer between drives).
+    pub const STRONG: CameraAugment = CameraAugment { jitter: 0.5, hue: 0.05, gamma: 1.5, greyscale_p: 0.2, scale: 0.08, shift: 0.06 };
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LidarAugment {
+    /// Circular column shift up to this many pixels.
+    pub roll_px: usize,
+    /// Multiplicative range noise (std).
+    pub range_jitter: f32,
+    /// Fraction of returns removed.
+    pub point_dropout: f32,
+}
+
+impl LidarAugment {
+    pub const NONE: LidarAugment = LidarAugment { roll_px: 0, range_jitter: 0.0, point_dropout: 0.0 };
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CoarseDropout {
+    pub p: f32,
+    pub max_holes: usize,
+    /// Hole side range in pixels at 224 px input (scaled with the input size).
+    pub min_px_at_224: f32,
+    pub max_px_at_224: f32,
+}
+
+impl CoarseDropout {
+    /// The release: p = 0.9, up to 5 holes of 50..100 px.
+    pub const RELEASE: CoarseDropout = CoarseDropout { p: 0.9, max_holes: 5, min_px_at_224: 50.0, max_px_at_224: 100.0 };
+    pub const NONE: CoarseDropout = CoarseDropout { p: 0.0, max_holes: 0, min_px_at_224: 0.0, max_px_at_224: 0.0 };
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct InputConfig {
+    pub range_rendering: RangeRendering,
+    pub coarse_dropout: CoarseDropout,
+    pub camera_augment: CameraAugment,
+    pub lidar_augment: LidarAugment,
+}
+
+impl InputConfig {
+    pub fn release() -> Self {
+        InputConfig {
+            range_rendering: RangeRendering::Release,
+            coarse_dropout: CoarseDropout::RELEASE,
+            camera_augment: CameraAugment::NONE,
+            lidar_augment: LidarAugment::NONE,
+        }
+    }
+    /// liploc's default: the release's pipeline plus the strong camera set.
+    pub fn liploc() -> Self {
+        InputConfig { camera_augment: CameraAugment::STRONG, ..Self::release() }
+    }
+}
+
+/// Bilinear resize of planar [c, h, w] data with pixel-centre alignment (as OpenCV's
+/// INTER_LINEAR and PyTorch's align_corners=False for upsampling).
+pub fn resize_bilinear(src: &[f32], c: usize, h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+    if (h, w) == (oh, ow) {
+        return src.to_vec();
+    }
+    let mut out = vec![0.0; c * oh * ow];
+    let sy = h as f32 / oh as f32;
+    let sx = w as f32 / ow as f32;
+    let taps = |o: usize, s: f32, n: usize| {
+        let f = ((o as f32 + 0.5) * s - 0.5).max(0.0);
+        let i0 = (f.floor() as usize).min(n - 1);
+        let i1 = (i0 + 1).min(n - 1);
+        (i0, i1, f - i0 as f32)
+    };
+    let xs: Vec<_> = (0..ow).map(|x| taps(x, sx, w)).collect();
+    for y in 0..oh {
+        let (y0, y1, fy) = taps(y, sy, h);
+        for ch in 0..c {
+            let plane = &src[ch * h * w..(ch + 1) * h * w];
+            let dst = &mut out[(ch * oh + y) * ow..(ch * oh + y + 1) * ow];
+            for (x, &(x0, x1, fx)) in xs.iter().enumerate() {
+                let top = plane[y0 * w + x0] * (1.0 - fx) + plane[y0 * w + x1] * fx;
+                let bot = plane[y1 * w + x0] * (1.0 - fx) + plane[y1 * w + x1] * fx;
+                dst[x] = top * (1.0 - fy) + bot * fy;
+            }
+        }
+    }
+    out
+}
+
+fn rgb_planar01(img: &RgbImage) -> Vec<f32> {
+    let n = (img.width * img.height) as usize;
+    let mut out = vec![0.0; 3 * n];
+    for (i, px) in img.data.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[c * n + i] = px[c] as f32 / 255.0;
+        }
+    }
+    out
+}
+
+fn normalize_imagenet(x: &mut [f32], n: usize) {
+    for c in 0..3 {
+        for v in &mut x[c * n..(c + 1) * n] {
+            *v = (*v - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        }
+    }
+}
+
+fn coarse_dropout(x: &mut [f32], h: usize, w: usize, cd: &CoarseDropout, rng: &mut Rng) {
+    if cd.max_holes == 0 || !rng.chance(cd.p as f64) {
+        return;
+    }
+    let scale = h.min(w) as f32 / 224.0;
+    let holes = 1 + rng.below(cd.max_holes);
+    for _ in 0..holes {
+        let side_h = ((rng.range(cd.min_px_at_224 as f64, cd.max_px_at_224 as f64) as f32 * scale).round() as usize).clamp(1, h);
+        let side_w = ((rng.range(cd.min_px_at_224 as f64, cd.max_px_at_224 as f64) as f32 * scale).round() as usize).clamp(1, w);
+        let y0 = rng.below(h - side_h + 1);
+        let x0 = rng.below(w - side_w + 1);
+        for c in 0..3 {
+            for y in y0..y0 + side_h {
+                x[(c * h + y) * w + x0..(c * h + y) * w + x0 + side_w].fill(0.0);
+            }
+        }
+    }
+}
+
+fn camera_photometric(x: &mut [f32], n: usize, a: &CameraAugment, rng: &mut Rng) {
+    let f = |rng: &mut Rng, amp: f32| 1.0 + rng.range(-amp as f64, amp as f64) as f32;
+    let (brightness, contrast, saturation) = (f(rng, a.jitter), f(rng, a.jitter), f(rng, a.jitter));
+    let hue = rng.range(-a.hue as f64, a.hue as f64) as f32 * std::f32::consts::TAU;
+    let gamma = if a.gamma > 1.0 { (rng.range(-1.0, 1.0) as f32 * a.gamma.ln()).exp() } else { 1.0 };
+    let grey = rng.chance(a.greyscale_p as f64);
+    let luma = |r: f32, g: f32, b: f32| 0.299 * r + 0.587 * g + 0.114 * b;
+    let mean = (0..n).map(|i| luma(x[i], x[n + i], x[2 * n + i])).sum::<f32>() / n as f32;
+    let (hs, hc) = hue.sin_cos();
+    for i in 0..n {
+        let (mut r, mut g, mut b) = (x[i] * brightness, x[n + i] * brightness, x[2 * n + i] * brightness);
+        r = (r - mean) * contrast + mean;
+        g = (g - mean) * contrast + mean;
+        b = (b - mean) * contrast + mean;
+        let l = luma(r, g, b);
+        r = l + (r - l) * saturation;
+        g = l + (g - l) * saturation;
+        b = l + (b - l) * saturation;
+        if hue != 0.0 {
+            // Rotate chroma in YIQ space.
+            let (yy, ii, qq) = (l, 0.596 * r - 0.274 * g - 0.322 * b, 0.211 * r - 0.523 * g + 0.312 * b);
+            let (i2, q2) = (ii * hc - qq * hs, ii * hs + qq * hc);
+            r = yy + 0.956 * i2 + 0.621 * q2;
+            g = yy - 0.272 * i2 - 0.647 * q2;
+            b = yy - 1.106 * i2 + 1.703 * q2;
+        }
+        let mut px = [r, g, b].map(|v| v.clamp(0.0, 1.0).powf(gamma));
+        if grey {
+            let l = luma(px[0], px[1], px[2]);
+            px = [l; 3];
+        }
+        x[i] = px[0];
+        x[n + i] = px[1];
+        x[2 * n + i] = px[2];
+    }
+}
+
+fn affine(x: &[f32], h: usize, w: usize, a: &CameraAugment, rng: &mut Rng) -> Vec<f32> {
+    let s = 1.0 + rng.range(-a.scale as f64, a.scale as f64) as f32;
+    let tx = rng.range(-a.shift as f64, a.shift as f64) as f32 * w as f32;
+    let ty = rng.range(-a.shift as f64, a.shift as f64) as f32 * h as f32;
+    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+    let mut out = vec![0.0; x.len()];
+    for y in 0..h {
+        for xo in 0..w {
+            // Inverse map: source = centre + (dest - centre - shift) / scale.
+            let sx = cx + (xo as f32 + 0.5 - cx - tx) / s - 0.5;
+            let sy = cy + (y as f32 + 0.5 - cy - ty) / s - 0.5;
+            if sx < 0.0 || sy < 0.0 || sx > (w - 1) as f32 || sy > (h - 1) as f32 {
+                continue; // outside: black, as a border fill of 0
+            }
+            let (x0, y0) = (sx.floor() as usize, sy.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+            for c in 0..3 {
+                let p = &x[c * h * w..];
+                let v = (p[y0 * w + x0] * (1.0 - fx) + p[y0 * w + x1] * fx) * (1.0 - fy)
+                    + (p[y1 * w + x0] * (1.0 - fx) + p[y1 * w + x1] * fx) * fy;
+                out[(c * h + y) * w + xo] = v;
+            }
+        }
+    }
+    out
+}
+
+/// Camera image -> [3, h, w] model input. `rng` = Some(..) applies training augmentation.
+pub fn camera_input(img: &RgbImage, size: [usize; 2], cfg: &InputConfig, rng: Option<&mut Rng>) -> Vec<f32> {
+    let [h, w] = size;
+    let mut x = resize_bilinear(&rgb_planar01(img), 3, img.height as usize, img.width as usize, h, w);
+    if let Some(rng) = rng {
+        let a = &cfg.camera_augment;
+        if a.jitter > 0.0 || a.hue > 0.0 || a.gamma > 1.0 || a.greyscale_p > 0.0 {
+            camera_photometric(&mut x, h * w, a, rng);
+        }
+        if a.scale > 0.0 || a.shift > 0.0 {
+            x = affine(&x, h, w, a, rng);
+        }
+        coarse_dropout(&mut x, h, w, &cfg.coarse_dropout, rng);
+    }
+    normalize_imagenet(&mut x, h * w);
+    x
+}
+
+/// Range image -> [3, h, w] model input (rendering replicated to three channels).
+pub fn lidar_input(img: &RangeImage, size: [usize; 2], cfg: &InputConfig, mut rng: Option<&mut Rng>) -> Vec<f32> {
+    let (ih, iw) = (img.height as usize, img.width as usize);
+    let mut range = img.clone();
+    if let Some(rng) = rng.as_deref_mut() {
+        let a = &cfg.lidar_augment;
+        if a.roll_px > 0 {
+            let shift = rng.below(2 * a.roll_px + 1) as isize - a.roll_px as isize;
+            for row in range.range_m.chunks_exact_mut(iw) {
+                row.rotate_right(shift.rem_euclid(iw as isize) as usize);
+            }
+        }
+        for r in range.range_m.iter_mut().filter(|r| **r > 0.0) {
+            if a.point_dropout > 0.0 && rng.chance(a.point_dropout as f64) {
+                *r = 0.0;
+            } else if a.range_jitter > 0.0 {
+                *r = (*r * (1.0 + a.range_jitter * rng.normal() as f32)).clamp(0.01, 49.99);
+            }
+        }
+    }
+    let plane: Vec<f32> = match cfg.range_rendering {
+        RangeRendering::Release => render_u8(&range, EmptyPixel::ReleaseCompat).iter().map(|&v| v as f32 / 255.0).collect(),
+        RangeRendering::ReleaseZeroEmpty => render_u8(&range, EmptyPixel::Zero).iter().map(|&v| v as f32 / 255.0).collect(),
+        RangeRendering::Metres => range.range_m.iter().map(|&r| r / 50.0).collect(),
+    };
+    let mut three = Vec::with_capacity(3 * plane.len());
+    for _ in 0..3 {
+        three.extend_from_slice(&plane);
+    }
+    let [h, w] = size;
+    let mut x = resize_bilinear(&three, 3, ih, iw, h, w);
+    if let Some(rng) = rng {
+        coarse_dropout(&mut x, h, w, &cfg.coarse_dropout, rng);
+    }
+    normalize_imagenet(&mut x, h * w);
+    x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resize_by_hand() {
+        // 1x2 -> 1x4: centres at 0.25, 0.75 of a pixel: 0, 0.25, 0.75, 1 of the way.
+        let out = resize_bilinear(&[0.0, 1.0], 1, 1, 2, 1, 4);
+        assert_eq!(out, vec![0.0, 0.25, 0.75, 1.0]);
+        // 2x2 -> 1x1 averages the four.
+        let out = resize_bilinear(&[0.0, 1.0, 2.0, 3.0], 1, 2, 2, 1, 1);
+        assert_eq!(out, vec![1.5]);
+    }
+
+    #[test]
+    fn normalisation_and_release_rendering() {
+        let img = RgbImage { width: 1, height: 1, data: vec![255, 0, 128] };
+        let x = camera_input(&img, [1, 1], &InputConfig::release(), None);
+        assert!((x[0] - (1.0 - 0.485) / 0.229).abs() < 1e-6);
+        assert!((x[1] - (0.0 - 0.456) / 0.224).abs() < 1e-6);
+        let range = RangeImage { width: 2, height: 1, range_m: vec![10.0, 0.0] };
+        let x = lidar_input(&range, [1, 2], &InputConfig::release(), None);
+        // 10 m -> 51 / 255; empty -> 251 / 255; channel 0 normalised.
+        assert!((x[0] - (51.0 / 255.0 - 0.485) / 0.229).abs() < 1e-6);
+        assert!((x[1] - (251.0 / 255.0 - 0.485) / 0.229).abs() < 1e-6);
+    }
+
+    #[test]
+    fn augmentation_is_deterministic_and_changes_the_input() {
+        let img = RgbImage { width: 32, height: 16, data: (0..32 * 16 * 3).map(|i| (i * 7 % 256) as u8).collect() };
+        let cfg = InputConfig::liploc();
+        let a = camera_input(&img, [16, 32], &cfg, Some(&mut Rng::new(5)));
+        let b = camera_input(&img, [16, 32], &cfg, Some(&mut Rng::new(5)));
+        let plain = camera_input(&img, [16, 32], &cfg, None);
+        assert_eq!(a, b);
+        assert_ne!(a, plain);
+    }
+}

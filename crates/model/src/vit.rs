@@ -1,0 +1,118 @@
+//! Vision Transformer as timm's `VisionTransformer` (class token, learned position
+//! embedding, pre-norm blocks with fused qkv, exact GELU, LayerNorm eps 1e-6, final norm,
+//! class-token output). Field names follow timm's `state_dict` keys.
+
+use crate::config::VitConfig;
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::softmax;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Distribution, Tensor};
+
+#[derive(Module, Debug)]
+pub struct PatchEmbed<B: Backend> {
+    pub proj: Conv2d<B>,
+}
+
+#[derive(Module, Debug)]
+pub struct Attention<B: Backend> {
+    pub qkv: Linear<B>,
+    pub proj: Linear<B>,
+    heads: usize,
+}
+
+#[derive(Module, Debug)]
+pub struct Mlp<B: Backend> {
+    pub fc1: Linear<B>,
+    pub fc2: Linear<B>,
+    act: Gelu,
+}
+
+#[derive(Module, Debug)]
+pub struct Block<B: Backend> {
+    pub norm1: LayerNorm<B>,
+    pub attn: Attention<B>,
+    pub norm2: LayerNorm<B>,
+    pub mlp: Mlp<B>,
+}
+
+#[derive(Module, Debug)]
+pub struct Vit<B: Backend> {
+    pub cls_token: Param<Tensor<B, 3>>,
+    pub pos_embed: Param<Tensor<B, 3>>,
+    pub patch_embed: PatchEmbed<B>,
+    pub blocks: Vec<Block<B>>,
+    pub norm: LayerNorm<B>,
+}
+
+fn norm<B: Backend>(width: usize, device: &B::Device) -> LayerNorm<B> {
+    LayerNormConfig::new(width).with_epsilon(1e-6).init(device)
+}
+
+impl<B: Backend> Attention<B> {
+    fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
+        let [b, n, c] = x.dims();
+        let h = self.heads;
+        let dh = c / h;
+        // [B, N, 3C] -> [3, B, H, N, Dh]
+        let qkv = self.qkv.forward(x).reshape([b, n, 3, h, dh]).permute([2, 0, 3, 1, 4]);
+        let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
+        let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
+        let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
+        let scale = (dh as f64).powf(-0.5);
+        let attn = softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
+        let out = attn.matmul(v).swap_dims(1, 2).reshape([b, n, c]);
+        self.proj.forward(out)
+    }
+}
+
+impl<B: Backend> Vit<B> {
+    pub fn new(cfg: &VitConfig, input: [usize; 2], device: &B::Device) -> Self {
+        let c = cfg.width;
+        let tokens = 1 + (input[0] / cfg.patch) * (input[1] / cfg.patch);
+        let blocks = (0..cfg.depth)
+            .map(|_| Block {
+                norm1: norm(c, device),
+                attn: Attention {
+                    qkv: LinearConfig::new(c, 3 * c).init(device),
+                    proj: LinearConfig::new(c, c).init(device),
+                    heads: cfg.heads,
+                },
+                norm2: norm(c, device),
+                mlp: Mlp {
+                    fc1: LinearConfig::new(c, c * cfg.mlp_ratio).init(device),
+                    fc2: LinearConfig::new(c * cfg.mlp_ratio, c).init(device),
+                    act: Gelu::new(),
+                },
+            })
+            .collect();
+        // timm initialises both with a truncated normal of std 0.02; a normal is close enough
+        // for training from scratch, and pretrained weights replace them anyway.
+        let init = |dims: [usize; 3]| Param::from_tensor(Tensor::random(dims, Distribution::Normal(0.0, 0.02), device));
+        Vit {
+            cls_token: init([1, 1, c]),
+            pos_embed: init([1, tokens, c]),
+            patch_embed: PatchEmbed {
+                proj: Conv2dConfig::new([3, c], [cfg.patch, cfg.patch]).with_stride([cfg.patch, cfg.patch]).init(device),
+            },
+            blocks,
+            norm: norm(c, device),
+        }
+    }
+
+    /// [B, 3, H, W] -> [B, width] (the class token after the final norm).
+    pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
+        let patches = self.patch_embed.proj.forward(x); // [B, C, h, w]
+        let [b, c, ph, pw] = patches.dims();
+        let tokens = patches.reshape([b, c, ph * pw]).swap_dims(1, 2); // [B, N, C]
+        let cls = self.cls_token.val().expand([b, 1, c]);
+        let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
+        for blk in &self.blocks {
+            x = x.clone() + blk.attn.forward(blk.norm1.forward(x));
+            x = x.clone() + blk.mlp.fc2.forward(blk.mlp.act.forward(blk.mlp.fc1.forward(blk.norm2.forward(x))));
+        }
+        let x = self.norm.forward(x);
+        x.narrow(1, 0, 1).reshape([b, c])
+    }
+}
