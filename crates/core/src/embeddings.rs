@@ -77,15 +77,25 @@ impl Embeddings {
         meta.insert("dataset".into(), self.dataset.clone());
         meta.insert("sequence".into(), self.sequence.clone());
         meta.insert("normalized".into(), self.normalized.to_string());
-        meta.insert("ground_axes".into(), format!("{},{}", self.ground_axes[0], self.ground_axes[1]));
+        meta.insert(
+            "ground_axes".into(),
+            format!("{},{}", self.ground_axes[0], self.ground_axes[1]),
+        );
         meta.insert("checkpoint_hash".into(), self.checkpoint_hash.clone());
         meta.insert("frames_hashes".into(), self.frames_hashes.join(","));
-        meta.insert("provenance".into(), serde_json::to_string(&self.provenance).expect("serialises"));
+        meta.insert(
+            "provenance".into(),
+            serde_json::to_string(&self.provenance).expect("serialises"),
+        );
         write_tensor_file(
             path,
             EMBEDDINGS_FORMAT,
             vec![
-                ("embeddings", vec![n, self.dim], TensorData::F32(&self.vectors)),
+                (
+                    "embeddings",
+                    vec![n, self.dim],
+                    TensorData::F32(&self.vectors),
+                ),
                 ("frame", vec![n], TensorData::I64(&self.frames)),
                 ("position", vec![n, 3], TensorData::F64(&positions)),
             ],
@@ -101,12 +111,20 @@ impl Embeddings {
         if shape.len() != 2 || fshape != [shape[0]] || pshape != [shape[0], 3] {
             return Err(Error::invalid(path, format!("inconsistent shapes: embeddings {shape:?}, frame {fshape:?}, position {pshape:?}")));
         }
-        let axes: Vec<usize> = f.meta("ground_axes")?.split(',').filter_map(|s| s.parse().ok()).collect();
+        let axes: Vec<usize> = f
+            .meta("ground_axes")?
+            .split(',')
+            .filter_map(|s| s.parse().ok())
+            .collect();
         if axes.len() != 2 || axes.iter().any(|&a| a > 2) {
             return Err(Error::invalid(path, "bad ground_axes"));
         }
-        let modality = f.meta("modality")?.parse().map_err(|e: String| Error::invalid(path, e))?;
-        let provenance = serde_json::from_str(f.meta("provenance")?).map_err(|e| Error::invalid(path, format!("bad provenance: {e}")))?;
+        let modality = f
+            .meta("modality")?
+            .parse()
+            .map_err(|e: String| Error::invalid(path, e))?;
+        let provenance = serde_json::from_str(f.meta("provenance")?)
+            .map_err(|e| Error::invalid(path, format!("bad provenance: {e}")))?;
         let hashes = f.meta("frames_hashes")?;
         Ok(Embeddings {
             modality,
@@ -119,7 +137,11 @@ impl Embeddings {
             normalized: f.meta("normalized")? == "true",
             ground_axes: [axes[0], axes[1]],
             checkpoint_hash: f.meta("checkpoint_hash")?.into(),
-            frames_hashes: if hashes.is_empty() { vec![] } else { hashes.split(',').map(String::from).collect() },
+            frames_hashes: if hashes.is_empty() {
+                vec![]
+            } else {
+                hashes.split(',').map(String::from).collect()
+            },
             provenance,
         })
     }
@@ -127,16 +149,32 @@ impl Embeddings {
     /// Concatenate shards of one sequence and modality (from one checkpoint), sorted by frame.
     pub fn merge(parts: Vec<(std::path::PathBuf, Embeddings)>) -> Result<Embeddings> {
         let mut iter = parts.into_iter();
-        let (first_path, mut out) = iter.next().ok_or_else(|| Error::Usage("nothing to merge".into()))?;
+        let (first_path, mut out) = iter
+            .next()
+            .ok_or_else(|| Error::Usage("nothing to merge".into()))?;
         for (path, e) in iter {
             for (what, a, b) in [
-                ("modality", out.modality.name().to_string(), e.modality.name().to_string()),
+                (
+                    "modality",
+                    out.modality.name().to_string(),
+                    e.modality.name().to_string(),
+                ),
                 ("sequence", out.sequence.clone(), e.sequence.clone()),
-                ("checkpoint", out.checkpoint_hash.clone(), e.checkpoint_hash.clone()),
+                (
+                    "checkpoint",
+                    out.checkpoint_hash.clone(),
+                    e.checkpoint_hash.clone(),
+                ),
                 ("dimension", out.dim.to_string(), e.dim.to_string()),
             ] {
                 if a != b {
-                    return Err(Error::invalid(&path, format!("cannot merge with {}: {what} {b} vs {a}", first_path.display())));
+                    return Err(Error::invalid(
+                        &path,
+                        format!(
+                            "cannot merge with {}: {what} {b} vs {a}",
+                            first_path.display()
+                        ),
+                    ));
                 }
             }
             out.vectors.extend_from_slice(&e.vectors);
@@ -146,11 +184,17 @@ impl Embeddings {
         }
         let mut order: Vec<usize> = (0..out.len()).collect();
         order.sort_by_key(|&i| out.frames[i]);
-        if order.windows(2).any(|w| out.frames[w[0]] == out.frames[w[1]]) {
+        if order
+            .windows(2)
+            .any(|w| out.frames[w[0]] == out.frames[w[1]])
+        {
             return Err(Error::Usage("shards overlap: a frame appears twice".into()));
         }
         let d = out.dim;
-        out.vectors = order.iter().flat_map(|&i| out.vectors[i * d..(i + 1) * d].to_vec()).collect();
+        out.vectors = order
+            .iter()
+            .flat_map(|&i| out.vectors[i * d..(i + 1) * d].to_vec())
+            .collect();
         out.frames = order.iter().map(|&i| out.frames[i]).collect();
         out.positions = order.iter().map(|&i| out.positions[i]).collect();
         Ok(out)
@@ -184,13 +228,24 @@ impl TopK {
         meta.insert("method".into(), self.method.clone());
         meta.insert("k".into(), self.k.to_string());
         meta.insert("exclude_self".into(), self.exclude_self.to_string());
-        meta.insert("provenance".into(), serde_json::to_string(&self.provenance).expect("serialises"));
+        meta.insert(
+            "provenance".into(),
+            serde_json::to_string(&self.provenance).expect("serialises"),
+        );
         write_tensor_file(
             path,
             TOPK_FORMAT,
             vec![
-                ("index", vec![self.queries, self.k], TensorData::I64(&self.index)),
-                ("score", vec![self.queries, self.k], TensorData::F32(&self.score)),
+                (
+                    "index",
+                    vec![self.queries, self.k],
+                    TensorData::I64(&self.index),
+                ),
+                (
+                    "score",
+                    vec![self.queries, self.k],
+                    TensorData::F32(&self.score),
+                ),
             ],
             meta,
         )
@@ -201,7 +256,10 @@ impl TopK {
         let (shape, index) = f.i64("index")?;
         let (sshape, score) = f.f32("score")?;
         if shape.len() != 2 || shape != sshape {
-            return Err(Error::invalid(path, format!("index {shape:?} and score {sshape:?} disagree")));
+            return Err(Error::invalid(
+                path,
+                format!("index {shape:?} and score {sshape:?} disagree"),
+            ));
         }
         Ok(TopK {
             queries: shape[0],
@@ -213,7 +271,8 @@ impl TopK {
             similarity: f.meta("similarity")?.into(),
             method: f.meta("method")?.into(),
             exclude_self: f.meta("exclude_self")? == "true",
-            provenance: serde_json::from_str(f.meta("provenance")?).map_err(|e| Error::invalid(path, format!("bad provenance: {e}")))?,
+            provenance: serde_json::from_str(f.meta("provenance")?)
+                .map_err(|e| Error::invalid(path, format!("bad provenance: {e}")))?,
         })
     }
 }
@@ -230,7 +289,16 @@ mod tests {
             sequence: "08".into(),
             dim: 3,
             vectors: (0..n * 3).map(|i| i as f32 * 0.5).collect(),
-            positions: frames.iter().map(|&f| if f == 2 { [f64::NAN; 3] } else { [f as f64, 0.0, 1.0] }).collect(),
+            positions: frames
+                .iter()
+                .map(|&f| {
+                    if f == 2 {
+                        [f64::NAN; 3]
+                    } else {
+                        [f as f64, 0.0, 1.0]
+                    }
+                })
+                .collect(),
             frames,
             normalized: true,
             ground_axes: [0, 2],
@@ -252,16 +320,31 @@ mod tests {
         assert!(back.positions[1][0].is_nan());
         assert_eq!(back.positions[2], [4.0, 0.0, 1.0]);
         assert_eq!(back.ground_axes, [0, 2]);
-        let merged = Embeddings::merge(vec![(p.clone(), sample(vec![1, 3])), (p.clone(), e)]).unwrap();
+        let merged =
+            Embeddings::merge(vec![(p.clone(), sample(vec![1, 3])), (p.clone(), e)]).unwrap();
         assert_eq!(merged.frames, vec![0, 1, 2, 3, 4]);
         assert_eq!(merged.row(1), &[0.0, 0.5, 1.0]);
         // A top-K file is not an embeddings file.
         let t = dir.path().join("t.safetensors");
-        TopK { queries: 1, k: 1, index: vec![0], score: vec![1.0], query_hash: "q".into(), database_hash: "d".into(),
-            similarity: "cosine".into(), method: "exact".into(), exclude_self: false,
-            provenance: Provenance::new("t", "0", serde_json::json!({})) }.write(&t).unwrap();
+        TopK {
+            queries: 1,
+            k: 1,
+            index: vec![0],
+            score: vec![1.0],
+            query_hash: "q".into(),
+            database_hash: "d".into(),
+            similarity: "cosine".into(),
+            method: "exact".into(),
+            exclude_self: false,
+            provenance: Provenance::new("t", "0", serde_json::json!({})),
+        }
+        .write(&t)
+        .unwrap();
         let err = Embeddings::read(&t).unwrap_err().to_string();
-        assert!(err.contains("liploc.topk/1") && err.contains("liploc.embeddings/1"), "{err}");
+        assert!(
+            err.contains("liploc.topk/1") && err.contains("liploc.embeddings/1"),
+            "{err}"
+        );
         assert_eq!(TopK::read(&t).unwrap().index, vec![0]);
     }
 }

@@ -25,6 +25,7 @@ pub mod error;
 pub mod format;
 pub mod foxglove;
 pub mod frames;
+pub mod plot;
 pub mod pose;
 pub mod provenance;
 pub mod rng;

@@ -43,13 +43,22 @@ pub fn write_tensor_file(
     metadata.insert("version".into(), tag.version.to_string());
     let mut owned = Vec::new();
     for (name, shape, data) in &tensors {
-        assert_eq!(shape.iter().product::<usize>(), data.len(), "tensor {name}: shape and data disagree");
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            data.len(),
+            "tensor {name}: shape and data disagree"
+        );
         let (dtype, bytes) = data.bytes();
         owned.push((name.to_string(), dtype, shape.clone(), bytes));
     }
     let views: Vec<(String, TensorView<'_>)> = owned
         .iter()
-        .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).expect("consistent tensor")))
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                TensorView::new(*d, s.clone(), b).expect("consistent tensor"),
+            )
+        })
         .collect();
     let bytes = safetensors::serialize(views, Some(metadata))
         .map_err(|e| Error::invalid(path, format!("safetensors: {e}")))?;
@@ -74,8 +83,13 @@ impl TensorFile {
         let metadata = header.metadata().clone().unwrap_or_default();
         let get = |k: &str| metadata.get(k).map(String::as_str).unwrap_or("none");
         tag.check(path, get("format"), get("version"))?;
-        SafeTensors::deserialize(&bytes).map_err(|e| Error::invalid(path, format!("safetensors: {e}")))?;
-        Ok(Self { path: path.to_path_buf(), bytes, metadata })
+        SafeTensors::deserialize(&bytes)
+            .map_err(|e| Error::invalid(path, format!("safetensors: {e}")))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            bytes,
+            metadata,
+        })
     }
 
     pub fn meta(&self, key: &str) -> Result<&str> {
@@ -91,21 +105,39 @@ impl TensorFile {
             .tensor(name)
             .map_err(|_| Error::invalid(&self.path, format!("no tensor '{name}'")))?;
         if t.dtype() != dtype {
-            return Err(Error::invalid(&self.path, format!("tensor '{name}' is {:?}, expected {dtype:?}", t.dtype())));
+            return Err(Error::invalid(
+                &self.path,
+                format!("tensor '{name}' is {:?}, expected {dtype:?}", t.dtype()),
+            ));
         }
         Ok((t.shape().to_vec(), t.data().to_vec()))
     }
 
     pub fn f32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
         let (s, b) = self.view(name, Dtype::F32)?;
-        Ok((s, b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect()))
+        Ok((
+            s,
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect(),
+        ))
     }
     pub fn f64(&self, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
         let (s, b) = self.view(name, Dtype::F64)?;
-        Ok((s, b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()))
+        Ok((
+            s,
+            b.chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect(),
+        ))
     }
     pub fn i64(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>)> {
         let (s, b) = self.view(name, Dtype::I64)?;
-        Ok((s, b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()))
+        Ok((
+            s,
+            b.chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect(),
+        ))
     }
 }

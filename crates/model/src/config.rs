@@ -30,24 +30,51 @@ pub enum Backbone {
 impl Backbone {
     /// Known architectures: timm's names, and small ones for CPU tests and the demo.
     pub fn by_name(name: &str) -> Option<Backbone> {
-        let vit = |patch, width, depth, heads| Backbone::Vit(VitConfig { patch, width, depth, heads, mlp_ratio: 4 });
+        let vit = |patch, width, depth, heads| {
+            Backbone::Vit(VitConfig {
+                patch,
+                width,
+                depth,
+                heads,
+                mlp_ratio: 4,
+            })
+        };
         Some(match name {
             "vit_tiny_patch16_224" => vit(16, 192, 12, 3),
             "vit_small_patch16_224" => vit(16, 384, 12, 6),
             "vit_base_patch16_224" => vit(16, 768, 12, 12),
             "vit_micro" => vit(8, 96, 4, 3),
             "vit_nano" => vit(8, 32, 1, 2),
-            "resnet50" => Backbone::Resnet(ResNetConfig { layers: [3, 4, 6, 3], base_width: 64 }),
-            "resnet101" => Backbone::Resnet(ResNetConfig { layers: [3, 4, 23, 3], base_width: 64 }),
-            "resnet_micro" => Backbone::Resnet(ResNetConfig { layers: [1, 1, 1, 1], base_width: 16 }),
-            "resnet_nano" => Backbone::Resnet(ResNetConfig { layers: [1, 1, 1, 1], base_width: 4 }),
+            "resnet50" => Backbone::Resnet(ResNetConfig {
+                layers: [3, 4, 6, 3],
+                base_width: 64,
+            }),
+            "resnet101" => Backbone::Resnet(ResNetConfig {
+                layers: [3, 4, 23, 3],
+                base_width: 64,
+            }),
+            "resnet_micro" => Backbone::Resnet(ResNetConfig {
+                layers: [1, 1, 1, 1],
+                base_width: 16,
+            }),
+            "resnet_nano" => Backbone::Resnet(ResNetConfig {
+                layers: [1, 1, 1, 1],
+                base_width: 4,
+            }),
             _ => return None,
         })
     }
 
     pub const NAMES: [&'static str; 9] = [
-        "vit_tiny_patch16_224", "vit_small_patch16_224", "vit_base_patch16_224", "vit_micro", "vit_nano",
-        "resnet50", "resnet101", "resnet_micro", "resnet_nano",
+        "vit_tiny_patch16_224",
+        "vit_small_patch16_224",
+        "vit_base_patch16_224",
+        "vit_micro",
+        "vit_nano",
+        "resnet50",
+        "resnet101",
+        "resnet_micro",
+        "resnet_nano",
     ];
 
     /// Width of the pooled / CLS feature.
@@ -128,7 +155,10 @@ impl ModelConfig {
             dropout: 0.1,
             normalize: true,
             loss: LossKind::Infonce,
-            temperature: Temperature::Learnable { init: 1.0 / 0.07, max: 100.0 },
+            temperature: Temperature::Learnable {
+                init: 1.0 / 0.07,
+                max: 100.0,
+            },
             triplet_margin: 0.2,
         })
     }
@@ -144,7 +174,8 @@ impl ModelConfig {
     }
 
     pub fn head_input_dim(&self) -> usize {
-        self.encoder_fc.unwrap_or_else(|| self.backbone.feature_dim())
+        self.encoder_fc
+            .unwrap_or_else(|| self.backbone.feature_dim())
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -154,7 +185,10 @@ impl ModelConfig {
             }
             if let Backbone::Vit(v) = &self.backbone {
                 if h % v.patch != 0 || w % v.patch != 0 {
-                    return Err(format!("{what} input {h}x{w} is not a multiple of the patch size {}", v.patch));
+                    return Err(format!(
+                        "{what} input {h}x{w} is not a multiple of the patch size {}",
+                        v.patch
+                    ));
                 }
                 if v.width % v.heads != 0 {
                     return Err("ViT width must divide by the head count".into());
@@ -162,7 +196,9 @@ impl ModelConfig {
             }
             if let Backbone::Resnet(_) = &self.backbone {
                 if h < 32 || w < 32 {
-                    return Err(format!("{what} input {h}x{w} is below the ResNet minimum of 32x32"));
+                    return Err(format!(
+                        "{what} input {h}x{w} is below the ResNet minimum of 32x32"
+                    ));
                 }
             }
         }

@@ -13,7 +13,9 @@ use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
 fn soft_cross_entropy<B: Backend>(logits: Tensor<B, 2>, targets: Tensor<B, 2>) -> Tensor<B, 1> {
-    (targets.neg() * log_softmax(logits, 1)).sum_dim(1).squeeze_dim(1)
+    (targets.neg() * log_softmax(logits, 1))
+        .sum_dim(1)
+        .squeeze_dim(1)
 }
 
 fn eye<B: Backend>(n: usize, device: &B::Device) -> Tensor<B, 2> {
@@ -21,7 +23,11 @@ fn eye<B: Backend>(n: usize, device: &B::Device) -> Tensor<B, 2> {
 }
 
 /// `lidar`, `camera`: [N, D]; `scale`: [1]. Returns a scalar [1].
-pub fn infonce<B: Backend>(lidar: Tensor<B, 2>, camera: Tensor<B, 2>, scale: Tensor<B, 1>) -> Tensor<B, 1> {
+pub fn infonce<B: Backend>(
+    lidar: Tensor<B, 2>,
+    camera: Tensor<B, 2>,
+    scale: Tensor<B, 1>,
+) -> Tensor<B, 1> {
     let n = lidar.dims()[0];
     let logits = lidar.matmul(camera.transpose()) * scale.unsqueeze_dim(1);
     let target = eye::<B>(n, &logits.device());
@@ -30,7 +36,11 @@ pub fn infonce<B: Backend>(lidar: Tensor<B, 2>, camera: Tensor<B, 2>, scale: Ten
     (l + c).div_scalar(2.0)
 }
 
-pub fn soft_clip<B: Backend>(lidar: Tensor<B, 2>, camera: Tensor<B, 2>, scale: Tensor<B, 1>) -> Tensor<B, 1> {
+pub fn soft_clip<B: Backend>(
+    lidar: Tensor<B, 2>,
+    camera: Tensor<B, 2>,
+    scale: Tensor<B, 1>,
+) -> Tensor<B, 1> {
     let s = scale.unsqueeze_dim::<2>(1);
     let logits = lidar.clone().matmul(camera.clone().transpose()) * s.clone();
     let cam_sim = camera.clone().matmul(camera.transpose());
@@ -44,7 +54,12 @@ pub fn soft_clip<B: Backend>(lidar: Tensor<B, 2>, camera: Tensor<B, 2>, scale: T
 
 fn distance<B: Backend>(a: Tensor<B, 2>, b: Tensor<B, 2>) -> Tensor<B, 1> {
     // PyTorch's pairwise_distance adds eps = 1e-6 to the difference.
-    (a - b).add_scalar(1e-6).powf_scalar(2.0).sum_dim(1).sqrt().squeeze_dim(1)
+    (a - b)
+        .add_scalar(1e-6)
+        .powf_scalar(2.0)
+        .sum_dim(1)
+        .sqrt()
+        .squeeze_dim(1)
 }
 
 /// `negatives_*[i]` is the embedding of a different place than row i, from the extra
@@ -57,7 +72,10 @@ pub fn triplet<B: Backend>(
     margin: f32,
 ) -> Tensor<B, 1> {
     let hinge = |anchor: Tensor<B, 2>, positive: Tensor<B, 2>, negative: Tensor<B, 2>| {
-        (distance(anchor.clone(), positive) - distance(anchor, negative)).add_scalar(margin).clamp_min(0.0).mean()
+        (distance(anchor.clone(), positive) - distance(anchor, negative))
+            .add_scalar(margin)
+            .clamp_min(0.0)
+            .mean()
     };
     let l2c = hinge(lidar.clone(), camera.clone(), negative_camera);
     let c2l = hinge(camera, lidar, negative_lidar);

@@ -48,7 +48,9 @@ impl<B: Backend> ImageEncoder<B> {
         ImageEncoder {
             model_vit,
             model_resnet,
-            fc: cfg.encoder_fc.map(|out| LinearConfig::new(cfg.backbone.feature_dim(), out).init(device)),
+            fc: cfg
+                .encoder_fc
+                .map(|out| LinearConfig::new(cfg.backbone.feature_dim(), out).init(device)),
         }
     }
 
@@ -78,13 +80,20 @@ impl<B: Backend> ProjectionHead<B> {
 
     pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
         let projected = self.projection.forward(x);
-        let x = self.dropout.forward(self.fc.forward(self.gelu.forward(projected.clone())));
+        let x = self
+            .dropout
+            .forward(self.fc.forward(self.gelu.forward(projected.clone())));
         self.layer_norm.forward(x + projected)
     }
 }
 
 pub fn l2_normalize<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
-    let norm = x.clone().powf_scalar(2.0).sum_dim(1).sqrt().clamp_min(1e-12);
+    let norm = x
+        .clone()
+        .powf_scalar(2.0)
+        .sum_dim(1)
+        .sqrt()
+        .clamp_min(1e-12);
     x / norm
 }
 
@@ -97,20 +106,40 @@ impl<B: Backend> LipLoc<B> {
         LipLoc {
             encoder_camera: ImageEncoder::new(cfg, cfg.camera_input, device),
             encoder_lidar: ImageEncoder::new(cfg, cfg.lidar_input, device),
-            projection_camera: ProjectionHead::new(cfg.head_input_dim(), cfg.projection_dim, cfg.dropout, device),
-            projection_lidar: ProjectionHead::new(cfg.head_input_dim(), cfg.projection_dim, cfg.dropout, device),
+            projection_camera: ProjectionHead::new(
+                cfg.head_input_dim(),
+                cfg.projection_dim,
+                cfg.dropout,
+                device,
+            ),
+            projection_lidar: ProjectionHead::new(
+                cfg.head_input_dim(),
+                cfg.projection_dim,
+                cfg.dropout,
+                device,
+            ),
             logit_scale: Param::from_tensor(Tensor::from_floats([init], device)),
         }
     }
 
     pub fn embed_camera(&self, x: Tensor<B, 4>, normalize: bool) -> Tensor<B, 2> {
-        let e = self.projection_camera.forward(self.encoder_camera.forward(x));
-        if normalize { l2_normalize(e) } else { e }
+        let e = self
+            .projection_camera
+            .forward(self.encoder_camera.forward(x));
+        if normalize {
+            l2_normalize(e)
+        } else {
+            e
+        }
     }
 
     pub fn embed_lidar(&self, x: Tensor<B, 4>, normalize: bool) -> Tensor<B, 2> {
         let e = self.projection_lidar.forward(self.encoder_lidar.forward(x));
-        if normalize { l2_normalize(e) } else { e }
+        if normalize {
+            l2_normalize(e)
+        } else {
+            e
+        }
     }
 
     /// The multiplier applied to similarities: 1/t, or exp(logit_scale) clamped.

@@ -38,9 +38,23 @@ pub struct CameraAugment {
 }
 
 impl CameraAugment {
-    pub const NONE: CameraAugment = CameraAugment { jitter: 0.0, hue: 0.0, gamma: 1.0, greyscale_p: 0.0, scale: 0.0, shift: 0.0 };
+    pub const NONE: CameraAugment = CameraAugment {
+        jitter: 0.0,
+        hue: 0.0,
+        gamma: 1.0,
+        greyscale_p: 0.0,
+        scale: 0.0,
+        shift: 0.0,
+    };
     /// liploc's strong camera set (lighting is what fails to transfer between drives).
-    pub const STRONG: CameraAugment = CameraAugment { jitter: 0.5, hue: 0.05, gamma: 1.5, greyscale_p: 0.2, scale: 0.08, shift: 0.06 };
+    pub const STRONG: CameraAugment = CameraAugment {
+        jitter: 0.5,
+        hue: 0.05,
+        gamma: 1.5,
+        greyscale_p: 0.2,
+        scale: 0.08,
+        shift: 0.06,
+    };
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -54,7 +68,11 @@ pub struct LidarAugment {
 }
 
 impl LidarAugment {
-    pub const NONE: LidarAugment = LidarAugment { roll_px: 0, range_jitter: 0.0, point_dropout: 0.0 };
+    pub const NONE: LidarAugment = LidarAugment {
+        roll_px: 0,
+        range_jitter: 0.0,
+        point_dropout: 0.0,
+    };
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -68,8 +86,18 @@ pub struct CoarseDropout {
 
 impl CoarseDropout {
     /// The release: p = 0.9, up to 5 holes of 50..100 px.
-    pub const RELEASE: CoarseDropout = CoarseDropout { p: 0.9, max_holes: 5, min_px_at_224: 50.0, max_px_at_224: 100.0 };
-    pub const NONE: CoarseDropout = CoarseDropout { p: 0.0, max_holes: 0, min_px_at_224: 0.0, max_px_at_224: 0.0 };
+    pub const RELEASE: CoarseDropout = CoarseDropout {
+        p: 0.9,
+        max_holes: 5,
+        min_px_at_224: 50.0,
+        max_px_at_224: 100.0,
+    };
+    pub const NONE: CoarseDropout = CoarseDropout {
+        p: 0.0,
+        max_holes: 0,
+        min_px_at_224: 0.0,
+        max_px_at_224: 0.0,
+    };
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -91,13 +119,23 @@ impl InputConfig {
     }
     /// liploc's default: the release's pipeline plus the strong camera set.
     pub fn liploc() -> Self {
-        InputConfig { camera_augment: CameraAugment::STRONG, ..Self::release() }
+        InputConfig {
+            camera_augment: CameraAugment::STRONG,
+            ..Self::release()
+        }
     }
 }
 
 /// Bilinear resize of planar [c, h, w] data with pixel-centre alignment (as OpenCV's
 /// INTER_LINEAR and PyTorch's align_corners=False for upsampling).
-pub fn resize_bilinear(src: &[f32], c: usize, h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+pub fn resize_bilinear(
+    src: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+) -> Vec<f32> {
     if (h, w) == (oh, ow) {
         return src.to_vec();
     }
@@ -152,8 +190,12 @@ fn coarse_dropout(x: &mut [f32], h: usize, w: usize, cd: &CoarseDropout, rng: &m
     let scale = h.min(w) as f32 / 224.0;
     let holes = 1 + rng.below(cd.max_holes);
     for _ in 0..holes {
-        let side_h = ((rng.range(cd.min_px_at_224 as f64, cd.max_px_at_224 as f64) as f32 * scale).round() as usize).clamp(1, h);
-        let side_w = ((rng.range(cd.min_px_at_224 as f64, cd.max_px_at_224 as f64) as f32 * scale).round() as usize).clamp(1, w);
+        let side_h = ((rng.range(cd.min_px_at_224 as f64, cd.max_px_at_224 as f64) as f32 * scale)
+            .round() as usize)
+            .clamp(1, h);
+        let side_w = ((rng.range(cd.min_px_at_224 as f64, cd.max_px_at_224 as f64) as f32 * scale)
+            .round() as usize)
+            .clamp(1, w);
         let y0 = rng.below(h - side_h + 1);
         let x0 = rng.below(w - side_w + 1);
         for c in 0..3 {
@@ -168,13 +210,24 @@ fn camera_photometric(x: &mut [f32], n: usize, a: &CameraAugment, rng: &mut Rng)
     let f = |rng: &mut Rng, amp: f32| 1.0 + rng.range(-amp as f64, amp as f64) as f32;
     let (brightness, contrast, saturation) = (f(rng, a.jitter), f(rng, a.jitter), f(rng, a.jitter));
     let hue = rng.range(-a.hue as f64, a.hue as f64) as f32 * std::f32::consts::TAU;
-    let gamma = if a.gamma > 1.0 { (rng.range(-1.0, 1.0) as f32 * a.gamma.ln()).exp() } else { 1.0 };
+    let gamma = if a.gamma > 1.0 {
+        (rng.range(-1.0, 1.0) as f32 * a.gamma.ln()).exp()
+    } else {
+        1.0
+    };
     let grey = rng.chance(a.greyscale_p as f64);
     let luma = |r: f32, g: f32, b: f32| 0.299 * r + 0.587 * g + 0.114 * b;
-    let mean = (0..n).map(|i| luma(x[i], x[n + i], x[2 * n + i])).sum::<f32>() / n as f32;
+    let mean = (0..n)
+        .map(|i| luma(x[i], x[n + i], x[2 * n + i]))
+        .sum::<f32>()
+        / n as f32;
     let (hs, hc) = hue.sin_cos();
     for i in 0..n {
-        let (mut r, mut g, mut b) = (x[i] * brightness, x[n + i] * brightness, x[2 * n + i] * brightness);
+        let (mut r, mut g, mut b) = (
+            x[i] * brightness,
+            x[n + i] * brightness,
+            x[2 * n + i] * brightness,
+        );
         r = (r - mean) * contrast + mean;
         g = (g - mean) * contrast + mean;
         b = (b - mean) * contrast + mean;
@@ -184,7 +237,11 @@ fn camera_photometric(x: &mut [f32], n: usize, a: &CameraAugment, rng: &mut Rng)
         b = l + (b - l) * saturation;
         if hue != 0.0 {
             // Rotate chroma in YIQ space.
-            let (yy, ii, qq) = (l, 0.596 * r - 0.274 * g - 0.322 * b, 0.211 * r - 0.523 * g + 0.312 * b);
+            let (yy, ii, qq) = (
+                l,
+                0.596 * r - 0.274 * g - 0.322 * b,
+                0.211 * r - 0.523 * g + 0.312 * b,
+            );
             let (i2, q2) = (ii * hc - qq * hs, ii * hs + qq * hc);
             r = yy + 0.956 * i2 + 0.621 * q2;
             g = yy - 0.272 * i2 - 0.647 * q2;
@@ -230,9 +287,21 @@ fn affine(x: &[f32], h: usize, w: usize, a: &CameraAugment, rng: &mut Rng) -> Ve
 }
 
 /// Camera image -> [3, h, w] model input. `rng` = Some(..) applies training augmentation.
-pub fn camera_input(img: &RgbImage, size: [usize; 2], cfg: &InputConfig, rng: Option<&mut Rng>) -> Vec<f32> {
+pub fn camera_input(
+    img: &RgbImage,
+    size: [usize; 2],
+    cfg: &InputConfig,
+    rng: Option<&mut Rng>,
+) -> Vec<f32> {
     let [h, w] = size;
-    let mut x = resize_bilinear(&rgb_planar01(img), 3, img.height as usize, img.width as usize, h, w);
+    let mut x = resize_bilinear(
+        &rgb_planar01(img),
+        3,
+        img.height as usize,
+        img.width as usize,
+        h,
+        w,
+    );
     if let Some(rng) = rng {
         let a = &cfg.camera_augment;
         if a.jitter > 0.0 || a.hue > 0.0 || a.gamma > 1.0 || a.greyscale_p > 0.0 {
@@ -248,7 +317,12 @@ pub fn camera_input(img: &RgbImage, size: [usize; 2], cfg: &InputConfig, rng: Op
 }
 
 /// Range image -> [3, h, w] model input (rendering replicated to three channels).
-pub fn lidar_input(img: &RangeImage, size: [usize; 2], cfg: &InputConfig, mut rng: Option<&mut Rng>) -> Vec<f32> {
+pub fn lidar_input(
+    img: &RangeImage,
+    size: [usize; 2],
+    cfg: &InputConfig,
+    mut rng: Option<&mut Rng>,
+) -> Vec<f32> {
     let (ih, iw) = (img.height as usize, img.width as usize);
     let mut range = img.clone();
     if let Some(rng) = rng.as_deref_mut() {
@@ -268,8 +342,14 @@ pub fn lidar_input(img: &RangeImage, size: [usize; 2], cfg: &InputConfig, mut rn
         }
     }
     let plane: Vec<f32> = match cfg.range_rendering {
-        RangeRendering::Release => render_u8(&range, EmptyPixel::ReleaseCompat).iter().map(|&v| v as f32 / 255.0).collect(),
-        RangeRendering::ReleaseZeroEmpty => render_u8(&range, EmptyPixel::Zero).iter().map(|&v| v as f32 / 255.0).collect(),
+        RangeRendering::Release => render_u8(&range, EmptyPixel::ReleaseCompat)
+            .iter()
+            .map(|&v| v as f32 / 255.0)
+            .collect(),
+        RangeRendering::ReleaseZeroEmpty => render_u8(&range, EmptyPixel::Zero)
+            .iter()
+            .map(|&v| v as f32 / 255.0)
+            .collect(),
         RangeRendering::Metres => range.range_m.iter().map(|&r| r / 50.0).collect(),
     };
     let mut three = Vec::with_capacity(3 * plane.len());
@@ -301,11 +381,19 @@ mod tests {
 
     #[test]
     fn normalisation_and_release_rendering() {
-        let img = RgbImage { width: 1, height: 1, data: vec![255, 0, 128] };
+        let img = RgbImage {
+            width: 1,
+            height: 1,
+            data: vec![255, 0, 128],
+        };
         let x = camera_input(&img, [1, 1], &InputConfig::release(), None);
         assert!((x[0] - (1.0 - 0.485) / 0.229).abs() < 1e-6);
         assert!((x[1] - (0.0 - 0.456) / 0.224).abs() < 1e-6);
-        let range = RangeImage { width: 2, height: 1, range_m: vec![10.0, 0.0] };
+        let range = RangeImage {
+            width: 2,
+            height: 1,
+            range_m: vec![10.0, 0.0],
+        };
         let x = lidar_input(&range, [1, 2], &InputConfig::release(), None);
         // 10 m -> 51 / 255; empty -> 251 / 255; channel 0 normalised.
         assert!((x[0] - (51.0 / 255.0 - 0.485) / 0.229).abs() < 1e-6);
@@ -314,7 +402,11 @@ mod tests {
 
     #[test]
     fn augmentation_is_deterministic_and_changes_the_input() {
-        let img = RgbImage { width: 32, height: 16, data: (0..32 * 16 * 3).map(|i| (i * 7 % 256) as u8).collect() };
+        let img = RgbImage {
+            width: 32,
+            height: 16,
+            data: (0..32 * 16 * 3).map(|i| (i * 7 % 256) as u8).collect(),
+        };
         let cfg = InputConfig::liploc();
         let a = camera_input(&img, [16, 32], &cfg, Some(&mut Rng::new(5)));
         let b = camera_input(&img, [16, 32], &cfg, Some(&mut Rng::new(5)));

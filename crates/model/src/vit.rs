@@ -56,7 +56,11 @@ impl<B: Backend> Attention<B> {
         let h = self.heads;
         let dh = c / h;
         // [B, N, 3C] -> [3, B, H, N, Dh]
-        let qkv = self.qkv.forward(x).reshape([b, n, 3, h, dh]).permute([2, 0, 3, 1, 4]);
+        let qkv = self
+            .qkv
+            .forward(x)
+            .reshape([b, n, 3, h, dh])
+            .permute([2, 0, 3, 1, 4]);
         let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
         let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
         let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
@@ -89,12 +93,20 @@ impl<B: Backend> Vit<B> {
             .collect();
         // timm initialises both with a truncated normal of std 0.02; a normal is close enough
         // for training from scratch, and pretrained weights replace them anyway.
-        let init = |dims: [usize; 3]| Param::from_tensor(Tensor::random(dims, Distribution::Normal(0.0, 0.02), device));
+        let init = |dims: [usize; 3]| {
+            Param::from_tensor(Tensor::random(
+                dims,
+                Distribution::Normal(0.0, 0.02),
+                device,
+            ))
+        };
         Vit {
             cls_token: init([1, 1, c]),
             pos_embed: init([1, tokens, c]),
             patch_embed: PatchEmbed {
-                proj: Conv2dConfig::new([3, c], [cfg.patch, cfg.patch]).with_stride([cfg.patch, cfg.patch]).init(device),
+                proj: Conv2dConfig::new([3, c], [cfg.patch, cfg.patch])
+                    .with_stride([cfg.patch, cfg.patch])
+                    .init(device),
             },
             blocks,
             norm: norm(c, device),
@@ -110,7 +122,12 @@ impl<B: Backend> Vit<B> {
         let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
         for blk in &self.blocks {
             x = x.clone() + blk.attn.forward(blk.norm1.forward(x));
-            x = x.clone() + blk.mlp.fc2.forward(blk.mlp.act.forward(blk.mlp.fc1.forward(blk.norm2.forward(x))));
+            x = x.clone()
+                + blk.mlp.fc2.forward(
+                    blk.mlp
+                        .act
+                        .forward(blk.mlp.fc1.forward(blk.norm2.forward(x))),
+                );
         }
         let x = self.norm.forward(x);
         x.narrow(1, 0, 1).reshape([b, c])

@@ -44,7 +44,10 @@ impl PathStack {
         self.parents.pop();
     }
     fn key(&self) -> (String, bool) {
-        torch_key(&self.names, self.parents.last().map(String::as_str).unwrap_or(""))
+        torch_key(
+            &self.names,
+            self.parents.last().map(String::as_str).unwrap_or(""),
+        )
     }
 }
 
@@ -74,7 +77,11 @@ impl<B: Backend> ModuleVisitor<B> for Collector {
                 self.batch_norms.insert(prefix.to_string());
             }
         }
-        let t = if transpose { param.val().transpose() } else { param.val() };
+        let t = if transpose {
+            param.val().transpose()
+        } else {
+            param.val()
+        };
         let (shape, data) = (t.dims().to_vec(), t.into_data());
         let data = data.convert::<f32>().to_vec::<f32>().expect("float tensor");
         self.out.insert(key, NamedTensor { shape, data });
@@ -82,8 +89,14 @@ impl<B: Backend> ModuleVisitor<B> for Collector {
 }
 
 /// All parameters (and BatchNorm running statistics) under their PyTorch names.
-pub fn named_tensors<B: Backend, M: Module<B>>(module: &M) -> (BTreeMap<String, NamedTensor>, BTreeSet<String>) {
-    let mut c = Collector { stack: PathStack::default(), out: BTreeMap::new(), batch_norms: BTreeSet::new() };
+pub fn named_tensors<B: Backend, M: Module<B>>(
+    module: &M,
+) -> (BTreeMap<String, NamedTensor>, BTreeSet<String>) {
+    let mut c = Collector {
+        stack: PathStack::default(),
+        out: BTreeMap::new(),
+        batch_norms: BTreeSet::new(),
+    };
     module.visit(&mut c);
     (c.out, c.batch_norms)
 }
@@ -100,14 +113,31 @@ pub fn to_safetensors<B: Backend, M: Module<B>>(
     let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
         .into_iter()
         .filter(|(k, _)| !skip.contains(&k.as_str()))
-        .map(|(k, t)| (k, Dtype::F32, t.shape, t.data.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .map(|(k, t)| {
+            (
+                k,
+                Dtype::F32,
+                t.shape,
+                t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            )
+        })
         .collect();
     for bn in batch_norms {
-        owned.push((format!("{bn}.num_batches_tracked"), Dtype::I64, vec![], 0i64.to_le_bytes().to_vec()));
+        owned.push((
+            format!("{bn}.num_batches_tracked"),
+            Dtype::I64,
+            vec![],
+            0i64.to_le_bytes().to_vec(),
+        ));
     }
     let views: Vec<(String, TensorView<'_>)> = owned
         .iter()
-        .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).expect("consistent")))
+        .map(|(k, d, s, b)| {
+            (
+                k.clone(),
+                TensorView::new(*d, s.clone(), b).expect("consistent"),
+            )
+        })
         .collect();
     safetensors::serialize(views, Some(metadata)).expect("serialise to memory")
 }
@@ -134,11 +164,24 @@ impl ImportReport {
         let few = |v: &[String]| v.iter().take(5).cloned().collect::<Vec<_>>().join(", ");
         let mut out = Vec::new();
         if !self.missing.is_empty() {
-            out.push(format!("{} missing (e.g. {})", self.missing.len(), few(&self.missing)));
+            out.push(format!(
+                "{} missing (e.g. {})",
+                self.missing.len(),
+                few(&self.missing)
+            ));
         }
         if !self.mismatched.is_empty() {
-            let m: Vec<String> = self.mismatched.iter().take(5).map(|(k, a, b)| format!("{k}: file {a:?} vs model {b:?}")).collect();
-            out.push(format!("{} with other shapes ({})", self.mismatched.len(), m.join("; ")));
+            let m: Vec<String> = self
+                .mismatched
+                .iter()
+                .take(5)
+                .map(|(k, a, b)| format!("{k}: file {a:?} vs model {b:?}"))
+                .collect();
+            out.push(format!(
+                "{} with other shapes ({})",
+                self.mismatched.len(),
+                m.join("; ")
+            ));
         }
         out.join("; ")
     }
@@ -151,15 +194,32 @@ pub struct TensorSource {
 
 impl TensorSource {
     pub fn from_safetensors(bytes: &[u8]) -> Result<Self, String> {
-        let st = SafeTensors::deserialize(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
         let mut tensors = HashMap::new();
         for name in st.names() {
             let t = st.tensor(name).expect("listed");
             let data: Vec<f32> = match t.dtype() {
-                Dtype::F32 => t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4"))).collect(),
-                Dtype::F16 => t.data().chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
-                Dtype::BF16 => t.data().chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect(),
-                Dtype::F64 => t.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8")) as f32).collect(),
+                Dtype::F32 => t
+                    .data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
+                    .collect(),
+                Dtype::F16 => t
+                    .data()
+                    .chunks_exact(2)
+                    .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                    .collect(),
+                Dtype::BF16 => t
+                    .data()
+                    .chunks_exact(2)
+                    .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
+                    .collect(),
+                Dtype::F64 => t
+                    .data()
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().expect("8")) as f32)
+                    .collect(),
                 _ => continue, // integer buffers (num_batches_tracked) carry no weights
             };
             // DataParallel checkpoints prefix every key with `module.`.
@@ -222,14 +282,20 @@ impl<B: Backend> ModuleMapper<B> for Loader<'_> {
         let file_key = format!("{}{rest}", self.file_prefix);
         let (id, tensor, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
         let module_shape = tensor.dims().to_vec();
-        let expected: Vec<usize> = if transpose { module_shape.iter().rev().copied().collect() } else { module_shape.clone() };
+        let expected: Vec<usize> = if transpose {
+            module_shape.iter().rev().copied().collect()
+        } else {
+            module_shape.clone()
+        };
         match self.source.tensors.get(&file_key) {
             None => {
                 self.report.missing.push(file_key);
                 Param::from_mapped_value(id, tensor, mapper)
             }
             Some((shape, _)) if *shape != expected => {
-                self.report.mismatched.push((file_key, shape.clone(), expected));
+                self.report
+                    .mismatched
+                    .push((file_key, shape.clone(), expected));
                 Param::from_mapped_value(id, tensor, mapper)
             }
             Some((shape, data)) => {
@@ -238,7 +304,9 @@ impl<B: Backend> ModuleMapper<B> for Loader<'_> {
                 let device = tensor.device();
                 let require_grad = tensor.is_require_grad();
                 let loaded: Tensor<B, D> = if transpose {
-                    Tensor::<B, 2>::from_data(TensorData::new(data.clone(), shape.clone()), &device).transpose().reshape(tensor.shape())
+                    Tensor::<B, 2>::from_data(TensorData::new(data.clone(), shape.clone()), &device)
+                        .transpose()
+                        .reshape(tensor.shape())
                 } else {
                     Tensor::from_data(TensorData::new(data.clone(), shape.clone()), &device)
                 };

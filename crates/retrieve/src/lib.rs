@@ -75,7 +75,10 @@ fn better(a: (f32, u32), b: (f32, u32)) -> bool {
 
 impl RunningTopK {
     fn new(k: usize) -> Self {
-        Self { k, items: Vec::with_capacity(k + 1) }
+        Self {
+            k,
+            items: Vec::with_capacity(k + 1),
+        }
     }
     #[inline]
     fn push(&mut self, score: f32, row: u32) {
@@ -136,10 +139,20 @@ pub fn search(
                     // SAFETY: the slices hold qb*dim, db*dim and qb*db elements with the
                     // strides given; matrixmultiply reads and writes only within them.
                     matrixmultiply::sgemm(
-                        qb, dim, db, 1.0,
-                        q[q0 * dim..].as_ptr(), dim as isize, 1,
-                        d[d0 * dim..].as_ptr(), 1, dim as isize,
-                        0.0, scores.as_mut_ptr(), db as isize, 1,
+                        qb,
+                        dim,
+                        db,
+                        1.0,
+                        q[q0 * dim..].as_ptr(),
+                        dim as isize,
+                        1,
+                        d[d0 * dim..].as_ptr(),
+                        1,
+                        dim as isize,
+                        0.0,
+                        scores.as_mut_ptr(),
+                        db as isize,
+                        1,
                     );
                 }
                 for (i, top) in tops.iter_mut().enumerate() {
@@ -177,7 +190,10 @@ pub fn search(
 pub fn search_naive(queries: Rows, database: Rows, k: usize, similarity: Similarity) -> Neighbours {
     let dim = queries.dim;
     let (q, d) = match similarity {
-        Similarity::Cosine => (l2_normalized(queries.data, dim), l2_normalized(database.data, dim)),
+        Similarity::Cosine => (
+            l2_normalized(queries.data, dim),
+            l2_normalized(database.data, dim),
+        ),
         Similarity::Dot => (queries.data.to_vec(), database.data.to_vec()),
     };
     let mut index = Vec::new();
@@ -205,7 +221,9 @@ mod tests {
         let mut s = seed;
         (0..n * dim)
             .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
             })
             .collect()
@@ -217,7 +235,14 @@ mod tests {
         let q = random(nq, dim, 1);
         let d = random(nd, dim, 2);
         for sim in [Similarity::Cosine, Similarity::Dot] {
-            let fast = search(Rows { data: &q, dim }, Rows { data: &d, dim }, k, sim, None, None);
+            let fast = search(
+                Rows { data: &q, dim },
+                Rows { data: &d, dim },
+                k,
+                sim,
+                None,
+                None,
+            );
             let slow = search_naive(Rows { data: &q, dim }, Rows { data: &d, dim }, k, sim);
             assert_eq!(fast.index, slow.index, "{sim:?}");
             for (a, b) in fast.score.iter().zip(&slow.score) {
@@ -235,10 +260,24 @@ mod tests {
         // Database rows 0..6: rows 1, 3 and 4 are identical best matches for the query.
         let d = vec![0.0, 1.0, 1.0, 0.0, 0.5, 0.5, 1.0, 0.0, 1.0, 0.0, -1.0, 0.0];
         let q = vec![1.0, 0.0];
-        let r = search(Rows { data: &q, dim }, Rows { data: &d, dim }, 3, Similarity::Dot, None, None);
+        let r = search(
+            Rows { data: &q, dim },
+            Rows { data: &d, dim },
+            3,
+            Similarity::Dot,
+            None,
+            None,
+        );
         assert_eq!(r.index, vec![1, 3, 4]);
         let allowed = [true, false, true, true, true, true];
-        let r = search(Rows { data: &q, dim }, Rows { data: &d, dim }, 3, Similarity::Dot, Some(&allowed), Some(&[Some(3)]));
+        let r = search(
+            Rows { data: &q, dim },
+            Rows { data: &d, dim },
+            3,
+            Similarity::Dot,
+            Some(&allowed),
+            Some(&[Some(3)]),
+        );
         assert_eq!(r.index, vec![4, 2, 0]);
         assert_eq!(r.score, vec![1.0, 0.5, 0.0]);
     }

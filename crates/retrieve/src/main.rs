@@ -41,13 +41,21 @@ struct Args {
 
 fn run(a: &Args) -> anyhow::Result<String> {
     if let Some(n) = a.threads {
-        rayon::ThreadPoolBuilder::new().num_threads(n).build_global()?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()?;
     }
     let started = Instant::now();
     let q = Embeddings::read(&a.query)?;
     let d = Embeddings::read(&a.database)?;
     if q.dim != d.dim {
-        bail!("{} has {}-d embeddings but {} has {}-d", a.query.display(), q.dim, a.database.display(), d.dim);
+        bail!(
+            "{} has {}-d embeddings but {} has {}-d",
+            a.query.display(),
+            q.dim,
+            a.database.display(),
+            d.dim
+        );
     }
     if q.checkpoint_hash != d.checkpoint_hash {
         bail!(
@@ -61,26 +69,49 @@ fn run(a: &Args) -> anyhow::Result<String> {
     if a.k == 0 {
         bail!("--k must be at least 1");
     }
-    let allowed: Vec<bool> = d.positions.iter().map(|p| p.iter().all(|v| v.is_finite())).collect();
+    let allowed: Vec<bool> = d
+        .positions
+        .iter()
+        .map(|p| p.iter().all(|v| v.is_finite()))
+        .collect();
     let usable = allowed.iter().filter(|&&b| b).count();
     if usable == 0 {
-        bail!("{}: the database has no frame with a pose ({} frames)", a.database.display(), d.len());
+        bail!(
+            "{}: the database has no frame with a pose ({} frames)",
+            a.database.display(),
+            d.len()
+        );
     }
     let limit = usable - usize::from(a.exclude_self);
     if a.k > limit {
-        bail!("--k {} is larger than the database ({} frames with a pose{})", a.k, usable,
-            if a.exclude_self { ", one excluded per query" } else { "" });
+        bail!(
+            "--k {} is larger than the database ({} frames with a pose{})",
+            a.k,
+            usable,
+            if a.exclude_self {
+                ", one excluded per query"
+            } else {
+                ""
+            }
+        );
     }
     if q.is_empty() {
         bail!("{}: no query embeddings", a.query.display());
     }
     let exclude: Option<Vec<Option<usize>>> = a.exclude_self.then(|| {
-        let row_of: std::collections::HashMap<i64, usize> = d.frames.iter().enumerate().map(|(i, &f)| (f, i)).collect();
+        let row_of: std::collections::HashMap<i64, usize> =
+            d.frames.iter().enumerate().map(|(i, &f)| (f, i)).collect();
         q.frames.iter().map(|f| row_of.get(f).copied()).collect()
     });
     let result = search(
-        Rows { data: &q.vectors, dim: q.dim },
-        Rows { data: &d.vectors, dim: d.dim },
+        Rows {
+            data: &q.vectors,
+            dim: q.dim,
+        },
+        Rows {
+            data: &d.vectors,
+            dim: d.dim,
+        },
         a.k,
         a.similarity,
         Some(&allowed),
@@ -105,7 +136,8 @@ fn run(a: &Args) -> anyhow::Result<String> {
         exclude_self: a.exclude_self,
         provenance,
     };
-    topk.write(&a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    topk.write(&a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
     let secs = started.elapsed().as_secs_f64();
     Ok(format!(
         "wrote {}: {} {} queries x {} {} database frames ({} without pose skipped), k = {}, {:.2} s ({:.0} queries/s)",

@@ -1,0 +1,257 @@
+//! Training data: frames MCAP files -> batches of model inputs, built on worker threads
+//! and handed over through a bounded queue, so the device never waits on decoding or
+//! augmentation. Frames are held decoded in memory up to a cache budget; beyond it they
+//! are read by frame number through the MCAP index.
+
+use liploc_core::frames::{Frame, FramesReader};
+use liploc_core::rng::{hash, Rng};
+use liploc_core::{Error, Result};
+use liploc_model::transforms::{camera_input, lidar_input, InputConfig};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+
+/// One frame of the training set: which file, which frame, and (when cached) its data.
+pub struct Sample {
+    pub file: usize,
+    pub frame: u64,
+    pub position: Option<[f64; 3]>,
+}
+
+/// All frames of the training (or validation) files.
+pub struct FrameSet {
+    pub readers: Vec<FramesReader>,
+    pub samples: Vec<Sample>,
+    cache: Vec<Option<Arc<Frame>>>,
+}
+
+impl FrameSet {
+    /// Open `paths`; decode up to `cache_mb` of frames into memory.
+    pub fn open(paths: &[PathBuf], cache_mb: usize) -> Result<Self> {
+        let readers: Vec<FramesReader> = paths
+            .iter()
+            .map(|p| FramesReader::open(p))
+            .collect::<Result<_>>()?;
+        let mut samples = Vec::new();
+        let mut cache = Vec::new();
+        let mut budget = cache_mb as u64 * 1024 * 1024;
+        for (fi, r) in readers.iter().enumerate() {
+            for frame in r.iter() {
+                let frame = frame?;
+                let bytes = (frame.camera.data.len() + frame.range.range_m.len() * 4) as u64;
+                samples.push(Sample {
+                    file: fi,
+                    frame: frame.index,
+                    position: frame.pose.map(|p| p.translation()),
+                });
+                if bytes <= budget {
+                    budget -= bytes;
+                    cache.push(Some(Arc::new(frame)));
+                } else {
+                    cache.push(None);
+                }
+            }
+        }
+        Ok(FrameSet {
+            readers,
+            samples,
+            cache,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    pub fn frame(&self, i: usize) -> Result<Arc<Frame>> {
+        match &self.cache[i] {
+            Some(f) => Ok(f.clone()),
+            None => Ok(Arc::new(
+                self.readers[self.samples[i].file].frame(self.samples[i].frame)?,
+            )),
+        }
+    }
+
+    /// Keep only the samples at `positions` (a split).
+    pub fn subset(self, positions: &[usize]) -> FrameSet {
+        let mut samples = Vec::new();
+        let mut cache = Vec::new();
+        let mut old: Vec<Option<(Sample, Option<Arc<Frame>>)>> =
+            self.samples.into_iter().zip(self.cache).map(Some).collect();
+        for &p in positions {
+            let (s, c) = old[p].take().expect("positions are distinct");
+            samples.push(s);
+            cache.push(c);
+        }
+        FrameSet {
+            readers: self.readers,
+            samples,
+            cache,
+        }
+    }
+}
+
+/// A batch ready for the device: [n, 3, h, w] planar inputs.
+pub struct Batch {
+    pub n: usize,
+    pub camera: Vec<f32>,
+    pub lidar: Vec<f32>,
+    /// Extra inputs of one negative per anchor (triplet loss only).
+    pub negative_camera: Option<Vec<f32>>,
+    pub negative_lidar: Option<Vec<f32>>,
+    pub positions: Vec<Option<[f64; 3]>>,
+}
+
+#[derive(Clone)]
+pub struct BatchSpec {
+    pub camera_size: [usize; 2],
+    pub lidar_size: [usize; 2],
+    pub input: InputConfig,
+    pub augment: bool,
+    pub negatives: bool,
+    pub seed: u64,
+    pub epoch: usize,
+}
+
+/// Build one batch from sample positions `members` of `set`.
+pub fn make_batch(
+    set: &FrameSet,
+    members: &[usize],
+    spec: &BatchSpec,
+    batch_no: usize,
+) -> Result<Batch> {
+    let mut b = Batch {
+        n: members.len(),
+        camera: Vec::new(),
+        lidar: Vec::new(),
+        negative_camera: spec.negatives.then(Vec::new),
+        negative_lidar: spec.negatives.then(Vec::new),
+        positions: Vec::new(),
+    };
+    for (k, &i) in members.iter().enumerate() {
+        let frame = set.frame(i)?;
+        // Augmentation randomness depends on (seed, epoch, batch, slot) only.
+        let mut rng = Rng::from_parts(&[spec.seed, spec.epoch as u64, batch_no as u64, k as u64]);
+        let r = spec.augment.then_some(&mut rng);
+        b.camera.extend(camera_input(
+            &frame.camera,
+            spec.camera_size,
+            &spec.input,
+            r,
+        ));
+        let r = spec.augment.then_some(&mut rng);
+        b.lidar
+            .extend(lidar_input(&frame.range, spec.lidar_size, &spec.input, r));
+        b.positions.push(set.samples[i].position);
+        if spec.negatives {
+            // A frame at least a few positions away (a different place in a drive).
+            let n = set.len();
+            let gap = (n / 10).clamp(1, 50);
+            let offset = gap
+                + (hash(&[spec.seed, spec.epoch as u64, batch_no as u64, k as u64, 7]) as usize)
+                    % (n - 2 * gap).max(1);
+            let j = (i + offset) % n;
+            let neg = set.frame(j)?;
+            let r = spec.augment.then_some(&mut rng);
+            b.negative_camera
+                .as_mut()
+                .expect("negatives")
+                .extend(camera_input(&neg.camera, spec.camera_size, &spec.input, r));
+            let r = spec.augment.then_some(&mut rng);
+            b.negative_lidar
+                .as_mut()
+                .expect("negatives")
+                .extend(lidar_input(&neg.range, spec.lidar_size, &spec.input, r));
+        }
+    }
+    Ok(b)
+}
+
+/// The epoch's order: a permutation from (seed, epoch), cut into full batches (the
+/// last partial batch is dropped, as contrastive batches need N > 1).
+pub fn epoch_batches(n: usize, batch: usize, seed: u64, epoch: usize) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = Rng::from_parts(&[seed, epoch as u64, 0x0de2]);
+    for i in (1..n).rev() {
+        order.swap(i, rng.below(i + 1));
+    }
+    order.chunks_exact(batch).map(|c| c.to_vec()).collect()
+}
+
+/// Batches built by `workers` threads, delivered in order through a queue of `prefetch`.
+pub fn prefetch(
+    set: Arc<FrameSet>,
+    batches: Vec<Vec<usize>>,
+    spec: BatchSpec,
+    workers: usize,
+    prefetch: usize,
+) -> impl Iterator<Item = Result<Batch>> {
+    let workers = workers.max(1);
+    let (tx, rx) = sync_channel::<(usize, Result<Batch>)>(prefetch.max(1));
+    let batches = Arc::new(batches);
+    for w in 0..workers {
+        let (tx, set, batches, spec) = (tx.clone(), set.clone(), batches.clone(), spec.clone());
+        std::thread::spawn(move || {
+            for b in (w..batches.len()).step_by(workers) {
+                let result = make_batch(&set, &batches[b], &spec, b);
+                if tx.send((b, result)).is_err() {
+                    return; // the consumer stopped
+                }
+            }
+        });
+    }
+    InOrder {
+        rx,
+        next: 0,
+        total: batches.len(),
+        pending: BTreeMap::new(),
+    }
+}
+
+struct InOrder {
+    rx: Receiver<(usize, Result<Batch>)>,
+    next: usize,
+    total: usize,
+    pending: BTreeMap<usize, Result<Batch>>,
+}
+
+impl Iterator for InOrder {
+    type Item = Result<Batch>;
+    fn next(&mut self) -> Option<Result<Batch>> {
+        if self.next >= self.total {
+            return None;
+        }
+        loop {
+            if let Some(b) = self.pending.remove(&self.next) {
+                self.next += 1;
+                return Some(b);
+            }
+            match self.rx.recv() {
+                Ok((i, b)) => {
+                    self.pending.insert(i, b);
+                }
+                Err(_) => return Some(Err(Error::Usage("data loader workers stopped".into()))),
+            }
+        }
+    }
+}
+
+/// Validation split as the release: a random 20 % of the frames, seed 42.
+pub fn release_split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = Rng::new(seed);
+    for i in (1..n).rev() {
+        order.swap(i, rng.below(i + 1));
+    }
+    let n_val = ((n as f64) * fraction).round() as usize;
+    let mut val = order[..n_val].to_vec();
+    let mut train = order[n_val..].to_vec();
+    val.sort_unstable();
+    train.sort_unstable();
+    (train, val)
+}
