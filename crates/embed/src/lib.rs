@@ -23,16 +23,35 @@ pub struct Checkpoint<B: Backend> {
 }
 
 /// Load `RUN_DIR/<weights>` (`model.safetensors` = best, `last.safetensors`).
-pub fn load_checkpoint<B: Backend>(run_dir: &Path, weights: &str, device: &B::Device) -> Result<Checkpoint<B>> {
+pub fn load_checkpoint<B: Backend>(
+    run_dir: &Path,
+    weights: &str,
+    device: &B::Device,
+) -> Result<Checkpoint<B>> {
     let config = CheckpointConfig::read(run_dir)?;
     let path = run_dir.join(weights);
     let bytes = liploc_core::error::read_file(&path)?;
     let source = TensorSource::from_safetensors(&bytes).map_err(|e| Error::invalid(&path, e))?;
-    let (model, report) = load_from(LipLoc::<B>::new(&config.train.model, device), &source, "", "");
+    let (model, report) = load_from(
+        LipLoc::<B>::new(&config.train.model, device),
+        &source,
+        "",
+        "",
+    );
     if !report.is_complete() {
-        return Err(Error::invalid(&path, format!("does not fit the checkpoint's config: {}", report.problems())));
+        return Err(Error::invalid(
+            &path,
+            format!(
+                "does not fit the checkpoint's config: {}",
+                report.problems()
+            ),
+        ));
     }
-    Ok(Checkpoint { config, model, weights_hash: hash_bytes(&bytes) })
+    Ok(Checkpoint {
+        config,
+        model,
+        weights_hash: hash_bytes(&bytes),
+    })
 }
 
 pub struct EmbedOptions {
@@ -91,7 +110,12 @@ pub fn embed<B: Backend>(
             }),
         ),
     };
-    out.provenance.inputs.push(liploc_core::provenance::InputHash { path: frames_path.display().to_string(), blake3: out.frames_hashes[0].clone() });
+    out.provenance
+        .inputs
+        .push(liploc_core::provenance::InputHash {
+            path: frames_path.display().to_string(),
+            blake3: out.frames_hashes[0].clone(),
+        });
     let mut pending: Vec<Frame> = Vec::new();
     let flush = |pending: &mut Vec<Frame>, out: &mut Embeddings| {
         if pending.is_empty() {
@@ -105,15 +129,24 @@ pub fn embed<B: Backend>(
                 Modality::Lidar => lidar_input(&f.range, size, &input, None),
             })
             .collect();
-        let x = Tensor::<B, 4>::from_data(TensorData::new(inputs.concat(), [n, 3, size[0], size[1]]), device);
+        let x = Tensor::<B, 4>::from_data(
+            TensorData::new(inputs.concat(), [n, 3, size[0], size[1]]),
+            device,
+        );
         let e = match opts.modality {
             Modality::Camera => ck.model.embed_camera(x, m.normalize),
             Modality::Lidar => ck.model.embed_lidar(x, m.normalize),
         };
-        out.vectors.extend(e.into_data().convert::<f32>().to_vec::<f32>().expect("floats"));
+        out.vectors.extend(
+            e.into_data()
+                .convert::<f32>()
+                .to_vec::<f32>()
+                .expect("floats"),
+        );
         for f in pending.drain(..) {
             out.frames.push(f.index as i64);
-            out.positions.push(f.pose.map(|p| p.translation()).unwrap_or([f64::NAN; 3]));
+            out.positions
+                .push(f.pose.map(|p| p.translation()).unwrap_or([f64::NAN; 3]));
         }
     };
     let mut done = 0;
@@ -135,7 +168,10 @@ pub fn embed<B: Backend>(
     flush(&mut pending, &mut out);
     progress(done);
     if out.is_empty() {
-        return Err(Error::Usage(format!("{}: no frames to embed", frames_path.display())));
+        return Err(Error::Usage(format!(
+            "{}: no frames to embed",
+            frames_path.display()
+        )));
     }
     Ok(out)
 }

@@ -49,7 +49,10 @@ struct Args {
 }
 
 #[derive(Parser, Debug)]
-#[command(name = "liploc-embed merge", about = "Merge embedding shards of one sequence and modality")]
+#[command(
+    name = "liploc-embed merge",
+    about = "Merge embedding shards of one sequence and modality"
+)]
 struct MergeArgs {
     #[arg(long)]
     out: PathBuf,
@@ -59,7 +62,10 @@ struct MergeArgs {
 
 fn parse_shard(s: &str) -> Result<(u32, u32), String> {
     let (i, n) = s.split_once('/').ok_or("expected I/N")?;
-    let (i, n): (u32, u32) = (i.parse().map_err(|_| "bad I")?, n.parse().map_err(|_| "bad N")?);
+    let (i, n): (u32, u32) = (
+        i.parse().map_err(|_| "bad I")?,
+        n.parse().map_err(|_| "bad N")?,
+    );
     if n == 0 || i >= n {
         return Err("need 0 <= I < N".into());
     }
@@ -68,7 +74,9 @@ fn parse_shard(s: &str) -> Result<(u32, u32), String> {
 
 fn run(a: Args) -> anyhow::Result<()> {
     if let Some(n) = a.threads {
-        rayon::ThreadPoolBuilder::new().num_threads(n).build_global()?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()?;
     }
     if a.device != "cpu" {
         anyhow::bail!("--device {}: this liploc-embed runs on the CPU backend only (CUDA embedding is not built yet)", a.device);
@@ -77,35 +85,68 @@ fn run(a: Args) -> anyhow::Result<()> {
     let device = Default::default();
     let ck = load_checkpoint::<liploc_model::CpuBackend>(&a.checkpoint, &a.weights, &device)?;
     let total = liploc_core::frames::FramesReader::open(&a.frames)?.len() as u64;
-    let bar = if a.quiet || !std::io::stderr().is_terminal() { ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::hidden()) } else { ProgressBar::new(total) };
-    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec}").expect("static template"));
-    let opts = EmbedOptions { modality: a.modality, batch: a.batch, shard: a.shard, allow_mismatch: a.allow_mismatch };
-    let e = embed(&ck, &a.frames, &opts, &device, |d| bar.set_position(d as u64))?;
+    let bar = if a.quiet || !std::io::stderr().is_terminal() {
+        ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::hidden())
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec}")
+            .expect("static template"),
+    );
+    let opts = EmbedOptions {
+        modality: a.modality,
+        batch: a.batch,
+        shard: a.shard,
+        allow_mismatch: a.allow_mismatch,
+    };
+    let e = embed(&ck, &a.frames, &opts, &device, |d| {
+        bar.set_position(d as u64)
+    })?;
     bar.finish_and_clear();
-    e.write(&a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    e.write(&a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
     let secs = started.elapsed().as_secs_f64();
     if !a.quiet {
         eprintln!(
             "wrote {}: {} {} embeddings ({}-d) of {} {}, {} without pose, {:.1} s ({:.1} frames/s)",
-            a.out.display(), e.len(), a.modality.name(), e.dim, e.dataset, e.sequence,
-            e.positions.iter().filter(|p| p[0].is_nan()).count(), secs, e.len() as f64 / secs
+            a.out.display(),
+            e.len(),
+            a.modality.name(),
+            e.dim,
+            e.dataset,
+            e.sequence,
+            e.positions.iter().filter(|p| p[0].is_nan()).count(),
+            secs,
+            e.len() as f64 / secs
         );
     }
     Ok(())
 }
 
 fn merge(a: MergeArgs) -> anyhow::Result<()> {
-    let parts = a.shards.iter().map(|p| Ok((p.clone(), Embeddings::read(p)?))).collect::<anyhow::Result<Vec<_>>>()?;
+    let parts = a
+        .shards
+        .iter()
+        .map(|p| Ok((p.clone(), Embeddings::read(p)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let merged = Embeddings::merge(parts)?;
     merged.write(&a.out)?;
-    eprintln!("wrote {}: {} embeddings from {} shards", a.out.display(), merged.len(), a.shards.len());
+    eprintln!(
+        "wrote {}: {} embeddings from {} shards",
+        a.out.display(),
+        merged.len(),
+        a.shards.len()
+    );
     Ok(())
 }
 
 fn main() {
     let argv: Vec<String> = std::env::args().collect();
     let result = if argv.get(1).map(String::as_str) == Some("merge") {
-        merge(MergeArgs::parse_from(std::iter::once("liploc-embed merge".to_string()).chain(argv[2..].iter().cloned())))
+        merge(MergeArgs::parse_from(
+            std::iter::once("liploc-embed merge".to_string()).chain(argv[2..].iter().cloned()),
+        ))
     } else {
         run(Args::parse())
     };

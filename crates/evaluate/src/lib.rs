@@ -41,13 +41,19 @@ impl Distance {
             Distance::Release => &[1, 2],
             Distance::ThreeD => &[0, 1, 2],
         };
-        axes.iter().map(|&i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+        axes.iter()
+            .map(|&i| (a[i] - b[i]).powi(2))
+            .sum::<f64>()
+            .sqrt()
     }
 
     pub fn describe(self, ground_axes: [usize; 2]) -> String {
         let n = ["x", "y", "z"];
         match self {
-            Distance::Ground => format!("ground plane ({}, {})", n[ground_axes[0]], n[ground_axes[1]]),
+            Distance::Ground => format!(
+                "ground plane ({}, {})",
+                n[ground_axes[0]], n[ground_axes[1]]
+            ),
             Distance::Release => "release (translation y, z)".into(),
             Distance::ThreeD => "3-D (x, y, z)".into(),
         }
@@ -75,7 +81,10 @@ pub fn recall_at_k(
     distance: Distance,
     ground_axes: [usize; 2],
 ) -> Recall {
-    let posed_db: Vec<&[f64; 3]> = database_positions.iter().filter(|p| p.iter().all(|v| v.is_finite())).collect();
+    let posed_db: Vec<&[f64; 3]> = database_positions
+        .iter()
+        .filter(|p| p.iter().all(|v| v.is_finite()))
+        .collect();
     let mut hits = vec![0usize; k];
     let mut evaluated = 0;
     let mut without = 0;
@@ -87,7 +96,9 @@ pub fn recall_at_k(
         }
         evaluated += 1;
         let first_hit = topk[q].iter().take(k).position(|&r| {
-            r >= 0 && distance.between(pos, &database_positions[r as usize], ground_axes) <= threshold_m
+            r >= 0
+                && distance.between(pos, &database_positions[r as usize], ground_axes)
+                    <= threshold_m
         });
         if let Some(i) = first_hit {
             for h in &mut hits[i..] {
@@ -96,7 +107,10 @@ pub fn recall_at_k(
         }
         // Random ranking: P(no correct in the first j) = prod_{i<j} (n - m - i) / (n - i).
         let n = posed_db.len();
-        let m = posed_db.iter().filter(|p| distance.between(pos, p, ground_axes) <= threshold_m).count();
+        let m = posed_db
+            .iter()
+            .filter(|p| distance.between(pos, p, ground_axes) <= threshold_m)
+            .count();
         let mut p_miss = 1.0;
         for (j, c) in chance.iter_mut().enumerate() {
             if j < n {
@@ -146,12 +160,33 @@ impl Report {
             self.name, self.threshold_m, self.distance_description
         );
         for d in &self.directions {
-            let r = |k: usize| d.recall.recall.get(k - 1).map(|v| format!("{v:.3}")).unwrap_or("-".into());
-            let c = |k: usize| d.recall.chance.get(k - 1).map(|v| format!("{v:.3}")).unwrap_or("-".into());
+            let r = |k: usize| {
+                d.recall
+                    .recall
+                    .get(k - 1)
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or("-".into())
+            };
+            let c = |k: usize| {
+                d.recall
+                    .chance
+                    .get(k - 1)
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or("-".into())
+            };
             s += &format!(
                 "| {} | {} {} | {} (+{} without pose) | {} | {} | {} | {} | {} | {} |\n",
-                d.direction, d.dataset, d.sequence, d.recall.queries_evaluated, d.recall.queries_without_pose,
-                r(1), r(5), r(20), c(1), c(5), c(20)
+                d.direction,
+                d.dataset,
+                d.sequence,
+                d.recall.queries_evaluated,
+                d.recall.queries_without_pose,
+                r(1),
+                r(5),
+                r(20),
+                c(1),
+                c(5),
+                c(20)
             );
         }
         if let Some([a, b, c]) = self.reference {
@@ -166,11 +201,30 @@ pub fn combined_table(reports: &[Report]) -> String {
     let mut s = String::from("| experiment | direction | sequence | R@1 | R@5 | R@20 | chance R@1 | paper R@1 | paper R@5 | paper R@20 |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
     for r in reports {
         for d in &r.directions {
-            let v = |k: usize| d.recall.recall.get(k - 1).map(|v| format!("{v:.3}")).unwrap_or("-".into());
-            let p = |i: usize| r.reference.map(|x| format!("{:.3}", x[i])).unwrap_or("-".into());
+            let v = |k: usize| {
+                d.recall
+                    .recall
+                    .get(k - 1)
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or("-".into())
+            };
+            let p = |i: usize| {
+                r.reference
+                    .map(|x| format!("{:.3}", x[i]))
+                    .unwrap_or("-".into())
+            };
             s += &format!(
                 "| {} | {} | {} | {} | {} | {} | {:.3} | {} | {} | {} |\n",
-                r.name, d.direction, d.sequence, v(1), v(5), v(20), d.recall.chance.first().copied().unwrap_or(0.0), p(0), p(1), p(2)
+                r.name,
+                d.direction,
+                d.sequence,
+                v(1),
+                v(5),
+                v(20),
+                d.recall.chance.first().copied().unwrap_or(0.0),
+                p(0),
+                p(1),
+                p(2)
             );
         }
     }
@@ -184,8 +238,19 @@ mod tests {
     #[test]
     fn recall_by_hand_in_each_distance_mode() {
         // KITTI-like camera frame: x lateral, y height, z forward; ground axes (0, 2).
-        let db = [[0.0, 0.0, 0.0], [0.0, 0.0, 30.0], [15.0, 0.0, 0.0], [0.0, 25.0, 0.0], [f64::NAN; 3]];
-        let queries = [[0.0, 0.0, 1.0], [0.0, 0.0, 28.0], [14.0, 0.0, 12.0], [f64::NAN; 3]];
+        let db = [
+            [0.0, 0.0, 0.0],
+            [0.0, 0.0, 30.0],
+            [15.0, 0.0, 0.0],
+            [0.0, 25.0, 0.0],
+            [f64::NAN; 3],
+        ];
+        let queries = [
+            [0.0, 0.0, 1.0],
+            [0.0, 0.0, 28.0],
+            [14.0, 0.0, 12.0],
+            [f64::NAN; 3],
+        ];
         let topk = vec![vec![1, 0, 2], vec![0, 2, 1], vec![3, 1, 0], vec![0, 1, 2]];
         // Ground (x, z): q0 -> db1 is 29 m (miss), db0 1 m (hit at 2). q1 -> db0 28 m, db2 ~31.9 m,
         // db1 2 m (hit at 3). q2 -> db3: (14, 12) 18.4 m (hit at 1).
@@ -206,8 +271,21 @@ mod tests {
     #[test]
     fn chance_by_hand() {
         // One query, 4 database frames, 1 within the threshold: chance@1 = 1/4, @2 = 1/2.
-        let db = [[0.0; 3], [100.0, 0.0, 0.0], [200.0, 0.0, 0.0], [300.0, 0.0, 0.0]];
-        let r = recall_at_k(&[[1.0, 0.0, 0.0]], &db, &[vec![1, 2]], 2, 20.0, Distance::ThreeD, [0, 1]);
+        let db = [
+            [0.0; 3],
+            [100.0, 0.0, 0.0],
+            [200.0, 0.0, 0.0],
+            [300.0, 0.0, 0.0],
+        ];
+        let r = recall_at_k(
+            &[[1.0, 0.0, 0.0]],
+            &db,
+            &[vec![1, 2]],
+            2,
+            20.0,
+            Distance::ThreeD,
+            [0, 1],
+        );
         assert!((r.chance[0] - 0.25).abs() < 1e-12 && (r.chance[1] - 0.5).abs() < 1e-12);
         assert_eq!(r.recall, vec![0.0, 0.0]);
     }

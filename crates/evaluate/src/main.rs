@@ -8,7 +8,9 @@ use liploc_core::embeddings::{Embeddings, Modality, TopK};
 use liploc_core::frames::FramesReader;
 use liploc_core::plot::{line_plot_svg, Series};
 use liploc_core::provenance::{hash_file, InputHash};
-use liploc_evaluate::{combined_table, recall_at_k, DirectionReport, Distance, Report, MAX_K, REPORT_FORMAT};
+use liploc_evaluate::{
+    combined_table, recall_at_k, DirectionReport, Distance, Report, MAX_K, REPORT_FORMAT,
+};
 use std::path::{Path, PathBuf};
 
 #[derive(Parser, Debug)]
@@ -53,7 +55,10 @@ struct Args {
 }
 
 #[derive(Parser, Debug)]
-#[command(name = "liploc-evaluate table", about = "Combine reports into one Markdown table")]
+#[command(
+    name = "liploc-evaluate table",
+    about = "Combine reports into one Markdown table"
+)]
 struct TableArgs {
     #[arg(long)]
     out: Option<PathBuf>,
@@ -83,10 +88,21 @@ fn tile_range(r: &liploc_core::frames::RangeImage, out_w: u32, out_h: u32) -> im
 
 /// Rows of: query | top-1 retrieval (green border if within the threshold, red if not) |
 /// the nearest database frame by position (ground truth).
-fn strip(a: &Args, q: &Embeddings, d: &Embeddings, topk: &TopK, report: &Report, dir: &Path) -> anyhow::Result<()> {
-    let (Some(qf), Some(df)) = (&a.query_frames, &a.database_frames) else { return Ok(()) };
+fn strip(
+    a: &Args,
+    q: &Embeddings,
+    d: &Embeddings,
+    topk: &TopK,
+    report: &Report,
+    dir: &Path,
+) -> anyhow::Result<()> {
+    let (Some(qf), Some(df)) = (&a.query_frames, &a.database_frames) else {
+        return Ok(());
+    };
     let (qr, dr) = (FramesReader::open(qf)?, FramesReader::open(df)?);
-    let posed: Vec<usize> = (0..q.len()).filter(|&i| q.positions[i][0].is_finite()).collect();
+    let posed: Vec<usize> = (0..q.len())
+        .filter(|&i| q.positions[i][0].is_finite())
+        .collect();
     let rows = posed.len().min(5);
     if rows == 0 {
         return Ok(());
@@ -106,26 +122,44 @@ fn strip(a: &Args, q: &Embeddings, d: &Embeddings, topk: &TopK, report: &Report,
         let qpos = q.positions[qi];
         let gt = (0..d.len())
             .filter(|&j| d.positions[j][0].is_finite())
-            .min_by(|&x, &y| report.distance.between(&qpos, &d.positions[x], axes).total_cmp(&report.distance.between(&qpos, &d.positions[y], axes)))
+            .min_by(|&x, &y| {
+                report
+                    .distance
+                    .between(&qpos, &d.positions[x], axes)
+                    .total_cmp(&report.distance.between(&qpos, &d.positions[y], axes))
+            })
             .unwrap_or(0);
-        let correct = report.distance.between(&qpos, &d.positions[top as usize], axes) <= report.threshold_m;
+        let correct = report
+            .distance
+            .between(&qpos, &d.positions[top as usize], axes)
+            <= report.threshold_m;
         let y = pad + r as u32 * (ch.max(rh) + pad);
         let mut x = pad;
-        let render = |reader: &FramesReader, m: Modality, frame: i64| -> anyhow::Result<image::RgbImage> {
-            let f = reader.frame(frame as u64)?;
-            Ok(match m {
-                Modality::Camera => tile_rgb(&f.camera.data, f.camera.width, f.camera.height, cw, ch),
-                Modality::Lidar => tile_range(&f.range, rw, rh),
-            })
-        };
+        let render =
+            |reader: &FramesReader, m: Modality, frame: i64| -> anyhow::Result<image::RgbImage> {
+                let f = reader.frame(frame as u64)?;
+                Ok(match m {
+                    Modality::Camera => {
+                        tile_rgb(&f.camera.data, f.camera.width, f.camera.height, cw, ch)
+                    }
+                    Modality::Lidar => tile_range(&f.range, rw, rh),
+                })
+            };
         let tiles = [
             (render(&qr, q.modality, q.frames[qi])?, None),
-            (render(&dr, d.modality, d.frames[top as usize])?, Some(correct)),
+            (
+                render(&dr, d.modality, d.frames[top as usize])?,
+                Some(correct),
+            ),
             (render(&dr, d.modality, d.frames[gt])?, None),
         ];
         for (t, mark) in tiles {
             if let Some(ok) = mark {
-                let c = if ok { image::Rgb([0, 180, 0]) } else { image::Rgb([220, 0, 0]) };
+                let c = if ok {
+                    image::Rgb([0, 180, 0])
+                } else {
+                    image::Rgb([220, 0, 0])
+                };
                 for yy in y.saturating_sub(3)..(y + t.height() + 3).min(height) {
                     for xx in x.saturating_sub(3)..(x + t.width() + 3).min(width) {
                         canvas.put_pixel(xx, yy, c);
@@ -148,16 +182,30 @@ fn run(a: Args) -> anyhow::Result<String> {
     let d = Embeddings::read(&a.database)?;
     let (qh, dh) = (hash_file(&a.query)?, hash_file(&a.database)?);
     if topk.query_hash != qh || topk.database_hash != dh {
-        bail!("{} was not computed from {} and {} (their hashes differ from the ones it records)", a.topk.display(), a.query.display(), a.database.display());
+        bail!(
+            "{} was not computed from {} and {} (their hashes differ from the ones it records)",
+            a.topk.display(),
+            a.query.display(),
+            a.database.display()
+        );
     }
     if topk.queries != q.len() {
-        bail!("{} has {} queries but {} has {}", a.topk.display(), topk.queries, a.query.display(), q.len());
+        bail!(
+            "{} has {} queries but {} has {}",
+            a.topk.display(),
+            topk.queries,
+            a.query.display(),
+            q.len()
+        );
     }
     if d.is_empty() {
         bail!("{}: empty database", a.database.display());
     }
     if q.positions.iter().all(|p| !p[0].is_finite()) {
-        bail!("{}: no query has a pose; nothing to evaluate", a.query.display());
+        bail!(
+            "{}: no query has a pose; nothing to evaluate",
+            a.query.display()
+        );
     }
     if let Some(r) = &a.reference {
         if r.len() != 3 {
@@ -165,42 +213,103 @@ fn run(a: Args) -> anyhow::Result<String> {
         }
     }
     let k = topk.k.min(MAX_K);
-    let rows: Vec<Vec<i64>> = topk.index.chunks_exact(topk.k).map(|c| c[..k].to_vec()).collect();
+    let rows: Vec<Vec<i64>> = topk
+        .index
+        .chunks_exact(topk.k)
+        .map(|c| c[..k].to_vec())
+        .collect();
     if rows.iter().flatten().any(|&r| r >= d.len() as i64) {
-        bail!("{} points at database rows beyond {}", a.topk.display(), a.database.display());
+        bail!(
+            "{} points at database rows beyond {}",
+            a.topk.display(),
+            a.database.display()
+        );
     }
-    let recall = recall_at_k(&q.positions, &d.positions, &rows, k, a.threshold, a.distance, q.ground_axes);
+    let recall = recall_at_k(
+        &q.positions,
+        &d.positions,
+        &rows,
+        k,
+        a.threshold,
+        a.distance,
+        q.ground_axes,
+    );
     let dir_name = direction(q.modality, d.modality);
     let report = Report {
         format: REPORT_FORMAT.into(),
-        name: a.name.clone().unwrap_or_else(|| format!("{} {}", q.sequence, dir_name)),
+        name: a
+            .name
+            .clone()
+            .unwrap_or_else(|| format!("{} {}", q.sequence, dir_name)),
         threshold_m: a.threshold,
         distance: a.distance,
         distance_description: a.distance.describe(q.ground_axes),
-        directions: vec![DirectionReport { direction: dir_name.clone(), dataset: q.dataset.clone(), sequence: q.sequence.clone(), recall: recall.clone() }],
+        directions: vec![DirectionReport {
+            direction: dir_name.clone(),
+            dataset: q.dataset.clone(),
+            sequence: q.sequence.clone(),
+            recall: recall.clone(),
+        }],
         reference: a.reference.as_ref().map(|r| [r[0], r[1], r[2]]),
         inputs: vec![
-            InputHash { path: a.topk.display().to_string(), blake3: hash_file(&a.topk)? },
-            InputHash { path: a.query.display().to_string(), blake3: qh },
-            InputHash { path: a.database.display().to_string(), blake3: dh },
+            InputHash {
+                path: a.topk.display().to_string(),
+                blake3: hash_file(&a.topk)?,
+            },
+            InputHash {
+                path: a.query.display().to_string(),
+                blake3: qh,
+            },
+            InputHash {
+                path: a.database.display().to_string(),
+                blake3: dh,
+            },
         ],
         tool_version: env!("CARGO_PKG_VERSION").into(),
     };
     // Write into a temporary directory, then rename it into place whole.
-    let parent = a.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let parent = a
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)?;
-    let tmp = parent.join(format!(".{}.tmp-{}", a.out.file_name().context("--out needs a name")?.to_string_lossy(), std::process::id()));
+    let tmp = parent.join(format!(
+        ".{}.tmp-{}",
+        a.out
+            .file_name()
+            .context("--out needs a name")?
+            .to_string_lossy(),
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp)?;
     let result = (|| -> anyhow::Result<()> {
-        write_atomic(&tmp.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+        write_atomic(
+            &tmp.join("report.json"),
+            serde_json::to_string_pretty(&report)?.as_bytes(),
+        )?;
         write_atomic(&tmp.join("report.md"), report.markdown().as_bytes())?;
-        let curve = |v: &[f64]| v.iter().enumerate().map(|(i, r)| ((i + 1) as f64, *r)).collect::<Vec<_>>();
+        let curve = |v: &[f64]| {
+            v.iter()
+                .enumerate()
+                .map(|(i, r)| ((i + 1) as f64, *r))
+                .collect::<Vec<_>>()
+        };
         let svg = line_plot_svg(
             &format!("{} recall@K at {} m", report.name, a.threshold),
             "K",
             "recall",
-            &[Series { name: &dir_name, points: curve(&recall.recall) }, Series { name: "chance", points: curve(&recall.chance) }],
+            &[
+                Series {
+                    name: &dir_name,
+                    points: curve(&recall.recall),
+                },
+                Series {
+                    name: "chance",
+                    points: curve(&recall.chance),
+                },
+            ],
             false,
         );
         write_atomic(&tmp.join("recall.svg"), svg.as_bytes())?;
@@ -211,7 +320,8 @@ fn run(a: Args) -> anyhow::Result<String> {
         return Err(e);
     }
     let _ = std::fs::remove_dir_all(&a.out);
-    std::fs::rename(&tmp, &a.out).with_context(|| format!("moving the report to {}", a.out.display()))?;
+    std::fs::rename(&tmp, &a.out)
+        .with_context(|| format!("moving the report to {}", a.out.display()))?;
     let r = |i: usize| recall.recall.get(i).copied().unwrap_or(f64::NAN);
     Ok(format!(
         "wrote {}: {} {} R@1 {:.3} R@5 {:.3} R@20 {:.3} (chance R@1 {:.3}) over {} queries ({} without pose skipped), {} m, {}",
@@ -223,11 +333,21 @@ fn run(a: Args) -> anyhow::Result<String> {
 fn table(a: TableArgs) -> anyhow::Result<()> {
     let mut reports = Vec::new();
     for p in &a.reports {
-        let path = if p.is_dir() { p.join("report.json") } else { p.clone() };
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let r: Report = serde_json::from_str(&text).with_context(|| format!("{} is not a liploc report", path.display()))?;
+        let path = if p.is_dir() {
+            p.join("report.json")
+        } else {
+            p.clone()
+        };
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let r: Report = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a liploc report", path.display()))?;
         if r.format != REPORT_FORMAT {
-            bail!("{}: format {}, expected {REPORT_FORMAT}", path.display(), r.format);
+            bail!(
+                "{}: format {}, expected {REPORT_FORMAT}",
+                path.display(),
+                r.format
+            );
         }
         reports.push(r);
     }
@@ -242,11 +362,17 @@ fn table(a: TableArgs) -> anyhow::Result<()> {
 fn main() {
     let argv: Vec<String> = std::env::args().collect();
     let result = if argv.get(1).map(String::as_str) == Some("table") {
-        table(TableArgs::parse_from(std::iter::once("liploc-evaluate table".to_string()).chain(argv[2..].iter().cloned())))
+        table(TableArgs::parse_from(
+            std::iter::once("liploc-evaluate table".to_string()).chain(argv[2..].iter().cloned()),
+        ))
     } else {
         let a = Args::parse();
         let quiet = a.quiet;
-        run(a).map(|line| if !quiet { eprintln!("{line}") })
+        run(a).map(|line| {
+            if !quiet {
+                eprintln!("{line}")
+            }
+        })
     };
     if let Err(e) = result {
         eprintln!("liploc-evaluate: error: {e:#}");

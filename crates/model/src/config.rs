@@ -45,6 +45,7 @@ impl Backbone {
             "vit_base_patch16_224" => vit(16, 768, 12, 12),
             "vit_micro" => vit(8, 96, 4, 3),
             "vit_nano" => vit(8, 32, 1, 2),
+            "vit_demo" => vit(8, 64, 2, 4),
             "resnet50" => Backbone::Resnet(ResNetConfig {
                 layers: [3, 4, 6, 3],
                 base_width: 64,

@@ -3,7 +3,7 @@
 use anyhow::{bail, Context};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use liploc_model::transforms::{CameraAugment, InputConfig, LidarAugment};
+use liploc_model::transforms::{CameraAugment, CoarseDropout, InputConfig, LidarAugment};
 use liploc_model::{Backbone, LossKind, ModelConfig, Temperature};
 use liploc_train::{train, EpochMetrics, InitWeights, Observer, TrainConfig, TrainData};
 use std::io::IsTerminal;
@@ -67,6 +67,9 @@ struct Args {
     /// Fixed temperature instead of a learnable one.
     #[arg(long)]
     temperature: Option<f32>,
+    /// Augmentation set: none | dropout (the release's coarse dropout) | strong (dropout + camera set).
+    #[arg(long)]
+    augment: Option<String>,
     /// LiDAR augmentation: azimuth roll (px), range jitter, point dropout, e.g. 8,0.01,0.05
     #[arg(long)]
     lidar_augment: Option<String>,
@@ -210,6 +213,26 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
     }
     if a.recipe == "release" && a.config.is_none() {
         cfg.input.camera_augment = CameraAugment::NONE;
+    }
+    match a.augment.as_deref() {
+        None => {}
+        Some("none") => {
+            cfg.input.camera_augment = CameraAugment::NONE;
+            cfg.input.coarse_dropout = CoarseDropout::NONE;
+        }
+        Some("dropout") => {
+            cfg.input.camera_augment = CameraAugment::NONE;
+            cfg.input.coarse_dropout = CoarseDropout::RELEASE;
+        }
+        Some("strong") => {
+            cfg.input.camera_augment = CameraAugment::STRONG;
+            cfg.input.coarse_dropout = CoarseDropout::RELEASE;
+        }
+        Some("camera") => {
+            cfg.input.camera_augment = CameraAugment::STRONG;
+            cfg.input.coarse_dropout = CoarseDropout::NONE;
+        }
+        Some(other) => bail!("unknown --augment '{other}' (none, dropout, strong, camera)"),
     }
     cfg.model.validate().map_err(anyhow::Error::msg)?;
     Ok(cfg)

@@ -1,0 +1,1 @@
+//! Tests only: see `tests/`. Checks the data manifests and the cluster scripts.

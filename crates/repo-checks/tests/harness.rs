@@ -1,0 +1,199 @@
+//! The data manifests follow `liploc.manifest/1`, and the cluster scripts parse and call
+//! only the stage programs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn manifests() -> Vec<(PathBuf, serde_json::Value)> {
+    let mut out: Vec<_> = std::fs::read_dir(repo().join("data-manifests"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .map(|p| {
+            let v = serde_json::from_str(&std::fs::read_to_string(&p).unwrap())
+                .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            (p, v)
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+#[test]
+fn every_manifest_follows_the_schema() {
+    let all = manifests();
+    assert!(all.len() >= 20, "only {} manifests", all.len());
+    let models = [
+        "vit_small_patch16_224",
+        "vit_base_patch16_224",
+        "resnet50",
+        "resnet101",
+        "vit_demo",
+        "vit_micro",
+        "resnet_nano",
+        "resnet_micro",
+    ];
+    for (p, m) in &all {
+        let name = p.file_stem().unwrap().to_str().unwrap();
+        assert_eq!(m["format"], "liploc.manifest/1", "{name}");
+        assert_eq!(m["name"], name, "{name}: name and file name differ");
+        for k in [
+            "description",
+            "dataset",
+            "train_sequences",
+            "eval",
+            "preprocess",
+            "model",
+            "train",
+            "protocol",
+        ] {
+            assert!(!m[k].is_null(), "{name}: missing {k}");
+        }
+        assert!(
+            models.contains(&m["model"].as_str().unwrap()),
+            "{name}: unknown model"
+        );
+        let kind = m["dataset"]["kind"].as_str().unwrap();
+        if kind == "synthetic" {
+            let drives = m["synth"]["drives"].as_object().unwrap();
+            for e in m["eval"].as_array().unwrap() {
+                for k in ["query", "database"] {
+                    assert!(
+                        drives.contains_key(e[k].as_str().unwrap()),
+                        "{name}: eval {k} has no drive"
+                    );
+                }
+            }
+        } else {
+            assert!(
+                m["dataset"]["root_var"]
+                    .as_str()
+                    .unwrap()
+                    .ends_with("_ROOT"),
+                "{name}"
+            );
+        }
+        for e in m["eval"].as_array().unwrap() {
+            if let Some(r) = e["reference"].as_array() {
+                assert_eq!(r.len(), 3, "{name}: reference is [R@1, R@5, R@20]");
+            }
+        }
+    }
+    // The paper's experiments are all there, with their reference numbers.
+    let get = |n: &str| {
+        all.iter()
+            .find(|(p, _)| p.file_stem().unwrap() == n)
+            .map(|(_, m)| m.clone())
+            .unwrap_or_else(|| panic!("no {n}"))
+    };
+    assert_eq!(
+        get("exp_large")["train_sequences"],
+        serde_json::json!(["03", "04", "05", "06", "07"])
+    );
+    assert_eq!(
+        get("exp_largest")["train_sequences"]
+            .as_array()
+            .unwrap()
+            .len(),
+        18
+    );
+    assert_eq!(get("exp_largest")["eval"][0]["reference"][0], 0.805);
+    assert_eq!(
+        get("exp_360")["eval"][0]["reference"],
+        serde_json::json!([0.686, 0.868, 0.966])
+    );
+    assert_eq!(
+        get("exp_larger_threshold_50")["preprocess"]["distance_threshold_m"],
+        50
+    );
+    assert_eq!(get("exp_larger_triplet")["train"]["loss"], "triplet");
+    for n in [
+        "exp_larger",
+        "exp_largest_resnet50",
+        "exp_larger_batched",
+        "exp_zeroshot_360",
+        "exp_combined",
+        "exp_fewshot_360",
+        "synth_known_small",
+        "synth_unseen_small",
+        "synth_zeroshot_suburb",
+    ] {
+        get(n);
+    }
+}
+
+#[test]
+fn the_python_checker_and_generator_accept_every_manifest() {
+    let o = Command::new("python3")
+        .arg(repo().join("scripts/manifest.py"))
+        .arg("check")
+        .args(manifests().iter().map(|m| m.0.clone()))
+        .output();
+    let Ok(o) = o else {
+        eprintln!("python3 not found; skipped");
+        return;
+    };
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (p, _) in manifests() {
+        let o = Command::new("python3")
+            .arg(repo().join("scripts/manifest.py"))
+            .arg("mk")
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{}: {}",
+            p.display(),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let mk = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            mk.contains("/table.md:") && mk.contains("liploc-train"),
+            "{}",
+            p.display()
+        );
+    }
+}
+
+#[test]
+fn cluster_scripts_parse_and_call_only_stage_programs() {
+    let script = repo().join("scripts/cluster/slurm-array.sh");
+    let o = Command::new("bash")
+        .arg("-n")
+        .arg(&script)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&script).unwrap();
+    for stage in [
+        "liploc-preprocess",
+        "liploc-train",
+        "liploc-embed",
+        "liploc-retrieve",
+        "liploc-evaluate",
+    ] {
+        assert!(
+            text.contains(stage),
+            "{stage} missing from the Slurm script"
+        );
+    }
+    assert!(text.contains("--shard \"$SHARD/$SHARDS\"") && text.contains("--array="));
+    let o = Command::new("bash")
+        .arg("-n")
+        .arg(repo().join("scripts/demo.sh"))
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let job =
+        std::fs::read_to_string(repo().join("scripts/cluster/k8s-preprocess-job.yaml")).unwrap();
+    assert!(
+        job.contains("completionMode: Indexed")
+            && job.contains("JOB_COMPLETION_INDEX")
+            && job.contains("liploc-preprocess")
+    );
+}

@@ -1,0 +1,290 @@
+//! Training on test-made frames files: the loss falls, every group learns at its own rate,
+//! resume repeats an uninterrupted run, and bad inputs are refused.
+
+use liploc_core::frames::{Frame, FramesMeta, FramesWriter, RangeImage, RgbImage};
+use liploc_core::provenance::Provenance;
+use liploc_core::rng::Rng;
+use liploc_core::Pose;
+use liploc_model::transforms::InputConfig;
+use liploc_model::weights::named_tensors;
+use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
+use liploc_train::data::{make_batch, BatchSpec, FrameSet};
+use liploc_train::{optimizers, step, train, InitWeights, Silent, TrainConfig, TrainData};
+use std::path::{Path, PathBuf};
+
+/// A frames file of `n` places: each frame's camera and range images carry a pattern of
+/// its own (so pairs are learnable), poses 10 m apart.
+fn frames_file(path: &Path, n: usize, seed: u64, crop: bool) {
+    let mut w = FramesWriter::create(path).unwrap();
+    for i in 0..n {
+        let mut rng = Rng::from_parts(&[seed, i as u64]);
+        let (a, b) = (rng.range(0.0, 6.28), rng.range(0.5, 3.0));
+        let camera = RgbImage {
+            width: 32,
+            height: 16,
+            data: (0..32 * 16)
+                .flat_map(|p| {
+                    let (x, y) = ((p % 32) as f64, (p / 32) as f64);
+                    let v = ((x * 0.3 * b + a).sin() * (y * 0.2 + a).cos() * 120.0 + 128.0) as u8;
+                    [v, 255 - v, (v / 2) + 60]
+                })
+                .collect(),
+        };
+        let range = RangeImage {
+            width: 40,
+            height: 8,
+            range_m: (0..40 * 8)
+                .map(|p| ((((p % 40) as f64 * 0.3 * b + a).sin() + 1.5) * 10.0) as f32)
+                .collect(),
+        };
+        w.write_frame(&Frame {
+            index: i as u64,
+            timestamp_ns: i as u64 * 100_000_000,
+            range,
+            camera,
+            pose: Some(Pose::from_translation_quaternion(
+                [0.0, 0.0, 10.0 * i as f64],
+                [0.0, 0.0, 0.0, 1.0],
+            )),
+        })
+        .unwrap();
+    }
+    w.finish(FramesMeta {
+        format: String::new(),
+        dataset: "kitti".into(),
+        sequence: "00".into(),
+        source_root: "test".into(),
+        frame_count: 0,
+        frames_without_pose: 0,
+        frame_indices: vec![],
+        timestamps_ns: vec![],
+        preprocessing: serde_json::json!({"crop": crop}),
+        ground_axes: [0, 2],
+        pose_frame: "test".into(),
+        shard: None,
+        stats: serde_json::Value::Null,
+        provenance: Provenance::new("test", "0", serde_json::json!({})),
+    })
+    .unwrap();
+}
+
+fn tiny_config() -> TrainConfig {
+    let mut m = ModelConfig::new("vit_nano").unwrap();
+    m.camera_input = [16, 32];
+    m.lidar_input = [8, 40];
+    let mut c = TrainConfig::new(m, InputConfig::release());
+    c.batch_size = 8;
+    c.epochs = 2;
+    c.workers = 1;
+    c
+}
+
+type Named = std::collections::BTreeMap<String, liploc_model::weights::NamedTensor>;
+
+fn group_deltas(a: &Named, after: &LipLoc<B>) -> Vec<(String, f32)> {
+    let (b, _) = named_tensors::<B, _>(after);
+    a.iter()
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                t.data
+                    .iter()
+                    .zip(&b[k].data)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("f.mcap");
+    frames_file(&path, 16, 1, true);
+    let cfg = tiny_config();
+    let set = FrameSet::open(&[path], 64).unwrap();
+    let spec = BatchSpec {
+        camera_size: [16, 32],
+        lidar_size: [8, 40],
+        input: cfg.input,
+        augment: false,
+        negatives: false,
+        seed: 0,
+        epoch: 0,
+    };
+    let batch = make_batch(&set, &(0..8).collect::<Vec<_>>(), &spec, 0).unwrap();
+    let device = Default::default();
+    let model = LipLoc::<B>::new(&cfg.model, &device);
+    // Reading the parameters also materialises burn's lazily initialised ones.
+    let (before, _) = named_tensors::<B, _>(&model);
+    let mut opt = optimizers::<B>(&cfg);
+    let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head]; // 1e-5, 1e-4, 1e-3 (release)
+    let (model, first_loss) = step(model, &mut opt, &cfg.model, &batch, lrs, &device);
+    let deltas = group_deltas(&before, &model);
+    let max_of = |prefix: &str| {
+        deltas
+            .iter()
+            .filter(|(k, _)| k.starts_with(prefix))
+            .map(|d| d.1)
+            .fold(0.0, f32::max)
+    };
+    // Adam's first step moves a parameter by about lr (the update is m / sqrt(v) = sign(g)).
+    for (prefix, lr) in [
+        ("encoder_camera", 1e-5),
+        ("encoder_lidar", 1e-4),
+        ("projection_", 1e-3),
+    ] {
+        let d = max_of(prefix) as f64;
+        assert!(d > 0.5 * lr && d < 1.5 * lr, "{prefix}: moved {d}, lr {lr}");
+    }
+    // Every tensor of every group received a gradient.
+    for (k, d) in &deltas {
+        assert!(*d > 0.0, "{k} did not move");
+    }
+    let mut model = model;
+    let mut cfg_fast = cfg.clone();
+    cfg_fast.lr_camera = 1e-3;
+    cfg_fast.lr_lidar = 1e-3;
+    let mut last = first_loss;
+    for _ in 0..25 {
+        let (m, l) = step(model, &mut opt, &cfg_fast.model, &batch, [1e-3; 3], &device);
+        model = m;
+        last = l;
+    }
+    assert!(last < 0.7 * first_loss, "loss {first_loss} -> {last}");
+}
+
+fn run(
+    cfg: &TrainConfig,
+    files: &[PathBuf],
+    out: &Path,
+    resume: bool,
+) -> liploc_core::Result<Vec<liploc_train::EpochMetrics>> {
+    let data = TrainData {
+        train_files: files.to_vec(),
+        val_files: vec![],
+    };
+    train::<B>(
+        cfg,
+        &data,
+        out,
+        &InitWeights::default(),
+        resume,
+        &Default::default(),
+        &mut Silent,
+    )
+}
+
+#[test]
+fn resume_repeats_an_uninterrupted_run_and_the_run_dir_is_complete() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("f.mcap");
+    frames_file(&path, 24, 2, true);
+    let files = vec![path];
+    let cfg = tiny_config();
+    let whole = run(&cfg, &files, &dir.path().join("a"), false).unwrap();
+    let mut first = cfg.clone();
+    first.epochs = 1;
+    run(&first, &files, &dir.path().join("b"), false).unwrap();
+    let resumed = run(&cfg, &files, &dir.path().join("b"), true).unwrap();
+    assert_eq!(resumed.len(), 2);
+    for (a, b) in whole.iter().zip(&resumed) {
+        assert!(
+            (a.train_loss - b.train_loss).abs() < 1e-5,
+            "epoch {}: {} vs {}",
+            a.epoch,
+            a.train_loss,
+            b.train_loss
+        );
+        assert!((a.val_loss - b.val_loss).abs() < 1e-5);
+    }
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "last.safetensors",
+        "metrics.jsonl",
+        "loss.svg",
+        "lr.svg",
+        "state/latest",
+    ] {
+        assert!(dir.path().join("a").join(f).is_file(), "{f} missing");
+    }
+    let lines = std::fs::read_to_string(dir.path().join("a/metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 2);
+    // Resuming with another configuration is refused, naming what differs.
+    let mut other = cfg.clone();
+    other.lr_head = 5e-4;
+    let err = run(&other, &files, &dir.path().join("b"), true)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("lr_head"), "{err}");
+}
+
+#[test]
+fn bad_inputs_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, tiny) = (
+        dir.path().join("a.mcap"),
+        dir.path().join("b.mcap"),
+        dir.path().join("t.mcap"),
+    );
+    frames_file(&a, 12, 3, true);
+    frames_file(&b, 12, 4, false);
+    frames_file(&tiny, 1, 5, true);
+    let cfg = tiny_config();
+    let err = run(&cfg, &[a.clone(), b], &dir.path().join("r1"), false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("preprocessed differently") && err.contains("crop"),
+        "{err}"
+    );
+    let err = run(&cfg, &[a.clone(), tiny], &dir.path().join("r2"), false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("t.mcap") && err.contains("at least 2"),
+        "{err}"
+    );
+    let mut big = cfg.clone();
+    big.batch_size = 64;
+    let err = run(&big, &[a.clone()], &dir.path().join("r3"), false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("batch size 64"), "{err}");
+    // An init checkpoint for another architecture lists what does not fit.
+    let other = LipLoc::<liploc_model::CpuBackend>::new(
+        &ModelConfig::new("vit_micro").unwrap(),
+        &Default::default(),
+    );
+    let ck = dir.path().join("other.safetensors");
+    std::fs::write(
+        &ck,
+        liploc_train::model_bytes(&other, &ModelConfig::new("vit_micro").unwrap()),
+    )
+    .unwrap();
+    let data = TrainData {
+        train_files: vec![a],
+        val_files: vec![],
+    };
+    let init = InitWeights {
+        full: Some(ck),
+        ..Default::default()
+    };
+    let err = train::<B>(
+        &cfg,
+        &data,
+        &dir.path().join("r4"),
+        &init,
+        false,
+        &Default::default(),
+        &mut Silent,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("does not fit") && err.contains("other shapes"),
+        "{err}"
+    );
+}

@@ -1,0 +1,177 @@
+#!/usr/bin/env python3
+"""liploc data manifests (liploc.manifest/1): check them, and turn one into a Makefile
+fragment of file targets (synth/preprocess -> train -> embed -> retrieve -> evaluate).
+
+  python3 scripts/manifest.py check data-manifests/*.json
+  python3 scripts/manifest.py mk data-manifests/exp_large.json --work work --bin target/release
+
+Schema: see data-manifests/README.md. Only the standard library is used."""
+import json
+import sys
+
+FORMAT = "liploc.manifest/1"
+KINDS = {"kitti", "semantickitti", "kitti360", "kitti-raw", "synthetic"}
+REQUIRED = ["format", "name", "description", "dataset", "train_sequences", "eval", "preprocess", "model", "train", "protocol"]
+
+
+def fail(path, msg):
+    sys.exit(f"{path}: {msg}")
+
+
+def load(path):
+    try:
+        with open(path) as f:
+            m = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        fail(path, f"cannot read manifest: {e}")
+    for k in REQUIRED:
+        if k not in m:
+            fail(path, f"missing field '{k}'")
+    if m["format"] != FORMAT:
+        fail(path, f"format {m['format']!r}, expected {FORMAT!r}")
+    if m["dataset"].get("kind") not in KINDS:
+        fail(path, f"dataset.kind must be one of {sorted(KINDS)}")
+    if m["dataset"]["kind"] != "synthetic" and "root_var" not in m["dataset"]:
+        fail(path, "dataset.root_var (e.g. KITTI_ROOT) is required for real datasets")
+    if m["protocol"] not in ("unseen-places", "known-map"):
+        fail(path, "protocol must be unseen-places or known-map")
+    for e in m["eval"]:
+        for k in ("query", "database"):
+            if k not in e:
+                fail(path, f"eval entries need '{k}'")
+        ref = e.get("reference")
+        if ref is not None and (len(ref) != 3):
+            fail(path, "eval.reference is [R@1, R@5, R@20] (null where the paper gives none)")
+    if m["dataset"]["kind"] == "synthetic":
+        drives = m.get("synth", {}).get("drives", {})
+        for s in m["train_sequences"] + [e["query"] for e in m["eval"]] + [e["database"] for e in m["eval"]]:
+            if s not in drives:
+                fail(path, f"sequence {s} has no entry in synth.drives")
+    return m
+
+
+def mk(path, work, bin_dir):
+    m = load(path)
+    name = m["name"]
+    w = f"{work}/{name}"
+    ds = m["dataset"]
+    kind = ds["kind"]
+    pre = m["preprocess"]
+    out = [f"# generated from {path} by scripts/manifest.py; do not edit", ""]
+    seqs = sorted(set(m["train_sequences"] + [e["query"] for e in m["eval"]] + [e["database"] for e in m["eval"]]))
+    pre_flags = f"--camera-size {pre.get('camera_size', '224x224')}"
+    if pre.get("distance_threshold_m") is not None:
+        pre_flags += f" --distance-threshold {pre['distance_threshold_m']}"
+    if not pre.get("crop", True):
+        pre_flags += " --no-crop"
+
+    def frames(s):
+        return f"{w}/frames/{s}.mcap"
+
+    if kind == "synthetic":
+        syn = m["synth"]
+        root = f"{w}/synth"
+        prep_kind = "kitti360" if syn.get("layout", "kitti360") == "kitti360" else "kitti"
+        for s in seqs:
+            d = syn["drives"][s]
+            flags = (f"--layout {syn.get('layout', 'kitti360')} --sequences {s} --frames {syn['frames']} "
+                     f"--blocks {syn.get('blocks', 5)} --image-scale {syn.get('image_scale', 0.5)} "
+                     f"--style {d.get('style', 'downtown')} --town {d['town']} --route-seed {d['route_seed']} "
+                     f"--time-of-day {d.get('time_of_day', 12)} --lane-offset {d.get('lane_offset', 0)} "
+                     f"--parked-cars-seed {d.get('parked_cars_seed', 0)} --seed {d.get('seed', 1)} -q")
+            if d.get("reverse"):
+                flags += " --reverse"
+            # Each drive into its own folder: drives of one experiment never overwrite each other.
+            out += [f"{root}-{s}/.done: | {bin_dir}/liploc-synth",
+                    f"\t{bin_dir}/liploc-synth --out {root}-{s} {flags}",
+                    "\ttouch $@", "",
+                    f"{frames(s)}: {root}-{s}/.done",
+                    f"\t{bin_dir}/liploc-preprocess --dataset {prep_kind} --root {root}-{s} --sequence {s} {pre_flags} --out $@ -q", ""]
+    else:
+        # Which dataset each sequence comes from: training from `dataset` (and
+        # `extra_train`), evaluation from `eval_dataset` when given (zero-shot).
+        source = {s: ds for s in m["train_sequences"]}
+        extra = m.get("extra_train")
+        if extra:
+            for s in extra["sequences"]:
+                source[s] = extra
+            seqs = sorted(set(seqs) | set(extra["sequences"]))
+        for e in m["eval"]:
+            for s in (e["query"], e["database"]):
+                source.setdefault(s, m.get("eval_dataset", ds))
+        stride = pre.get("frames_stride")
+        for s in seqs:
+            src = source[s]
+            var = src["root_var"]
+            flags = pre_flags + (f" --shard 0/{stride}" if stride and s in m["train_sequences"] else "")
+            out += [f"{frames(s)}: | {bin_dir}/liploc-preprocess",
+                    f"\t@test -n \"$({var})\" || {{ echo 'error: {var} is not set: make table-{name} {var}=/path/to/dataset' >&2; exit 2; }}",
+                    f"\t{bin_dir}/liploc-preprocess --dataset {src['kind']} --root \"$({var})\" --sequence {s} {flags} --out $@ -q", ""]
+    t = m["train"]
+    train_flags = f"--model {m['model']} --recipe {m.get('recipe', 'liploc')}"
+    for k, flag in [("loss", "--loss"), ("epochs", "--epochs"), ("batch", "--batch"), ("camera_input", "--camera-input"),
+                    ("lidar_input", "--lidar-input"), ("lr_camera", "--lr-camera"), ("lr_lidar", "--lr-lidar"),
+                    ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment")]:
+        if t.get(k) is not None:
+            train_flags += f" {flag} {t[k]}"
+    if t.get("init_camera_var"):
+        train_flags += f" --init-camera \"$({t['init_camera_var']})\" --init-lidar \"$({t['init_camera_var']})\""
+    train_seqs = m["train_sequences"] + (m.get("extra_train") or {}).get("sequences", [])
+    train_frames = " ".join(frames(s) for s in train_seqs)
+    run = f"{w}/run"
+    init_dep = ""
+    if t.get("init_from_experiment"):
+        init = f"{work}/{t['init_from_experiment']}/run/model.safetensors"
+        train_flags += f" --init-release {init}"
+        init_dep = " " + init
+    out += [f"{run}/model.safetensors: {train_frames}{init_dep} | {bin_dir}/liploc-train",
+            f"\t{bin_dir}/liploc-train --frames {train_frames} --out {run} {train_flags}", ""]
+    reports = []
+    for e in m["eval"]:
+        q, d = e["query"], e["database"]
+        for direction, qm, dm in [("2d3d", "camera", "lidar"), ("3d2d", "lidar", "camera")]:
+            qe, de = f"{w}/emb/{q}.{qm}.emb.safetensors", f"{w}/emb/{d}.{dm}.emb.safetensors"
+            topk = f"{w}/topk/{q}-{d}.{direction}.topk.safetensors"
+            rep = f"{w}/reports/{q}-{d}.{direction}"
+            ref = e.get("reference") if direction == "2d3d" else e.get("reference_3d2d")
+            ref_flag = ""
+            if ref is not None:
+                ref_flag = " --reference " + ",".join("nan" if v is None else str(v) for v in ref)
+            out += [f"{topk}: {qe} {de}", f"\tmkdir -p {w}/topk",
+                    f"\t{bin_dir}/liploc-retrieve --query {qe} --database {de} --k 25 --out $@ -q", "",
+                    f"{rep}/report.json: {topk}",
+                    f"\t{bin_dir}/liploc-evaluate --topk {topk} --query {qe} --database {de} --out {rep} "
+                    f"--name {name} --query-frames {frames(q)} --database-frames {frames(d)}{ref_flag} -q", ""]
+            reports.append(rep)
+    embs = set()
+    for e in m["eval"]:
+        embs.add((e["query"], "camera"))
+        embs.add((e["query"], "lidar"))
+        embs.add((e["database"], "camera"))
+        embs.add((e["database"], "lidar"))
+    for s, mod in sorted(embs):
+        out += [f"{w}/emb/{s}.{mod}.emb.safetensors: {run}/model.safetensors {frames(s)}",
+                f"\tmkdir -p {w}/emb",
+                f"\t{bin_dir}/liploc-embed --checkpoint {run} --frames {frames(s)} --modality {mod} --out $@ -q", ""]
+    out += [f"{w}/table.md: " + " ".join(f"{r}/report.json" for r in reports),
+            f"\t{bin_dir}/liploc-evaluate table " + " ".join(reports) + " --out $@", "",
+            f"REPORTS_{name} := " + " ".join(reports), ""]
+    print("\n".join(out))
+
+
+def main():
+    if len(sys.argv) < 3 or sys.argv[1] not in ("check", "mk"):
+        sys.exit(__doc__)
+    if sys.argv[1] == "check":
+        for p in sys.argv[2:]:
+            load(p)
+        print(f"{len(sys.argv) - 2} manifests ok")
+        return
+    args = sys.argv[2:]
+    work = args[args.index("--work") + 1] if "--work" in args else "work"
+    bin_dir = args[args.index("--bin") + 1] if "--bin" in args else "target/release"
+    mk(args[0], work, bin_dir)
+
+
+if __name__ == "__main__":
+    main()
