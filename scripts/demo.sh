@@ -9,36 +9,47 @@ set -euo pipefail
 BIN=${BIN:-target/release}
 WORK=${WORK:-work}
 D=$WORK/demo
-FRAMES=${FRAMES:-900}
+FRAMES=${FRAMES:-700}
 TOWN=${TOWN:-7}
 ROUTE=${ROUTE:-3}
 STYLE=${STYLE:-downtown}
 BLOCKS=${BLOCKS:-5}
-MODEL=${MODEL:-vit_demo}
-EPOCHS=${EPOCHS:-12}
+MODEL=${MODEL:-resnet_nano}
+EPOCHS=${EPOCHS:-10}
 BATCH=${BATCH:-32}
 CAMERA_INPUT=${CAMERA_INPUT:-64x160}
 LIDAR_INPUT=${LIDAR_INPUT:-32x160}
 LR=${LR:-1e-3}
-TRAIN_EXTRA=${TRAIN_EXTRA:-}
+# Mapping drives along the same route, each under its own light (sequence 0 and 2, 3, ...);
+# the query drive (sequence 1) comes later, in the evening.
+MAP_TIMES=${MAP_TIMES:-"8 11 14"}
+QUERY_TIME=${QUERY_TIME:-17}
+TRAIN_EXTRA=${TRAIN_EXTRA:---augment camera}
 
 mkdir -p "$D"
 start=$(date +%s)
-# The KITTI-360 layout: poses in one world frame shared by both drives (KITTI odometry
+# The KITTI-360 layout: poses in one world frame shared by all drives (KITTI odometry
 # poses start at the origin of each sequence, which would not compare across drives).
-if [ ! -f "$D/synth/data_poses/2013_05_28_drive_0001_sync/poses.txt" ]; then
-  rm -rf "$D/synth"
-  "$BIN/liploc-synth" --out "$D/synth" --layout kitti360 --sequences 0 --frames "$FRAMES" \
-    --style "$STYLE" --blocks "$BLOCKS" --town "$TOWN" --route-seed "$ROUTE" --time-of-day 11 --seed 1
-  "$BIN/liploc-synth" --out "$D/synth" --layout kitti360 --sequences 1 --frames "$FRAMES" \
-    --style "$STYLE" --blocks "$BLOCKS" --town "$TOWN" --route-seed "$ROUTE" --time-of-day 17 \
-    --lane-offset 1.5 --parked-cars-seed 5 --seed 2
-fi
-for s in 0 1; do
-  [ -f "$D/frames-$s.mcap" ] || "$BIN/liploc-preprocess" --dataset kitti360 --root "$D/synth" \
+map_seqs=()
+n=0
+for t in $MAP_TIMES; do
+  s=$([ "$n" -eq 0 ] && echo 0 || echo $((n + 1)))
+  map_seqs+=("$s")
+  n=$((n + 1))
+  [ -f "$D/synth-$s/synth.json" ] || "$BIN/liploc-synth" --out "$D/synth-$s" --layout kitti360 --sequences "$s" \
+    --frames "$FRAMES" --style "$STYLE" --blocks "$BLOCKS" --town "$TOWN" --route-seed "$ROUTE" \
+    --time-of-day "$t" --seed $((10 + n))
+done
+[ -f "$D/synth-1/synth.json" ] || "$BIN/liploc-synth" --out "$D/synth-1" --layout kitti360 --sequences 1 \
+  --frames "$FRAMES" --style "$STYLE" --blocks "$BLOCKS" --town "$TOWN" --route-seed "$ROUTE" \
+  --time-of-day "$QUERY_TIME" --lane-offset 1.5 --parked-cars-seed 5 --seed 2
+for s in "${map_seqs[@]}" 1; do
+  [ -f "$D/frames-$s.mcap" ] || "$BIN/liploc-preprocess" --dataset kitti360 --root "$D/synth-$s" \
     --sequence "$s" --camera-size 160x64 --out "$D/frames-$s.mcap"
 done
-[ -f "$D/run/model.safetensors" ] || "$BIN/liploc-train" --frames "$D/frames-0.mcap" --out "$D/run" \
+train_frames=()
+for s in "${map_seqs[@]}"; do train_frames+=("$D/frames-$s.mcap"); done
+[ -f "$D/run/model.safetensors" ] || "$BIN/liploc-train" --frames "${train_frames[@]}" --out "$D/run" \
   --model "$MODEL" --epochs "$EPOCHS" --batch "$BATCH" --camera-input "$CAMERA_INPUT" \
   --lidar-input "$LIDAR_INPUT" --lr-camera "$LR" --lr-lidar "$LR" --lr-head "$LR" $TRAIN_EXTRA
 "$BIN/liploc-embed" --checkpoint "$D/run" --frames "$D/frames-1.mcap" --modality camera --out "$D/query.camera.emb.safetensors"

@@ -9,6 +9,7 @@
 //! into place whole, so a kill at any moment loses at most the epoch in progress.
 
 pub mod data;
+pub mod fixtures;
 
 use burn::module::{AutodiffModule, Module};
 use burn::optim::{AdamWConfig, GradientsParams, Optimizer};

@@ -1,0 +1,157 @@
+//! From a tiny trained checkpoint to a report: embed both modalities, retrieve, evaluate
+//! (the binary); the report's numbers equal a recount from the top-K file.
+
+use liploc_core::embeddings::{Modality, TopK};
+use liploc_core::provenance::{hash_file, Provenance};
+use liploc_embed::{embed, load_checkpoint, EmbedOptions};
+use liploc_model::transforms::InputConfig;
+use liploc_model::ModelConfig;
+use liploc_retrieve::{search, Rows, Similarity};
+use liploc_train::fixtures::frames_file;
+use liploc_train::{train, InitWeights, Silent, TrainConfig, TrainData};
+use std::process::Command;
+
+#[test]
+fn checkpoint_to_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("f.mcap");
+    frames_file(&frames, 40, 9, true);
+    let mut m = ModelConfig::new("vit_nano").unwrap();
+    m.camera_input = [16, 32];
+    m.lidar_input = [8, 40];
+    let mut cfg = TrainConfig::new(m, InputConfig::release());
+    (cfg.batch_size, cfg.epochs, cfg.workers) = (8, 2, 1);
+    (cfg.lr_camera, cfg.lr_lidar) = (1e-3, 1e-3);
+    let run = dir.path().join("run");
+    let data = TrainData {
+        train_files: vec![frames.clone()],
+        val_files: vec![],
+    };
+    train::<liploc_model::CpuTrainBackend>(
+        &cfg,
+        &data,
+        &run,
+        &InitWeights::default(),
+        false,
+        &Default::default(),
+        &mut Silent,
+    )
+    .unwrap();
+
+    let device = Default::default();
+    let ck =
+        load_checkpoint::<liploc_model::CpuBackend>(&run, "model.safetensors", &device).unwrap();
+    let mut paths = Vec::new();
+    for modality in [Modality::Camera, Modality::Lidar] {
+        let opts = EmbedOptions {
+            modality,
+            batch: 16,
+            shard: None,
+            allow_mismatch: false,
+        };
+        let e = embed(&ck, &frames, &opts, &device, |_| {}).unwrap();
+        assert_eq!(e.len(), 40);
+        assert!(e.normalized);
+        let p = dir
+            .path()
+            .join(format!("{}.emb.safetensors", modality.name()));
+        e.write(&p).unwrap();
+        paths.push((p, e));
+    }
+    let (cam, lid) = (&paths[0].1, &paths[1].1);
+    let k = 5;
+    let nn = search(
+        Rows {
+            data: &cam.vectors,
+            dim: cam.dim,
+        },
+        Rows {
+            data: &lid.vectors,
+            dim: lid.dim,
+        },
+        k,
+        Similarity::Cosine,
+        None,
+        None,
+    );
+    let topk_path = dir.path().join("t.topk.safetensors");
+    TopK {
+        queries: cam.len(),
+        k,
+        index: nn.index.clone(),
+        score: nn.score.clone(),
+        query_hash: hash_file(&paths[0].0).unwrap(),
+        database_hash: hash_file(&paths[1].0).unwrap(),
+        similarity: "cosine".into(),
+        method: "exact".into(),
+        exclude_self: false,
+        provenance: Provenance::new("test", "0", serde_json::json!({})),
+    }
+    .write(&topk_path)
+    .unwrap();
+
+    let out = dir.path().join("report");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-evaluate"))
+        .args([
+            "--topk",
+            topk_path.to_str().unwrap(),
+            "--query",
+            paths[0].0.to_str().unwrap(),
+            "--database",
+            paths[1].0.to_str().unwrap(),
+        ])
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--threshold",
+            "15",
+            "--query-frames",
+            frames.to_str().unwrap(),
+            "--database-frames",
+            frames.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["format"], "liploc.report/1");
+    assert_eq!(report["directions"][0]["direction"], "2D->3D");
+    // Recount: frames are 10 m apart along z, so within 15 m means the same frame or a neighbour.
+    let recall = report["directions"][0]["recall"]["recall"]
+        .as_array()
+        .unwrap();
+    for kk in 1..=k {
+        let hits = (0..40)
+            .filter(|&q| {
+                nn.index[q * k..q * k + kk]
+                    .iter()
+                    .any(|&r| (r - q as i64).abs() <= 1)
+            })
+            .count();
+        assert!(
+            (recall[kk - 1].as_f64().unwrap() - hits as f64 / 40.0).abs() < 1e-12,
+            "recall@{kk}"
+        );
+    }
+    for f in ["report.md", "recall.svg", "strip.png"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    // Mismatched files are refused and leave no report behind.
+    let bad = dir.path().join("bad-report");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-evaluate"))
+        .args([
+            "--topk",
+            topk_path.to_str().unwrap(),
+            "--query",
+            paths[1].0.to_str().unwrap(),
+            "--database",
+            paths[0].0.to_str().unwrap(),
+        ])
+        .args(["--out", bad.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not computed from"));
+    assert!(!bad.exists());
+}

@@ -1,0 +1,82 @@
+//! liploc-retrieve on embedding files made here: a correct run, and each bad input
+//! refused with nothing written.
+
+use liploc_core::embeddings::{Embeddings, Modality, TopK};
+use liploc_core::provenance::Provenance;
+use std::path::Path;
+use std::process::Command;
+
+fn emb(path: &Path, n: usize, dim: usize, checkpoint: &str, posed: bool, modality: Modality) {
+    Embeddings {
+        modality,
+        dataset: "kitti".into(),
+        sequence: "08".into(),
+        dim,
+        vectors: (0..n * dim).map(|i| ((i * 31 % 17) as f32) - 8.0).collect(),
+        frames: (0..n as i64).collect(),
+        positions: (0..n)
+            .map(|i| {
+                if posed {
+                    [i as f64, 0.0, 0.0]
+                } else {
+                    [f64::NAN; 3]
+                }
+            })
+            .collect(),
+        normalized: true,
+        ground_axes: [0, 2],
+        checkpoint_hash: checkpoint.into(),
+        frames_hashes: vec!["f".into()],
+        provenance: Provenance::new("test", "0", serde_json::json!({})),
+    }
+    .write(path)
+    .unwrap();
+}
+
+fn retrieve(q: &Path, d: &Path, k: &str, out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_liploc-retrieve"))
+        .args([
+            "--query",
+            q.to_str().unwrap(),
+            "--database",
+            d.to_str().unwrap(),
+            "--k",
+            k,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn runs_and_refuses_bad_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    emb(&p("q"), 10, 8, "ck1", true, Modality::Camera);
+    emb(&p("d"), 30, 8, "ck1", true, Modality::Lidar);
+    emb(&p("d4"), 30, 4, "ck1", true, Modality::Lidar);
+    emb(&p("other"), 30, 8, "ck2", true, Modality::Lidar);
+    emb(&p("noposes"), 30, 8, "ck1", false, Modality::Lidar);
+
+    let o = retrieve(&p("q"), &p("d"), "5", &p("ok.topk"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = TopK::read(&p("ok.topk")).unwrap();
+    assert_eq!((t.queries, t.k, t.index.len()), (10, 5, 50));
+    assert_eq!(t.similarity, "cosine");
+
+    for (db, k, needle) in [
+        ("d4", "5", "8-d embeddings but"),
+        ("other", "5", "ck1 vs ck2"),
+        ("d", "31", "larger than the database"),
+        ("noposes", "5", "no frame with a pose"),
+        ("ok.topk", "5", "expected format liploc.embeddings/1"),
+    ] {
+        let out = p(&format!("bad-{db}.topk"));
+        let o = retrieve(&p("q"), &p(db), k, &out);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{db}: {err}");
+        assert!(err.contains(needle), "{db}: '{needle}' not in {err}");
+        assert!(!out.exists(), "{db}: output written");
+    }
+}

@@ -1,0 +1,64 @@
+//! Test support: small frames files whose pairs are learnable (each place has its own
+//! pattern in both modalities), for the tests of the stages after preprocessing.
+
+use liploc_core::frames::{Frame, FramesMeta, FramesWriter, RangeImage, RgbImage};
+use liploc_core::provenance::Provenance;
+use liploc_core::rng::Rng;
+use liploc_core::Pose;
+use std::path::Path;
+
+/// A frames file of `n` places: each frame's camera and range images carry a pattern of
+/// its own (so pairs are learnable), poses 10 m apart.
+pub fn frames_file(path: &Path, n: usize, seed: u64, crop: bool) {
+    let mut w = FramesWriter::create(path).unwrap();
+    for i in 0..n {
+        let mut rng = Rng::from_parts(&[seed, i as u64]);
+        let (a, b) = (rng.range(0.0, 6.28), rng.range(0.5, 3.0));
+        let camera = RgbImage {
+            width: 32,
+            height: 16,
+            data: (0..32 * 16)
+                .flat_map(|p| {
+                    let (x, y) = ((p % 32) as f64, (p / 32) as f64);
+                    let v = ((x * 0.3 * b + a).sin() * (y * 0.2 + a).cos() * 120.0 + 128.0) as u8;
+                    [v, 255 - v, (v / 2) + 60]
+                })
+                .collect(),
+        };
+        let range = RangeImage {
+            width: 40,
+            height: 8,
+            range_m: (0..40 * 8)
+                .map(|p| ((((p % 40) as f64 * 0.3 * b + a).sin() + 1.5) * 10.0) as f32)
+                .collect(),
+        };
+        w.write_frame(&Frame {
+            index: i as u64,
+            timestamp_ns: i as u64 * 100_000_000,
+            range,
+            camera,
+            pose: Some(Pose::from_translation_quaternion(
+                [0.0, 0.0, 10.0 * i as f64],
+                [0.0, 0.0, 0.0, 1.0],
+            )),
+        })
+        .unwrap();
+    }
+    w.finish(FramesMeta {
+        format: String::new(),
+        dataset: "kitti".into(),
+        sequence: "00".into(),
+        source_root: "test".into(),
+        frame_count: 0,
+        frames_without_pose: 0,
+        frame_indices: vec![],
+        timestamps_ns: vec![],
+        preprocessing: serde_json::json!({"crop": crop}),
+        ground_axes: [0, 2],
+        pose_frame: "test".into(),
+        shard: None,
+        stats: serde_json::Value::Null,
+        provenance: Provenance::new("test", "0", serde_json::json!({})),
+    })
+    .unwrap();
+}
