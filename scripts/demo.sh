@@ -15,7 +15,7 @@ ROUTE=${ROUTE:-3}
 STYLE=${STYLE:-downtown}
 BLOCKS=${BLOCKS:-5}
 MODEL=${MODEL:-resnet_nano}
-EPOCHS=${EPOCHS:-10}
+EPOCHS=${EPOCHS:-12}
 BATCH=${BATCH:-32}
 CAMERA_INPUT=${CAMERA_INPUT:-64x160}
 LIDAR_INPUT=${LIDAR_INPUT:-32x160}
@@ -24,7 +24,7 @@ LR=${LR:-1e-3}
 # the query drive (sequence 1) comes later, in the evening.
 MAP_TIMES=${MAP_TIMES:-"8 11 14"}
 QUERY_TIME=${QUERY_TIME:-17}
-TRAIN_EXTRA=${TRAIN_EXTRA:---augment camera}
+TRAIN_EXTRA=${TRAIN_EXTRA:---augment camera --val-fraction 0.1}
 
 mkdir -p "$D"
 start=$(date +%s)

@@ -174,6 +174,7 @@ impl W<'_> {
     }
 }
 
+#[allow(clippy::too_many_arguments)] // the ViT's shape, spelled out for the reference
 fn reference_vit(
     w: &W,
     img: &[f64],

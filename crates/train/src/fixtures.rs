@@ -13,7 +13,7 @@ pub fn frames_file(path: &Path, n: usize, seed: u64, crop: bool) {
     let mut w = FramesWriter::create(path).unwrap();
     for i in 0..n {
         let mut rng = Rng::from_parts(&[seed, i as u64]);
-        let (a, b) = (rng.range(0.0, 6.28), rng.range(0.5, 3.0));
+        let (a, b) = (rng.range(0.0, std::f64::consts::TAU), rng.range(0.5, 3.0));
         let camera = RgbImage {
             width: 32,
             height: 16,

@@ -83,6 +83,9 @@ struct Args {
     init_release: Option<PathBuf>,
     #[arg(long)]
     seed: Option<u64>,
+    /// Fraction of the training frames held out for validation (release: 0.2).
+    #[arg(long)]
+    val_fraction: Option<f64>,
     /// Stop each epoch after this many steps.
     #[arg(long)]
     max_steps: Option<usize>,
@@ -195,6 +198,7 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
     set!(cfg.lr_lidar, a.lr_lidar);
     set!(cfg.lr_head, a.lr_head);
     set!(cfg.seed, a.seed);
+    set!(cfg.val_fraction, a.val_fraction);
     set!(cfg.workers, a.workers);
     set!(cfg.cache_mb, a.cache_mb);
     if a.max_steps.is_some() {

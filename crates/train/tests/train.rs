@@ -197,9 +197,14 @@ fn bad_inputs_are_refused() {
     );
     let mut big = cfg.clone();
     big.batch_size = 64;
-    let err = run(&big, &[a.clone()], &dir.path().join("r3"), false)
-        .unwrap_err()
-        .to_string();
+    let err = run(
+        &big,
+        std::slice::from_ref(&a),
+        &dir.path().join("r3"),
+        false,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("batch size 64"), "{err}");
     // An init checkpoint for another architecture lists what does not fit.
     let other = LipLoc::<liploc_model::CpuBackend>::new(
