@@ -42,7 +42,38 @@ fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps:
     println!("{arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {per:>7.3} s/step, {:>7.1} pairs/s", batch as f64 / per);
 }
 
+/// The data loader alone on a real frames file: batches of 32 with the liploc recipe's
+/// augmentation, delivered through the prefetch queue.
+fn loader(path: &str) {
+    use liploc_train::data::{epoch_batches, prefetch, BatchSpec, FrameSet};
+    let set = std::sync::Arc::new(FrameSet::open(&[path.into()], 4096).expect("frames file"));
+    let batches = epoch_batches(set.len(), 32, 0, 0);
+    let n: usize = batches.iter().map(|b| b.len()).sum();
+    for workers in [1, 2] {
+        let spec = BatchSpec {
+            camera_size: [64, 160],
+            lidar_size: [32, 160],
+            input: InputConfig::liploc(),
+            augment: true,
+            negatives: false,
+            seed: 0,
+            epoch: 0,
+        };
+        let t = Instant::now();
+        for b in prefetch(set.clone(), batches.clone(), spec, workers, 4) {
+            std::hint::black_box(b.expect("batch"));
+        }
+        println!(
+            "data loader, {workers} worker(s), 64x160 + 32x160 with augmentation: {:.1} pairs/s",
+            n as f64 / t.elapsed().as_secs_f64()
+        );
+    }
+}
+
 fn main() {
+    if let Ok(path) = std::env::var("LIPLOC_BENCH_FRAMES") {
+        loader(&path);
+    }
     println!(
         "threads: {}",
         std::thread::available_parallelism()

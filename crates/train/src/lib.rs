@@ -753,9 +753,13 @@ pub fn train<B: AutodiffBackend>(
             collapsed,
         };
         if collapsed {
+            let hint = if cfg.model.normalize {
+                "early epochs often look like this; if it persists, lower the learning rates or add data"
+            } else {
+                "the release recipe (unnormalised, temperature 1) does this on small data: try --recipe liploc"
+            };
             obs.warn(&format!(
-                "epoch {epoch}: embeddings look collapsed (mean pairwise cosine camera {:.3}, lidar {:.3}); \
-                 the release recipe does this on small data: try --recipe liploc (InfoNCE, normalised, learnable temperature)",
+                "epoch {epoch}: embeddings look collapsed (mean pairwise cosine camera {:.3}, lidar {:.3}); {hint}",
                 v.mean_cosine_camera, v.mean_cosine_lidar
             ));
         }
