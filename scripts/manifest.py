@@ -111,7 +111,8 @@ def mk(path, work, bin_dir):
     train_flags = f"--model {m['model']} --recipe {m.get('recipe', 'liploc')}"
     for k, flag in [("loss", "--loss"), ("epochs", "--epochs"), ("batch", "--batch"), ("camera_input", "--camera-input"),
                     ("lidar_input", "--lidar-input"), ("lr_camera", "--lr-camera"), ("lr_lidar", "--lr-lidar"),
-                    ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment")]:
+                    ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment"),
+                    ("augment", "--augment"), ("val_fraction", "--val-fraction")]:
         if t.get(k) is not None:
             train_flags += f" {flag} {t[k]}"
     if t.get("init_camera_var"):

@@ -173,6 +173,25 @@ pub struct Hit {
     pub target: Target,
 }
 
+/// The ground plane z = 0 if the ray meets it before `t_max`, otherwise sky.
+fn sky_or_ground(o: V3, d: V3, t_max: f64) -> Hit {
+    let up = V3::new(0.0, 0.0, 1.0);
+    let tg = if d.z < 0.0 { -o.z / d.z } else { f64::INFINITY };
+    if tg > 1e-9 && tg < t_max {
+        Hit {
+            t: tg,
+            normal: up,
+            target: Target::Ground,
+        }
+    } else {
+        Hit {
+            t: t_max,
+            normal: up,
+            target: Target::Sky,
+        }
+    }
+}
+
 pub struct World {
     pub objects: Vec<Object>,
     pub ground: Ground,
@@ -246,21 +265,7 @@ impl World {
 
     /// Nearest hit along `o + t d` for t in (0, t_max); `d` must be unit length.
     pub fn trace(&self, o: V3, d: V3, t_max: f64) -> Hit {
-        let mut best = Hit {
-            t: t_max,
-            normal: V3::new(0.0, 0.0, 1.0),
-            target: Target::Sky,
-        };
-        if d.z < 0.0 {
-            let tg = -o.z / d.z;
-            if tg > 1e-9 && tg < best.t {
-                best = Hit {
-                    t: tg,
-                    normal: V3::new(0.0, 0.0, 1.0),
-                    target: Target::Ground,
-                };
-            }
-        }
+        let mut best = sky_or_ground(o, d, t_max);
         let inv = V3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
         self.walk(o, d, &mut |idx| {
             let obj = &self.objects[idx as usize];
@@ -281,21 +286,7 @@ impl World {
     /// [`World::trace`] without the grid: every object tested. The reference the grid
     /// walk is checked against, and the baseline of the render benchmark.
     pub fn trace_brute_force(&self, o: V3, d: V3, t_max: f64) -> Hit {
-        let mut best = Hit {
-            t: t_max,
-            normal: V3::new(0.0, 0.0, 1.0),
-            target: Target::Sky,
-        };
-        if d.z < 0.0 {
-            let tg = -o.z / d.z;
-            if tg > 1e-9 && tg < best.t {
-                best = Hit {
-                    t: tg,
-                    normal: V3::new(0.0, 0.0, 1.0),
-                    target: Target::Ground,
-                };
-            }
-        }
+        let mut best = sky_or_ground(o, d, t_max);
         let inv = V3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
         for (i, obj) in self.objects.iter().enumerate() {
             if let Some((t, n)) = obj.shape.hit(o, d, inv, 1e-6, best.t) {
