@@ -213,6 +213,71 @@ pub fn search_naive(queries: Rows, database: Rows, k: usize, similarity: Similar
     Neighbours { k, index, score }
 }
 
+/// A database vector for the approximate index: L2-normalised, distance 1 - cosine.
+#[derive(Clone)]
+struct Unit(Vec<f32>);
+
+impl instant_distance::Point for Unit {
+    fn distance(&self, other: &Self) -> f32 {
+        1.0 - self.0.iter().zip(&other.0).map(|(a, b)| a * b).sum::<f32>()
+    }
+}
+
+/// Approximate cosine search through an HNSW graph (instant-distance: pure Rust, no
+/// native build, seedable), for maps far larger than KITTI where exact search is too
+/// slow. `ef` is the search breadth (larger: slower, closer to exact). Masks as
+/// [`search`]; missing candidates are padded with -1 / -inf.
+pub fn search_hnsw(
+    queries: Rows,
+    database: Rows,
+    k: usize,
+    allowed: Option<&[bool]>,
+    exclude: Option<&[Option<usize>]>,
+    ef: usize,
+) -> Neighbours {
+    let dim = queries.dim;
+    let d = l2_normalized(database.data, dim);
+    let rows: Vec<usize> = (0..database.len())
+        .filter(|&r| allowed.is_none_or(|a| a[r]))
+        .collect();
+    let points: Vec<Unit> = rows
+        .iter()
+        .map(|&r| Unit(d[r * dim..(r + 1) * dim].to_vec()))
+        .collect();
+    let map = instant_distance::Builder::default()
+        .seed(42)
+        .ef_construction(ef.max(k + 1) * 2)
+        .ef_search(ef.max(k + 1))
+        .build(points, rows);
+    let q = l2_normalized(queries.data, dim);
+    let per_query: Vec<Vec<(f32, i64)>> = q
+        .par_chunks_exact(dim)
+        .enumerate()
+        .map(|(qi, v)| {
+            let mut s = instant_distance::Search::default();
+            let skip = exclude.and_then(|e| e[qi]);
+            let mut found: Vec<(f32, i64)> = map
+                .search(&Unit(v.to_vec()), &mut s)
+                .filter(|item| Some(*item.value) != skip)
+                .map(|item| (1.0 - item.distance, *item.value as i64))
+                .collect();
+            found.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+            found.truncate(k);
+            found
+        })
+        .collect();
+    let mut index = Vec::with_capacity(queries.len() * k);
+    let mut score = Vec::with_capacity(queries.len() * k);
+    for found in per_query {
+        for j in 0..k {
+            let (s, r) = found.get(j).copied().unwrap_or((f32::NEG_INFINITY, -1));
+            index.push(r);
+            score.push(s);
+        }
+    }
+    Neighbours { k, index, score }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -251,6 +316,55 @@ mod tests {
             for row in fast.score.chunks_exact(k) {
                 assert!(row.windows(2).all(|w| w[0] >= w[1]), "top-K not sorted");
             }
+        }
+    }
+
+    #[test]
+    fn hnsw_recall_against_exact_search() {
+        // Clustered data (places seen several times), as embeddings of a map are.
+        let (dim, nd, nq, k) = (32, 4000, 300, 10);
+        let centres = random(400, dim, 7);
+        let noise = random(nd + nq, dim, 8);
+        let make = |i: usize| -> Vec<f32> {
+            let c = &centres[(i % 400) * dim..(i % 400 + 1) * dim];
+            c.iter()
+                .zip(&noise[i * dim..(i + 1) * dim])
+                .map(|(a, b)| a + 0.3 * b)
+                .collect()
+        };
+        let d: Vec<f32> = (0..nd).flat_map(make).collect();
+        let q: Vec<f32> = (nd..nd + nq).flat_map(make).collect();
+        let exact = search(
+            Rows { data: &q, dim },
+            Rows { data: &d, dim },
+            k,
+            Similarity::Cosine,
+            None,
+            None,
+        );
+        let approx = search_hnsw(
+            Rows { data: &q, dim },
+            Rows { data: &d, dim },
+            k,
+            None,
+            None,
+            64,
+        );
+        let mut hits = 0;
+        for i in 0..nq {
+            let truth: std::collections::HashSet<i64> =
+                exact.index[i * k..(i + 1) * k].iter().copied().collect();
+            hits += approx.index[i * k..(i + 1) * k]
+                .iter()
+                .filter(|r| truth.contains(r))
+                .count();
+        }
+        let recall = hits as f64 / (nq * k) as f64;
+        eprintln!("HNSW recall@{k} against exact search: {recall:.3}");
+        assert!(recall > 0.9, "HNSW recall {recall}");
+        // Scores are cosines, best first.
+        for row in approx.score.chunks_exact(k) {
+            assert!(row.windows(2).all(|w| w[0] >= w[1]) && row[0] <= 1.0 + 1e-5);
         }
     }
 

@@ -4,7 +4,7 @@ use anyhow::{bail, Context};
 use clap::Parser;
 use liploc_core::embeddings::{Embeddings, TopK};
 use liploc_core::provenance::{hash_file, Provenance};
-use liploc_retrieve::{search, Rows, Similarity};
+use liploc_retrieve::{search, search_hnsw, Rows, Similarity};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -30,6 +30,12 @@ struct Args {
     /// cosine (normalise, then dot) or dot (raw dot product, the release's).
     #[arg(long, default_value = "cosine")]
     similarity: Similarity,
+    /// exact (blocked matrix product) or hnsw (approximate, cosine only, for very large maps).
+    #[arg(long, default_value = "exact")]
+    index: String,
+    /// HNSW search breadth.
+    #[arg(long, default_value_t = 128)]
+    ef: usize,
     /// Skip the database row with the query's own frame number (same-modality search).
     #[arg(long)]
     exclude_self: bool,
@@ -103,7 +109,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
             d.frames.iter().enumerate().map(|(i, &f)| (f, i)).collect();
         q.frames.iter().map(|f| row_of.get(f).copied()).collect()
     });
-    let result = search(
+    let (qr, dr) = (
         Rows {
             data: &q.vectors,
             dim: q.dim,
@@ -112,15 +118,21 @@ fn run(a: &Args) -> anyhow::Result<String> {
             data: &d.vectors,
             dim: d.dim,
         },
-        a.k,
-        a.similarity,
-        Some(&allowed),
-        exclude.as_deref(),
     );
+    let result = match (a.index.as_str(), a.similarity) {
+        ("exact", sim) => search(qr, dr, a.k, sim, Some(&allowed), exclude.as_deref()),
+        ("hnsw", Similarity::Cosine) => {
+            search_hnsw(qr, dr, a.k, Some(&allowed), exclude.as_deref(), a.ef)
+        }
+        ("hnsw", Similarity::Dot) => {
+            bail!("--index hnsw searches by cosine only; use --similarity cosine or --index exact")
+        }
+        (other, _) => bail!("unknown --index '{other}' (exact, hnsw)"),
+    };
     let mut provenance = Provenance::new(
         "liploc-retrieve",
         env!("CARGO_PKG_VERSION"),
-        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": "exact"}),
+        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": a.index, "ef": a.ef}),
     );
     provenance.add_input_file(&a.query)?;
     provenance.add_input_file(&a.database)?;
@@ -132,7 +144,11 @@ fn run(a: &Args) -> anyhow::Result<String> {
         query_hash: hash_file(&a.query)?,
         database_hash: hash_file(&a.database)?,
         similarity: a.similarity.name().into(),
-        method: "exact".into(),
+        method: if a.index == "hnsw" {
+            format!("hnsw (ef {})", a.ef)
+        } else {
+            "exact".into()
+        },
         exclude_self: a.exclude_self,
         provenance,
     };
