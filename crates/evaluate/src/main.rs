@@ -237,10 +237,7 @@ fn run(a: Args) -> anyhow::Result<String> {
     let dir_name = direction(q.modality, d.modality);
     let report = Report {
         format: REPORT_FORMAT.into(),
-        name: a
-            .name
-            .clone()
-            .unwrap_or_else(|| format!("{} {}", q.sequence, dir_name)),
+        name: a.name.clone().unwrap_or_else(|| q.sequence.clone()),
         threshold_m: a.threshold,
         distance: a.distance,
         distance_description: a.distance.describe(q.ground_axes),
