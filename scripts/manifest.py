@@ -125,8 +125,12 @@ def mk(path, work, bin_dir):
         init = f"{work}/{t['init_from_experiment']}/run/model.safetensors"
         train_flags += f" --init-release {init}"
         init_dep = " " + init
-    out += [f"{run}/model.safetensors: {train_frames}{init_dep} | {bin_dir}/liploc-train",
-            f"\t{bin_dir}/liploc-train --frames {train_frames} --out {run} {train_flags}", ""]
+    # `complete` appears only when training finished; an interrupted run resumes from its
+    # last completed epoch instead of starting over.
+    out += [f"{run}/complete: {train_frames}{init_dep} | {bin_dir}/liploc-train",
+            f"\tif [ -f {run}/state/latest ]; then {bin_dir}/liploc-train --resume {run}; "
+            f"else {bin_dir}/liploc-train --frames {train_frames} --out {run} {train_flags}; fi",
+            "\ttouch $@", ""]
     reports = []
     for e in m["eval"]:
         q, d = e["query"], e["database"]
@@ -151,7 +155,7 @@ def mk(path, work, bin_dir):
         embs.add((e["database"], "camera"))
         embs.add((e["database"], "lidar"))
     for s, mod in sorted(embs):
-        out += [f"{w}/emb/{s}.{mod}.emb.safetensors: {run}/model.safetensors {frames(s)}",
+        out += [f"{w}/emb/{s}.{mod}.emb.safetensors: {run}/complete {frames(s)}",
                 f"\tmkdir -p {w}/emb",
                 f"\t{bin_dir}/liploc-embed --checkpoint {run} --frames {frames(s)} --modality {mod} --out $@ -q", ""]
     out += [f"{w}/table.md: " + " ".join(f"{r}/report.json" for r in reports),

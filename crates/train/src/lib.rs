@@ -771,7 +771,8 @@ pub fn train<B: AutodiffBackend>(
         };
         let bytes = model_bytes(&valid, &cfg.model);
         write_atomic(&out.join("last.safetensors"), &bytes)?;
-        if score < state.best_metric {
+        // Also when no best weights exist yet (a first epoch whose metric is not finite).
+        if score < state.best_metric || !out.join("model.safetensors").is_file() {
             state.best_metric = score;
             state.best_epoch = epoch;
             write_atomic(&out.join("model.safetensors"), &bytes)?;
