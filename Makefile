@@ -4,6 +4,7 @@
 #   make test                     what CI runs
 #   make table-exp_large KITTI_ROOT=/data/kitti
 #   make tables-synthetic         every synthetic manifest, one combined table
+#   make torch-parity PYTHON=...  numeric parity with PyTorch + timm (a Python with torch)
 #
 # Intermediate files live under $(WORK)/<experiment>/<stage>; targets are files, so a
 # second run redoes only what changed.
@@ -12,10 +13,10 @@ CARGO ?= cargo
 WORK ?= work
 BIN ?= target/release
 PYTHON ?= python3
-BINARIES := $(addprefix $(BIN)/,liploc-synth liploc-preprocess liploc-train liploc-embed liploc-retrieve liploc-evaluate)
+BINARIES := $(addprefix $(BIN)/,liploc-synth liploc-preprocess liploc-train liploc-export liploc-embed liploc-retrieve liploc-evaluate)
 SYNTHETIC := $(basename $(notdir $(wildcard data-manifests/synth_*.json)))
 
-.PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests
+.PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity
 
 build: $(BINARIES)
 
@@ -36,6 +37,13 @@ clippy:
 
 check-manifests:
 	$(PYTHON) scripts/manifest.py check data-manifests/*.json
+
+# Numeric parity with PyTorch + timm (needs torch, timm and safetensors in $(PYTHON)):
+# timm .pth checkpoints into our backbones, a release-layout best.pth into our model,
+# and our exports back into PyTorch with strict loading.
+torch-parity:
+	$(CARGO) build --release -p liploc-model --example torch_parity
+	$(PYTHON) scripts/torch-parity/check.py target/release/examples/torch_parity $(WORK)/torch-parity
 
 # The demo prints the build time and the pipeline time separately.
 demo:

@@ -6,53 +6,14 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use liploc_core::embeddings::{Embeddings, Modality};
 use liploc_core::frames::{Frame, FramesReader};
-use liploc_core::provenance::{hash_bytes, hash_file, Provenance};
+use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::{Error, Result};
 use liploc_model::transforms::{camera_input, lidar_input};
-use liploc_model::weights::{load_from, TensorSource};
-use liploc_model::LipLoc;
-use liploc_train::{differing_key, CheckpointConfig};
+use liploc_train::differing_key;
 use rayon::prelude::*;
 use std::path::Path;
 
-/// A loaded checkpoint: its config, model and the hash of its weights.
-pub struct Checkpoint<B: Backend> {
-    pub config: CheckpointConfig,
-    pub model: LipLoc<B>,
-    pub weights_hash: String,
-}
-
-/// Load `RUN_DIR/<weights>` (`model.safetensors` = best, `last.safetensors`).
-pub fn load_checkpoint<B: Backend>(
-    run_dir: &Path,
-    weights: &str,
-    device: &B::Device,
-) -> Result<Checkpoint<B>> {
-    let config = CheckpointConfig::read(run_dir)?;
-    let path = run_dir.join(weights);
-    let bytes = liploc_core::error::read_file(&path)?;
-    let source = TensorSource::from_safetensors(&bytes).map_err(|e| Error::invalid(&path, e))?;
-    let (model, report) = load_from(
-        LipLoc::<B>::new(&config.train.model, device),
-        &source,
-        "",
-        "",
-    );
-    if !report.is_complete() {
-        return Err(Error::invalid(
-            &path,
-            format!(
-                "does not fit the checkpoint's config: {}",
-                report.problems()
-            ),
-        ));
-    }
-    Ok(Checkpoint {
-        config,
-        model,
-        weights_hash: hash_bytes(&bytes),
-    })
-}
+pub use liploc_train::{load_checkpoint, Checkpoint};
 
 pub struct EmbedOptions {
     pub modality: Modality,

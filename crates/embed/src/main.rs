@@ -78,12 +78,7 @@ fn run(a: Args) -> anyhow::Result<()> {
             .num_threads(n)
             .build_global()?;
     }
-    if a.device != "cpu" {
-        anyhow::bail!("--device {}: this liploc-embed runs on the CPU backend only (CUDA embedding is not built yet)", a.device);
-    }
     let started = Instant::now();
-    let device = Default::default();
-    let ck = load_checkpoint::<liploc_model::CpuBackend>(&a.checkpoint, &a.weights, &device)?;
     let total = liploc_core::frames::FramesReader::open(&a.frames)?.len() as u64;
     let bar = if a.quiet || !std::io::stderr().is_terminal() {
         ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::hidden())
@@ -94,15 +89,12 @@ fn run(a: Args) -> anyhow::Result<()> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec}")
             .expect("static template"),
     );
-    let opts = EmbedOptions {
-        modality: a.modality,
-        batch: a.batch,
-        shard: a.shard,
-        allow_mismatch: a.allow_mismatch,
+    let progress = |d: usize| bar.set_position(d as u64);
+    let e = match a.device.as_str() {
+        "cpu" => embed_on::<liploc_model::CpuBackend>(&a, &Default::default(), progress)?,
+        d if d.starts_with("cuda") => embed_cuda(&a, d, progress)?,
+        other => anyhow::bail!("unknown device '{other}' (cpu, cuda, cuda:N)"),
     };
-    let e = embed(&ck, &a.frames, &opts, &device, |d| {
-        bar.set_position(d as u64)
-    })?;
     bar.finish_and_clear();
     e.write(&a.out)
         .with_context(|| format!("writing {}", a.out.display()))?;
@@ -122,6 +114,37 @@ fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+fn embed_on<B: burn::tensor::backend::Backend>(
+    a: &Args,
+    device: &B::Device,
+    progress: impl FnMut(usize),
+) -> anyhow::Result<Embeddings> {
+    let ck = load_checkpoint::<B>(&a.checkpoint, &a.weights, device)?;
+    let opts = EmbedOptions {
+        modality: a.modality,
+        batch: a.batch,
+        shard: a.shard,
+        allow_mismatch: a.allow_mismatch,
+    };
+    Ok(embed(&ck, &a.frames, &opts, device, progress)?)
+}
+
+#[cfg(feature = "cuda")]
+fn embed_cuda(a: &Args, d: &str, progress: impl FnMut(usize)) -> anyhow::Result<Embeddings> {
+    let index: usize = d
+        .strip_prefix("cuda:")
+        .map(|n| n.parse())
+        .transpose()?
+        .unwrap_or(0);
+    let device = burn::backend::cuda::CudaDevice::new(index);
+    embed_on::<burn::backend::Cuda>(a, &device, progress)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn embed_cuda(_: &Args, _: &str, _: impl FnMut(usize)) -> anyhow::Result<Embeddings> {
+    anyhow::bail!("this liploc-embed was built without CUDA; rebuild with `cargo build --release -p liploc-embed --features cuda` (set CUDARC_CUDA_VERSION=13000)")
 }
 
 fn merge(a: MergeArgs) -> anyhow::Result<()> {

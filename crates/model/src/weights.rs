@@ -101,6 +101,24 @@ pub fn named_tensors<B: Backend, M: Module<B>>(
     (c.out, c.batch_norms)
 }
 
+/// The tensors an export writes: parameters and running statistics under PyTorch names
+/// (less `skip`), and the BatchNorm layers that need a `num_batches_tracked` buffer.
+fn export_set<B: Backend, M: Module<B>>(
+    module: &M,
+    skip: &[&str],
+) -> (Vec<(String, NamedTensor)>, Vec<String>) {
+    let (tensors, batch_norms) = named_tensors(module);
+    let tensors = tensors
+        .into_iter()
+        .filter(|(k, _)| !skip.contains(&k.as_str()))
+        .collect();
+    let counters = batch_norms
+        .into_iter()
+        .map(|bn| format!("{bn}.num_batches_tracked"))
+        .collect();
+    (tensors, counters)
+}
+
 /// Serialise a module as safetensors with PyTorch names. `skip` drops keys that the
 /// release's model does not have (e.g. `logit_scale`); BatchNorm layers get the
 /// `num_batches_tracked` buffer PyTorch expects.
@@ -109,10 +127,9 @@ pub fn to_safetensors<B: Backend, M: Module<B>>(
     skip: &[&str],
     metadata: HashMap<String, String>,
 ) -> Vec<u8> {
-    let (tensors, batch_norms) = named_tensors(module);
+    let (tensors, counters) = export_set(module, skip);
     let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
         .into_iter()
-        .filter(|(k, _)| !skip.contains(&k.as_str()))
         .map(|(k, t)| {
             (
                 k,
@@ -122,13 +139,8 @@ pub fn to_safetensors<B: Backend, M: Module<B>>(
             )
         })
         .collect();
-    for bn in batch_norms {
-        owned.push((
-            format!("{bn}.num_batches_tracked"),
-            Dtype::I64,
-            vec![],
-            0i64.to_le_bytes().to_vec(),
-        ));
+    for key in counters {
+        owned.push((key, Dtype::I64, vec![], 0i64.to_le_bytes().to_vec()));
     }
     let views: Vec<(String, TensorView<'_>)> = owned
         .iter()
@@ -140,6 +152,38 @@ pub fn to_safetensors<B: Backend, M: Module<B>>(
         })
         .collect();
     safetensors::serialize(views, Some(metadata)).expect("serialise to memory")
+}
+
+/// The same export as a `torch.save` archive, for `torch.load` + `load_state_dict`.
+/// `provenance` goes into the archive as `<archive_name>/liploc.json`.
+pub fn to_pth<B: Backend, M: Module<B>>(
+    module: &M,
+    skip: &[&str],
+    archive_name: &str,
+    provenance: &str,
+) -> Vec<u8> {
+    let (tensors, counters) = export_set(module, skip);
+    let mut entries: Vec<liploc_pth::Entry<'_>> = tensors
+        .iter()
+        .map(|(k, t)| liploc_pth::Entry {
+            name: k,
+            shape: &t.shape,
+            values: liploc_pth::Values::F32(&t.data),
+        })
+        .collect();
+    for key in &counters {
+        entries.push(liploc_pth::Entry {
+            name: key,
+            shape: &[],
+            values: liploc_pth::Values::I64(&[0]),
+        });
+    }
+    liploc_pth::write_state_dict(
+        &entries,
+        archive_name,
+        &[("liploc.json", provenance.as_bytes())],
+    )
+    .expect("shapes match their data")
 }
 
 /// What an import found.
@@ -154,9 +198,22 @@ pub struct ImportReport {
     pub unused: Vec<String>,
 }
 
+/// Keys of ours that the release's model does not have: left out of a release export,
+/// and allowed to be missing from a release checkpoint (they keep their initial value).
+pub const NOT_IN_RELEASE: [&str; 1] = ["logit_scale"];
+
 impl ImportReport {
     pub fn is_complete(&self) -> bool {
         self.missing.is_empty() && self.mismatched.is_empty()
+    }
+
+    /// Complete but for keys the release's model lacks.
+    pub fn fits_release(&self) -> bool {
+        self.mismatched.is_empty()
+            && self
+                .missing
+                .iter()
+                .all(|k| NOT_IN_RELEASE.contains(&k.as_str()))
     }
 
     /// A short description of what went wrong (first few of each).
@@ -208,7 +265,7 @@ impl TensorSource {
                 Dtype::F16 => t
                     .data()
                     .chunks_exact(2)
-                    .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                    .map(|c| liploc_pth::f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
                     .collect(),
                 Dtype::BF16 => t
                     .data()
@@ -229,31 +286,32 @@ impl TensorSource {
         Ok(Self { tensors })
     }
 
+    /// A PyTorch checkpoint (`torch.save` zip: a timm `.pth`, the release's `best.pth`).
+    pub fn from_pth(bytes: &[u8]) -> Result<Self, String> {
+        let dict = liploc_pth::read_state_dict(bytes).map_err(|e| e.to_string())?;
+        let tensors = dict
+            .tensors
+            .into_iter()
+            .map(|(name, t)| {
+                let key = name.strip_prefix("module.").unwrap_or(&name).to_string();
+                (key, (t.shape, t.data))
+            })
+            .collect();
+        Ok(Self { tensors })
+    }
+
+    /// safetensors or `.pth`, told apart by content, not by the file name.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
+        if liploc_pth::is_pth(bytes) {
+            Self::from_pth(bytes)
+        } else {
+            Self::from_safetensors(bytes)
+        }
+    }
+
     pub fn keys(&self) -> impl Iterator<Item = &String> {
         self.tensors.keys()
     }
-}
-
-fn f16_to_f32(h: u16) -> f32 {
-    let sign = ((h >> 15) as u32) << 31;
-    let exp = ((h >> 10) & 0x1f) as u32;
-    let frac = (h & 0x3ff) as u32;
-    let bits = match exp {
-        0 if frac == 0 => sign,
-        0 => {
-            // subnormal
-            let mut e = 127 - 15 + 1;
-            let mut f = frac;
-            while f & 0x400 == 0 {
-                f <<= 1;
-                e -= 1;
-            }
-            sign | (e << 23) | ((f & 0x3ff) << 13)
-        }
-        0x1f => sign | 0x7f80_0000 | (frac << 13),
-        _ => sign | ((exp + 127 - 15) << 23) | (frac << 13),
-    };
-    f32::from_bits(bits)
 }
 
 struct Loader<'a> {

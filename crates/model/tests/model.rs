@@ -23,7 +23,8 @@ fn trainable<M: burn::module::Module<B>>(m: &M) -> usize {
 fn parameter_counts_equal_timm() {
     let dev = Default::default();
     // ViT-S pair as the release wires it: two timm vit_small_patch16_224 (21,665,664 each
-    // without classifier), two Linear(384 -> 2048) and two projection heads.
+    // without classifier), two Linear(384 -> 2048) and two projection heads. All counts
+    // here equal timm 1.0.31's `create_model(name, num_classes=0)` (scripts/torch-parity).
     let cfg = ModelConfig::new("vit_small_patch16_224").unwrap();
     let m = LipLoc::<B>::new(&cfg, &dev);
     assert_eq!(trainable(&m), 46_089_984);
@@ -40,6 +41,9 @@ fn parameter_counts_equal_timm() {
     };
     let resnet = ResNet::<B>::new(&r, &dev);
     assert_eq!(trainable(&resnet), 23_508_032);
+    // the ResNet-50 pair: pooled 2048-d features straight into the heads
+    let pair = LipLoc::<B>::new(&ModelConfig::new("resnet50").unwrap(), &dev);
+    assert_eq!(trainable(&pair), 48_197_760);
     let (names, bns) = named_tensors::<B, _>(&resnet);
     assert!(names.contains_key("layer1.0.downsample.0.weight"));
     assert!(names.contains_key("layer4.2.bn3.running_var"));
@@ -385,6 +389,34 @@ fn timm_checkpoint_import_matches_an_independent_forward_and_round_trips() {
     for (a, b) in ours.iter().zip(&reference) {
         assert!((*a as f64 - b).abs() < 1e-4, "{a} vs {b}");
     }
+
+    // The same timm checkpoint as a torch.save archive imports to the same outputs.
+    let entries: Vec<liploc_pth::Entry<'_>> = file_tensors
+        .iter()
+        .map(|(k, (s, d))| liploc_pth::Entry {
+            name: k,
+            shape: s,
+            values: liploc_pth::Values::F32(d),
+        })
+        .collect();
+    let pth = liploc_pth::write_state_dict(&entries, "vit", &[]).unwrap();
+    let (from_pth, report) = load_from(
+        LipLoc::<B>::new(&cfg, &dev),
+        &TensorSource::from_bytes(&pth).unwrap(),
+        "encoder_camera.model.",
+        "",
+    );
+    assert!(report.is_complete(), "{}", report.problems());
+    let via_pth: Vec<f32> = from_pth
+        .encoder_camera
+        .model_vit
+        .as_ref()
+        .unwrap()
+        .forward(x.clone())
+        .into_data()
+        .to_vec()
+        .unwrap();
+    assert_eq!(via_pth, ours);
 
     // The whole model exported under release names and imported into a fresh one gives
     // identical embeddings.

@@ -534,6 +534,45 @@ impl CheckpointConfig {
     }
 }
 
+/// A loaded checkpoint: its config, model and the hash of its weights.
+pub struct Checkpoint<B: Backend> {
+    pub config: CheckpointConfig,
+    pub model: LipLoc<B>,
+    pub weights_hash: String,
+}
+
+/// Load `RUN_DIR/<weights>` (`model.safetensors` = best, `last.safetensors`).
+pub fn load_checkpoint<B: Backend>(
+    run_dir: &Path,
+    weights: &str,
+    device: &B::Device,
+) -> Result<Checkpoint<B>> {
+    let config = CheckpointConfig::read(run_dir)?;
+    let path = run_dir.join(weights);
+    let bytes = liploc_core::error::read_file(&path)?;
+    let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(&path, e))?;
+    let (model, report) = load_from(
+        LipLoc::<B>::new(&config.train.model, device),
+        &source,
+        "",
+        "",
+    );
+    if !report.is_complete() {
+        return Err(Error::invalid(
+            &path,
+            format!(
+                "does not fit the checkpoint's config: {}",
+                report.problems()
+            ),
+        ));
+    }
+    Ok(Checkpoint {
+        config,
+        model,
+        weights_hash: hash_bytes(&bytes),
+    })
+}
+
 fn load_init<B: Backend>(model: LipLoc<B>, init: &InitWeights) -> Result<LipLoc<B>> {
     let mut model = model;
     for (file, module_prefix) in [
@@ -543,9 +582,15 @@ fn load_init<B: Backend>(model: LipLoc<B>, init: &InitWeights) -> Result<LipLoc<
     ] {
         let Some(file) = file else { continue };
         let bytes = liploc_core::error::read_file(file)?;
-        let source = TensorSource::from_safetensors(&bytes).map_err(|e| Error::invalid(file, e))?;
+        let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(file, e))?;
         let (m, report) = load_from(model, &source, module_prefix, "");
-        if !report.is_complete() {
+        // A release checkpoint has no logit_scale: it keeps its initial value.
+        let fits = if module_prefix.is_empty() {
+            report.fits_release()
+        } else {
+            report.is_complete()
+        };
+        if !fits {
             return Err(Error::invalid(
                 file,
                 format!("does not fit the model: {}", report.problems()),
@@ -556,7 +601,8 @@ fn load_init<B: Backend>(model: LipLoc<B>, init: &InitWeights) -> Result<LipLoc<
     Ok(model)
 }
 
-/// Export the model under release names (`logit_scale` kept: the loader ignores unknown keys).
+/// The checkpoint's weights under release names, `logit_scale` included (our loader needs it;
+/// `liploc-export` writes the release's exact key set for PyTorch's strict loading).
 pub fn model_bytes<B: Backend>(model: &LipLoc<B>, cfg: &ModelConfig) -> Vec<u8> {
     let mut meta = std::collections::HashMap::new();
     meta.insert("format".into(), "liploc.weights".into());

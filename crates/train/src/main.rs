@@ -73,12 +73,12 @@ struct Args {
     /// LiDAR augmentation: azimuth roll (px), range jitter, point dropout, e.g. 8,0.01,0.05
     #[arg(long)]
     lidar_augment: Option<String>,
-    /// Initial weights of the camera encoder (timm checkpoint, .safetensors).
+    /// Initial weights of the camera encoder (timm checkpoint, .safetensors or .pth).
     #[arg(long)]
     init_camera: Option<PathBuf>,
     #[arg(long)]
     init_lidar: Option<PathBuf>,
-    /// A full model checkpoint under release key names (.safetensors).
+    /// A full model checkpoint under release key names (the release's best.pth, or .safetensors).
     #[arg(long)]
     init_release: Option<PathBuf>,
     #[arg(long)]

@@ -1,0 +1,69 @@
+//! The binary on a test-made run: CPU embeddings are written, an unavailable device is
+//! refused before anything is written.
+
+use liploc_model::transforms::InputConfig;
+use liploc_model::ModelConfig;
+use liploc_train::fixtures::frames_file;
+use liploc_train::{train, InitWeights, Silent, TrainConfig, TrainData};
+use std::process::Command;
+
+#[test]
+fn embeds_on_the_cpu_and_refuses_an_unavailable_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("f.mcap");
+    frames_file(&frames, 10, 3, true);
+    let mut m = ModelConfig::new("vit_nano").unwrap();
+    m.camera_input = [16, 32];
+    m.lidar_input = [8, 40];
+    let mut cfg = TrainConfig::new(m, InputConfig::release());
+    cfg.batch_size = 4;
+    cfg.epochs = 1;
+    cfg.workers = 1;
+    let run = dir.path().join("run");
+    let data = TrainData {
+        train_files: vec![frames.clone()],
+        val_files: vec![],
+    };
+    train::<liploc_model::CpuTrainBackend>(
+        &cfg,
+        &data,
+        &run,
+        &InitWeights::default(),
+        false,
+        &Default::default(),
+        &mut Silent,
+    )
+    .unwrap();
+
+    let embed = |device: &str, out: &std::path::Path| {
+        Command::new(env!("CARGO_BIN_EXE_liploc-embed"))
+            .args(["--modality", "lidar", "--device", device, "-q"])
+            .arg("--checkpoint")
+            .arg(&run)
+            .arg("--frames")
+            .arg(&frames)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let out = dir.path().join("cpu.emb.safetensors");
+    let o = embed("cpu", &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = liploc_core::embeddings::Embeddings::read(&out).unwrap();
+    assert_eq!((e.len(), e.dim), (10, 256));
+
+    let cases: &[(&str, &str)] = if cfg!(feature = "cuda") {
+        &[("tpu", "unknown device")]
+    } else {
+        &[("cuda", "built without CUDA"), ("tpu", "unknown device")]
+    };
+    for (device, message) in cases {
+        let out = dir.path().join(format!("{device}.emb.safetensors"));
+        let o = embed(device, &out);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains(message), "{err}");
+        assert!(!out.exists());
+    }
+}
