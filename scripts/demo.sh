@@ -36,16 +36,19 @@ for t in $MAP_TIMES; do
   s=$([ "$n" -eq 0 ] && echo 0 || echo $((n + 1)))
   map_seqs+=("$s")
   n=$((n + 1))
-  [ -f "$D/synth-$s/synth.json" ] || "$BIN/liploc-synth" --out "$D/synth-$s" --layout kitti360 --sequences "$s" \
+  [ -f "$D/frames-$s.mcap" ] || [ -f "$D/synth-$s/synth.json" ] || "$BIN/liploc-synth" --out "$D/synth-$s" --layout kitti360 --sequences "$s" \
     --frames "$FRAMES" --style "$STYLE" --blocks "$BLOCKS" --town "$TOWN" --route-seed "$ROUTE" \
     --time-of-day "$t" --seed $((10 + n))
 done
-[ -f "$D/synth-1/synth.json" ] || "$BIN/liploc-synth" --out "$D/synth-1" --layout kitti360 --sequences 1 \
+[ -f "$D/frames-1.mcap" ] || [ -f "$D/synth-1/synth.json" ] || "$BIN/liploc-synth" --out "$D/synth-1" --layout kitti360 --sequences 1 \
   --frames "$FRAMES" --style "$STYLE" --blocks "$BLOCKS" --town "$TOWN" --route-seed "$ROUTE" \
   --time-of-day "$QUERY_TIME" --lane-offset 1.5 --parked-cars-seed 5 --seed 2
+# The raw worlds (1.4 GB a drive) are only the preprocessor's input and come back bit for
+# bit from their seeds: they go once the frames exist, unless KEEP_SYNTH=1.
 for s in "${map_seqs[@]}" 1; do
   [ -f "$D/frames-$s.mcap" ] || "$BIN/liploc-preprocess" --dataset kitti360 --root "$D/synth-$s" \
     --sequence "$s" --camera-size 160x64 --out "$D/frames-$s.mcap"
+  [ -n "${KEEP_SYNTH:-}" ] || rm -rf "$D/synth-$s"
 done
 train_frames=()
 for s in "${map_seqs[@]}"; do train_frames+=("$D/frames-$s.mcap"); done

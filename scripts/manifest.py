@@ -81,12 +81,15 @@ def mk(path, work, bin_dir):
                      f"--parked-cars-seed {d.get('parked_cars_seed', 0)} --seed {d.get('seed', 1)} -q")
             if d.get("reverse"):
                 flags += " --reverse"
-            # Each drive into its own folder: drives of one experiment never overwrite each other.
-            out += [f"{root}-{s}/.done: | {bin_dir}/liploc-synth",
+            # Each drive into its own folder: drives of one experiment never overwrite each
+            # other. The raw world (about 0.7 GB a drive) is only the preprocessor's input and
+            # is regenerated bit for bit from its seeds, so it goes once the frames exist
+            # (KEEP_SYNTH=1 keeps it).
+            out += [f"{frames(s)}: | {bin_dir}/liploc-synth {bin_dir}/liploc-preprocess",
+                    f"\trm -rf {root}-{s}",
                     f"\t{bin_dir}/liploc-synth --out {root}-{s} {flags}",
-                    "\ttouch $@", "",
-                    f"{frames(s)}: {root}-{s}/.done",
-                    f"\t{bin_dir}/liploc-preprocess --dataset {prep_kind} --root {root}-{s} --sequence {s} {pre_flags} --out $@ -q", ""]
+                    f"\t{bin_dir}/liploc-preprocess --dataset {prep_kind} --root {root}-{s} --sequence {s} {pre_flags} --out $@ -q",
+                    f"\t[ -n \"$(KEEP_SYNTH)\" ] || rm -rf {root}-{s}", ""]
     else:
         # Which dataset each sequence comes from: training from `dataset` (and
         # `extra_train`), evaluation from `eval_dataset` when given (zero-shot).

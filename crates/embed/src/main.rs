@@ -5,6 +5,7 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use liploc_core::embeddings::{Embeddings, Modality};
 use liploc_embed::{embed, load_checkpoint, EmbedOptions};
+use liploc_model::device::{check_cuda, parse_device, DeviceChoice};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -78,6 +79,10 @@ fn run(a: Args) -> anyhow::Result<()> {
             .num_threads(n)
             .build_global()?;
     }
+    let device = parse_device(&a.device).map_err(anyhow::Error::msg)?;
+    if let DeviceChoice::Cuda(index) = device {
+        check_cuda(index, "liploc-embed").map_err(anyhow::Error::msg)?;
+    }
     let started = Instant::now();
     let total = liploc_core::frames::FramesReader::open(&a.frames)?.len() as u64;
     let bar = if a.quiet || !std::io::stderr().is_terminal() {
@@ -90,10 +95,11 @@ fn run(a: Args) -> anyhow::Result<()> {
             .expect("static template"),
     );
     let progress = |d: usize| bar.set_position(d as u64);
-    let e = match a.device.as_str() {
-        "cpu" => embed_on::<liploc_model::CpuBackend>(&a, &Default::default(), progress)?,
-        d if d.starts_with("cuda") => embed_cuda(&a, d, progress)?,
-        other => anyhow::bail!("unknown device '{other}' (cpu, cuda, cuda:N)"),
+    let e = match device {
+        DeviceChoice::Cpu => {
+            embed_on::<liploc_model::CpuBackend>(&a, &Default::default(), progress)?
+        }
+        DeviceChoice::Cuda(index) => embed_cuda(&a, index, progress)?,
     };
     bar.finish_and_clear();
     e.write(&a.out)
@@ -132,19 +138,14 @@ fn embed_on<B: burn::tensor::backend::Backend>(
 }
 
 #[cfg(feature = "cuda")]
-fn embed_cuda(a: &Args, d: &str, progress: impl FnMut(usize)) -> anyhow::Result<Embeddings> {
-    let index: usize = d
-        .strip_prefix("cuda:")
-        .map(|n| n.parse())
-        .transpose()?
-        .unwrap_or(0);
+fn embed_cuda(a: &Args, index: usize, progress: impl FnMut(usize)) -> anyhow::Result<Embeddings> {
     let device = burn::backend::cuda::CudaDevice::new(index);
     embed_on::<burn::backend::Cuda>(a, &device, progress)
 }
 
 #[cfg(not(feature = "cuda"))]
-fn embed_cuda(_: &Args, _: &str, _: impl FnMut(usize)) -> anyhow::Result<Embeddings> {
-    anyhow::bail!("this liploc-embed was built without CUDA; rebuild with `cargo build --release -p liploc-embed --features cuda` (set CUDARC_CUDA_VERSION=13000)")
+fn embed_cuda(_: &Args, _: usize, _: impl FnMut(usize)) -> anyhow::Result<Embeddings> {
+    unreachable!("check_cuda refuses CUDA in a build without it")
 }
 
 fn merge(a: MergeArgs) -> anyhow::Result<()> {

@@ -6,6 +6,7 @@
 //! comes with the `cuda` feature.
 
 pub mod config;
+pub mod device;
 pub mod loss;
 pub mod model;
 pub mod resnet;

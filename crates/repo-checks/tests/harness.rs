@@ -197,3 +197,39 @@ fn cluster_scripts_parse_and_call_only_stage_programs() {
             && job.contains("liploc-preprocess")
     );
 }
+
+/// The device script and the PyTorch-side scripts at least parse, and the device script
+/// uses only what `make gpu-carry` puts in its carry folder.
+#[test]
+fn gpu_and_torch_scripts_parse() {
+    let gpu = repo().join("scripts/gpu/check.sh");
+    let o = Command::new("bash").arg("-n").arg(&gpu).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&gpu).unwrap();
+    let makefile = std::fs::read_to_string(repo().join("Makefile")).unwrap();
+    for carried in ["liploc-train.xz", "train_step.xz", "frames.mcap"] {
+        assert!(text.contains(carried.trim_end_matches(".xz")), "{carried}");
+        assert!(
+            makefile.contains(carried),
+            "make gpu-carry does not make {carried}"
+        );
+    }
+    let scripts = [
+        "scripts/torch-parity/check.py",
+        "scripts/torch-parity/bench_step.py",
+    ];
+    let code = "import ast, sys\nfor p in sys.argv[1:]:\n    ast.parse(open(p).read(), p)\n";
+    let o = match Command::new("python3")
+        .arg("-c")
+        .arg(code)
+        .args(scripts.iter().map(|s| repo().join(s)))
+        .output()
+    {
+        Ok(o) => o,
+        Err(_) => {
+            eprintln!("python3 not found; skipped");
+            return;
+        }
+    };
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -1,22 +1,43 @@
 //! One training step (forward both encoders, loss, backward, AdamW on the three groups)
 //! for ViT-S @224 batch 8 and the small configs, in pairs/s; and the data loader alone.
 //! `cargo bench -p liploc-train` (ViT-S takes a while on 2 cores; LIPLOC_BENCH_QUICK=1
-//! skips it).
+//! skips it). Built with `--features cuda` and run with LIPLOC_BENCH_DEVICE=cuda, it times
+//! ViT-S @224 at batch 32 on the GPU in f32 and bf16 instead.
 
+use burn::tensor::backend::AutodiffBackend;
 use liploc_core::rng::Rng;
 use liploc_model::transforms::InputConfig;
-use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
+use liploc_model::{CpuTrainBackend, LipLoc, ModelConfig};
 use liploc_train::data::Batch;
 use liploc_train::{optimizers, step, TrainConfig};
 use std::time::Instant;
 
 fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps: usize) {
+    bench_on::<CpuTrainBackend>(
+        "cpu",
+        arch,
+        camera,
+        lidar,
+        batch,
+        steps,
+        &Default::default(),
+    );
+}
+
+fn bench_on<B: AutodiffBackend>(
+    label: &str,
+    arch: &str,
+    camera: [usize; 2],
+    lidar: [usize; 2],
+    batch: usize,
+    steps: usize,
+    device: &B::Device,
+) {
     let mut mc = ModelConfig::new(arch).expect("known arch");
     mc.camera_input = camera;
     mc.lidar_input = lidar;
     let cfg = TrainConfig::new(mc.clone(), InputConfig::liploc());
-    let device = Default::default();
-    let mut model = LipLoc::<B>::new(&mc, &device);
+    let mut model = LipLoc::<B>::new(&mc, device);
     let mut opt = optimizers::<B>(&cfg);
     let mut rng = Rng::new(1);
     let mut input = |s: [usize; 2]| {
@@ -33,13 +54,13 @@ fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps:
         positions: vec![None; batch],
     };
     let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head];
-    (model, _) = step(model, &mut opt, &mc, &b, lrs, &device); // warm-up
+    (model, _) = step(model, &mut opt, &mc, &b, lrs, device); // warm-up
     let t = Instant::now();
     for _ in 0..steps {
-        (model, _) = step(model, &mut opt, &mc, &b, lrs, &device);
+        (model, _) = step(model, &mut opt, &mc, &b, lrs, device);
     }
     let per = t.elapsed().as_secs_f64() / steps as f64;
-    println!("{arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {per:>7.3} s/step, {:>7.1} pairs/s", batch as f64 / per);
+    println!("{label:<5} {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {per:>7.3} s/step, {:>7.1} pairs/s", batch as f64 / per);
 }
 
 /// The data loader alone on a real frames file: batches of 32 with the liploc recipe's
@@ -70,7 +91,25 @@ fn loader(path: &str) {
     }
 }
 
+#[cfg(feature = "cuda")]
+fn gpu() {
+    use burn::backend::{cuda::CudaDevice, Autodiff, Cuda};
+    let device = CudaDevice::new(0);
+    let vit_s = ("vit_small_patch16_224", [224, 224], [224, 224], 32, 10);
+    let (arch, camera, lidar, batch, steps) = vit_s;
+    bench_on::<Autodiff<Cuda<f32>>>("f32", arch, camera, lidar, batch, steps, &device);
+    bench_on::<Autodiff<Cuda<burn::tensor::bf16>>>(
+        "bf16", arch, camera, lidar, batch, steps, &device,
+    );
+}
+
 fn main() {
+    if std::env::var("LIPLOC_BENCH_DEVICE").as_deref() == Ok("cuda") {
+        #[cfg(feature = "cuda")]
+        return gpu();
+        #[cfg(not(feature = "cuda"))]
+        panic!("LIPLOC_BENCH_DEVICE=cuda needs a build with --features cuda");
+    }
     if let Ok(path) = std::env::var("LIPLOC_BENCH_FRAMES") {
         loader(&path);
     }

@@ -3,6 +3,7 @@
 use anyhow::{bail, Context};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use liploc_model::device::{check_cuda, parse_device, DeviceChoice};
 use liploc_model::transforms::{CameraAugment, CoarseDropout, InputConfig, LidarAugment};
 use liploc_model::{Backbone, LossKind, ModelConfig, Temperature};
 use liploc_train::{train, EpochMetrics, InitWeights, Observer, TrainConfig, TrainData};
@@ -243,6 +244,11 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
 }
 
 fn run(a: Args) -> anyhow::Result<()> {
+    // The device first: nothing is read or written for a device that is not there.
+    let device = parse_device(&a.device).map_err(anyhow::Error::msg)?;
+    if let DeviceChoice::Cuda(index) = device {
+        check_cuda(index, "liploc-train").map_err(anyhow::Error::msg)?;
+    }
     let (cfg, out, resume, data) = if let Some(dir) = &a.resume {
         let previous = liploc_train::CheckpointConfig::read(dir)?;
         let data = TrainData {
@@ -303,21 +309,19 @@ fn run(a: Args) -> anyhow::Result<()> {
             cfg.batch_size, cfg.epochs, cfg.lr_camera, cfg.lr_lidar, cfg.lr_head);
     }
     let started = std::time::Instant::now();
-    let history = match a.device.as_str() {
-        "cpu" => {
-            let device = Default::default();
-            train::<liploc_model::CpuTrainBackend>(
-                &cfg,
-                &data,
-                &out,
-                &init,
-                resume,
-                &device,
-                &mut progress,
-            )?
+    let history = match device {
+        DeviceChoice::Cpu => train::<liploc_model::CpuTrainBackend>(
+            &cfg,
+            &data,
+            &out,
+            &init,
+            resume,
+            &Default::default(),
+            &mut progress,
+        )?,
+        DeviceChoice::Cuda(index) => {
+            run_cuda(index, &cfg, &data, &out, &init, resume, &mut progress)?
         }
-        d if d.starts_with("cuda") => run_cuda(d, &cfg, &data, &out, &init, resume, &mut progress)?,
-        other => bail!("unknown device '{other}' (cpu, cuda, cuda:N)"),
     };
     progress.bar.finish_and_clear();
     if !a.quiet {
@@ -338,7 +342,7 @@ fn run(a: Args) -> anyhow::Result<()> {
 
 #[cfg(feature = "cuda")]
 fn run_cuda(
-    d: &str,
+    index: usize,
     cfg: &TrainConfig,
     data: &TrainData,
     out: &std::path::Path,
@@ -346,11 +350,6 @@ fn run_cuda(
     resume: bool,
     obs: &mut dyn Observer,
 ) -> anyhow::Result<Vec<EpochMetrics>> {
-    let index: usize = d
-        .strip_prefix("cuda:")
-        .map(|n| n.parse())
-        .transpose()?
-        .unwrap_or(0);
     let device = burn::backend::cuda::CudaDevice::new(index);
     Ok(train::<burn::backend::Autodiff<burn::backend::Cuda>>(
         cfg, data, out, init, resume, &device, obs,
@@ -359,7 +358,7 @@ fn run_cuda(
 
 #[cfg(not(feature = "cuda"))]
 fn run_cuda(
-    _: &str,
+    _: usize,
     _: &TrainConfig,
     _: &TrainData,
     _: &std::path::Path,
@@ -367,7 +366,7 @@ fn run_cuda(
     _: bool,
     _: &mut dyn Observer,
 ) -> anyhow::Result<Vec<EpochMetrics>> {
-    bail!("this liploc-train was built without CUDA; rebuild with `cargo build --release -p liploc-train --features cuda` (set CUDARC_CUDA_VERSION=13000)")
+    unreachable!("check_cuda refuses CUDA in a build without it")
 }
 
 fn main() {

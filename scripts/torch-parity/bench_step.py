@@ -1,0 +1,74 @@
+"""PyTorch baseline for `cargo bench -p liploc-train --bench train_step`: the same step
+(both encoders forward, symmetric InfoNCE on L2-normalised embeddings with a learnable
+logit scale, backward, AdamW with the three parameter groups) on random inputs, with as
+many threads as the Rust bench uses. Usage: bench_step.py [THREADS]"""
+import sys
+import time
+
+import torch
+from torch import nn
+from timm.models.vision_transformer import VisionTransformer
+
+threads = int(sys.argv[1]) if len(sys.argv) > 1 else 2
+torch.set_num_threads(threads)
+torch.manual_seed(0)
+
+
+class Encoder(nn.Module):
+    def __init__(self, size, width, depth, heads, patch):
+        super().__init__()
+        self.model = VisionTransformer(img_size=size, patch_size=patch, embed_dim=width,
+                                       depth=depth, num_heads=heads, num_classes=0)
+        self.fc = nn.Linear(width, 2048)
+
+    def forward(self, x):
+        return self.fc(self.model(x))
+
+
+class Head(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.projection, self.gelu = nn.Linear(2048, 256), nn.GELU()
+        self.fc, self.dropout, self.layer_norm = nn.Linear(256, 256), nn.Dropout(0.1), nn.LayerNorm(256)
+
+    def forward(self, x):
+        p = self.projection(x)
+        return self.layer_norm(self.dropout(self.fc(self.gelu(p))) + p)
+
+
+def bench(name, camera, lidar, dims, batch, steps):
+    enc_c, enc_l = Encoder(camera, *dims), Encoder(lidar, *dims)
+    head_c, head_l = Head(), Head()
+    logit_scale = nn.Parameter(torch.tensor(1 / 0.07).log())
+    opt = torch.optim.AdamW([
+        {"params": enc_c.parameters(), "lr": 1e-5},
+        {"params": enc_l.parameters(), "lr": 1e-4},
+        {"params": [*head_c.parameters(), *head_l.parameters(), logit_scale],
+         "lr": 1e-3, "weight_decay": 1e-3},
+    ], weight_decay=0.0)
+    xc, xl = torch.randn(batch, 3, *camera), torch.randn(batch, 3, *lidar)
+    target = torch.arange(batch)
+
+    def step():
+        c = nn.functional.normalize(head_c(enc_c(xc)), dim=-1)
+        l = nn.functional.normalize(head_l(enc_l(xl)), dim=-1)
+        logits = logit_scale.exp().clamp(max=100) * c @ l.t()
+        loss = (nn.functional.cross_entropy(logits, target)
+                + nn.functional.cross_entropy(logits.t(), target)) / 2
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()  # warm-up
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    per = (time.perf_counter() - t) / steps
+    print(f"pytorch {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
+          f"{per:7.3f} s/step, {batch / per:7.1f} pairs/s")
+
+
+print(f"torch {torch.__version__}, {threads} threads")
+bench("vit_micro", (64, 160), (32, 160), (96, 4, 3, 8), 16, 3)
+bench("vit_nano", (64, 160), (32, 160), (32, 1, 2, 8), 16, 3)
+bench("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 8, 2)
