@@ -1,10 +1,7 @@
 //! The binary on a test-made run: CPU embeddings are written, an unavailable device is
 //! refused before anything is written.
 
-use liploc_model::transforms::InputConfig;
-use liploc_model::ModelConfig;
-use liploc_train::fixtures::frames_file;
-use liploc_train::{train, InitWeights, Silent, TrainConfig, TrainData};
+use liploc_train::fixtures::{frames_file, tiny_config, train_run};
 use std::process::Command;
 
 #[test]
@@ -12,28 +9,10 @@ fn embeds_on_the_cpu_and_refuses_an_unavailable_device() {
     let dir = tempfile::tempdir().unwrap();
     let frames = dir.path().join("f.mcap");
     frames_file(&frames, 10, 3, true);
-    let mut m = ModelConfig::new("vit_nano").unwrap();
-    m.camera_input = [16, 32];
-    m.lidar_input = [8, 40];
-    let mut cfg = TrainConfig::new(m, InputConfig::release());
-    cfg.batch_size = 4;
-    cfg.epochs = 1;
-    cfg.workers = 1;
+    let mut cfg = tiny_config();
+    (cfg.batch_size, cfg.epochs) = (4, 1);
     let run = dir.path().join("run");
-    let data = TrainData {
-        train_files: vec![frames.clone()],
-        val_files: vec![],
-    };
-    train::<liploc_model::CpuTrainBackend>(
-        &cfg,
-        &data,
-        &run,
-        &InitWeights::default(),
-        false,
-        &Default::default(),
-        &mut Silent,
-    )
-    .unwrap();
+    train_run(&cfg, std::slice::from_ref(&frames), &run);
 
     let embed = |device: &str, out: &std::path::Path| {
         Command::new(env!("CARGO_BIN_EXE_liploc-embed"))

@@ -4,11 +4,8 @@
 use liploc_core::embeddings::{Modality, TopK};
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_embed::{embed, load_checkpoint, EmbedOptions};
-use liploc_model::transforms::InputConfig;
-use liploc_model::ModelConfig;
 use liploc_retrieve::{search, Rows, Similarity};
-use liploc_train::fixtures::frames_file;
-use liploc_train::{train, InitWeights, Silent, TrainConfig, TrainData};
+use liploc_train::fixtures::{frames_file, tiny_config, train_run};
 use std::process::Command;
 
 #[test]
@@ -16,27 +13,10 @@ fn checkpoint_to_report() {
     let dir = tempfile::tempdir().unwrap();
     let frames = dir.path().join("f.mcap");
     frames_file(&frames, 40, 9, true);
-    let mut m = ModelConfig::new("vit_nano").unwrap();
-    m.camera_input = [16, 32];
-    m.lidar_input = [8, 40];
-    let mut cfg = TrainConfig::new(m, InputConfig::release());
-    (cfg.batch_size, cfg.epochs, cfg.workers) = (8, 2, 1);
+    let mut cfg = tiny_config();
     (cfg.lr_camera, cfg.lr_lidar) = (1e-3, 1e-3);
     let run = dir.path().join("run");
-    let data = TrainData {
-        train_files: vec![frames.clone()],
-        val_files: vec![],
-    };
-    train::<liploc_model::CpuTrainBackend>(
-        &cfg,
-        &data,
-        &run,
-        &InitWeights::default(),
-        false,
-        &Default::default(),
-        &mut Silent,
-    )
-    .unwrap();
+    train_run(&cfg, std::slice::from_ref(&frames), &run);
 
     let device = Default::default();
     let ck =

@@ -62,3 +62,32 @@ pub fn frames_file(path: &Path, n: usize, seed: u64, crop: bool) {
     })
     .unwrap();
 }
+
+/// The tiny config the stage tests train: vit_nano at 16x32 camera / 8x40 LiDAR input,
+/// batch 8, 2 epochs, one loader thread.
+pub fn tiny_config() -> crate::TrainConfig {
+    let mut m = liploc_model::ModelConfig::new("vit_nano").expect("known arch");
+    m.camera_input = [16, 32];
+    m.lidar_input = [8, 40];
+    let mut c = crate::TrainConfig::new(m, liploc_model::transforms::InputConfig::release());
+    (c.batch_size, c.epochs, c.workers) = (8, 2, 1);
+    c
+}
+
+/// Train `cfg` on `frames` into the run directory `out` on the CPU, from scratch.
+pub fn train_run(cfg: &crate::TrainConfig, frames: &[std::path::PathBuf], out: &Path) {
+    let data = crate::TrainData {
+        train_files: frames.to_vec(),
+        val_files: vec![],
+    };
+    crate::train::<liploc_model::CpuTrainBackend>(
+        cfg,
+        &data,
+        out,
+        &crate::InitWeights::default(),
+        false,
+        &Default::default(),
+        &mut crate::Silent,
+    )
+    .expect("training the test run");
+}

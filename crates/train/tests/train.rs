@@ -5,24 +5,13 @@ use liploc_model::transforms::InputConfig;
 use liploc_model::weights::named_tensors;
 use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
 use liploc_train::data::{make_batch, BatchSpec, FrameSet};
-use liploc_train::fixtures::frames_file;
+use liploc_train::fixtures::{frames_file, tiny_config};
 use liploc_train::{optimizers, step, train, InitWeights, Silent, TrainConfig, TrainData};
 use std::path::{Path, PathBuf};
 
 /// Burn's CPU backend has one process-wide RNG (seeded by `train`); tests that train
 /// take turns so that runs stay reproducible.
 static BACKEND_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn tiny_config() -> TrainConfig {
-    let mut m = ModelConfig::new("vit_nano").unwrap();
-    m.camera_input = [16, 32];
-    m.lidar_input = [8, 40];
-    let mut c = TrainConfig::new(m, InputConfig::release());
-    c.batch_size = 8;
-    c.epochs = 2;
-    c.workers = 1;
-    c
-}
 
 type Named = std::collections::BTreeMap<String, liploc_model::weights::NamedTensor>;
 
