@@ -1,7 +1,6 @@
 //! Training on test-made frames files: the loss falls, every group learns at its own rate,
 //! resume repeats an uninterrupted run, and bad inputs are refused.
 
-use liploc_model::transforms::InputConfig;
 use liploc_model::weights::named_tensors;
 use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
 use liploc_train::data::{make_batch, BatchSpec, FrameSet};
