@@ -367,15 +367,11 @@ fn timm_checkpoint_import_matches_an_independent_forward_and_round_trips() {
         .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
         .collect();
     let x = Tensor::<B, 4>::from_data(TensorData::new(img.clone(), [1, 3, 16, 24]), &dev);
-    let ours: Vec<f32> = model
-        .encoder_camera
-        .model_vit
-        .as_ref()
-        .unwrap()
-        .forward(x.clone())
-        .into_data()
-        .to_vec()
-        .unwrap();
+    let vit_features = |m: &LipLoc<B>| -> Vec<f32> {
+        let vit = m.encoder_camera.model_vit.as_ref().unwrap();
+        vit.forward(x.clone()).into_data().to_vec().unwrap()
+    };
+    let ours = vit_features(&model);
     let reference = reference_vit(
         &W(&file_tensors),
         &img.iter().map(|&v| v as f64).collect::<Vec<_>>(),
@@ -407,16 +403,7 @@ fn timm_checkpoint_import_matches_an_independent_forward_and_round_trips() {
         "",
     );
     assert!(report.is_complete(), "{}", report.problems());
-    let via_pth: Vec<f32> = from_pth
-        .encoder_camera
-        .model_vit
-        .as_ref()
-        .unwrap()
-        .forward(x.clone())
-        .into_data()
-        .to_vec()
-        .unwrap();
-    assert_eq!(via_pth, ours);
+    assert_eq!(vit_features(&from_pth), ours);
 
     // The whole model exported under release names and imported into a fresh one gives
     // identical embeddings.
