@@ -131,6 +131,28 @@ impl ThreadsArg {
     }
 }
 
+/// `--sequence-length L --sequence-speeds V,...`: sequence fusion (liploc-retrieve,
+/// liploc-localize; the rule is liploc-search's).
+#[derive(clap::Args, Debug, Clone)]
+pub struct SequenceArgs {
+    /// Sequence fusion: score each map frame by the mean similarity of the L consecutive
+    /// query frames ending at this query with map frames along a path ending there
+    /// (queries and map in frame order per drive). 1 is the single-frame search.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub sequence_length: u32,
+    /// Map frames per query frame along the path, comma-separated; the best speed counts.
+    /// 1 is SeqSLAM's fixed diagonal (query and map drives at the same speed per frame).
+    #[arg(long, value_delimiter = ',', default_value = "1", value_parser = positive_speed)]
+    pub sequence_speeds: Vec<f32>,
+}
+
+fn positive_speed(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 16.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a speed ratio in (0, 16]")),
+    }
+}
+
 /// `-q, --quiet`.
 #[derive(clap::Args, Debug, Clone, Copy)]
 pub struct QuietArg {

@@ -4,14 +4,14 @@
 use liploc_core::embeddings::{Modality, TopK};
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_embed::{embed, load_checkpoint, EmbedOptions};
-use liploc_retrieve::{search, Rows, Similarity};
+use liploc_search::{search, Rows, Similarity};
 use liploc_testkit::{frames_file, tiny_config, train_run};
 use std::process::Command;
 
 /// A top-K file of `nn`, recording the hashes of the two embeddings files it came from.
 fn write_topk(
     path: &std::path::Path,
-    nn: &liploc_retrieve::Neighbours,
+    nn: &liploc_search::Neighbours,
     query: &std::path::Path,
     database: &std::path::Path,
     similarity: &str,

@@ -8,33 +8,13 @@ use liploc_core::provenance::{hash_bytes, hash_file, CombinedHash, Provenance};
 use liploc_core::{error::read_file, Error, Result};
 use liploc_datasets::{decode_image, parse_scan, FrameSource, Sequence};
 use liploc_lidar::{project, ProjectionParams};
+use liploc_resize::resize_rgb8;
+pub use liploc_resize::CameraResize;
 use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;
 
 pub const TOOL: &str = "liploc-preprocess";
-
-/// How the camera image is resized to `--camera-size` (the aspect ratio is not kept).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum CameraResize {
-    /// The release's: OpenCV's INTER_LINEAR on the 8-bit image (no antialiasing), byte
-    /// for byte; what the authors' weights were trained on.
-    Release,
-    /// A triangle filter as wide as the scale (antialiased).
-    Antialias,
-}
-
-impl CameraResize {
-    pub fn describe(self) -> &'static str {
-        match self {
-            CameraResize::Release => {
-                "OpenCV INTER_LINEAR on uint8 (the release's cv2.resize), aspect not kept"
-            }
-            CameraResize::Antialias => "antialiased triangle filter, aspect not kept",
-        }
-    }
-}
 
 /// Everything that shapes the content of a frame (what later stages compare).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -107,29 +87,10 @@ impl std::ops::AddAssign for FrameStats {
 }
 
 pub fn resize_rgb(img: &RgbImage, width: u32, height: u32, how: CameraResize) -> RgbImage {
-    if img.width == width && img.height == height {
-        return img.clone();
-    }
-    let data = match how {
-        CameraResize::Release => liploc_resize::linear_u8(
-            &img.data,
-            3,
-            img.width as usize,
-            img.height as usize,
-            width as usize,
-            height as usize,
-        ),
-        CameraResize::Antialias => {
-            let buf = image::RgbImage::from_raw(img.width, img.height, img.data.clone())
-                .expect("RgbImage holds width*height*3 bytes");
-            image::imageops::resize(&buf, width, height, image::imageops::FilterType::Triangle)
-                .into_raw()
-        }
-    };
     RgbImage {
         width,
         height,
-        data,
+        data: resize_rgb8(&img.data, img.width, img.height, width, height, how),
     }
 }
 

@@ -6,6 +6,70 @@
 //! antialiasing whatever the scale, edges clamped, and OpenCV's fixed-point arithmetic
 //! (11-bit weights, rounded as OpenCV rounds), so that the result matches it byte for byte.
 //! Matching it matters because the authors' weights were trained on exactly these inputs.
+//!
+//! [`CameraResize`] names the two rules a camera image is brought to the frames' camera
+//! size by ([`resize_rgb8`]): preprocessing applies it to dataset images, and
+//! liploc-localize to new images, by the rule the checkpoint's frames were made with.
+
+/// How a camera image is resized to the frames' camera size (the aspect ratio is not
+/// kept: the whole image is stretched, nothing cropped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraResize {
+    /// The release's: OpenCV's INTER_LINEAR on the 8-bit image (no antialiasing), byte
+    /// for byte; what the authors' weights were trained on.
+    Release,
+    /// A triangle filter as wide as the scale (antialiased).
+    Antialias,
+}
+
+impl CameraResize {
+    pub fn describe(self) -> &'static str {
+        match self {
+            CameraResize::Release => {
+                "OpenCV INTER_LINEAR on uint8 (the release's cv2.resize), aspect not kept"
+            }
+            CameraResize::Antialias => "antialiased triangle filter, aspect not kept",
+        }
+    }
+}
+
+/// An interleaved RGB image of `width` x `height` resized to `out_width` x `out_height`
+/// by `rule` (a copy when the size is already right).
+pub fn resize_rgb8(
+    data: &[u8],
+    width: u32,
+    height: u32,
+    out_width: u32,
+    out_height: u32,
+    rule: CameraResize,
+) -> Vec<u8> {
+    assert_eq!(data.len(), (width * height * 3) as usize, "RGB bytes");
+    if (width, height) == (out_width, out_height) {
+        return data.to_vec();
+    }
+    match rule {
+        CameraResize::Release => linear_u8(
+            data,
+            3,
+            width as usize,
+            height as usize,
+            out_width as usize,
+            out_height as usize,
+        ),
+        CameraResize::Antialias => {
+            let buf = image::RgbImage::from_raw(width, height, data.to_vec())
+                .expect("width*height*3 bytes");
+            image::imageops::resize(
+                &buf,
+                out_width,
+                out_height,
+                image::imageops::FilterType::Triangle,
+            )
+            .into_raw()
+        }
+    }
+}
 
 /// OpenCV's fixed-point weight scale for INTER_LINEAR (`INTER_RESIZE_COEF_BITS` = 11).
 const COEF_BITS: u32 = 11;

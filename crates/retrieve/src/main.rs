@@ -2,10 +2,10 @@
 
 use anyhow::{bail, Context};
 use clap::{Parser, ValueEnum};
-use liploc_cli::{one_of, usage, QuietArg, ThreadsArg};
+use liploc_cli::{one_of, usage, QuietArg, SequenceArgs, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, TopK};
 use liploc_core::provenance::{hash_file, Provenance};
-use liploc_retrieve::{search_hnsw, search_sequence, Rows, Similarity};
+use liploc_search::{search_hnsw, search_sequence, Rows, SequenceRule, Similarity};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -41,11 +41,8 @@ struct Args {
     /// HNSW search breadth (with --index hnsw).
     #[arg(long, default_value_t = 128)]
     ef: usize,
-    /// Sequence fusion: score each database frame by the mean similarity of the L
-    /// consecutive query/database pairs ending there (SeqSLAM's fixed diagonal; both
-    /// files in frame order of one drive). 1 is the single-frame search.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
-    sequence_length: u32,
+    #[command(flatten)]
+    sequence: SequenceArgs,
     /// Skip the database row with the query's own frame number (same-modality search).
     #[arg(long)]
     exclude_self: bool,
@@ -142,7 +139,8 @@ fn run(a: &Args) -> anyhow::Result<String> {
             dim: d.dim,
         },
     );
-    let length = a.sequence_length as usize;
+    let length = a.sequence.sequence_length as usize;
+    let speeds = &a.sequence.sequence_speeds;
     if length > 1 {
         if a.index == Index::Hnsw {
             return Err(usage("--sequence-length above 1 needs --index exact"));
@@ -159,7 +157,12 @@ fn run(a: &Args) -> anyhow::Result<String> {
     let result =
         match (a.index, a.similarity) {
             (Index::Exact, sim) => {
-                search_sequence(qr, dr, a.k, sim, length, Some(&allowed), exclude.as_deref())
+                let rule = SequenceRule {
+                    length,
+                    speeds,
+                    drive_start: None,
+                };
+                search_sequence(qr, dr, a.k, sim, rule, Some(&allowed), exclude.as_deref())
             }
             (Index::Hnsw, Similarity::Cosine) => {
                 search_hnsw(qr, dr, a.k, Some(&allowed), exclude.as_deref(), a.ef)
@@ -171,7 +174,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
     let mut provenance = Provenance::new(
         "liploc-retrieve",
         env!("CARGO_PKG_VERSION"),
-        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": a.index.name(), "ef": a.ef, "sequence_length": length}),
+        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": a.index.name(), "ef": a.ef, "sequence_length": length, "sequence_speeds": speeds}),
     );
     provenance.add_input_file(&a.query)?;
     provenance.add_input_file(&a.database)?;

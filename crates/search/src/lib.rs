@@ -1,12 +1,13 @@
-//! Exact top-K retrieval: a blocked matrix product (queries x database^T, sgemm per
-//! block) over all cores, with a running top-K per query, so the Q x N score matrix never
-//! exists in memory. Ties are broken by the lower database row, so results do not
-//! depend on blocking or thread count.
+//! Nearest-neighbour search, shared by liploc-retrieve and liploc-localize. Exact top-K:
+//! a blocked matrix product (queries x database^T, sgemm per block) over all cores, with
+//! a running top-K per query, so the Q x N score matrix never exists in memory. Ties are
+//! broken by the lower database row, so results do not depend on blocking or thread
+//! count.
 
 use rayon::prelude::*;
 
 mod sequence;
-pub use sequence::search_sequence;
+pub use sequence::{drive_starts, search_sequence, SequenceRule};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Similarity {

@@ -3,7 +3,7 @@
 //! 4,000 x 4,000 in full; for 100,000 x 100,000 the rates are measured on a slice of the
 //! queries against the whole database (the rate per query does not depend on Q).
 
-use liploc_retrieve::{search, search_naive, Rows, Similarity};
+use liploc_search::{search, search_naive, Rows, Similarity};
 use std::time::Instant;
 
 fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
