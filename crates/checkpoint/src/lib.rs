@@ -17,6 +17,7 @@
 //! the trainer's business ([`StateDir`] stores named byte blobs).
 
 mod config;
+mod encode;
 mod state;
 mod weights;
 

@@ -73,6 +73,16 @@ pub struct FoxglovePose {
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
+pub struct PosesInFrame {
+    #[prost(message, optional, tag = "1")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(string, tag = "2")]
+    pub frame_id: String,
+    #[prost(message, repeated, tag = "3")]
+    pub poses: Vec<FoxglovePose>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
 pub struct PoseInFrame {
     #[prost(message, optional, tag = "1")]
     pub timestamp: Option<Timestamp>,
@@ -80,6 +90,43 @@ pub struct PoseInFrame {
     pub frame_id: String,
     #[prost(message, optional, tag = "3")]
     pub pose: Option<FoxglovePose>,
+}
+
+/// An `rgb8` image message.
+pub fn rgb_image(img: &crate::frames::RgbImage, ts: u64, frame_id: &str) -> RawImage {
+    RawImage {
+        timestamp: Some(Timestamp::from_nanos(ts)),
+        frame_id: frame_id.into(),
+        width: img.width,
+        height: img.height,
+        encoding: "rgb8".into(),
+        step: img.width * 3,
+        data: img.data.clone(),
+    }
+}
+
+/// A pose as Foxglove's `Pose` (position, orientation quaternion).
+pub fn foxglove_pose(pose: &crate::pose::Pose) -> FoxglovePose {
+    let [x, y, z] = pose.translation();
+    let [qx, qy, qz, qw] = pose.quaternion_xyzw();
+    FoxglovePose {
+        position: Some(Vector3 { x, y, z }),
+        orientation: Some(Quaternion {
+            x: qx,
+            y: qy,
+            z: qz,
+            w: qw,
+        }),
+    }
+}
+
+/// A pose message in the coordinate frame `frame_id`.
+pub fn pose_in_frame(pose: &crate::pose::Pose, ts: u64, frame_id: &str) -> PoseInFrame {
+    PoseInFrame {
+        timestamp: Some(Timestamp::from_nanos(ts)),
+        frame_id: frame_id.into(),
+        pose: Some(foxglove_pose(pose)),
+    }
 }
 
 fn field(name: &str, number: i32, ty: Type, type_name: Option<&str>) -> FieldDescriptorProto {
@@ -163,8 +210,8 @@ pub fn raw_image_schema() -> Vec<u8> {
     .encode_to_vec()
 }
 
-/// Serialized `FileDescriptorSet` for `foxglove.PoseInFrame` and its dependencies.
-pub fn pose_in_frame_schema() -> Vec<u8> {
+/// `foxglove.Pose` and the files it needs.
+fn pose_files() -> Vec<FileDescriptorProto> {
     let vector3 = file(
         "foxglove/Vector3.proto",
         "foxglove",
@@ -209,6 +256,11 @@ pub fn pose_in_frame_schema() -> Vec<u8> {
             ],
         )],
     );
+    vec![timestamp_file(), vector3, quaternion, pose]
+}
+
+/// Serialized `FileDescriptorSet` for `foxglove.PoseInFrame` and its dependencies.
+pub fn pose_in_frame_schema() -> Vec<u8> {
     let pose_in_frame = file(
         "foxglove/PoseInFrame.proto",
         "foxglove",
@@ -227,10 +279,37 @@ pub fn pose_in_frame_schema() -> Vec<u8> {
             ],
         )],
     );
-    FileDescriptorSet {
-        file: vec![timestamp_file(), vector3, quaternion, pose, pose_in_frame],
-    }
-    .encode_to_vec()
+    let mut files = pose_files();
+    files.push(pose_in_frame);
+    FileDescriptorSet { file: files }.encode_to_vec()
+}
+
+/// Serialized `FileDescriptorSet` for `foxglove.PosesInFrame` (an array of poses, e.g.
+/// the poses of a map) and its dependencies.
+pub fn poses_in_frame_schema() -> Vec<u8> {
+    let mut poses = field("poses", 3, Type::Message, Some(".foxglove.Pose"));
+    poses.label = Some(Label::Repeated as i32);
+    let poses_in_frame = file(
+        "foxglove/PosesInFrame.proto",
+        "foxglove",
+        &["foxglove/Pose.proto", "google/protobuf/timestamp.proto"],
+        vec![message(
+            "PosesInFrame",
+            vec![
+                field(
+                    "timestamp",
+                    1,
+                    Type::Message,
+                    Some(".google.protobuf.Timestamp"),
+                ),
+                field("frame_id", 2, Type::String, None),
+                poses,
+            ],
+        )],
+    );
+    let mut files = pose_files();
+    files.push(poses_in_frame);
+    FileDescriptorSet { file: files }.encode_to_vec()
 }
 
 #[cfg(test)]
@@ -254,6 +333,10 @@ mod tests {
         assert!(fields.contains(&("frame_id".to_string(), 7)));
         let set = FileDescriptorSet::decode(pose_in_frame_schema().as_slice()).unwrap();
         assert_eq!(set.file.len(), 5);
+        let set = FileDescriptorSet::decode(poses_in_frame_schema().as_slice()).unwrap();
+        let poses = &set.file[4].message_type[0];
+        assert_eq!(poses.name(), "PosesInFrame");
+        assert_eq!(poses.field[2].label(), Label::Repeated);
     }
 
     #[test]

@@ -10,7 +10,7 @@
 use crate::atomic::AtomicFile;
 use crate::error::{Error, Result};
 use crate::format::FormatTag;
-use crate::foxglove::{self, FoxglovePose, PoseInFrame, Quaternion, RawImage, Timestamp, Vector3};
+use crate::foxglove::{self, PoseInFrame, RawImage, Timestamp};
 use crate::pose::Pose;
 use crate::provenance::Provenance;
 use prost::Message as _;
@@ -116,36 +116,6 @@ fn raw_image_from_range(img: &RangeImage, ts: u64) -> RawImage {
         encoding: "32FC1".into(),
         step: img.width * 4,
         data,
-    }
-}
-
-fn raw_image_from_rgb(img: &RgbImage, ts: u64) -> RawImage {
-    RawImage {
-        timestamp: Some(Timestamp::from_nanos(ts)),
-        frame_id: "camera".into(),
-        width: img.width,
-        height: img.height,
-        encoding: "rgb8".into(),
-        step: img.width * 3,
-        data: img.data.clone(),
-    }
-}
-
-fn pose_message(pose: &Pose, ts: u64) -> PoseInFrame {
-    let [x, y, z] = pose.translation();
-    let [qx, qy, qz, qw] = pose.quaternion_xyzw();
-    PoseInFrame {
-        timestamp: Some(Timestamp::from_nanos(ts)),
-        frame_id: "world".into(),
-        pose: Some(FoxglovePose {
-            position: Some(Vector3 { x, y, z }),
-            orientation: Some(Quaternion {
-                x: qx,
-                y: qy,
-                z: qz,
-                w: qw,
-            }),
-        }),
     }
 }
 
@@ -256,10 +226,13 @@ impl FramesWriter {
         )?;
         put(
             self.camera_channel,
-            raw_image_from_rgb(&frame.camera, ts).encode_to_vec(),
+            foxglove::rgb_image(&frame.camera, ts, "camera").encode_to_vec(),
         )?;
         match &frame.pose {
-            Some(p) => put(self.pose_channel, pose_message(p, ts).encode_to_vec())?,
+            Some(p) => put(
+                self.pose_channel,
+                foxglove::pose_in_frame(p, ts, "world").encode_to_vec(),
+            )?,
             None => self.without_pose += 1,
         }
         self.indices.push(frame.index);

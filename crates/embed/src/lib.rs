@@ -3,14 +3,11 @@
 //! augmentation), written as `liploc.embeddings/1`.
 
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
 use liploc_core::embeddings::{Embeddings, Modality};
 use liploc_core::frames::{Frame, FramesReader};
 use liploc_core::json::differing_key;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::{Error, Result};
-use liploc_model::transforms::{camera_input, lidar_input};
-use rayon::prelude::*;
 use std::path::Path;
 
 pub use liploc_checkpoint::{load_checkpoint, Checkpoint};
@@ -56,7 +53,6 @@ pub fn embed<B: Backend>(
         )));
     }
     let m = &ck.config.train.model;
-    let input = ck.config.train.input;
     let (size, dim) = match opts.modality {
         Modality::Camera => (m.camera_input, m.projection_dim),
         Modality::Lidar => (m.lidar_input, m.projection_dim),
@@ -96,28 +92,17 @@ pub fn embed<B: Backend>(
         if pending.is_empty() {
             return;
         }
-        let n = pending.len();
-        let inputs: Vec<Vec<f32>> = pending
-            .par_iter()
-            .map(|f| match opts.modality {
-                Modality::Camera => camera_input(&f.camera, size, &input, None),
-                Modality::Lidar => lidar_input(&f.range, size, &input, None),
-            })
-            .collect();
-        let x = Tensor::<B, 4>::from_data(
-            TensorData::new(inputs.concat(), [n, 3, size[0], size[1]]),
-            device,
-        );
-        let e = match opts.modality {
-            Modality::Camera => ck.model.embed_camera(x, m.normalize),
-            Modality::Lidar => ck.model.embed_lidar(x, m.normalize),
+        let vectors = match opts.modality {
+            Modality::Camera => ck.encode_cameras(
+                &pending.iter().map(|f| &f.camera).collect::<Vec<_>>(),
+                device,
+            ),
+            Modality::Lidar => ck.encode_ranges(
+                &pending.iter().map(|f| &f.range).collect::<Vec<_>>(),
+                device,
+            ),
         };
-        out.vectors.extend(
-            e.into_data()
-                .convert::<f32>()
-                .to_vec::<f32>()
-                .expect("floats"),
-        );
+        out.vectors.extend(vectors);
         for f in pending.drain(..) {
             out.frames.push(f.index as i64);
             out.positions

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
-const STAGES: [&str; 7] = [
+const STAGES: [&str; 8] = [
     "liploc-preprocess",
     "liploc-train",
     "liploc-export",
@@ -13,6 +13,7 @@ const STAGES: [&str; 7] = [
     "liploc-retrieve",
     "liploc-evaluate",
     "liploc-synth",
+    "liploc-localize",
 ];
 
 /// Package name -> the liploc crates in its `[dependencies]` (not dev or build).
@@ -74,12 +75,18 @@ fn no_stage_depends_on_another_stage() {
         );
     }
     // The checkpoint format is read without the trainer.
-    for reader in ["liploc-embed", "liploc-export", "liploc-checkpoint"] {
+    for reader in [
+        "liploc-embed",
+        "liploc-export",
+        "liploc-checkpoint",
+        "liploc-localize",
+    ] {
         assert!(!reachable(&g, reader).contains("liploc-train"), "{reader}");
     }
     // Retrieval and evaluation build without the model (and so without burn).
     for light in [
         "liploc-retrieve",
+        "liploc-search",
         "liploc-evaluate",
         "liploc-cli",
         "liploc-core",

@@ -63,7 +63,13 @@ pub fn frames_file_at(path: &Path, positions: &[[f64; 3]], seed: u64, crop: bool
         frames_without_pose: 0,
         frame_indices: vec![],
         timestamps_ns: vec![],
-        preprocessing: serde_json::json!({"crop": crop}),
+        // The camera size and rule say how new images are brought to these frames.
+        preprocessing: serde_json::json!({
+            "crop": crop,
+            "camera_width": 32,
+            "camera_height": 16,
+            "camera_resize": "antialias",
+        }),
         ground_axes: [0, 2],
         pose_frame: "test".into(),
         shard: None,

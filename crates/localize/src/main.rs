@@ -1,0 +1,246 @@
+//! `liploc-localize`: place camera images in a saved LiDAR map.
+
+use anyhow::Context;
+use clap::Parser;
+use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};
+use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, SequenceArgs, ThreadsArg};
+use liploc_core::map::Map;
+use liploc_core::provenance::{hash_file, InputHash, Provenance};
+use liploc_localize::output::{write_outputs, LOCALIZATION_FORMAT, RECORD_FILE};
+use liploc_localize::{
+    check_map, embed_frames, embed_images, image_files, search_map, CameraPrep, Queries,
+    SearchParams,
+};
+use liploc_model::device::check_cuda;
+use liploc_search::Similarity;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "liploc-localize",
+    version,
+    about = "Place camera images in a saved LiDAR map (liploc.map/1), one by one or as a sequence",
+    after_help = "Examples:\n  \
+liploc-localize --checkpoint runs/demo --map maps/town.map.safetensors --images photos/ --out loc/photos\n  \
+liploc-localize --checkpoint runs/demo --map maps/town.map.safetensors --frames frames/1.mcap \\\n      \
+--sequence-length 10 --out loc/drive-1\n\n\
+Images (PNG or JPEG, any size; a folder gives its files sorted by name, the sequence order) are \
+stretched to the checkpoint's frames camera size by the rule its frames were made with \
+(preprocessing.camera_resize; nothing is cropped), then embedded with the checkpoint's own input \
+transforms. The estimate of a query is the pose of its best map entry.\n\n\
+Writes OUT/poses.jsonl (one object per query), OUT/localization.mcap (/camera/image, \
+/localization/pose, /ground_truth/pose, /map/poses for Foxglove) and OUT/localization.json."
+)]
+struct Args {
+    /// Run directory written by liploc-train (the one the map was built with).
+    #[arg(long, value_name = "RUN_DIR")]
+    checkpoint: PathBuf,
+    /// Map file (liploc.map/1, from liploc-embed map).
+    #[arg(long, value_name = "FILE")]
+    map: PathBuf,
+    /// Query images: PNG/JPEG files and folders of them, in sequence order.
+    #[arg(long, num_args = 1.., value_name = "PATH", required_unless_present = "frames", conflicts_with = "frames")]
+    images: Vec<PathBuf>,
+    /// Query frames file (liploc.frames MCAP): its camera images, with ground truth.
+    #[arg(long, value_name = "FILE")]
+    frames: Option<PathBuf>,
+    /// Output directory: new, or a previous liploc-localize output (replaced whole).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Map entries kept per query.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    k: u32,
+    /// cosine (normalise, then dot) or dot (raw dot product, the release's).
+    #[arg(long, default_value = "cosine", value_parser = one_of::<Similarity>(&["cosine", "dot"]))]
+    similarity: Similarity,
+    #[command(flatten)]
+    sequence: SequenceArgs,
+    /// Which weights of the run: model.safetensors (best) or last.safetensors.
+    #[arg(long, default_value = BEST_WEIGHTS, value_parser = one_of::<String>(&[BEST_WEIGHTS, LAST_WEIGHTS]))]
+    weights: String,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
+    batch: u32,
+    /// Where the model runs: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu", value_name = "DEVICE")]
+    device: Device,
+    #[command(flatten)]
+    threads: ThreadsArg,
+    #[command(flatten)]
+    quiet: QuietArg,
+}
+
+/// `--out` may be new, or a previous localization (its record says so); anything else is
+/// refused before any work.
+fn check_replaceable(out: &Path) -> anyhow::Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    let is_ours = std::fs::read_to_string(out.join(RECORD_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| {
+            v["format"]
+                .as_str()
+                .map(|f| f.starts_with(&format!("{}/", LOCALIZATION_FORMAT.name)))
+        })
+        .unwrap_or(false);
+    if out.is_dir() && is_ours {
+        return Ok(());
+    }
+    Err(usage(format!(
+        "--out {} exists and is not a liploc-localize output (no {RECORD_FILE} of format {}); give a new directory",
+        out.display(),
+        LOCALIZATION_FORMAT.name
+    )))
+}
+
+fn run(a: Args) -> anyhow::Result<()> {
+    a.threads.apply()?;
+    check_replaceable(&a.out)?;
+    if let Device::Cuda(index) = a.device {
+        check_cuda(index, "liploc-localize").map_err(anyhow::Error::msg)?;
+    }
+    match a.device {
+        Device::Cpu => run_on::<liploc_model::CpuBackend>(&a, &Default::default()),
+        Device::Cuda(index) => run_cuda(&a, index),
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn run_cuda(a: &Args, index: usize) -> anyhow::Result<()> {
+    run_on::<burn::backend::Cuda>(a, &burn::backend::cuda::CudaDevice::new(index))
+}
+
+#[cfg(not(feature = "cuda"))]
+fn run_cuda(_: &Args, _: usize) -> anyhow::Result<()> {
+    unreachable!("check_cuda refuses CUDA in a build without it")
+}
+
+fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let map = Map::read(&a.map)?;
+    let ck: Checkpoint<B> = load_checkpoint(&a.checkpoint, &a.weights, device)?;
+    check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
+    let prep = CameraPrep::from_preprocessing(
+        &ck.config.preprocessing,
+        &a.checkpoint.join("config.json"),
+    )?;
+    let files = match &a.frames {
+        Some(_) => Vec::new(),
+        None => image_files(&a.images)?,
+    };
+    let total = match &a.frames {
+        Some(f) => liploc_core::frames::FramesReader::open(f)?.len(),
+        None => files.len(),
+    };
+    let bar = progress_bar(
+        Some(total as u64),
+        a.quiet.quiet,
+        "{bar:40} {pos}/{len} queries {per_sec}",
+    );
+    let progress = |n: usize| bar.set_position(n as u64);
+    let batch = a.batch as usize;
+    let embed_started = Instant::now();
+    let queries: Queries = match &a.frames {
+        Some(f) => embed_frames(&ck, f, prep, batch, device, progress)?,
+        None => embed_images(&ck, &files, prep, batch, device, progress)?,
+    };
+    let embed_s = embed_started.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let params = SearchParams {
+        k: a.k as usize,
+        similarity: a.similarity,
+        sequence_length: a.sequence.sequence_length as usize,
+        sequence_speeds: a.sequence.sequence_speeds.clone(),
+    };
+    let search_started = Instant::now();
+    let results = search_map(&map, &queries.vectors, &params);
+    let search_s = search_started.elapsed().as_secs_f64();
+
+    let mut provenance = Provenance::new(
+        "liploc-localize",
+        env!("CARGO_PKG_VERSION"),
+        serde_json::json!({
+            "k": params.k,
+            "similarity": params.similarity.name(),
+            "sequence_length": params.sequence_length,
+            "sequence_speeds": params.sequence_speeds,
+            "weights": a.weights,
+            "batch": batch,
+            "camera_prep": prep,
+        }),
+    );
+    provenance.inputs.push(InputHash {
+        path: a.map.display().to_string(),
+        blake3: hash_file(&a.map)?,
+    });
+    provenance.inputs.push(InputHash {
+        path: a.checkpoint.join(&a.weights).display().to_string(),
+        blake3: ck.weights_hash.clone(),
+    });
+    provenance.inputs.extend(queries.inputs.iter().cloned());
+    let record = serde_json::json!({
+        "checkpoint": a.checkpoint,
+        "checkpoint_hash": ck.weights_hash,
+        "map": a.map,
+        "map_entries": map.len(),
+        "map_drives": map.drives,
+        "queries_from": if a.frames.is_some() { "frames" } else { "images" },
+        "query_count": queries.len(),
+        "ground_axes": map.ground_axes,
+        "timing_s": {"embed": embed_s, "search": search_s},
+        "provenance": provenance,
+    });
+
+    // Everything goes into a fresh directory beside --out, moved into place whole.
+    let out_name = a
+        .out
+        .file_name()
+        .ok_or_else(|| usage(format!("--out {}: not a directory name", a.out.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let parent = a
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    let prefix = format!(".{out_name}.tmp-");
+    liploc_core::atomic::remove_stale_temporaries(parent, &prefix);
+    let tmp = parent.join(format!("{prefix}{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let written = write_outputs(&tmp, &map, &queries, &results, record)
+        .and_then(|s| liploc_core::atomic::replace_dir(&tmp, &a.out).map(|_| s));
+    let summary = match written {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e.into());
+        }
+    };
+    if !a.quiet.quiet {
+        let truth = match summary.median_error_m {
+            Some(m) => format!(
+                ", {} of {} within 20 m (median error {:.1} m)",
+                summary.within_20m, summary.with_ground_truth, m
+            ),
+            None => String::new(),
+        };
+        eprintln!(
+            "wrote {}: {} queries in a map of {} entries ({} drives){truth}; embedding {:.2} s, search {:.3} s, {:.1} s in all",
+            a.out.display(),
+            queries.len(),
+            map.len(),
+            map.drives.len(),
+            embed_s,
+            search_s,
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+liploc_cli::stage_main!("liploc-localize", Args, run);
