@@ -89,5 +89,12 @@ for l in ${SEQUENCE_LENGTHS:-3 5 10 20}; do
   if python3 -c "import sys; sys.exit(0 if $r > $best_r else 1)"; then best_l=$l; best_r=$r; fi
 done
 printf '2D->3D recall@1 with sequence fusion: %.3f at sequence length %s (single frame: see the table)\n' "$best_r" "$best_l"
+# The same job as a user has it: a map file of the mapping drive, and the query drive's
+# camera images placed in it by liploc-localize (fused over the best length found above).
+"$BIN/liploc-embed" map --checkpoint "$D/run" --frames "$D/frames-0.mcap" --out "$D/town.map.safetensors" -q
+"$BIN/liploc-localize" --checkpoint "$D/run" --map "$D/town.map.safetensors" --frames "$D/frames-1.mcap" \
+  --sequence-length "$best_l" --out "$D/localization" -q
+python3 -c 'import json, sys; s = json.load(open(sys.argv[1]))["summary"]; print("liploc-localize: {} of {} query images within 20 m, median error {:.1f} m (sequence of {}; {}/poses.jsonl, localization.mcap)".format(s["within_20m"], s["with_ground_truth"], s["median_error_m"], sys.argv[2], sys.argv[3]))' \
+  "$D/localization/localization.json" "$best_l" "$D/localization"
 echo
 echo "pipeline time: $(( $(date +%s) - start )) s (reports in $D/report-2d3d, $D/report-3d2d)"

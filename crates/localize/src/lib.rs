@@ -19,7 +19,7 @@ use liploc_checkpoint::Checkpoint;
 use liploc_core::map::Map;
 use liploc_core::pose::Pose;
 use liploc_core::{Error, Result};
-use liploc_search::{drive_starts, search_sequence, Rows, SequenceRule, Similarity};
+use liploc_search::{drive_starts, l2_normalized, search_sequence, Rows, SequenceRule, Similarity};
 use std::path::Path;
 
 /// Refuse a map that was not made by this checkpoint's weights, or whose embeddings do
@@ -73,54 +73,205 @@ pub struct Candidate {
 #[derive(Debug, Clone)]
 pub struct SearchParams {
     pub k: usize,
-    pub similarity: Similarity,
     pub sequence_length: usize,
     pub sequence_speeds: Vec<f32>,
 }
 
-/// The top-`k` map entries of each query (queries in order, one drive; fusion follows
-/// each mapping drive separately). Entries without a pose are never returned.
-pub fn search_map(map: &Map, queries: &[f32], params: &SearchParams) -> Vec<Vec<Candidate>> {
-    let allowed: Vec<bool> = map.poses.iter().map(Option::is_some).collect();
-    let starts = drive_starts(&map.drive_of);
-    let rule = SequenceRule {
-        length: params.sequence_length,
-        speeds: &params.sequence_speeds,
-        drive_start: Some(&starts),
-    };
-    let n = search_sequence(
-        Rows {
-            data: queries,
-            dim: map.dim,
-        },
-        Rows {
-            data: &map.vectors,
-            dim: map.dim,
-        },
-        params.k,
-        params.similarity,
-        rule,
-        Some(&allowed),
-        None,
-    );
-    n.index
-        .chunks(n.k.max(1))
-        .zip(n.score.chunks(n.k.max(1)))
-        .map(|(rows, scores)| {
-            rows.iter()
-                .zip(scores)
-                .filter(|(&r, _)| r >= 0)
-                .map(|(&r, &score)| Candidate {
-                    entry: r as usize,
-                    score,
-                })
-                .collect()
-        })
-        .take(queries.len() / map.dim.max(1))
-        .collect()
+/// A map made ready for many searches: vectors normalised once (for cosine), the mask
+/// of entries with a pose, where each drive starts.
+pub struct MapIndex<'a> {
+    pub map: &'a Map,
+    similarity: Similarity,
+    vectors: Vec<f32>,
+    allowed: Vec<bool>,
+    drive_start: Vec<usize>,
+}
+
+impl<'a> MapIndex<'a> {
+    pub fn new(map: &'a Map, similarity: Similarity) -> Self {
+        let vectors = match similarity {
+            Similarity::Cosine => l2_normalized(&map.vectors, map.dim),
+            Similarity::Dot => map.vectors.clone(),
+        };
+        MapIndex {
+            map,
+            similarity,
+            vectors,
+            allowed: map.poses.iter().map(Option::is_some).collect(),
+            drive_start: drive_starts(&map.drive_of),
+        }
+    }
+
+    /// The top-`k` map entries of each query (queries in order, one drive; fusion
+    /// follows each mapping drive separately). Entries without a pose are never
+    /// returned.
+    pub fn search(&self, queries: &[f32], params: &SearchParams) -> Vec<Vec<Candidate>> {
+        let dim = self.map.dim;
+        let queries = match self.similarity {
+            Similarity::Cosine => l2_normalized(queries, dim),
+            Similarity::Dot => queries.to_vec(),
+        };
+        let rule = SequenceRule {
+            length: params.sequence_length,
+            speeds: &params.sequence_speeds,
+            drive_start: Some(&self.drive_start),
+        };
+        // Both sides are normalised already for cosine: the dot product is the cosine.
+        let n = search_sequence(
+            Rows {
+                data: &queries,
+                dim,
+            },
+            Rows {
+                data: &self.vectors,
+                dim,
+            },
+            params.k,
+            Similarity::Dot,
+            rule,
+            Some(&self.allowed),
+            None,
+        );
+        let k = n.k.max(1);
+        n.index
+            .chunks(k)
+            .zip(n.score.chunks(k))
+            .map(|(rows, scores)| {
+                rows.iter()
+                    .zip(scores)
+                    .filter(|(&r, _)| r >= 0)
+                    .map(|(&r, &score)| Candidate {
+                        entry: r as usize,
+                        score,
+                    })
+                    .collect()
+            })
+            .collect()
+    }
 }
 
 /// The estimated pose of a query: its best candidate's (every candidate has one).
 pub fn estimate(map: &Map, candidates: &[Candidate]) -> Option<Pose> {
     candidates.first().and_then(|c| map.poses[c.entry])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use liploc_core::map::MapDrive;
+    use liploc_core::provenance::Provenance;
+
+    fn map(vectors: Vec<f32>, dim: usize, drive_of: Vec<usize>, posed: &[bool]) -> Map {
+        let n = drive_of.len();
+        Map {
+            dim,
+            vectors,
+            frames: (0..n as i64).collect(),
+            drive_of,
+            poses: posed
+                .iter()
+                .enumerate()
+                .map(|(i, &p)| {
+                    p.then(|| {
+                        Pose::from_translation_quaternion(
+                            [i as f64, 0.0, 0.0],
+                            [0.0, 0.0, 0.0, 1.0],
+                        )
+                    })
+                })
+                .collect(),
+            drives: vec![
+                MapDrive {
+                    dataset: "t".into(),
+                    sequence: "a".into(),
+                    frames_blake3: String::new(),
+                };
+                2
+            ],
+            checkpoint_hash: String::new(),
+            model: serde_json::Value::Null,
+            normalized: false,
+            ground_axes: [0, 1],
+            provenance: Provenance::new("t", "0", serde_json::json!({})),
+        }
+    }
+
+    #[test]
+    fn the_prepared_index_ranks_as_the_plain_cosine_search_and_skips_unposed_entries() {
+        let dim = 3;
+        let vectors: Vec<f32> = (0..8 * dim).map(|v| ((v * 7 % 11) as f32) - 4.0).collect();
+        let posed = [true, true, false, true, true, true, true, true];
+        let m = map(vectors.clone(), dim, vec![0; 8], &posed);
+        let queries = vec![1.0, -2.0, 0.5, 3.0, 3.0, -1.0];
+        let params = SearchParams {
+            k: 3,
+            sequence_length: 1,
+            sequence_speeds: vec![1.0],
+        };
+        let got = MapIndex::new(&m, Similarity::Cosine).search(&queries, &params);
+        let allowed: Vec<bool> = posed.to_vec();
+        let want = liploc_search::search(
+            Rows {
+                data: &queries,
+                dim,
+            },
+            Rows {
+                data: &vectors,
+                dim,
+            },
+            3,
+            Similarity::Cosine,
+            Some(&allowed),
+            None,
+        );
+        for (q, c) in got.iter().enumerate() {
+            let rows: Vec<i64> = c.iter().map(|c| c.entry as i64).collect();
+            assert_eq!(rows, want.index[q * 3..q * 3 + 3]);
+            assert!(c.iter().all(|c| c.entry != 2));
+            for (c, w) in c.iter().zip(&want.score[q * 3..q * 3 + 3]) {
+                assert!((c.score - w).abs() < 1e-6);
+            }
+        }
+        // Fewer posed entries than k: only those come back.
+        let sparse = map(
+            vectors,
+            dim,
+            vec![0; 8],
+            &[false, false, false, true, false, false, false, false],
+        );
+        let got = MapIndex::new(&sparse, Similarity::Dot).search(&queries, &params);
+        assert!(got.iter().all(|c| c.len() == 1 && c[0].entry == 3));
+        assert_eq!(
+            estimate(&sparse, &got[0]).unwrap().translation(),
+            [3.0, 0.0, 0.0]
+        );
+    }
+
+    #[test]
+    fn sequence_paths_stay_inside_one_mapping_drive() {
+        // Rows 0-2 are drive 0, rows 3-5 drive 1; the queries see e0 then e1. Row 3
+        // matches the second query; the row before it (row 2, drive 0) does not match the
+        // first. Inside its own drive row 3's path has no earlier frame, so it is scored
+        // by its own frame alone (1.0); in a map where rows 2 and 3 were one drive it
+        // would borrow row 2: (1 + 0) / 2.
+        let e = |i: usize| -> Vec<f32> {
+            let mut v = vec![0.0; 2];
+            v[i] = 1.0;
+            v
+        };
+        let vectors: Vec<f32> = [e(1), e(0), e(1), e(1), e(1), e(0)].concat();
+        let queries = [e(0), e(1)].concat();
+        let params = SearchParams {
+            k: 6,
+            sequence_length: 2,
+            sequence_speeds: vec![1.0],
+        };
+        let score_of_row_3 = |drive_of: Vec<usize>| {
+            let m = map(vectors.clone(), 2, drive_of, &[true; 6]);
+            let got = MapIndex::new(&m, Similarity::Cosine).search(&queries, &params);
+            got[1].iter().find(|c| c.entry == 3).unwrap().score
+        };
+        assert!((score_of_row_3(vec![0, 0, 0, 1, 1, 1]) - 1.0).abs() < 1e-6);
+        assert!((score_of_row_3(vec![0; 6]) - 0.5).abs() < 1e-6);
+    }
 }

@@ -8,8 +8,7 @@ use liploc_core::map::Map;
 use liploc_core::provenance::{hash_file, InputHash, Provenance};
 use liploc_localize::output::{write_outputs, LOCALIZATION_FORMAT, RECORD_FILE};
 use liploc_localize::{
-    check_map, embed_frames, embed_images, image_files, search_map, CameraPrep, Queries,
-    SearchParams,
+    check_map, embed_frames, embed_images, image_files, CameraPrep, MapIndex, Queries, SearchParams,
 };
 use liploc_model::device::check_cuda;
 use liploc_search::Similarity;
@@ -151,12 +150,11 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     bar.finish_and_clear();
     let params = SearchParams {
         k: a.k as usize,
-        similarity: a.similarity,
         sequence_length: a.sequence.sequence_length as usize,
         sequence_speeds: a.sequence.sequence_speeds.clone(),
     };
     let search_started = Instant::now();
-    let results = search_map(&map, &queries.vectors, &params);
+    let results = MapIndex::new(&map, a.similarity).search(&queries.vectors, &params);
     let search_s = search_started.elapsed().as_secs_f64();
 
     let mut provenance = Provenance::new(
@@ -164,7 +162,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         env!("CARGO_PKG_VERSION"),
         serde_json::json!({
             "k": params.k,
-            "similarity": params.similarity.name(),
+            "similarity": a.similarity.name(),
             "sequence_length": params.sequence_length,
             "sequence_speeds": params.sequence_speeds,
             "weights": a.weights,

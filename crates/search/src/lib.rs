@@ -108,6 +108,62 @@ pub struct Neighbours {
 
 const QUERY_BLOCK: usize = 64;
 const DB_BLOCK: usize = 2048;
+/// Below this many queries in a block, one dot product per pair: a matrix product would
+/// spend more on packing the database than on the products (a single query in a map).
+const DIRECT_BELOW: usize = 4;
+
+/// Dot product with eight running sums (so the compiler vectorises it).
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `scores[qb x db] = Q[qb x dim] * D[db x dim]^T` for row-major Q and D.
+fn block_scores(q: &[f32], d: &[f32], dim: usize, qb: usize, db: usize, scores: &mut [f32]) {
+    if qb < DIRECT_BELOW {
+        for i in 0..qb {
+            let qi = &q[i * dim..(i + 1) * dim];
+            for (j, s) in scores[i * db..(i + 1) * db].iter_mut().enumerate() {
+                *s = dot(qi, &d[j * dim..(j + 1) * dim]);
+            }
+        }
+        return;
+    }
+    // SAFETY: q holds at least qb*dim, d at least db*dim and scores at least qb*db
+    // elements, row-major with the strides given; matrixmultiply reads and writes only
+    // within them.
+    unsafe {
+        matrixmultiply::sgemm(
+            qb,
+            dim,
+            db,
+            1.0,
+            q.as_ptr(),
+            dim as isize,
+            1,
+            d.as_ptr(),
+            1,
+            dim as isize,
+            0.0,
+            scores.as_mut_ptr(),
+            db as isize,
+            1,
+        );
+    }
+}
 
 /// Exact search. `allowed` masks database rows (false = never returned, e.g. frames
 /// without a pose); `exclude` gives, per query, a database row to skip (self-match).
@@ -132,36 +188,29 @@ pub fn search(
     };
     let nq = queries.len();
     let nd = database.len();
-    let blocks: Vec<Vec<RunningTopK>> = (0..nq.div_ceil(QUERY_BLOCK))
+    let query_blocks = nq.div_ceil(QUERY_BLOCK);
+    // Fewer query blocks than threads (one image in a map): the database is split into
+    // spans searched in parallel, and their top-Ks merged.
+    let spans = if query_blocks >= rayon::current_num_threads() {
+        1
+    } else {
+        rayon::current_num_threads()
+            .min(nd.div_ceil(DB_BLOCK))
+            .max(1)
+    };
+    let span_len = nd.div_ceil(spans).div_ceil(DB_BLOCK) * DB_BLOCK;
+    let parts: Vec<Vec<RunningTopK>> = (0..query_blocks * spans)
         .into_par_iter()
-        .map(|b| {
+        .map(|item| {
+            let (b, span) = (item / spans, item % spans);
             let q0 = b * QUERY_BLOCK;
             let qb = QUERY_BLOCK.min(nq - q0);
             let mut tops = vec![RunningTopK::new(k); qb];
             let mut scores = vec![0f32; qb * DB_BLOCK];
-            for d0 in (0..nd).step_by(DB_BLOCK) {
-                let db = DB_BLOCK.min(nd - d0);
-                // scores[qb x db] = Q[qb x dim] * D[db x dim]^T
-                unsafe {
-                    // SAFETY: the slices hold qb*dim, db*dim and qb*db elements with the
-                    // strides given; matrixmultiply reads and writes only within them.
-                    matrixmultiply::sgemm(
-                        qb,
-                        dim,
-                        db,
-                        1.0,
-                        q[q0 * dim..].as_ptr(),
-                        dim as isize,
-                        1,
-                        d[d0 * dim..].as_ptr(),
-                        1,
-                        dim as isize,
-                        0.0,
-                        scores.as_mut_ptr(),
-                        db as isize,
-                        1,
-                    );
-                }
+            let end = nd.min((span + 1) * span_len);
+            for d0 in (span * span_len..end).step_by(DB_BLOCK) {
+                let db = DB_BLOCK.min(end - d0);
+                block_scores(&q[q0 * dim..], &d[d0 * dim..], dim, qb, db, &mut scores);
                 for (i, top) in tops.iter_mut().enumerate() {
                     let skip = exclude.and_then(|e| e[q0 + i]);
                     for (j, &s) in scores[i * db..(i + 1) * db].iter().enumerate() {
@@ -176,7 +225,21 @@ pub fn search(
             tops
         })
         .collect();
-    collect_neighbours(blocks.into_iter().flatten(), k)
+    // Merge the spans of each query block (the order of rows is total, so the merge
+    // gives what one pass would).
+    let mut merged = Vec::with_capacity(nq);
+    for block in parts.chunks(spans) {
+        let mut tops = block[0].clone();
+        for other in &block[1..] {
+            for (top, o) in tops.iter_mut().zip(other) {
+                for &(s, r) in &o.items {
+                    top.push(s, r);
+                }
+            }
+        }
+        merged.extend(tops);
+    }
+    collect_neighbours(merged, k)
 }
 
 /// Each query's running top-K as index and score rows.
@@ -329,6 +392,30 @@ mod tests {
                 assert!(row.windows(2).all(|w| w[0] >= w[1]), "top-K not sorted");
             }
         }
+    }
+
+    #[test]
+    fn a_few_queries_take_the_direct_path_with_the_same_result() {
+        // 1 to 3 queries (below DIRECT_BELOW), a dimension that is no multiple of 8, a
+        // database over several blocks; and 65 queries: a full block and a single one.
+        let (dim, nd, k) = (13, 4500, 7);
+        let d = random(nd, dim, 3);
+        for nq in [1, 2, 3, 65] {
+            let q = random(nq, dim, 4 + nq as u64);
+            for sim in [Similarity::Cosine, Similarity::Dot] {
+                let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
+                let fast = search(qr, dr, k, sim, None, None);
+                let slow = search_naive(qr, dr, k, sim);
+                assert_eq!(fast.index, slow.index, "{nq} queries, {sim:?}");
+                for (a, b) in fast.score.iter().zip(&slow.score) {
+                    assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+                }
+            }
+        }
+        assert_eq!(
+            dot(&[1.0; 13], &(0..13).map(|v| v as f32).collect::<Vec<_>>()),
+            78.0
+        );
     }
 
     #[test]

@@ -15,6 +15,7 @@
 
 use crate::{l2_normalized, search, Neighbours, Rows, RunningTopK, Similarity};
 use rayon::prelude::*;
+use std::borrow::Cow;
 
 /// How a sequence of queries is matched along the map (see the module).
 #[derive(Debug, Clone, Copy)]
@@ -74,37 +75,19 @@ pub fn search_sequence(
     }
     assert_eq!(queries.dim, map.dim, "dimensions differ");
     let dim = queries.dim;
-    let (q, m) = match similarity {
+    // Borrowed as given for dot (a map is large: no copy), normalised copies for cosine.
+    let (q, m): (Cow<[f32]>, Cow<[f32]>) = match similarity {
         Similarity::Cosine => (
-            l2_normalized(queries.data, dim),
-            l2_normalized(map.data, dim),
+            l2_normalized(queries.data, dim).into(),
+            l2_normalized(map.data, dim).into(),
         ),
-        Similarity::Dot => (queries.data.to_vec(), map.data.to_vec()),
+        Similarity::Dot => (queries.data.into(), map.data.into()),
     };
     let (nq, nm) = (queries.len(), map.len());
     // The whole similarity matrix: fusion reads along its diagonals.
     let mut sim = vec![0f32; nq * nm];
     if nq > 0 && nm > 0 {
-        // SAFETY: q is nq x dim, m is nm x dim, sim is nq x nm, all row-major and
-        // contiguous with the strides given.
-        unsafe {
-            matrixmultiply::sgemm(
-                nq,
-                dim,
-                nm,
-                1.0,
-                q.as_ptr(),
-                dim as isize,
-                1,
-                m.as_ptr(),
-                1,
-                dim as isize,
-                0.0,
-                sim.as_mut_ptr(),
-                nm as isize,
-                1,
-            );
-        }
+        crate::block_scores(&q, &m, dim, nq, nm, &mut sim);
     }
     let tops: Vec<RunningTopK> = (0..nq)
         .into_par_iter()
