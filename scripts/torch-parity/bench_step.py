@@ -1,12 +1,14 @@
 """PyTorch baseline for `cargo bench -p liploc-train --bench train_step`: the same step
 (both encoders forward, symmetric InfoNCE on L2-normalised embeddings with a learnable
 logit scale, backward, AdamW with the three parameter groups) on random inputs, with as
-many threads as the Rust bench uses. Usage: bench_step.py [THREADS]"""
+many threads as the Rust bench uses. Usage: bench_step.py [THREADS [quick]] (quick: the
+small configs only, as LIPLOC_BENCH_QUICK=1 for the Rust bench)"""
 import sys
 import time
 
 import torch
 from torch import nn
+from timm.models.resnet import Bottleneck, ResNet
 from timm.models.vision_transformer import VisionTransformer
 
 threads = int(sys.argv[1]) if len(sys.argv) > 1 else 2
@@ -15,20 +17,30 @@ torch.manual_seed(0)
 
 
 class Encoder(nn.Module):
-    def __init__(self, size, width, depth, heads, patch):
+    """A ViT with the release's Linear(width -> 2048), or a ResNet (timm's layout, global
+    average pool, no fc), as liploc builds them."""
+
+    def __init__(self, size, dims):
         super().__init__()
-        self.model = VisionTransformer(img_size=size, patch_size=patch, embed_dim=width,
-                                       depth=depth, num_heads=heads, num_classes=0)
-        self.fc = nn.Linear(width, 2048)
+        if dims[0] == "resnet":
+            _, layers, w = dims
+            self.model = ResNet(Bottleneck, layers, stem_width=w, channels=(w, 2 * w, 4 * w, 8 * w),
+                                num_classes=0)
+            self.fc, self.features = nn.Identity(), 32 * w
+        else:
+            width, depth, heads, patch = dims
+            self.model = VisionTransformer(img_size=size, patch_size=patch, embed_dim=width,
+                                           depth=depth, num_heads=heads, num_classes=0)
+            self.fc, self.features = nn.Linear(width, 2048), 2048
 
     def forward(self, x):
         return self.fc(self.model(x))
 
 
 class Head(nn.Module):
-    def __init__(self):
+    def __init__(self, features):
         super().__init__()
-        self.projection, self.gelu = nn.Linear(2048, 256), nn.GELU()
+        self.projection, self.gelu = nn.Linear(features, 256), nn.GELU()
         self.fc, self.dropout, self.layer_norm = nn.Linear(256, 256), nn.Dropout(0.1), nn.LayerNorm(256)
 
     def forward(self, x):
@@ -37,8 +49,8 @@ class Head(nn.Module):
 
 
 def bench(name, camera, lidar, dims, batch, steps):
-    enc_c, enc_l = Encoder(camera, *dims), Encoder(lidar, *dims)
-    head_c, head_l = Head(), Head()
+    enc_c, enc_l = Encoder(camera, dims), Encoder(lidar, dims)
+    head_c, head_l = Head(enc_c.features), Head(enc_l.features)
     logit_scale = nn.Parameter(torch.tensor(1 / 0.07).log())
     opt = torch.optim.AdamW([
         {"params": enc_c.parameters(), "lr": 1e-5},
@@ -69,6 +81,11 @@ def bench(name, camera, lidar, dims, batch, steps):
 
 
 print(f"torch {torch.__version__}, {threads} threads")
+quick = len(sys.argv) > 2 and sys.argv[2] == "quick"
+bench("resnet_micro", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 16), 16, 3)
+bench("resnet_nano", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 4), 16, 3)
 bench("vit_micro", (64, 160), (32, 160), (96, 4, 3, 8), 16, 3)
 bench("vit_nano", (64, 160), (32, 160), (32, 1, 2, 8), 16, 3)
-bench("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 8, 2)
+if not quick:
+    bench("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 8, 2)
+    bench("resnet50", (224, 224), (224, 224), ("resnet", [3, 4, 6, 3], 64), 8, 2)

@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod device;
+pub mod fused;
 pub mod loss;
 pub mod model;
 pub mod resnet;

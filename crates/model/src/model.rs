@@ -83,7 +83,8 @@ impl<B: Backend> ProjectionHead<B> {
         let x = self
             .dropout
             .forward(self.fc.forward(self.gelu.forward(projected.clone())));
-        self.layer_norm.forward(x + projected)
+        // burn's LayerNorm default epsilon, which the head was built with.
+        crate::fused::layer_norm(&self.layer_norm, x + projected, 1e-5)
     }
 }
 

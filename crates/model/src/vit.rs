@@ -3,6 +3,7 @@
 //! class-token output). Field names follow timm's `state_dict` keys.
 
 use crate::config::VitConfig;
+use crate::fused::{attention, layer_norm};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -46,29 +47,37 @@ pub struct Vit<B: Backend> {
     pub norm: LayerNorm<B>,
 }
 
+/// timm's ViT LayerNorm epsilon.
+const LN_EPS: f64 = 1e-6;
+
 fn norm<B: Backend>(width: usize, device: &B::Device) -> LayerNorm<B> {
-    LayerNormConfig::new(width).with_epsilon(1e-6).init(device)
+    LayerNormConfig::new(width)
+        .with_epsilon(LN_EPS)
+        .init(device)
 }
 
 impl<B: Backend> Attention<B> {
     fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
-        let [b, n, c] = x.dims();
         let h = self.heads;
-        let dh = c / h;
-        // [B, N, 3C] -> [3, B, H, N, Dh]
-        let qkv = self
-            .qkv
-            .forward(x)
-            .reshape([b, n, 3, h, dh])
-            .permute([2, 0, 3, 1, 4]);
-        let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
-        let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
-        let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
-        let scale = (dh as f64).powf(-0.5);
-        let attn = softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
-        let out = attn.matmul(v).swap_dims(1, 2).reshape([b, n, c]);
+        let out = attention(self.qkv.forward(x), h, |qkv| attention_unfused(qkv, h));
         self.proj.forward(out)
     }
+}
+
+/// Multi-head attention from `[B, N, 3C]` by burn's tensor operations (the reference the
+/// fused CPU kernel is tested against, and the path of every other backend).
+pub fn attention_unfused<B: Backend>(qkv: Tensor<B, 3>, h: usize) -> Tensor<B, 3> {
+    let [b, n, c3] = qkv.dims();
+    let c = c3 / 3;
+    let dh = c / h;
+    // [B, N, 3C] -> [3, B, H, N, Dh]
+    let qkv = qkv.reshape([b, n, 3, h, dh]).permute([2, 0, 3, 1, 4]);
+    let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
+    let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
+    let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
+    let scale = (dh as f64).powf(-0.5);
+    let attn = softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
+    attn.matmul(v).swap_dims(1, 2).reshape([b, n, c])
 }
 
 impl<B: Backend> Vit<B> {
@@ -121,15 +130,15 @@ impl<B: Backend> Vit<B> {
         let cls = self.cls_token.val().expand([b, 1, c]);
         let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
         for blk in &self.blocks {
-            x = x.clone() + blk.attn.forward(blk.norm1.forward(x));
+            x = x.clone() + blk.attn.forward(layer_norm(&blk.norm1, x, LN_EPS));
             x = x.clone()
                 + blk.mlp.fc2.forward(
                     blk.mlp
                         .act
-                        .forward(blk.mlp.fc1.forward(blk.norm2.forward(x))),
+                        .forward(blk.mlp.fc1.forward(layer_norm(&blk.norm2, x, LN_EPS))),
                 );
         }
-        let x = self.norm.forward(x);
+        let x = layer_norm(&self.norm, x, LN_EPS);
         x.narrow(1, 0, 1).reshape([b, c])
     }
 }

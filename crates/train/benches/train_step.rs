@@ -12,16 +12,27 @@ use liploc_train::data::Batch;
 use liploc_train::{optimizers, step, TrainConfig};
 use std::time::Instant;
 
+/// The CPU step with the fused kernels (liploc_model::fused), and, with
+/// LIPLOC_BENCH_UNFUSED=1, also without them (burn's modules) in the same run.
 fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps: usize) {
-    bench_on::<CpuTrainBackend>(
-        "cpu",
-        arch,
-        camera,
-        lidar,
-        batch,
-        steps,
-        &Default::default(),
-    );
+    let unfused = std::env::var("LIPLOC_BENCH_UNFUSED").is_ok();
+    for fused in [true, false] {
+        if !fused && !unfused {
+            continue;
+        }
+        liploc_model::fused::set_enabled(fused);
+        let label = if fused { "cpu" } else { "burn" };
+        bench_on::<CpuTrainBackend>(
+            label,
+            arch,
+            camera,
+            lidar,
+            batch,
+            steps,
+            &Default::default(),
+        );
+    }
+    liploc_model::fused::set_enabled(true);
 }
 
 fn bench_on<B: AutodiffBackend>(
@@ -129,5 +140,6 @@ fn main() {
     bench("vit_nano", [64, 160], [32, 160], batch, 3);
     if std::env::var("LIPLOC_BENCH_QUICK").is_err() {
         bench("vit_small_patch16_224", [224, 224], [224, 224], 8, 2);
+        bench("resnet50", [224, 224], [224, 224], 8, 2);
     }
 }

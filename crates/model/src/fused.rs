@@ -1,0 +1,613 @@
+//! Fused CPU kernels for training: LayerNorm and BatchNorm (train mode), forward and
+//! backward each in one pass over contiguous rows or channels, as autodiff operations of
+//! their own. burn builds both from about ten broadcasting element-wise operations whose
+//! backward walks strided views; on the CPU training backend ([`CpuTrainBackend`]) these
+//! kernels replace them. Every other backend (CUDA, inference on the CPU, f16) takes
+//! burn's modules unchanged: the choice is made at run time by the backend's type, so the
+//! model code stays generic.
+
+use crate::{CpuBackend, CpuTrainBackend};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::nn::{BatchNorm, LayerNorm};
+use burn::tensor::backend::Backend;
+use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
+use rayon::prelude::*;
+use std::any::Any;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+static ENABLED: AtomicBool = AtomicBool::new(true);
+
+/// Turn the fused kernels off (burn's modules everywhere) or on again: for benchmarks
+/// that time both in one run.
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+fn enabled() -> bool {
+    ENABLED.load(Ordering::Relaxed)
+}
+
+/// `x` as a `U` when it is one (same type), else `x` back.
+fn downcast<T: 'static, U: 'static>(x: T) -> Result<U, T> {
+    let boxed: Box<dyn Any> = Box::new(x);
+    match boxed.downcast::<U>() {
+        Ok(u) => Ok(*u),
+        Err(boxed) => Err(*boxed.downcast::<T>().expect("the value's own type")),
+    }
+}
+
+/// `x` as the type it is known to be (a backend checked a moment before).
+fn same<T: 'static, U: 'static>(x: T) -> U {
+    downcast(x).unwrap_or_else(|_| unreachable!("the backend was matched before"))
+}
+
+type Ad = CpuTrainBackend;
+
+fn primitive<const D: usize>(t: Tensor<Ad, D>) -> burn::tensor::ops::FloatTensor<Ad> {
+    t.into_primitive().tensor()
+}
+
+fn contiguous_f32(t: &FlexTensor) -> Vec<f32> {
+    let c = t.to_contiguous();
+    c.as_slice::<f32>().expect("contiguous f32").to_vec()
+}
+
+fn flex(data: Vec<f32>, shape: Shape) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(data, shape))
+}
+
+/// `ln.forward(x)` (with `ln`'s epsilon, `eps`), fused on the CPU training backend.
+pub fn layer_norm<B: Backend, const D: usize>(
+    ln: &LayerNorm<B>,
+    x: Tensor<B, D>,
+    eps: f64,
+) -> Tensor<B, D> {
+    let fused = match (
+        downcast::<_, Tensor<Ad, D>>(x),
+        (ln as &dyn Any).downcast_ref(),
+    ) {
+        (Ok(x), Some(ln)) if x.dtype() == DType::F32 && enabled() => {
+            let ln: &LayerNorm<Ad> = ln;
+            match &ln.beta {
+                Some(beta) => Ok(fused_layer_norm(x, ln.gamma.val(), beta.val(), eps)),
+                None => Err(same::<_, Tensor<B, D>>(x)),
+            }
+        }
+        (Ok(x), _) => Err(same::<_, Tensor<B, D>>(x)),
+        (Err(x), _) => Err(x),
+    };
+    match fused {
+        Ok(y) => same(y),
+        Err(x) => ln.forward(x),
+    }
+}
+
+/// What the LayerNorm backward needs: the normalised input, 1/std per row, gamma.
+#[derive(Debug, Clone)]
+struct NormState {
+    xhat: Arc<Vec<f32>>,
+    rstd: Arc<Vec<f32>>,
+    gamma: Arc<Vec<f32>>,
+    shape: Shape,
+}
+
+#[derive(Debug)]
+struct LayerNormBackward;
+
+impl Backward<CpuBackend, 3> for LayerNormBackward {
+    type State = NormState;
+
+    fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let d = s.gamma.len();
+        let rows = dy.len() / d;
+        let mut dx = vec![0f32; dy.len()];
+        // Per row: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma.
+        dx.par_chunks_mut(d)
+            .zip(dy.par_chunks(d))
+            .zip(s.xhat.par_chunks(d))
+            .zip(s.rstd.par_iter())
+            .for_each(|(((dx, dy), xh), &r)| {
+                let (mut sg, mut sgx) = (0f32, 0f32);
+                for i in 0..d {
+                    let g = dy[i] * s.gamma[i];
+                    sg += g;
+                    sgx += g * xh[i];
+                }
+                let (mg, mgx) = (sg / d as f32, sgx / d as f32);
+                for i in 0..d {
+                    dx[i] = r * (dy[i] * s.gamma[i] - mg - xh[i] * mgx);
+                }
+            });
+        let (dgamma, dbeta) = column_sums(&dy, &s.xhat, rows, d);
+        let [px, pg, pb] = ops.parents;
+        if let Some(n) = px {
+            grads.register::<CpuBackend>(n.id, flex(dx, s.shape.clone()));
+        }
+        if let Some(n) = pg {
+            grads.register::<CpuBackend>(n.id, flex(dgamma, Shape::new([d])));
+        }
+        if let Some(n) = pb {
+            grads.register::<CpuBackend>(n.id, flex(dbeta, Shape::new([d])));
+        }
+    }
+}
+
+/// Over the rows of `dy` and `xhat` ([rows, d]): (sum of dy * xhat, sum of dy) per column.
+fn column_sums(dy: &[f32], xhat: &[f32], rows: usize, d: usize) -> (Vec<f32>, Vec<f32>) {
+    let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
+    dy.par_chunks(chunk * d)
+        .zip(xhat.par_chunks(chunk * d))
+        .map(|(dy, xh)| {
+            let (mut dg, mut db) = (vec![0f32; d], vec![0f32; d]);
+            for (dy, xh) in dy.chunks_exact(d).zip(xh.chunks_exact(d)) {
+                for i in 0..d {
+                    dg[i] += dy[i] * xh[i];
+                    db[i] += dy[i];
+                }
+            }
+            (dg, db)
+        })
+        .reduce(
+            || (vec![0f32; d], vec![0f32; d]),
+            |(mut a, mut b), (c, e)| {
+                a.iter_mut().zip(&c).for_each(|(a, c)| *a += c);
+                b.iter_mut().zip(&e).for_each(|(b, e)| *b += e);
+                (a, b)
+            },
+        )
+}
+
+fn fused_layer_norm<const D: usize>(
+    x: Tensor<Ad, D>,
+    gamma: Tensor<Ad, 1>,
+    beta: Tensor<Ad, 1>,
+    eps: f64,
+) -> Tensor<Ad, D> {
+    let (x, gamma, beta) = (primitive(x), primitive(gamma), primitive(beta));
+    let shape = x.primitive.layout().shape().clone();
+    let xs = contiguous_f32(&x.primitive);
+    let g = contiguous_f32(&gamma.primitive);
+    let b = contiguous_f32(&beta.primitive);
+    let d = g.len();
+    let rows = xs.len() / d;
+    let mut y = vec![0f32; xs.len()];
+    let mut xhat = vec![0f32; xs.len()];
+    let mut rstd = vec![0f32; rows];
+    y.par_chunks_mut(d)
+        .zip(xhat.par_chunks_mut(d))
+        .zip(rstd.par_iter_mut())
+        .zip(xs.par_chunks(d))
+        .for_each(|(((y, xh), r), x)| {
+            let mean = x.iter().sum::<f32>() / d as f32;
+            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            *r = 1.0 / (var + eps as f32).sqrt();
+            for i in 0..d {
+                xh[i] = (x[i] - mean) * *r;
+                y[i] = xh[i] * g[i] + b[i];
+            }
+        });
+    let out = flex(y, shape.clone());
+    let nodes = [x.node.clone(), gamma.node.clone(), beta.node.clone()];
+    let t = match LayerNormBackward
+        .prepare::<NoCheckpointing>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish(
+            NormState {
+                xhat: Arc::new(xhat),
+                rstd: Arc::new(rstd),
+                gamma: Arc::new(g),
+                shape,
+            },
+            out,
+        ),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+/// `bn.forward(x)` for `[N, C, H, W]`, fused on the CPU training backend: batch
+/// statistics (biased variance, as burn's), running statistics updated as burn does
+/// (`running * (1 - momentum) + batch * momentum`).
+pub fn batch_norm<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    let fused = match (
+        downcast::<_, Tensor<Ad, 4>>(x),
+        (bn as &dyn Any).downcast_ref(),
+    ) {
+        (Ok(x), Some(bn)) if x.dtype() == DType::F32 && enabled() => Ok(fused_batch_norm(bn, x)),
+        (Ok(x), _) => Err(same::<_, Tensor<B, 4>>(x)),
+        (Err(x), _) => Err(x),
+    };
+    match fused {
+        Ok(y) => same(y),
+        Err(x) => bn.forward(x),
+    }
+}
+
+#[derive(Debug)]
+struct BatchNormBackward;
+
+impl Backward<CpuBackend, 3> for BatchNormBackward {
+    type State = NormState;
+
+    fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let dims = s.shape.dims::<4>();
+        let (n, c, hw) = (dims[0], dims[1], dims[2] * dims[3]);
+        let m = (n * hw) as f32;
+        // Per channel, over N x H x W: the LayerNorm formula with the roles of rows and
+        // columns exchanged.
+        let sums: Vec<(f32, f32)> = (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                let (mut sd, mut sdx) = (0f32, 0f32);
+                for b in 0..n {
+                    let o = (b * c + ch) * hw;
+                    for (d, x) in dy[o..o + hw].iter().zip(&s.xhat[o..o + hw]) {
+                        sd += d;
+                        sdx += d * x;
+                    }
+                }
+                (sd, sdx)
+            })
+            .collect();
+        let mut dx = vec![0f32; dy.len()];
+        dx.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
+            let ch = plane % c;
+            let (sd, sdx) = sums[ch];
+            let (g, r) = (s.gamma[ch], s.rstd[ch]);
+            let o = plane * hw;
+            for (i, dx) in dx.iter_mut().enumerate() {
+                *dx = g * r * (dy[o + i] - sd / m - s.xhat[o + i] * sdx / m);
+            }
+        });
+        let [px, pg, pb] = ops.parents;
+        if let Some(node) = px {
+            grads.register::<CpuBackend>(node.id, flex(dx, s.shape.clone()));
+        }
+        if let Some(node) = pg {
+            let dg = sums.iter().map(|s| s.1).collect();
+            grads.register::<CpuBackend>(node.id, flex(dg, Shape::new([c])));
+        }
+        if let Some(node) = pb {
+            let db = sums.iter().map(|s| s.0).collect();
+            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([c])));
+        }
+    }
+}
+
+fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>) -> Tensor<Ad, 4> {
+    let device = x.device();
+    let [n, c, h, w] = x.dims();
+    let hw = h * w;
+    let m = (n * hw) as f32;
+    let (x, gamma, beta) = (
+        primitive(x),
+        primitive(bn.gamma.val()),
+        primitive(bn.beta.val()),
+    );
+    let shape = x.primitive.layout().shape().clone();
+    let xs = contiguous_f32(&x.primitive);
+    let g = contiguous_f32(&gamma.primitive);
+    let b = contiguous_f32(&beta.primitive);
+    let stats: Vec<(f32, f32)> = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let plane = |bi: usize| &xs[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
+            let mean = (0..n).map(|bi| plane(bi).iter().sum::<f32>()).sum::<f32>() / m;
+            let var = (0..n)
+                .map(|bi| {
+                    plane(bi)
+                        .iter()
+                        .map(|v| (v - mean) * (v - mean))
+                        .sum::<f32>()
+                })
+                .sum::<f32>()
+                / m;
+            (mean, var)
+        })
+        .collect();
+    let eps = bn.epsilon as f32;
+    let rstd: Vec<f32> = stats.iter().map(|&(_, v)| 1.0 / (v + eps).sqrt()).collect();
+    let mut y = vec![0f32; xs.len()];
+    let mut xhat = vec![0f32; xs.len()];
+    y.par_chunks_mut(hw)
+        .zip(xhat.par_chunks_mut(hw))
+        .enumerate()
+        .for_each(|(plane, (y, xh))| {
+            let ch = plane % c;
+            let (mean, r) = (stats[ch].0, rstd[ch]);
+            let x = &xs[plane * hw..(plane + 1) * hw];
+            for i in 0..hw {
+                xh[i] = (x[i] - mean) * r;
+                y[i] = xh[i] * g[ch] + b[ch];
+            }
+        });
+    // Running statistics, as burn updates them (outside the graph).
+    let mo = bn.momentum;
+    let update = |running: &burn::module::RunningState<Tensor<Ad, 1>>, batch: Vec<f32>| {
+        let old = running
+            .value_sync()
+            .into_data()
+            .convert::<f32>()
+            .to_vec::<f32>()
+            .expect("f32");
+        let new: Vec<f32> = old
+            .iter()
+            .zip(&batch)
+            .map(|(r, s)| r * (1.0 - mo) as f32 + s * mo as f32)
+            .collect();
+        running.update(Tensor::from_data(TensorData::new(new, [c]), &device));
+    };
+    update(&bn.running_mean, stats.iter().map(|s| s.0).collect());
+    update(&bn.running_var, stats.iter().map(|s| s.1).collect());
+
+    let out = flex(y, shape.clone());
+    let nodes = [x.node.clone(), gamma.node.clone(), beta.node.clone()];
+    let t = match BatchNormBackward
+        .prepare::<NoCheckpointing>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish(
+            NormState {
+                xhat: Arc::new(xhat),
+                rstd: Arc::new(rstd),
+                gamma: Arc::new(g),
+                shape,
+            },
+            out,
+        ),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+/// Multi-head self-attention from the fused qkv projection, in timm's layout: `qkv` is
+/// `[B, N, 3C]` holding q, k, v each as `H` heads of `C / H` (`reshape(B, N, 3, H, Dh)`),
+/// the result `[B, N, C]` with the heads side by side, `softmax(q k^T * Dh^-0.5) v`. On the
+/// CPU backends every head's products run on strided views of `qkv` (no permuted copies)
+/// and the backward is one pass per head; elsewhere `unfused` computes it.
+pub fn attention<B: Backend>(
+    qkv: Tensor<B, 3>,
+    heads: usize,
+    unfused: impl FnOnce(Tensor<B, 3>) -> Tensor<B, 3>,
+) -> Tensor<B, 3> {
+    if qkv.dtype() != DType::F32 || !enabled() {
+        return unfused(qkv);
+    }
+    let qkv = match downcast::<_, Tensor<Ad, 3>>(qkv) {
+        Ok(t) => return same(fused_attention(t, heads)),
+        Err(t) => t,
+    };
+    match downcast::<_, Tensor<CpuBackend, 3>>(qkv) {
+        Ok(t) => {
+            let [b, n, c3] = t.dims();
+            let data = contiguous_f32(&t.into_primitive().tensor());
+            let (out, _) = attention_forward(&data, [b, n, c3 / 3], heads, false);
+            let y = flex(out, Shape::new([b, n, c3 / 3]));
+            same(Tensor::<CpuBackend, 3>::from_primitive(
+                TensorPrimitive::Float(y),
+            ))
+        }
+        Err(t) => unfused(t),
+    }
+}
+
+/// `C = alpha * A B` for row-major views given by pointer offsets and row strides
+/// (column stride 1), or transposed (`*_t`: the view's rows are the matrix's columns).
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    c: &mut [f32],
+    rsc: usize,
+) {
+    // The last element each view reaches lies inside its slice.
+    assert!(m == 0 || k == 0 || (m - 1) * rsa + (k - 1) * csa < a.len());
+    assert!(k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len());
+    assert!(m == 0 || n == 0 || (m - 1) * rsc + n - 1 < c.len());
+    // SAFETY: the assertions above keep every element matrixmultiply reads or writes
+    // inside the slices; `c` is borrowed mutably, so nothing else aliases it.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            alpha,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            0.0,
+            c.as_mut_ptr(),
+            rsc as isize,
+            1,
+        );
+    }
+}
+
+fn softmax_rows(s: &mut [f32], n: usize) {
+    for row in s.chunks_exact_mut(n) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0f32;
+        for v in row.iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// The attention output `[B, N, C]` and, when `keep`, the probabilities `[B, H, N, N]`.
+fn attention_forward(
+    qkv: &[f32],
+    [b, n, c]: [usize; 3],
+    heads: usize,
+    keep: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let dh = c / heads;
+    let scale = (dh as f32).powf(-0.5);
+    let mut out = vec![0f32; b * n * c];
+    // The probabilities of every head (the backward needs them; without `keep` they are
+    // only scratch).
+    let mut probs = vec![0f32; b * heads * n * n];
+    out.par_chunks_mut(n * c)
+        .zip(probs.par_chunks_mut(heads * n * n))
+        .enumerate()
+        .for_each(|(bi, (out, p))| {
+            let x = &qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+            for h in 0..heads {
+                let s = &mut p[h * n * n..(h + 1) * n * n];
+                let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+                gemm(n, dh, n, scale, q, (3 * c, 1), k, (1, 3 * c), s, n);
+                softmax_rows(s, n);
+                gemm(
+                    n,
+                    n,
+                    dh,
+                    1.0,
+                    s,
+                    (n, 1),
+                    v,
+                    (3 * c, 1),
+                    &mut out[h * dh..],
+                    c,
+                );
+            }
+        });
+    if !keep {
+        probs = Vec::new();
+    }
+    (out, probs)
+}
+
+#[derive(Debug, Clone)]
+struct AttentionState {
+    qkv: Arc<Vec<f32>>,
+    probs: Arc<Vec<f32>>,
+    dims: [usize; 4],
+}
+
+#[derive(Debug)]
+struct AttentionBackward;
+
+impl Backward<CpuBackend, 1> for AttentionBackward {
+    type State = AttentionState;
+
+    fn backward(self, ops: Ops<AttentionState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let [b, n, c, heads] = s.dims;
+        let dh = c / heads;
+        let scale = (dh as f32).powf(-0.5);
+        let dout = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let mut dqkv = vec![0f32; b * n * 3 * c];
+        dqkv.par_chunks_mut(n * 3 * c)
+            .enumerate()
+            .for_each(|(bi, dx)| {
+                let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+                let go = &dout[bi * n * c..(bi + 1) * n * c];
+                let mut ds = vec![0f32; n * n];
+                for h in 0..heads {
+                    let p = &s.probs[(bi * heads + h) * n * n..(bi * heads + h + 1) * n * n];
+                    let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+                    let g = &go[h * dh..];
+                    // dV = P^T dO
+                    gemm(
+                        n,
+                        n,
+                        dh,
+                        1.0,
+                        p,
+                        (1, n),
+                        g,
+                        (c, 1),
+                        &mut dx[2 * c + h * dh..],
+                        3 * c,
+                    );
+                    // dP = dO V^T, then dS = P (dP - rowsum(dP P))
+                    gemm(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
+                    for (dsr, pr) in ds.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
+                        let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                        dsr.iter_mut()
+                            .zip(pr)
+                            .for_each(|(d, p)| *d = p * (*d - dot));
+                    }
+                    // dQ = scale dS K, dK = scale dS^T Q
+                    gemm(
+                        n,
+                        n,
+                        dh,
+                        scale,
+                        &ds,
+                        (n, 1),
+                        k,
+                        (3 * c, 1),
+                        &mut dx[h * dh..],
+                        3 * c,
+                    );
+                    gemm(
+                        n,
+                        n,
+                        dh,
+                        scale,
+                        &ds,
+                        (1, n),
+                        q,
+                        (3 * c, 1),
+                        &mut dx[c + h * dh..],
+                        3 * c,
+                    );
+                }
+            });
+        let [parent] = ops.parents;
+        if let Some(node) = parent {
+            grads.register::<CpuBackend>(node.id, flex(dqkv, Shape::new([b, n, 3 * c])));
+        }
+    }
+}
+
+fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
+    let [b, n, c3] = qkv.dims();
+    let c = c3 / 3;
+    let qkv = primitive(qkv);
+    let data = contiguous_f32(&qkv.primitive);
+    let tracked = AttentionBackward
+        .prepare::<NoCheckpointing>([qkv.node.clone()])
+        .compute_bound()
+        .stateful();
+    let t = match tracked {
+        OpsKind::Tracked(prep) => {
+            let (out, probs) = attention_forward(&data, [b, n, c], heads, true);
+            let state = AttentionState {
+                qkv: Arc::new(data),
+                probs: Arc::new(probs),
+                dims: [b, n, c, heads],
+            };
+            prep.finish(state, flex(out, Shape::new([b, n, c])))
+        }
+        OpsKind::UnTracked(prep) => {
+            let (out, _) = attention_forward(&data, [b, n, c], heads, false);
+            prep.finish(flex(out, Shape::new([b, n, c])))
+        }
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}

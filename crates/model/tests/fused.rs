@@ -1,0 +1,166 @@
+//! The fused LayerNorm and BatchNorm against burn's own modules on the CPU training
+//! backend, on random inputs: outputs, and the gradients of input, scale and shift under
+//! a random upstream gradient; and BatchNorm's running statistics.
+
+use burn::module::Param;
+use burn::nn::{BatchNormConfig, LayerNormConfig};
+use burn::tensor::{Distribution, Tensor};
+use liploc_model::fused::{batch_norm, layer_norm};
+use liploc_model::{CpuBackend, CpuTrainBackend as Ad};
+
+fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &str) {
+    let (a, b) = (
+        a.into_data().to_vec::<f32>().unwrap(),
+        b.into_data().to_vec::<f32>().unwrap(),
+    );
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst <= tol * scale,
+        "{what}: max difference {worst} (scale {scale})"
+    );
+}
+
+fn flat<const D: usize>(t: Tensor<CpuBackend, D>) -> Tensor<CpuBackend, 1> {
+    let n = t.shape().num_elements();
+    t.reshape([n])
+}
+
+#[test]
+fn layer_norm_matches_burn_in_values_and_gradients() {
+    let device = Default::default();
+    for (shape, eps) in [([2, 7, 48], 1e-6), ([3, 5, 33], 1e-5)] {
+        let d = shape[2];
+        let mut ln = LayerNormConfig::new(d)
+            .with_epsilon(eps)
+            .init::<Ad>(&device);
+        // Not the initial ones and zeros, so that their gradients matter.
+        ln.gamma = Param::from_tensor(Tensor::random([d], Distribution::Normal(1.0, 0.3), &device));
+        ln.beta = Some(Param::from_tensor(Tensor::random(
+            [d],
+            Distribution::Normal(0.0, 0.3),
+            &device,
+        )));
+        let x0 = Tensor::<Ad, 3>::random(shape, Distribution::Normal(0.5, 2.0), &device);
+        let up = Tensor::<Ad, 3>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+        let run = |fused: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fused {
+                layer_norm(&ln, x.clone(), eps)
+            } else {
+                ln.forward(x.clone())
+            };
+            let grads = (y.clone() * up.clone()).sum().backward();
+            (
+                y.inner(),
+                x.grad(&grads).unwrap(),
+                ln.gamma.val().grad(&grads).unwrap(),
+                ln.beta.as_ref().unwrap().val().grad(&grads).unwrap(),
+            )
+        };
+        let (a, b) = (run(true), run(false));
+        close(flat(a.0), flat(b.0), 1e-5, "y");
+        close(flat(a.1), flat(b.1), 1e-4, "dx");
+        close(a.2, b.2, 1e-4, "dgamma");
+        close(a.3, b.3, 1e-4, "dbeta");
+    }
+}
+
+#[test]
+fn batch_norm_matches_burn_in_values_gradients_and_running_statistics() {
+    let device = Default::default();
+    let c = 6;
+    let make = || {
+        let mut bn = BatchNormConfig::new(c).init::<Ad>(&device);
+        bn.gamma = Param::from_tensor(Tensor::random([c], Distribution::Normal(1.0, 0.3), &device));
+        bn.beta = Param::from_tensor(Tensor::random([c], Distribution::Normal(0.0, 0.3), &device));
+        bn
+    };
+    let bn = make();
+    let twin = bn.clone();
+    let shape = [3, c, 5, 7];
+    let x0 = Tensor::<Ad, 4>::random(shape, Distribution::Normal(-1.0, 3.0), &device);
+    let up = Tensor::<Ad, 4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+    let run = |fused: bool, bn: &burn::nn::BatchNorm<Ad>| {
+        let x = x0.clone().detach().require_grad();
+        let y = if fused {
+            batch_norm(bn, x.clone())
+        } else {
+            bn.forward(x.clone())
+        };
+        let grads = (y.clone() * up.clone()).sum().backward();
+        (
+            y.inner(),
+            x.grad(&grads).unwrap(),
+            bn.gamma.val().grad(&grads).unwrap(),
+            bn.beta.val().grad(&grads).unwrap(),
+        )
+    };
+    let (a, b) = (run(true, &bn), run(false, &twin));
+    close(flat(a.0), flat(b.0), 1e-5, "y");
+    close(flat(a.1), flat(b.1), 1e-4, "dx");
+    close(a.2, b.2, 1e-4, "dgamma");
+    close(a.3, b.3, 1e-4, "dbeta");
+    close(
+        bn.running_mean.value().inner(),
+        twin.running_mean.value().inner(),
+        1e-5,
+        "running mean",
+    );
+    close(
+        bn.running_var.value().inner(),
+        twin.running_var.value().inner(),
+        1e-5,
+        "running var",
+    );
+}
+
+#[test]
+fn other_backends_take_burns_modules() {
+    // Inference on the CPU (no autodiff): the same values as the module's.
+    let device = Default::default();
+    let ln = LayerNormConfig::new(8).init::<CpuBackend>(&device);
+    let x = Tensor::<CpuBackend, 2>::random([4, 8], Distribution::Normal(0.0, 1.0), &device);
+    close(
+        flat(layer_norm(&ln, x.clone(), 1e-5)),
+        flat(ln.forward(x)),
+        0.0,
+        "inference",
+    );
+}
+
+#[test]
+fn attention_matches_burn_in_values_and_gradients() {
+    use liploc_model::fused::attention;
+    use liploc_model::vit::attention_unfused;
+    let device = Default::default();
+    // (batch, tokens, width, heads): ViT-like, odd token counts, one head.
+    for (b, n, c, h) in [(2, 17, 24, 3), (3, 5, 16, 1), (1, 33, 32, 4)] {
+        let x0 = Tensor::<Ad, 3>::random([b, n, 3 * c], Distribution::Normal(0.0, 1.5), &device);
+        let up = Tensor::<Ad, 3>::random([b, n, c], Distribution::Normal(0.0, 1.0), &device);
+        let run = |fused: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fused {
+                attention(x.clone(), h, |_| {
+                    panic!("the CPU training backend is fused")
+                })
+            } else {
+                attention_unfused(x.clone(), h)
+            };
+            let grads = (y.clone() * up.clone()).sum().backward();
+            (y.inner(), x.grad(&grads).unwrap())
+        };
+        let (a, r) = (run(true), run(false));
+        close(flat(a.0), flat(r.0), 1e-5, "attention");
+        close(flat(a.1), flat(r.1), 1e-4, "d qkv");
+        // Inference on the CPU takes the fused forward too.
+        let xi = x0.clone().inner();
+        let yi = attention(xi.clone(), h, |_| panic!("the CPU backend is fused"));
+        close(flat(yi), flat(attention_unfused(xi, h)), 1e-5, "inference");
+    }
+}

@@ -1,0 +1,45 @@
+"""The training-step table of `make bench-vs-torch`: liploc's `cargo bench -p liploc-train
+--bench train_step` output and PyTorch's `bench_step.py` output (run one after the other
+on the same machine) side by side, with the ratio liploc / PyTorch per config. The last
+line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
+Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
+import re
+import sys
+
+STEP = re.compile(r"^(cpu|burn|pytorch)\s+(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+([\d.]+) s/step")
+
+
+def steps(path):
+    found, other = {}, []
+    for line in open(path):
+        m = STEP.match(line.strip())
+        if m:
+            who, arch, ch, cw, lh, lw, batch, sec = m.groups()
+            key = (arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))
+            found[(who, key)] = float(sec)
+        elif line.startswith(("data loader", "torch ", "threads")):
+            other.append(line.strip())
+    return found, other
+
+
+ours, ours_other = steps(sys.argv[1])
+theirs, theirs_other = steps(sys.argv[2])
+print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) |")
+print("| --- | --- | --- | --- | --- |")
+worst = 0.0
+for (who, key), sec in ours.items():
+    if who != "cpu":
+        continue
+    arch, sizes, batch = key
+    ref = theirs.get(("pytorch", key))
+    unfused = ours.get(("burn", key))
+    ratio = sec / ref if ref else None
+    if ratio is not None:
+        worst = max(worst, ratio)
+    print(f"| {arch}, {sizes}, batch {batch} | {sec:.3f} | {ref:.3f} | {ratio:.2f} |"
+          if ref else f"| {arch}, {sizes}, batch {batch} | {sec:.3f} | - | - |", end="")
+    print(f" {unfused:.3f} |" if unfused else " - |")
+for line in ours_other + theirs_other:
+    print(f"\n{line}", end="")
+print()
+print(f"worst liploc/PyTorch ratio: {worst:.2f}")
