@@ -12,7 +12,7 @@ use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::nn::{BatchNorm, LayerNorm};
+use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::tensor::backend::Backend;
 use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
 use rayon::prelude::*;
@@ -610,4 +610,305 @@ fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
         }
     };
     Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+/// [`gemm`] into a contiguous `m x n` output, its rows split across the worker threads.
+#[allow(clippy::too_many_arguments)]
+fn par_gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    strides_b: (usize, usize),
+    c: &mut [f32],
+) {
+    let threads = rayon::current_num_threads();
+    if threads == 1 || m < 2 || m * k * n < 1 << 18 {
+        return gemm(m, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
+    }
+    // A few row blocks per thread, so that uneven blocks even out.
+    let rows = m.div_ceil(2 * threads);
+    c.par_chunks_mut(rows * n).enumerate().for_each(|(i, c)| {
+        let r0 = i * rows;
+        gemm(
+            c.len() / n,
+            k,
+            n,
+            1.0,
+            &a[r0 * rsa..],
+            (rsa, csa),
+            b,
+            strides_b,
+            c,
+            n,
+        );
+    });
+}
+
+/// `l.forward(x)`: `x W + b` over the last axis; fused on the CPU backends (the three
+/// products of forward and backward as row-blocked sgemm over the worker threads, the
+/// bias added in the same pass), burn's module elsewhere.
+pub fn linear<B: Backend, const D: usize>(l: &Linear<B>, x: Tensor<B, D>) -> Tensor<B, D> {
+    if x.dtype() != DType::F32 || !enabled() || l.bias.is_none() {
+        return l.forward(x);
+    }
+    let x = match (
+        downcast::<_, Tensor<Ad, D>>(x),
+        (l as &dyn Any).downcast_ref(),
+    ) {
+        (Ok(x), Some(l)) => return same(fused_linear(l, x)),
+        (Ok(x), None) => same::<_, Tensor<B, D>>(x),
+        (Err(x), _) => x,
+    };
+    match (
+        downcast::<_, Tensor<CpuBackend, D>>(x),
+        (l as &dyn Any).downcast_ref(),
+    ) {
+        (Ok(x), Some(l)) => {
+            let l: &Linear<CpuBackend> = l;
+            let mut dims = x.dims();
+            let xs = contiguous_f32(&x.into_primitive().tensor());
+            let w = contiguous_f32(&l.weight.val().into_primitive().tensor());
+            let bias = contiguous_f32(
+                &l.bias
+                    .as_ref()
+                    .expect("a bias")
+                    .val()
+                    .into_primitive()
+                    .tensor(),
+            );
+            dims[D - 1] = bias.len();
+            let y = linear_forward(&xs, &w, &bias);
+            same(Tensor::<CpuBackend, D>::from_primitive(
+                TensorPrimitive::Float(flex(y, Shape::new(dims))),
+            ))
+        }
+        (Ok(x), None) => l.forward(same::<_, Tensor<B, D>>(x)),
+        (Err(x), _) => l.forward(x),
+    }
+}
+
+/// `x [M, in] W [in, out] + bias`.
+fn linear_forward(x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
+    let out = bias.len();
+    let d_in = w.len() / out;
+    let m = x.len() / d_in;
+    let mut y = vec![0f32; m * out];
+    par_gemm(m, d_in, out, x, (d_in, 1), w, (out, 1), &mut y);
+    y.par_chunks_mut(out)
+        .for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b));
+    y
+}
+
+#[derive(Debug, Clone)]
+struct LinearState {
+    x: Arc<Vec<f32>>,
+    w: Arc<Vec<f32>>,
+    x_shape: Shape,
+    d_out: usize,
+}
+
+#[derive(Debug)]
+struct LinearBackward;
+
+impl Backward<CpuBackend, 3> for LinearBackward {
+    type State = LinearState;
+
+    fn backward(self, ops: Ops<LinearState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let out = s.d_out;
+        let d_in = s.w.len() / out;
+        let m = s.x.len() / d_in;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let [px, pw, pb] = ops.parents;
+        if let Some(node) = px {
+            // dx = dy W^T
+            let mut dx = vec![0f32; m * d_in];
+            par_gemm(m, out, d_in, &dy, (out, 1), &s.w, (1, out), &mut dx);
+            grads.register::<CpuBackend>(node.id, flex(dx, s.x_shape.clone()));
+        }
+        if let Some(node) = pw {
+            // dW = x^T dy
+            let mut dw = vec![0f32; d_in * out];
+            par_gemm(d_in, m, out, &s.x, (1, d_in), &dy, (out, 1), &mut dw);
+            grads.register::<CpuBackend>(node.id, flex(dw, Shape::new([d_in, out])));
+        }
+        if let Some(node) = pb {
+            let ones = vec![1f32; m];
+            let mut db = vec![0f32; out];
+            gemm(1, m, out, 1.0, &ones, (m, 1), &dy, (out, 1), &mut db, out);
+            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([out])));
+        }
+    }
+}
+
+fn fused_linear<const D: usize>(l: &Linear<Ad>, x: Tensor<Ad, D>) -> Tensor<Ad, D> {
+    let mut dims = x.dims();
+    let (x, w) = (primitive(x), primitive(l.weight.val()));
+    let b = primitive(l.bias.as_ref().expect("a bias").val());
+    let x_shape = x.primitive.layout().shape().clone();
+    let xs = contiguous_f32(&x.primitive);
+    let ws = contiguous_f32(&w.primitive);
+    let bs = contiguous_f32(&b.primitive);
+    let y = linear_forward(&xs, &ws, &bs);
+    dims[D - 1] = bs.len();
+    let out = flex(y, Shape::new(dims));
+    let nodes = [x.node.clone(), w.node.clone(), b.node.clone()];
+    let t = match LinearBackward
+        .prepare::<NoCheckpointing>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish(
+            LinearState {
+                x: Arc::new(xs),
+                w: Arc::new(ws),
+                x_shape,
+                d_out: bs.len(),
+            },
+            out,
+        ),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+/// erf by a rational approximation in x^2 on [-4, 4] (erf is +-1 to f32 precision
+/// outside): only multiplications, additions and one division, so it vectorises; within
+/// 1e-6 of the exact function (tested).
+#[inline]
+fn erf_fast(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let mut p = -2.726_142_3e-10_f32;
+    for a in [
+        2.770_681_4e-8,
+        -2.101_024e-6,
+        -5.692_506_4e-5,
+        -7.349_906_3e-4,
+        -2.9546e-3,
+        -1.609_603_3e-2,
+    ] {
+        p = p * x2 + a;
+    }
+    let mut q = -1.456_607_2e-5_f32;
+    for b in [-2.133_740_6e-4, -1.682_827e-3, -7.373_329e-3, -1.426_474e-2] {
+        q = q * x2 + b;
+    }
+    x * p / q
+}
+
+/// Exact GELU, `x Phi(x)` (timm's and PyTorch's default), fused on the CPU backends.
+pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    if x.dtype() != DType::F32 || !enabled() {
+        return burn::tensor::activation::gelu(x);
+    }
+    let x = match downcast::<_, Tensor<Ad, D>>(x) {
+        Ok(x) => return same(fused_gelu(x)),
+        Err(x) => x,
+    };
+    match downcast::<_, Tensor<CpuBackend, D>>(x) {
+        Ok(x) => {
+            let shape = x.shape();
+            let mut v = contiguous_f32(&x.into_primitive().tensor());
+            v.par_chunks_mut(4096)
+                .for_each(|c| c.iter_mut().for_each(|x| *x = gelu_value(*x)));
+            same(Tensor::<CpuBackend, D>::from_primitive(
+                TensorPrimitive::Float(flex(v, shape)),
+            ))
+        }
+        Err(x) => burn::tensor::activation::gelu(x),
+    }
+}
+
+#[inline]
+fn gelu_value(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf_fast(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[derive(Debug)]
+struct GeluBackward;
+
+impl Backward<CpuBackend, 1> for GeluBackward {
+    type State = (Arc<Vec<f32>>, Shape);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, shape) = ops.state;
+        let mut dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        // d/dx x Phi(x) = Phi(x) + x phi(x)
+        let k = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+        dy.par_chunks_mut(4096)
+            .zip(x.par_chunks(4096))
+            .for_each(|(d, x)| {
+                for (d, &x) in d.iter_mut().zip(x) {
+                    let cdf = 0.5 * (1.0 + erf_fast(x * std::f32::consts::FRAC_1_SQRT_2));
+                    *d *= cdf + x * k * (-0.5 * x * x).exp();
+                }
+            });
+        let [parent] = ops.parents;
+        if let Some(node) = parent {
+            grads.register::<CpuBackend>(node.id, flex(dy, shape));
+        }
+    }
+}
+
+fn fused_gelu<const D: usize>(x: Tensor<Ad, D>) -> Tensor<Ad, D> {
+    let x = primitive(x);
+    let shape = x.primitive.layout().shape().clone();
+    let xs = contiguous_f32(&x.primitive);
+    let mut y = xs.clone();
+    y.par_chunks_mut(4096)
+        .for_each(|c| c.iter_mut().for_each(|v| *v = gelu_value(*v)));
+    let out = flex(y, shape.clone());
+    let t = match GeluBackward
+        .prepare::<NoCheckpointing>([x.node.clone()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((Arc::new(xs), shape), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fast_erf_is_within_1e6_of_the_exact_one() {
+        let mut worst = 0f64;
+        for i in -60_000..=60_000 {
+            let x = i as f64 * 1e-4;
+            let exact = libm_erf(x);
+            worst = worst.max((erf_fast(x as f32) as f64 - exact).abs());
+        }
+        assert!(worst < 1e-6, "max error {worst:e}");
+        assert_eq!(erf_fast(0.0), 0.0);
+        assert!((erf_fast(10.0) - 1.0).abs() < 1e-6);
+    }
+
+    /// erf by its Taylor series (|x| < 3) and its asymptotic continued fraction beyond,
+    /// in f64: an independent reference.
+    fn libm_erf(x: f64) -> f64 {
+        if x.abs() < 3.0 {
+            let (mut term, mut sum) = (x, x);
+            for n in 1..200 {
+                term *= -x * x / n as f64;
+                sum += term / (2 * n + 1) as f64;
+            }
+            2.0 / std::f64::consts::PI.sqrt() * sum
+        } else {
+            // erfc(x) = exp(-x^2) / sqrt(pi) * 1 / (x + 1/2 / (x + 1 / (x + 3/2 / (x + ...))))
+            let a = x.abs();
+            let mut f = a;
+            for k in (1..60).rev() {
+                f = a + (k as f64 / 2.0) / f;
+            }
+            let erfc = (-a * a).exp() / std::f64::consts::PI.sqrt() / f;
+            (1.0 - erfc).copysign(x)
+        }
+    }
 }

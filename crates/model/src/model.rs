@@ -61,7 +61,7 @@ impl<B: Backend> ImageEncoder<B> {
             _ => unreachable!("an encoder has a backbone"),
         };
         match &self.fc {
-            Some(fc) => fc.forward(features),
+            Some(fc) => crate::fused::linear(fc, features),
             None => features,
         }
     }
@@ -79,10 +79,11 @@ impl<B: Backend> ProjectionHead<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        let projected = self.projection.forward(x);
+        use crate::fused::{gelu, linear};
+        let projected = linear(&self.projection, x);
         let x = self
             .dropout
-            .forward(self.fc.forward(self.gelu.forward(projected.clone())));
+            .forward(linear(&self.fc, gelu(projected.clone())));
         // burn's LayerNorm default epsilon, which the head was built with.
         crate::fused::layer_norm(&self.layer_norm, x + projected, 1e-5)
     }

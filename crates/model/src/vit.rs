@@ -3,7 +3,7 @@
 //! class-token output). Field names follow timm's `state_dict` keys.
 
 use crate::config::VitConfig;
-use crate::fused::{attention, layer_norm};
+use crate::fused::{attention, gelu, layer_norm, linear};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -59,8 +59,8 @@ fn norm<B: Backend>(width: usize, device: &B::Device) -> LayerNorm<B> {
 impl<B: Backend> Attention<B> {
     fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
         let h = self.heads;
-        let out = attention(self.qkv.forward(x), h, |qkv| attention_unfused(qkv, h));
-        self.proj.forward(out)
+        let out = attention(linear(&self.qkv, x), h, |qkv| attention_unfused(qkv, h));
+        linear(&self.proj, out)
     }
 }
 
@@ -131,12 +131,8 @@ impl<B: Backend> Vit<B> {
         let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
         for blk in &self.blocks {
             x = x.clone() + blk.attn.forward(layer_norm(&blk.norm1, x, LN_EPS));
-            x = x.clone()
-                + blk.mlp.fc2.forward(
-                    blk.mlp
-                        .act
-                        .forward(blk.mlp.fc1.forward(layer_norm(&blk.norm2, x, LN_EPS))),
-                );
+            let hidden = linear(&blk.mlp.fc1, layer_norm(&blk.norm2, x.clone(), LN_EPS));
+            x = x + linear(&blk.mlp.fc2, gelu(hidden));
         }
         let x = layer_norm(&self.norm, x, LN_EPS);
         x.narrow(1, 0, 1).reshape([b, c])

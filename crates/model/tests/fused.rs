@@ -164,3 +164,70 @@ fn attention_matches_burn_in_values_and_gradients() {
         close(flat(yi), flat(attention_unfused(xi, h)), 1e-5, "inference");
     }
 }
+
+#[test]
+fn linear_and_gelu_match_burn_in_values_and_gradients() {
+    use burn::nn::LinearConfig;
+    use liploc_model::fused::{gelu, linear};
+    let device = Default::default();
+    // A 3-D input (tokens) and a 2-D one (pooled features), sizes off the SIMD widths.
+    let l3 = LinearConfig::new(37, 53).init::<Ad>(&device);
+    let x3 = Tensor::<Ad, 3>::random([3, 29, 37], Distribution::Normal(0.0, 2.0), &device);
+    let up3 = Tensor::<Ad, 3>::random([3, 29, 53], Distribution::Normal(0.0, 1.0), &device);
+    let run = |fused: bool| {
+        let x = x3.clone().detach().require_grad();
+        let y = if fused {
+            gelu(linear(&l3, x.clone()))
+        } else {
+            burn::tensor::activation::gelu(l3.forward(x.clone()))
+        };
+        let grads = (y.clone() * up3.clone()).sum().backward();
+        (
+            y.inner(),
+            x.grad(&grads).unwrap(),
+            l3.weight.val().grad(&grads).unwrap(),
+            l3.bias.as_ref().unwrap().val().grad(&grads).unwrap(),
+        )
+    };
+    let (a, b) = (run(true), run(false));
+    close(flat(a.0), flat(b.0), 1e-5, "gelu(linear)");
+    close(flat(a.1), flat(b.1), 1e-4, "dx");
+    close(flat(a.2), flat(b.2), 1e-4, "dW");
+    close(a.3, b.3, 1e-4, "db");
+    // Large enough to split the products across threads.
+    let l2 = LinearConfig::new(300, 257).init::<Ad>(&device);
+    let x2 = Tensor::<Ad, 2>::random([411, 300], Distribution::Normal(0.0, 1.0), &device);
+    let g = |fused: bool| {
+        let x = x2.clone().detach().require_grad();
+        let y = if fused {
+            linear(&l2, x.clone())
+        } else {
+            l2.forward(x.clone())
+        };
+        let grads = y.clone().powi_scalar(2).sum().backward();
+        (
+            y.inner(),
+            x.grad(&grads).unwrap(),
+            l2.weight.val().grad(&grads).unwrap(),
+        )
+    };
+    let (a, b) = (g(true), g(false));
+    close(flat(a.0), flat(b.0), 1e-5, "linear 2-D");
+    close(flat(a.1), flat(b.1), 1e-4, "dx 2-D");
+    close(flat(a.2), flat(b.2), 1e-4, "dW 2-D");
+    // Inference on the CPU.
+    let li = LinearConfig::new(37, 53).init::<CpuBackend>(&device);
+    let xi = x3.clone().inner();
+    close(
+        flat(linear(&li, xi.clone())),
+        flat(li.forward(xi.clone())),
+        1e-5,
+        "linear inference",
+    );
+    close(
+        flat(gelu(xi.clone())),
+        flat(burn::tensor::activation::gelu(xi)),
+        1e-5,
+        "gelu inference",
+    );
+}

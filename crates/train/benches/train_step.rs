@@ -15,6 +15,12 @@ use std::time::Instant;
 /// The CPU step with the fused kernels (liploc_model::fused), and, with
 /// LIPLOC_BENCH_UNFUSED=1, also without them (burn's modules) in the same run.
 fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps: usize) {
+    // LIPLOC_BENCH_ONLY=a,b: only these architectures (profiling one).
+    if let Ok(only) = std::env::var("LIPLOC_BENCH_ONLY") {
+        if !only.split(',').any(|a| a == arch) {
+            return;
+        }
+    }
     let unfused = std::env::var("LIPLOC_BENCH_UNFUSED").is_ok();
     for fused in [true, false] {
         if !fused && !unfused {
