@@ -12,7 +12,8 @@ use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::nn::{BatchNorm, LayerNorm, Linear};
+use burn::nn::conv::Conv2d;
+use burn::nn::{BatchNorm, LayerNorm, Linear, PaddingConfig2d};
 use burn::tensor::backend::Backend;
 use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
 use rayon::prelude::*;
@@ -909,6 +910,342 @@ mod tests {
             }
             let erfc = (-a * a).exp() / std::f64::consts::PI.sqrt() / f;
             (1.0 - erfc).copysign(x)
+        }
+    }
+}
+
+/// The geometry of a 2-D convolution (groups 1, dilation 1, symmetric padding).
+#[derive(Debug, Clone, Copy)]
+struct ConvGeometry {
+    cin: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: [usize; 2],
+    pad: [usize; 2],
+    ho: usize,
+    wo: usize,
+}
+
+impl ConvGeometry {
+    /// Rows of the unfolded input (`Cin * kh * kw`).
+    fn k(&self) -> usize {
+        self.cin * self.kh * self.kw
+    }
+    fn p(&self) -> usize {
+        self.ho * self.wo
+    }
+    /// A 1x1 convolution of stride 1 without padding reads the input as it is.
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == [1, 1] && self.pad == [0, 0]
+    }
+
+    /// `cols[K, P]` of one image `x[Cin, H, W]` (zeros where the kernel reaches the padding).
+    fn unfold(&self, x: &[f32], cols: &mut [f32]) {
+        let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
+        for c in 0..self.cin {
+            for i in 0..self.kh {
+                for j in 0..self.kw {
+                    let row = &mut cols[((c * self.kh + i) * self.kw + j) * p..][..p];
+                    for oy in 0..self.ho {
+                        let y = (oy * sh + i) as isize - ph as isize;
+                        let out = &mut row[oy * self.wo..(oy + 1) * self.wo];
+                        if y < 0 || y >= self.h as isize {
+                            out.fill(0.0);
+                            continue;
+                        }
+                        let src = &x[(c * self.h + y as usize) * self.w..][..self.w];
+                        for (ox, o) in out.iter_mut().enumerate() {
+                            let xx = (ox * sw + j) as isize - pw as isize;
+                            *o = if xx < 0 || xx >= self.w as isize {
+                                0.0
+                            } else {
+                                src[xx as usize]
+                            };
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The adjoint of [`ConvGeometry::unfold`]: `dx[Cin, H, W] += fold(dcols)`.
+    fn fold(&self, dcols: &[f32], dx: &mut [f32]) {
+        let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
+        for c in 0..self.cin {
+            for i in 0..self.kh {
+                for j in 0..self.kw {
+                    let row = &dcols[((c * self.kh + i) * self.kw + j) * p..][..p];
+                    for oy in 0..self.ho {
+                        let y = (oy * sh + i) as isize - ph as isize;
+                        if y < 0 || y >= self.h as isize {
+                            continue;
+                        }
+                        let dst = &mut dx[(c * self.h + y as usize) * self.w..][..self.w];
+                        for (ox, &g) in row[oy * self.wo..(oy + 1) * self.wo].iter().enumerate() {
+                            let xx = (ox * sw + j) as isize - pw as isize;
+                            if xx >= 0 && xx < self.w as isize {
+                                dst[xx as usize] += g;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The geometry of `conv` on an input of `dims`, when the fused kernel covers it.
+fn conv_geometry<B: Backend>(conv: &Conv2d<B>, [_, cin, h, w]: [usize; 4]) -> Option<ConvGeometry> {
+    let [kh, kw] = conv.kernel_size;
+    let pad = match conv.padding {
+        PaddingConfig2d::Valid => [0, 0],
+        PaddingConfig2d::Explicit(t, l, b, r) if t == b && l == r => [t, l],
+        _ => return None,
+    };
+    if conv.groups != 1 || conv.dilation != [1, 1] || h + 2 * pad[0] < kh || w + 2 * pad[1] < kw {
+        return None;
+    }
+    let [sh, sw] = conv.stride;
+    Some(ConvGeometry {
+        cin,
+        h,
+        w,
+        kh,
+        kw,
+        stride: [sh, sw],
+        pad,
+        ho: (h + 2 * pad[0] - kh) / sh + 1,
+        wo: (w + 2 * pad[1] - kw) / sw + 1,
+    })
+}
+
+/// `conv.forward(x)` for `[N, C, H, W]`: on the CPU backends an unfold (im2col) and one
+/// sgemm per image, images over the worker threads, and for training a backward of the
+/// same shape (the weight gradient summed over images, the input gradient folded back);
+/// burn's module elsewhere, and for grouped or dilated convolutions.
+pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    let geometry = conv_geometry(conv, x.dims());
+    let Some(g) = geometry.filter(|_| x.dtype() == DType::F32 && enabled()) else {
+        return conv.forward(x);
+    };
+    let x = match (
+        downcast::<_, Tensor<Ad, 4>>(x),
+        (conv as &dyn Any).downcast_ref(),
+    ) {
+        (Ok(x), Some(conv)) => return same(fused_conv2d(conv, x, g)),
+        (Ok(x), None) => same::<_, Tensor<B, 4>>(x),
+        (Err(x), _) => x,
+    };
+    match (
+        downcast::<_, Tensor<CpuBackend, 4>>(x),
+        (conv as &dyn Any).downcast_ref(),
+    ) {
+        (Ok(x), Some(conv)) => {
+            let conv: &Conv2d<CpuBackend> = conv;
+            let n = x.dims()[0];
+            let xs = contiguous_f32(&x.into_primitive().tensor());
+            let ws = contiguous_f32(&conv.weight.val().into_primitive().tensor());
+            let bias = conv
+                .bias
+                .as_ref()
+                .map(|b| contiguous_f32(&b.val().into_primitive().tensor()));
+            let cout = ws.len() / g.k();
+            let y = conv_forward(&xs, &ws, bias.as_deref(), n, cout, g);
+            same(Tensor::<CpuBackend, 4>::from_primitive(
+                TensorPrimitive::Float(flex(y, Shape::new([n, cout, g.ho, g.wo]))),
+            ))
+        }
+        (Ok(x), None) => conv.forward(same::<_, Tensor<B, 4>>(x)),
+        (Err(x), _) => conv.forward(x),
+    }
+}
+
+fn conv_forward(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    n: usize,
+    cout: usize,
+    g: ConvGeometry,
+) -> Vec<f32> {
+    let (k, p, image) = (g.k(), g.p(), g.cin * g.h * g.w);
+    let mut y = vec![0f32; n * cout * p];
+    y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
+        let xb = &x[b * image..(b + 1) * image];
+        let mut cols = Vec::new();
+        let cols: &[f32] = if g.is_pointwise() {
+            xb
+        } else {
+            cols.resize(k * p, 0.0);
+            g.unfold(xb, &mut cols);
+            &cols
+        };
+        gemm(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
+        if let Some(bias) = bias {
+            for (row, &bv) in y.chunks_exact_mut(p).zip(bias) {
+                row.iter_mut().for_each(|v| *v += bv);
+            }
+        }
+    });
+    y
+}
+
+#[derive(Debug, Clone)]
+struct ConvState {
+    x: Arc<Vec<f32>>,
+    w: Arc<Vec<f32>>,
+    n: usize,
+    cout: usize,
+    geometry: ConvGeometry,
+}
+
+#[derive(Debug)]
+struct ConvBackward;
+
+impl ConvBackward {
+    fn run(s: &ConvState, dy: &[f32], want_x: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let g = s.geometry;
+        let (k, p, cout, image) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w);
+        // Per image: dW += dy_b cols_b^T, dcols = W^T dy_b folded into dx_b (only when the
+        // input wants a gradient); the weight gradients of the threads summed at the end.
+        let mut dx = vec![0f32; s.n * image];
+        let (dw, db) = dx
+            .par_chunks_mut(image)
+            .enumerate()
+            .fold(
+                || {
+                    (
+                        vec![0f32; cout * k],
+                        vec![0f32; cout],
+                        Vec::new(),
+                        Vec::new(),
+                    )
+                },
+                |(mut dw, mut db, mut cols, mut dcols), (b, dxb)| {
+                    let xb = &s.x[b * image..(b + 1) * image];
+                    let dyb = &dy[b * cout * p..(b + 1) * cout * p];
+                    let colsb: &[f32] = if g.is_pointwise() {
+                        xb
+                    } else {
+                        cols.resize(k * p, 0.0);
+                        g.unfold(xb, &mut cols);
+                        &cols
+                    };
+                    let mut part = vec![0f32; cout * k];
+                    gemm(cout, p, k, 1.0, dyb, (p, 1), colsb, (1, p), &mut part, k);
+                    dw.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
+                    for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
+                        *d += row.iter().sum::<f32>();
+                    }
+                    if want_x {
+                        if g.is_pointwise() {
+                            gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
+                        } else {
+                            dcols.resize(k * p, 0.0);
+                            gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), &mut dcols, p);
+                            g.fold(&dcols, dxb);
+                        }
+                    }
+                    (dw, db, cols, dcols)
+                },
+            )
+            .map(|(dw, db, _, _)| (dw, db))
+            .reduce(
+                || (vec![0f32; cout * k], vec![0f32; cout]),
+                |(mut a, mut b), (c, d)| {
+                    a.iter_mut().zip(&c).for_each(|(a, c)| *a += c);
+                    b.iter_mut().zip(&d).for_each(|(b, d)| *b += d);
+                    (a, b)
+                },
+            );
+        (dx, dw, db)
+    }
+}
+
+impl Backward<CpuBackend, 3> for ConvBackward {
+    type State = ConvState;
+
+    fn backward(self, ops: Ops<ConvState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let g = s.geometry;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let [px, pw, pb] = ops.parents;
+        let (dx, dw, db) = Self::run(&s, &dy, px.is_some());
+        if let Some(node) = px {
+            grads.register::<CpuBackend>(node.id, flex(dx, Shape::new([s.n, g.cin, g.h, g.w])));
+        }
+        if let Some(node) = pw {
+            let shape = Shape::new([s.cout, g.cin, g.kh, g.kw]);
+            grads.register::<CpuBackend>(node.id, flex(dw, shape));
+        }
+        if let Some(node) = pb {
+            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([s.cout])));
+        }
+    }
+}
+
+fn fused_conv2d(conv: &Conv2d<Ad>, x: Tensor<Ad, 4>, g: ConvGeometry) -> Tensor<Ad, 4> {
+    let n = x.dims()[0];
+    let (x, w) = (primitive(x), primitive(conv.weight.val()));
+    let bias = conv.bias.as_ref().map(|b| primitive(b.val()));
+    let xs = contiguous_f32(&x.primitive);
+    let ws = contiguous_f32(&w.primitive);
+    let bs = bias.as_ref().map(|b| contiguous_f32(&b.primitive));
+    let cout = ws.len() / g.k();
+    let y = conv_forward(&xs, &ws, bs.as_deref(), n, cout, g);
+    let out = flex(y, Shape::new([n, cout, g.ho, g.wo]));
+    let (xn, wn) = (x.node.clone(), w.node.clone());
+    let state = |xs, ws| ConvState {
+        x: Arc::new(xs),
+        w: Arc::new(ws),
+        n,
+        cout,
+        geometry: g,
+    };
+    let t = if let Some(b) = &bias {
+        let bn = b.node.clone();
+        match ConvBackward
+            .prepare::<NoCheckpointing>([xn, wn, bn])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish(state(xs, ws), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    } else {
+        match ConvNoBiasBackward
+            .prepare::<NoCheckpointing>([xn, wn])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish(state(xs, ws), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+/// [`ConvBackward`] for a convolution without bias (two parents).
+#[derive(Debug)]
+struct ConvNoBiasBackward;
+
+impl Backward<CpuBackend, 2> for ConvNoBiasBackward {
+    type State = ConvState;
+
+    fn backward(self, ops: Ops<ConvState, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let g = s.geometry;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let [px, pw] = ops.parents;
+        let (dx, dw, _) = ConvBackward::run(&s, &dy, px.is_some());
+        if let Some(node) = px {
+            grads.register::<CpuBackend>(node.id, flex(dx, Shape::new([s.n, g.cin, g.h, g.w])));
+        }
+        if let Some(node) = pw {
+            let shape = Shape::new([s.cout, g.cin, g.kh, g.kw]);
+            grads.register::<CpuBackend>(node.id, flex(dw, shape));
         }
     }
 }

@@ -3,7 +3,7 @@
 //! class-token output). Field names follow timm's `state_dict` keys.
 
 use crate::config::VitConfig;
-use crate::fused::{attention, gelu, layer_norm, linear};
+use crate::fused::{attention, conv2d, gelu, layer_norm, linear};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -124,7 +124,7 @@ impl<B: Backend> Vit<B> {
 
     /// [B, 3, H, W] -> [B, width] (the class token after the final norm).
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
-        let patches = self.patch_embed.proj.forward(x); // [B, C, h, w]
+        let patches = conv2d(&self.patch_embed.proj, x); // [B, C, h, w]
         let [b, c, ph, pw] = patches.dims();
         let tokens = patches.reshape([b, c, ph * pw]).swap_dims(1, 2); // [B, N, C]
         let cls = self.cls_token.val().expand([b, 1, c]);

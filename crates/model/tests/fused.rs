@@ -2,7 +2,7 @@
 //! backend, on random inputs: outputs, and the gradients of input, scale and shift under
 //! a random upstream gradient; and BatchNorm's running statistics.
 
-use burn::module::Param;
+use burn::module::{AutodiffModule, Param};
 use burn::nn::{BatchNormConfig, LayerNormConfig};
 use burn::tensor::{Distribution, Tensor};
 use liploc_model::fused::{batch_norm, layer_norm};
@@ -230,4 +230,70 @@ fn linear_and_gelu_match_burn_in_values_and_gradients() {
         1e-5,
         "gelu inference",
     );
+}
+
+#[test]
+fn conv2d_matches_burn_in_values_and_gradients() {
+    use burn::nn::conv::Conv2dConfig;
+    use burn::nn::PaddingConfig2d;
+    use liploc_model::fused::conv2d;
+    let device = Default::default();
+    // (cin, cout, kernel, stride, padding, bias, input h x w): ResNet's 3x3, strided 3x3,
+    // pointwise, strided pointwise, the 7x7 stem, and ViT's patch embedding.
+    let cases = [
+        (5, 7, 3, 1, 1, false, [9, 11]),
+        (4, 6, 3, 2, 1, false, [10, 13]),
+        (6, 8, 1, 1, 0, false, [7, 5]),
+        (6, 8, 1, 2, 0, false, [7, 9]),
+        (3, 4, 7, 2, 3, false, [16, 18]),
+        (3, 10, 4, 4, 0, true, [12, 16]),
+    ];
+    for (cin, cout, k, s, p, bias, [h, w]) in cases {
+        let padding = if p == 0 {
+            PaddingConfig2d::Valid
+        } else {
+            PaddingConfig2d::Explicit(p, p, p, p)
+        };
+        let conv = Conv2dConfig::new([cin, cout], [k, k])
+            .with_stride([s, s])
+            .with_padding(padding)
+            .with_bias(bias)
+            .init::<Ad>(&device);
+        let x0 = Tensor::<Ad, 4>::random([3, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let out = conv.forward(x0.clone()).dims();
+        let up = Tensor::<Ad, 4>::random(out, Distribution::Normal(0.0, 1.0), &device);
+        let run = |fused: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fused {
+                conv2d(&conv, x.clone())
+            } else {
+                conv.forward(x.clone())
+            };
+            let grads = (y.clone() * up.clone()).sum().backward();
+            let db = conv.bias.as_ref().map(|b| b.val().grad(&grads).unwrap());
+            (
+                y.inner(),
+                x.grad(&grads).unwrap(),
+                conv.weight.val().grad(&grads).unwrap(),
+                db,
+            )
+        };
+        let (a, b) = (run(true), run(false));
+        let what = format!("{k}x{k} stride {s} pad {p}");
+        assert_eq!(a.0.dims(), b.0.dims(), "{what}");
+        close(flat(a.0), flat(b.0), 1e-5, &what);
+        close(flat(a.1), flat(b.1), 1e-4, &format!("dx {what}"));
+        close(flat(a.2), flat(b.2), 1e-4, &format!("dW {what}"));
+        if let (Some(x), Some(y)) = (a.3, b.3) {
+            close(x, y, 1e-4, &format!("db {what}"));
+        }
+        let inference = conv.valid();
+        let xi = x0.clone().inner();
+        close(
+            flat(conv2d(&inference, xi.clone())),
+            flat(inference.forward(xi)),
+            1e-5,
+            &format!("inference {what}"),
+        );
+    }
 }
