@@ -1,6 +1,6 @@
 # liploc: build, test, benchmark, the CPU demo, and the paper's tables from data-manifests/.
 #
-#   make demo                     synthetic town -> recall table (2 cores, about 20 minutes with the build)
+#   make demo                     synthetic town -> recall table (2 cores, about 15 minutes with the build)
 #   make test                     what CI runs
 #   make table-exp_large KITTI_ROOT=/data/kitti
 #   make tables-synthetic         every synthetic manifest, one combined table
@@ -67,12 +67,17 @@ bench-vs-torch: build
 	[ -f $(BENCH_VS_TORCH)/frames.mcap ] || { $(BIN)/liploc-synth --out $(BENCH_VS_TORCH)/synth --layout kitti360 \
 	  --sequences 0 --frame-count 300 -q && $(BIN)/liploc-preprocess --dataset kitti360 --root $(BENCH_VS_TORCH)/synth \
 	  --sequence 0 --camera-size 160x64 --out $(BENCH_VS_TORCH)/frames.mcap -q && rm -rf $(BENCH_VS_TORCH)/synth; }
-	LIPLOC_BENCH_UNFUSED=1 LIPLOC_BENCH_FRAMES=$(BENCH_VS_TORCH)/frames.mcap $(if $(QUICK),LIPLOC_BENCH_QUICK=1) \
-	  $(CARGO) bench -p liploc-train --bench train_step | tee $(BENCH_VS_TORCH)/liploc.txt
-	$(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) $(if $(QUICK),quick) | tee $(BENCH_VS_TORCH)/pytorch.txt
+	LIPLOC_BENCH_UNFUSED=1 LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) $(if $(QUICK),LIPLOC_BENCH_QUICK=1) \
+	  $(CARGO) bench -p liploc-train --bench train_step > $(BENCH_VS_TORCH)/liploc.txt \
+	  || { cat $(BENCH_VS_TORCH)/liploc.txt; exit 1; }
+	cat $(BENCH_VS_TORCH)/liploc.txt
+	$(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) $(if $(QUICK),quick) > $(BENCH_VS_TORCH)/pytorch.txt \
+	  || { cat $(BENCH_VS_TORCH)/pytorch.txt; exit 1; }
+	cat $(BENCH_VS_TORCH)/pytorch.txt
 	@echo
 	@$(PYTHON) scripts/torch-parity/speed_table.py $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt \
-	  | tee $(BENCH_VS_TORCH)/table.md
+	  > $(BENCH_VS_TORCH)/table.md
+	@cat $(BENCH_VS_TORCH)/table.md
 
 # The demo prints the build time and the pipeline time separately.
 demo:

@@ -15,7 +15,7 @@ ROUTE=${ROUTE:-3}
 STYLE=${STYLE:-downtown}
 BLOCKS=${BLOCKS:-5}
 MODEL=${MODEL:-resnet_nano}
-EPOCHS=${EPOCHS:-12}
+EPOCHS=${EPOCHS:-40}
 BATCH=${BATCH:-32}
 # Model input sizes, WxH like every image size in liploc.
 CAMERA_INPUT_SIZE=${CAMERA_INPUT_SIZE:-160x64}

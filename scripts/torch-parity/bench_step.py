@@ -72,20 +72,23 @@ def bench(name, camera, lidar, dims, batch, steps):
         opt.step()
 
     step()  # warm-up
-    t = time.perf_counter()
+    # The median step, as the Rust bench reports it.
+    times = []
     for _ in range(steps):
+        t = time.perf_counter()
         step()
-    per = (time.perf_counter() - t) / steps
+        times.append(time.perf_counter() - t)
+    per = sorted(times)[steps // 2]
     print(f"pytorch {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
           f"{per:7.3f} s/step, {batch / per:7.1f} pairs/s")
 
 
 print(f"torch {torch.__version__}, {threads} threads")
 quick = len(sys.argv) > 2 and sys.argv[2] == "quick"
-bench("resnet_micro", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 16), 16, 3)
-bench("resnet_nano", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 4), 16, 3)
-bench("vit_micro", (64, 160), (32, 160), (96, 4, 3, 8), 16, 3)
-bench("vit_nano", (64, 160), (32, 160), (32, 1, 2, 8), 16, 3)
+bench("resnet_micro", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 16), 16, 7)
+bench("resnet_nano", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 4), 16, 9)
+bench("vit_micro", (64, 160), (32, 160), (96, 4, 3, 8), 16, 7)
+bench("vit_nano", (64, 160), (32, 160), (32, 1, 2, 8), 16, 9)
 if not quick:
-    bench("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 8, 2)
-    bench("resnet50", (224, 224), (224, 224), ("resnet", [3, 4, 6, 3], 64), 8, 2)
+    bench("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 8, 3)
+    bench("resnet50", (224, 224), (224, 224), ("resnet", [3, 4, 6, 3], 64), 8, 3)

@@ -15,6 +15,7 @@ use burn::backend::flex::FlexTensor;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear, PaddingConfig2d};
 use burn::tensor::backend::Backend;
+use burn::tensor::ops::FloatTensor;
 use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
 use rayon::prelude::*;
 use std::any::Any;
@@ -49,8 +50,38 @@ fn same<T: 'static, U: 'static>(x: T) -> U {
 
 type Ad = CpuTrainBackend;
 
-fn primitive<const D: usize>(t: Tensor<Ad, D>) -> burn::tensor::ops::FloatTensor<Ad> {
+fn primitive<const D: usize>(t: Tensor<Ad, D>) -> FloatTensor<Ad> {
     t.into_primitive().tensor()
+}
+
+/// The output `out` of operation `op` on `parents`, recorded in the autodiff graph with
+/// the state its backward needs (built only when a parent wants a gradient).
+fn record<BO, const N: usize, const D: usize>(
+    op: BO,
+    parents: [&FloatTensor<Ad>; N],
+    out: FlexTensor,
+    state: impl FnOnce() -> BO::State,
+) -> Tensor<Ad, D>
+where
+    BO: Backward<CpuBackend, N>,
+{
+    let nodes = parents.map(|p| p.node.clone());
+    let t = match op
+        .prepare::<NoCheckpointing>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish(state(), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Tensor::from_primitive(TensorPrimitive::Float(t))
+}
+
+/// A CPU tensor of `data` in `shape`, as backend `B` (which is the CPU backend).
+fn cpu_tensor<B: Backend, const D: usize>(data: Vec<f32>, shape: Shape) -> Tensor<B, D> {
+    same(Tensor::<CpuBackend, D>::from_primitive(
+        TensorPrimitive::Float(flex(data, shape)),
+    ))
 }
 
 fn contiguous_f32(t: &FlexTensor) -> Vec<f32> {
@@ -195,24 +226,12 @@ fn fused_layer_norm<const D: usize>(
             }
         });
     let out = flex(y, shape.clone());
-    let nodes = [x.node.clone(), gamma.node.clone(), beta.node.clone()];
-    let t = match LayerNormBackward
-        .prepare::<NoCheckpointing>(nodes)
-        .compute_bound()
-        .stateful()
-    {
-        OpsKind::Tracked(prep) => prep.finish(
-            NormState {
-                xhat: Arc::new(xhat),
-                rstd: Arc::new(rstd),
-                gamma: Arc::new(g),
-                shape,
-            },
-            out,
-        ),
-        OpsKind::UnTracked(prep) => prep.finish(out),
-    };
-    Tensor::from_primitive(TensorPrimitive::Float(t))
+    record(LayerNormBackward, [&x, &gamma, &beta], out, || NormState {
+        xhat: Arc::new(xhat),
+        rstd: Arc::new(rstd),
+        gamma: Arc::new(g),
+        shape,
+    })
 }
 
 /// `bn.forward(x)` for `[N, C, H, W]`, fused on the CPU training backend: batch
@@ -353,24 +372,12 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>) -> Tensor<Ad, 4> {
     update(&bn.running_var, stats.iter().map(|s| s.1).collect());
 
     let out = flex(y, shape.clone());
-    let nodes = [x.node.clone(), gamma.node.clone(), beta.node.clone()];
-    let t = match BatchNormBackward
-        .prepare::<NoCheckpointing>(nodes)
-        .compute_bound()
-        .stateful()
-    {
-        OpsKind::Tracked(prep) => prep.finish(
-            NormState {
-                xhat: Arc::new(xhat),
-                rstd: Arc::new(rstd),
-                gamma: Arc::new(g),
-                shape,
-            },
-            out,
-        ),
-        OpsKind::UnTracked(prep) => prep.finish(out),
-    };
-    Tensor::from_primitive(TensorPrimitive::Float(t))
+    record(BatchNormBackward, [&x, &gamma, &beta], out, || NormState {
+        xhat: Arc::new(xhat),
+        rstd: Arc::new(rstd),
+        gamma: Arc::new(g),
+        shape,
+    })
 }
 
 /// Multi-head self-attention from the fused qkv projection, in timm's layout: `qkv` is
@@ -395,10 +402,7 @@ pub fn attention<B: Backend>(
             let [b, n, c3] = t.dims();
             let data = contiguous_f32(&t.into_primitive().tensor());
             let (out, _) = attention_forward(&data, [b, n, c3 / 3], heads, false);
-            let y = flex(out, Shape::new([b, n, c3 / 3]));
-            same(Tensor::<CpuBackend, 3>::from_primitive(
-                TensorPrimitive::Float(y),
-            ))
+            cpu_tensor(out, Shape::new([b, n, c3 / 3]))
         }
         Err(t) => unfused(t),
     }
@@ -591,26 +595,14 @@ fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
     let c = c3 / 3;
     let qkv = primitive(qkv);
     let data = contiguous_f32(&qkv.primitive);
-    let tracked = AttentionBackward
-        .prepare::<NoCheckpointing>([qkv.node.clone()])
-        .compute_bound()
-        .stateful();
-    let t = match tracked {
-        OpsKind::Tracked(prep) => {
-            let (out, probs) = attention_forward(&data, [b, n, c], heads, true);
-            let state = AttentionState {
-                qkv: Arc::new(data),
-                probs: Arc::new(probs),
-                dims: [b, n, c, heads],
-            };
-            prep.finish(state, flex(out, Shape::new([b, n, c])))
-        }
-        OpsKind::UnTracked(prep) => {
-            let (out, _) = attention_forward(&data, [b, n, c], heads, false);
-            prep.finish(flex(out, Shape::new([b, n, c])))
-        }
-    };
-    Tensor::from_primitive(TensorPrimitive::Float(t))
+    // The probabilities are kept for the backward (training is the tracked case).
+    let (out, probs) = attention_forward(&data, [b, n, c], heads, true);
+    let out = flex(out, Shape::new([b, n, c]));
+    record(AttentionBackward, [&qkv], out, || AttentionState {
+        qkv: Arc::new(data),
+        probs: Arc::new(probs),
+        dims: [b, n, c, heads],
+    })
 }
 
 /// [`gemm`] into a contiguous `m x n` output, its rows split across the worker threads.
@@ -682,9 +674,7 @@ pub fn linear<B: Backend, const D: usize>(l: &Linear<B>, x: Tensor<B, D>) -> Ten
             );
             dims[D - 1] = bias.len();
             let y = linear_forward(&xs, &w, &bias);
-            same(Tensor::<CpuBackend, D>::from_primitive(
-                TensorPrimitive::Float(flex(y, Shape::new(dims))),
-            ))
+            cpu_tensor(y, Shape::new(dims))
         }
         (Ok(x), None) => l.forward(same::<_, Tensor<B, D>>(x)),
         (Err(x), _) => l.forward(x),
@@ -756,24 +746,13 @@ fn fused_linear<const D: usize>(l: &Linear<Ad>, x: Tensor<Ad, D>) -> Tensor<Ad, 
     let y = linear_forward(&xs, &ws, &bs);
     dims[D - 1] = bs.len();
     let out = flex(y, Shape::new(dims));
-    let nodes = [x.node.clone(), w.node.clone(), b.node.clone()];
-    let t = match LinearBackward
-        .prepare::<NoCheckpointing>(nodes)
-        .compute_bound()
-        .stateful()
-    {
-        OpsKind::Tracked(prep) => prep.finish(
-            LinearState {
-                x: Arc::new(xs),
-                w: Arc::new(ws),
-                x_shape,
-                d_out: bs.len(),
-            },
-            out,
-        ),
-        OpsKind::UnTracked(prep) => prep.finish(out),
-    };
-    Tensor::from_primitive(TensorPrimitive::Float(t))
+    let d_out = bs.len();
+    record(LinearBackward, [&x, &w, &b], out, || LinearState {
+        x: Arc::new(xs),
+        w: Arc::new(ws),
+        x_shape,
+        d_out,
+    })
 }
 
 /// erf by a rational approximation in x^2 on [-4, 4] (erf is +-1 to f32 precision
@@ -816,9 +795,7 @@ pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
             let mut v = contiguous_f32(&x.into_primitive().tensor());
             v.par_chunks_mut(4096)
                 .for_each(|c| c.iter_mut().for_each(|x| *x = gelu_value(*x)));
-            same(Tensor::<CpuBackend, D>::from_primitive(
-                TensorPrimitive::Float(flex(v, shape)),
-            ))
+            cpu_tensor(v, shape)
         }
         Err(x) => burn::tensor::activation::gelu(x),
     }
@@ -863,15 +840,7 @@ fn fused_gelu<const D: usize>(x: Tensor<Ad, D>) -> Tensor<Ad, D> {
     y.par_chunks_mut(4096)
         .for_each(|c| c.iter_mut().for_each(|v| *v = gelu_value(*v)));
     let out = flex(y, shape.clone());
-    let t = match GeluBackward
-        .prepare::<NoCheckpointing>([x.node.clone()])
-        .compute_bound()
-        .stateful()
-    {
-        OpsKind::Tracked(prep) => prep.finish((Arc::new(xs), shape), out),
-        OpsKind::UnTracked(prep) => prep.finish(out),
-    };
-    Tensor::from_primitive(TensorPrimitive::Float(t))
+    record(GeluBackward, [&x], out, || (Arc::new(xs), shape))
 }
 
 #[cfg(test)]
@@ -1053,9 +1022,7 @@ pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
                 .map(|b| contiguous_f32(&b.val().into_primitive().tensor()));
             let cout = ws.len() / g.k();
             let y = conv_forward(&xs, &ws, bias.as_deref(), n, cout, g);
-            same(Tensor::<CpuBackend, 4>::from_primitive(
-                TensorPrimitive::Float(flex(y, Shape::new([n, cout, g.ho, g.wo]))),
-            ))
+            cpu_tensor(y, Shape::new([n, cout, g.ho, g.wo]))
         }
         (Ok(x), None) => conv.forward(same::<_, Tensor<B, 4>>(x)),
         (Err(x), _) => conv.forward(x),
@@ -1196,35 +1163,17 @@ fn fused_conv2d(conv: &Conv2d<Ad>, x: Tensor<Ad, 4>, g: ConvGeometry) -> Tensor<
     let cout = ws.len() / g.k();
     let y = conv_forward(&xs, &ws, bs.as_deref(), n, cout, g);
     let out = flex(y, Shape::new([n, cout, g.ho, g.wo]));
-    let (xn, wn) = (x.node.clone(), w.node.clone());
-    let state = |xs, ws| ConvState {
+    let state = || ConvState {
         x: Arc::new(xs),
         w: Arc::new(ws),
         n,
         cout,
         geometry: g,
     };
-    let t = if let Some(b) = &bias {
-        let bn = b.node.clone();
-        match ConvBackward
-            .prepare::<NoCheckpointing>([xn, wn, bn])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => prep.finish(state(xs, ws), out),
-            OpsKind::UnTracked(prep) => prep.finish(out),
-        }
-    } else {
-        match ConvNoBiasBackward
-            .prepare::<NoCheckpointing>([xn, wn])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => prep.finish(state(xs, ws), out),
-            OpsKind::UnTracked(prep) => prep.finish(out),
-        }
-    };
-    Tensor::from_primitive(TensorPrimitive::Float(t))
+    match &bias {
+        Some(b) => record(ConvBackward, [&x, &w, b], out, state),
+        None => record(ConvNoBiasBackward, [&x, &w], out, state),
+    }
 }
 
 /// [`ConvBackward`] for a convolution without bias (two parents).

@@ -1,5 +1,6 @@
 //! One training step (forward both encoders, loss, backward, AdamW on the three groups)
-//! for ViT-S @224 batch 8 and the small configs, in pairs/s; and the data loader alone.
+//! for ViT-S and ResNet-50 @224 batch 8 and the small configs, the median of several
+//! steps, in s/step and pairs/s; and the data loader alone.
 //! `cargo bench -p liploc-train` (ViT-S takes a while on 2 cores; LIPLOC_BENCH_QUICK=1
 //! skips it). Built with `--features cuda` and run with LIPLOC_BENCH_DEVICE=cuda, it times
 //! ViT-S @224 at batch 32 on the GPU in f32 and bf16 instead.
@@ -72,11 +73,15 @@ fn bench_on<B: AutodiffBackend>(
     };
     let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head];
     (model, _) = step(model, &mut opt, &mc, &b, lrs, device); // warm-up
-    let t = Instant::now();
+                                                              // The median step: this machine's other load comes and goes.
+    let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
+        let t = Instant::now();
         (model, _) = step(model, &mut opt, &mc, &b, lrs, device);
+        times.push(t.elapsed().as_secs_f64());
     }
-    let per = t.elapsed().as_secs_f64() / steps as f64;
+    times.sort_by(f64::total_cmp);
+    let per = times[steps / 2];
     println!("{label:<5} {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {per:>7.3} s/step, {:>7.1} pairs/s", batch as f64 / per);
 }
 
@@ -140,12 +145,12 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(16);
-    bench("resnet_micro", [64, 160], [32, 160], batch, 3);
-    bench("resnet_nano", [64, 160], [32, 160], batch, 3);
-    bench("vit_micro", [64, 160], [32, 160], batch, 3);
-    bench("vit_nano", [64, 160], [32, 160], batch, 3);
+    bench("resnet_micro", [64, 160], [32, 160], batch, 7);
+    bench("resnet_nano", [64, 160], [32, 160], batch, 9);
+    bench("vit_micro", [64, 160], [32, 160], batch, 7);
+    bench("vit_nano", [64, 160], [32, 160], batch, 9);
     if std::env::var("LIPLOC_BENCH_QUICK").is_err() {
-        bench("vit_small_patch16_224", [224, 224], [224, 224], 8, 2);
-        bench("resnet50", [224, 224], [224, 224], 8, 2);
+        bench("vit_small_patch16_224", [224, 224], [224, 224], 8, 3);
+        bench("resnet50", [224, 224], [224, 224], 8, 3);
     }
 }
