@@ -51,10 +51,13 @@ check-manifests:
 
 # Numeric parity with PyTorch + timm (needs torch, timm and safetensors in $(PYTHON)):
 # timm .pth checkpoints into our backbones, a release-layout best.pth into our model,
-# and our exports back into PyTorch with strict loading.
+# and our exports back into PyTorch with strict loading; one full training step against
+# PyTorch's (loss and every updated parameter).
 torch-parity:
 	$(CARGO) build --release -p liploc-model --example torch_parity
-	$(PYTHON) scripts/torch-parity/check.py target/release/examples/torch_parity $(WORK)/torch-parity
+	$(CARGO) build --release -p liploc-train --example step_parity
+	$(PYTHON) scripts/torch-parity/check.py target/release/examples/torch_parity $(WORK)/torch-parity \
+	  target/release/examples/step_parity
 
 # The training step of liploc and of PyTorch + timm, one after the other on this machine
 # with as many threads each (PYTHON: a Python with torch and timm; QUICK=1: the small

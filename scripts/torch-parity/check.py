@@ -8,9 +8,14 @@ Needs torch, timm and safetensors in the Python that runs it; nothing is downloa
      heads), saved by torch.save, loads into ours and gives the same embeddings;
   3. our release export (.safetensors, and .pth through torch.load with weights_only)
      loads into that PyTorch model with strict=True and gives our embeddings;
-  4. parameter counts of the ViT-S and ResNet-50 pairs equal the ones our tests assert.
-Usage: check.py PATH/TO/torch_parity WORKDIR
+  4. parameter counts of the ViT-S and ResNet-50 pairs equal the ones our tests assert;
+  5. one full training step (forward, InfoNCE with the learnable logit scale, backward,
+     AdamW with the three groups) on the same weights and batch gives the loss and every
+     updated parameter of PyTorch + timm within 1e-4 relative (liploc's CPU training
+     backend, with its fused kernels).
+Usage: check.py PATH/TO/torch_parity WORKDIR [PATH/TO/step_parity]
 """
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import timm
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
@@ -172,6 +177,84 @@ for name, fc, want in [("vit_small_patch16_224", 384, 46_089_984),
     print(f"{'ok  ' if ok else 'FAIL'} {name} pair parameters: timm {got:,}, ours {want:,}")
     if not ok:
         failures.append(f"{name} parameters")
+
+
+# 5. one training step
+def step_check(step_bin):
+    model = perturb(Release(cam, lid)).train()
+    for m in model.modules():
+        if isinstance(m, nn.Dropout):
+            m.p = 0.0  # dropout masks cannot match across frameworks; the Rust side sets 0 too
+    model.logit_scale = nn.Parameter(torch.full((1,), math.log(1 / 0.07)))
+    save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
+              str(WORK / "step.before.safetensors"))
+    xc, xl = torch.randn(4, 3, *cam), torch.randn(4, 3, *lid)
+    xc.numpy().astype("<f4").tofile(WORK / "step.camera.in.bin")
+    xl.numpy().astype("<f4").tofile(WORK / "step.lidar.in.bin")
+    lrs = (1e-4, 2e-4, 5e-4)
+    subprocess.run([step_bin, "vit_micro", "x".join(map(str, cam)), "x".join(map(str, lid)),
+                    WORK / "step.before.safetensors", WORK / "step.camera.in.bin",
+                    WORK / "step.lidar.in.bin", *map(str, lrs), WORK], check=True)
+    heads = [*model.projection_camera.parameters(), *model.projection_lidar.parameters(),
+             model.logit_scale]
+    opt = torch.optim.AdamW([
+        {"params": model.encoder_camera.parameters(), "lr": lrs[0], "weight_decay": 0.0},
+        {"params": model.encoder_lidar.parameters(), "lr": lrs[1], "weight_decay": 0.0},
+        {"params": heads, "lr": lrs[2], "weight_decay": 1e-3},
+    ], betas=(0.9, 0.999), eps=1e-8)
+    before = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    c, l = model.embed(xc, xl)
+    c, l = nn.functional.normalize(c, dim=-1), nn.functional.normalize(l, dim=-1)
+    logits = model.logit_scale.exp().clamp(max=100) * l @ c.t()
+    target = torch.arange(len(xc))
+    loss = (nn.functional.cross_entropy(logits, target)
+            + nn.functional.cross_entropy(logits.t(), target)) / 2
+    opt.zero_grad()
+    loss.backward()
+    grads = {name: p.grad.detach().clone().numpy() for name, p in model.named_parameters()}
+    opt.step()
+    ours_loss = float((WORK / "loss.txt").read_text())
+    d = abs(ours_loss - loss.item()) / abs(loss.item())
+    ok = d < 1e-4
+    print(f"{'ok  ' if ok else 'FAIL'} training step: loss {ours_loss:.6f} vs {loss.item():.6f}, relative difference {d:.2e}")
+    if not ok:
+        failures.append("training step loss")
+    after = load_file(str(WORK / "after.safetensors"))
+    # Adam's first step moves each weight by about lr * g / (|g| + eps): where PyTorch's
+    # gradient is below 1e-6 (100 eps, or zero in exact arithmetic, as for the key biases,
+    # which softmax ignores), the step is set by rounding noise in either framework, and
+    # those weights are counted and compared at the scale of lr instead.
+    worst, worst_update, tiny, tiny_worst = (0.0, ""), (0.0, ""), 0, 0.0
+    lr_of = {"encoder_camera": lrs[0], "encoder_lidar": lrs[1]}
+    for k, ref in model.state_dict().items():
+        ours = after[k].reshape(ref.shape).numpy().ravel()
+        ref, old = ref.detach().numpy().ravel(), before[k].numpy().ravel()
+        small = np.abs(grads[k].ravel()) < 1e-6
+        lr = lr_of.get(k.split(".")[0], lrs[2])
+        tiny += int(small.sum())
+        if small.any():
+            tiny_worst = max(tiny_worst, float(np.abs(ours - ref)[small].max() / lr))
+        ours, ref, old = ours[~small], ref[~small], old[~small]
+        if len(ref) == 0:
+            continue
+        worst = max(worst, (rel_diff(ours, ref), k))
+        moved = ref - old
+        if np.abs(moved).max() > 0:
+            worst_update = max(worst_update, (rel_diff(ours - old, moved), k))
+    total = sum(v.size for v in grads.values())
+    ok = worst[0] < 1e-4 and len(after) == len(before)
+    print(f"{'ok  ' if ok else 'FAIL'} training step: {len(after)} parameters after the update, "
+          f"max relative difference {worst[0]:.2e} ({worst[1]}); of the updates themselves "
+          f"{worst_update[0]:.2e} ({worst_update[1]}); {tiny} of {total} weights with |grad| "
+          f"< 1e-6 differ by at most {tiny_worst:.2f} lr (learning rates {lrs})")
+    if not ok:
+        failures.append("training step parameters")
+
+
+if len(sys.argv) > 3:
+    step_check(sys.argv[3])
+else:
+    print("skip training step: no step_parity binary given (make torch-parity passes it)")
 
 print(f"torch {torch.__version__}, timm {timm.__version__}")
 if failures:
