@@ -119,6 +119,43 @@ pub fn remove_stale_temporaries(dir: &Path, prefix: &str) {
     }
 }
 
+/// A fresh, empty directory beside `dest` (`.<name>.tmp-<pid>`, in `dest`'s parent, which
+/// is created) to build an output in before [`replace_dir`] moves it into place; what
+/// killed runs left there before is removed first.
+pub fn fresh_dir_beside(dest: &Path) -> Result<PathBuf> {
+    let name = dest
+        .file_name()
+        .ok_or_else(|| Error::Usage(format!("not a directory path: {}", dest.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let parent = dest
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    let prefix = format!(".{name}.tmp-");
+    remove_stale_temporaries(parent, &prefix);
+    let tmp = parent.join(format!("{prefix}{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    Ok(tmp)
+}
+
+/// Whether `dir` is a directory whose `record` (a JSON file) names a `format` of the
+/// family `format_name` (`name/N`): a previous output of that stage, which it may replace.
+pub fn holds_format(dir: &Path, record: &str, format_name: &str) -> bool {
+    dir.is_dir()
+        && std::fs::read_to_string(dir.join(record))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| {
+                v["format"]
+                    .as_str()
+                    .map(|f| f.starts_with(&format!("{format_name}/")))
+            })
+            .unwrap_or(false)
+}
+
 /// Put the finished directory `new` at `dest`, replacing what is there: the old one is
 /// renamed aside, the new one renamed in, then the old one removed, so that at every
 /// instant `dest` is either the old complete directory or the new one (a crash between
@@ -156,6 +193,26 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fresh_dirs_sit_beside_their_destination_and_formats_are_recognised() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("sub/report");
+        let tmp = fresh_dir_beside(&dest).unwrap();
+        assert_eq!(tmp.parent(), dest.parent());
+        assert!(tmp.is_dir() && std::fs::read_dir(&tmp).unwrap().next().is_none());
+        let name = tmp.file_name().unwrap().to_string_lossy().into_owned();
+        assert_eq!(name, format!(".report.tmp-{}", std::process::id()));
+        std::fs::write(tmp.join("r.json"), r#"{"format": "liploc.report/1"}"#).unwrap();
+        assert!(holds_format(&tmp, "r.json", "liploc.report"));
+        assert!(!holds_format(&tmp, "r.json", "liploc.rep"));
+        assert!(!holds_format(&tmp, "missing.json", "liploc.report"));
+        assert!(!holds_format(
+            &tmp.join("r.json"),
+            "r.json",
+            "liploc.report"
+        ));
+    }
 
     #[test]
     fn commit_makes_file_visible_and_drop_leaves_nothing() {

@@ -242,16 +242,7 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
         return Ok(());
     }
     let report = out.join("report.json");
-    let is_report = out.is_dir()
-        && std::fs::read_to_string(&report)
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|v| {
-                v["format"]
-                    .as_str()
-                    .map(|f| f.starts_with("liploc.report/"))
-            })
-            .unwrap_or(false);
+    let is_report = liploc_core::atomic::holds_format(out, "report.json", "liploc.report");
     if is_report {
         return Ok(());
     }
@@ -397,29 +388,7 @@ fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
         tool_version: env!("CARGO_PKG_VERSION").into(),
     };
     // Write into a temporary directory, then rename it into place whole.
-    let parent = p
-        .out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent)?;
-    let out_name = p
-        .out
-        .file_name()
-        .context("--out needs a name")?
-        .to_string_lossy()
-        .into_owned();
-    liploc_core::atomic::remove_stale_temporaries(parent, &format!(".{out_name}.tmp-"));
-    let tmp = parent.join(format!(
-        ".{}.tmp-{}",
-        p.out
-            .file_name()
-            .context("--out needs a name")?
-            .to_string_lossy(),
-        std::process::id()
-    ));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
+    let tmp = liploc_core::atomic::fresh_dir_beside(&p.out)?;
     let result = (|| -> anyhow::Result<()> {
         write_atomic(
             &tmp.join("report.json"),

@@ -43,7 +43,7 @@ fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
         ),
         ("liploc-train", [&["train"][..], &model].concat()),
         ("liploc-embed", [&["embed"][..], &model].concat()),
-        ("liploc-retrieve", vec!["retrieve"]),
+        ("liploc-retrieve", vec!["retrieve", "search"]),
         ("liploc-evaluate", vec!["evaluate", "lidar"]),
         ("liploc-export", [&["export"][..], &model].concat()),
     ];

@@ -1,6 +1,5 @@
 //! `liploc-localize`: place camera images in a saved LiDAR map.
 
-use anyhow::Context;
 use clap::Parser;
 use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, SequenceArgs, ThreadsArg};
@@ -76,16 +75,7 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
     if !out.exists() {
         return Ok(());
     }
-    let is_ours = std::fs::read_to_string(out.join(RECORD_FILE))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| {
-            v["format"]
-                .as_str()
-                .map(|f| f.starts_with(&format!("{}/", LOCALIZATION_FORMAT.name)))
-        })
-        .unwrap_or(false);
-    if out.is_dir() && is_ours {
+    if liploc_core::atomic::holds_format(out, RECORD_FILE, LOCALIZATION_FORMAT.name) {
         return Ok(());
     }
     Err(usage(format!(
@@ -193,23 +183,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     });
 
     // Everything goes into a fresh directory beside --out, moved into place whole.
-    let out_name = a
-        .out
-        .file_name()
-        .ok_or_else(|| usage(format!("--out {}: not a directory name", a.out.display())))?
-        .to_string_lossy()
-        .into_owned();
-    let parent = a
-        .out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    let prefix = format!(".{out_name}.tmp-");
-    liploc_core::atomic::remove_stale_temporaries(parent, &prefix);
-    let tmp = parent.join(format!("{prefix}{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let tmp = liploc_core::atomic::fresh_dir_beside(&a.out)?;
     let written = write_outputs(&tmp, &map, &queries, &results, record)
         .and_then(|s| liploc_core::atomic::replace_dir(&tmp, &a.out).map(|_| s));
     let summary = match written {
