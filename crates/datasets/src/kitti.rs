@@ -117,6 +117,7 @@ pub(crate) fn open(kind: DatasetKind, root: &Path, sequence: &str) -> Result<Seq
             index,
             scan_path,
             image_path,
+            right_image_path: None,
             timestamp_ns: times[index as usize],
             pose: poses[index as usize],
         })
@@ -129,6 +130,7 @@ pub(crate) fn open(kind: DatasetKind, root: &Path, sequence: &str) -> Result<Seq
         calibration,
         ground_axes: [0, 2],
         unpaired,
+        fisheye_gaps: None,
         pose_frame: "camera 0 (x right, y down, z forward) in the first camera-0 frame".into(),
     })
 }

@@ -72,6 +72,7 @@ pub(crate) fn open(root: &Path, sequence: &str) -> Result<Sequence> {
             index,
             scan_path,
             image_path,
+            right_image_path: None,
             timestamp_ns,
             pose: pose_of.get(&index).copied(),
         });
@@ -96,6 +97,7 @@ pub(crate) fn open(root: &Path, sequence: &str) -> Result<Sequence> {
         calibration,
         ground_axes: [0, 1],
         unpaired,
+        fisheye_gaps: None,
         pose_frame:
             "IMU (x forward, y left, z up) relative to the first OXTS record (KITTI devkit)".into(),
     })

@@ -25,6 +25,7 @@ pub mod poses;
 mod scan;
 pub mod timestamps;
 
+pub use kitti360::{open_fisheye, FISHEYE_CAMERAS};
 pub use scan::{decode_image, parse_scan, read_image, read_image_size, read_scan, Scan};
 
 use liploc_core::{Error, Pose, Result};
@@ -74,7 +75,10 @@ pub struct FrameSource {
     /// The dataset's frame number (file stem).
     pub index: u64,
     pub scan_path: PathBuf,
+    /// The camera image (KITTI-360 fisheye: the left camera's, `image_02`).
     pub image_path: PathBuf,
+    /// KITTI-360 fisheye only: the right camera's image (`image_03`).
+    pub right_image_path: Option<PathBuf>,
     pub timestamp_ns: u64,
     /// `None` for a frame the dataset gives no pose for.
     pub pose: Option<Pose>,
@@ -157,6 +161,49 @@ pub struct Sequence {
     pub pose_frame: String,
     /// Scans and images that were left out because their partner is missing.
     pub unpaired: Unpaired,
+    /// KITTI-360 fisheye only: frames missing a fisheye image, dropped or filled.
+    pub fisheye_gaps: Option<FisheyeGaps>,
+}
+
+/// What to do with a scan whose fisheye image (left or right) is missing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MissingFisheye {
+    /// Leave the frame out (counted).
+    Drop,
+    /// Take that camera's image of the frame before (counted), as the authors' release
+    /// does; when that one is missing too, the frame is left out.
+    Previous,
+}
+
+/// Frames of a fisheye sequence that missed an image of one or both cameras.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct FisheyeGaps {
+    /// Left out: the frame, and the camera folders without its image.
+    pub dropped: Vec<(u64, Vec<String>)>,
+    /// Given the frame before's image: the frame, and the camera folder.
+    pub filled_from_previous: Vec<(u64, String)>,
+}
+
+impl FisheyeGaps {
+    pub fn is_empty(&self) -> bool {
+        self.dropped.is_empty() && self.filled_from_previous.is_empty()
+    }
+
+    /// One line for a user: how many of each, and the first frame numbers.
+    pub fn summary(&self) -> String {
+        let first = |v: Vec<String>| {
+            let more = if v.len() > 5 { ", ..." } else { "" };
+            v.into_iter().take(5).collect::<Vec<_>>().join(", ") + more
+        };
+        format!(
+            "{} frames dropped for a missing fisheye image ({}), {} fisheye images taken from the frame before ({})",
+            self.dropped.len(),
+            first(self.dropped.iter().map(|(n, c)| format!("{n}: {}", c.join("+"))).collect()),
+            self.filled_from_previous.len(),
+            first(self.filled_from_previous.iter().map(|(n, c)| format!("{n}: {c}")).collect()),
+        )
+    }
 }
 
 impl Sequence {

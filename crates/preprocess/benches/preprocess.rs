@@ -4,7 +4,7 @@
 
 use liploc_datasets::{open_sequence, read_scan, DatasetKind};
 use liploc_lidar::project;
-use liploc_preprocess::{process_frame, PreprocessParams};
+use liploc_preprocess::{process_frame, CameraSetup, PreprocessParams};
 use rayon::prelude::*;
 use std::path::Path;
 use std::time::Instant;
@@ -54,12 +54,13 @@ fn main() {
             std::hint::black_box(project(&s.points, &params.projection));
         })
     });
+    let setup = CameraSetup::new(&seq, &seq.frames[0], params.camera).unwrap();
     let full = rate(
         "full preprocess (read, decode PNG, project, resize)",
         n,
         || {
             seq.frames.par_iter().for_each(|f| {
-                std::hint::black_box(process_frame(f, &params, None).unwrap());
+                std::hint::black_box(process_frame(f, &params, &setup).unwrap());
             })
         },
     );

@@ -2,19 +2,66 @@
 //! (`liploc.frames/1`). Each frame's scan becomes the release's cropped range image
 //! (liploc-lidar), its camera image is resized to the model input, and its pose is
 //! carried over. Frames are processed in parallel batches and written in order.
+//!
+//! The camera image is the dataset's perspective image, or for KITTI-360 the two fisheye
+//! images as one side-by-side equirectangular pair ([`CameraInput`], liploc-fisheye).
 
 use liploc_core::frames::{Frame, FramesMeta, FramesWriter, RgbImage};
 use liploc_core::provenance::{hash_bytes, hash_file, CombinedHash, Provenance};
 use liploc_core::{error::read_file, Error, Result};
 use liploc_datasets::{decode_image, parse_scan, FrameSource, Sequence};
+use liploc_fisheye::{MeiCalibration, PairMapper, RELEASE_SIZE};
 use liploc_lidar::{project, ProjectionParams};
 use liploc_resize::resize_rgb8;
 pub use liploc_resize::CameraResize;
 use rayon::prelude::*;
-use serde::Serialize;
-use std::path::Path;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 pub const TOOL: &str = "liploc-preprocess";
+
+/// Which camera a frame's camera image comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraInput {
+    /// The dataset's perspective camera (KITTI `image_2`, KITTI-360 `image_00`).
+    #[default]
+    Perspective,
+    /// KITTI-360's fisheye pair mapped as the authors' release maps it (ideal
+    /// equidistant lens, no calibration), left camera first.
+    FisheyeRelease,
+    /// KITTI-360's fisheye pair through each camera's MEI calibration
+    /// (`calibration/image_02.yaml`, `image_03.yaml`), left camera first.
+    FisheyeCalibrated,
+}
+
+impl CameraInput {
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraInput::Perspective => "perspective",
+            CameraInput::FisheyeRelease => "fisheye-release",
+            CameraInput::FisheyeCalibrated => "fisheye-calibrated",
+        }
+    }
+
+    pub fn is_fisheye(self) -> bool {
+        self != CameraInput::Perspective
+    }
+
+    fn describe(self) -> String {
+        match self {
+            CameraInput::Perspective => "the dataset's perspective camera image".into(),
+            CameraInput::FisheyeRelease => format!(
+                "image_02 | image_03 side by side, each mapped to a {RELEASE_SIZE}x{RELEASE_SIZE} \
+                 equirectangular half-sphere by the release's ideal equidistant lens (no calibration)"
+            ),
+            CameraInput::FisheyeCalibrated => format!(
+                "image_02 | image_03 side by side, each mapped to a {RELEASE_SIZE}x{RELEASE_SIZE} \
+                 equirectangular half-sphere through its MEI calibration (image_02.yaml, image_03.yaml)"
+            ),
+        }
+    }
+}
 
 /// Everything that shapes the content of a frame (what later stages compare).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -23,6 +70,7 @@ pub struct PreprocessParams {
     pub camera_width: u32,
     pub camera_height: u32,
     pub camera_resize: CameraResize,
+    pub camera: CameraInput,
 }
 
 impl Default for PreprocessParams {
@@ -32,6 +80,7 @@ impl Default for PreprocessParams {
             camera_width: 224,
             camera_height: 224,
             camera_resize: CameraResize::Release,
+            camera: CameraInput::Perspective,
         }
     }
 }
@@ -42,6 +91,7 @@ impl PreprocessParams {
         // Recorded so a reader knows how the camera image was resized and what 0 means.
         v["camera_resize_rule"] = self.camera_resize.describe().into();
         v["range_encoding"] = "32FC1 metres, 0 = no return".into();
+        v["camera_rule"] = self.camera.describe().into();
         v
     }
 }
@@ -94,30 +144,126 @@ pub fn resize_rgb(img: &RgbImage, width: u32, height: u32, how: CameraResize) ->
     }
 }
 
-/// One frame from its files; also returns the content hashes of the two files.
+/// How a sequence's camera images are read: the size every image must have (taken from
+/// the first frame's), and for fisheye input the two cameras' maps, made once.
+pub struct CameraSetup {
+    /// `(width, height, frame)` of the first frame's image(s): left, and right for fisheye.
+    pub sizes: Vec<(u32, u32, u64)>,
+    pub fisheye: Option<PairMapper>,
+}
+
+impl CameraSetup {
+    /// For the first selected frame of `seq`; calibrated fisheye input reads and checks
+    /// the two calibration files.
+    pub fn new(seq: &Sequence, first: &FrameSource, camera: CameraInput) -> Result<Self> {
+        let mut paths = vec![first.image_path.clone()];
+        if camera.is_fisheye() {
+            paths.push(first.right_image_path.clone().ok_or_else(|| {
+                Error::Usage(format!(
+                    "{} {} was not opened with its fisheye images",
+                    seq.kind.name(),
+                    seq.id
+                ))
+            })?);
+        }
+        let mut sizes = Vec::new();
+        for p in &paths {
+            let (w, h) =
+                liploc_datasets::read_image_size(p).map_err(|e| e.with_frame(first.index))?;
+            sizes.push((w, h, first.index));
+        }
+        let fisheye = match camera {
+            CameraInput::Perspective => None,
+            CameraInput::FisheyeRelease => Some(PairMapper::release(sizes[0].0, sizes[1].0)),
+            CameraInput::FisheyeCalibrated => {
+                let [left, right] =
+                    liploc_datasets::FISHEYE_CAMERAS.map(|c| calibration_of(seq, c));
+                let (left, right) = (left?, right?);
+                for ((cal, path), &(w, h, _)) in [&left, &right].into_iter().zip(&sizes) {
+                    if (cal.width, cal.height) != (w, h) {
+                        return Err(Error::invalid(
+                            path,
+                            format!(
+                                "calibrates a {}x{} image but the fisheye images are {w}x{h} (frame {})",
+                                cal.width, cal.height, first.index
+                            ),
+                        ));
+                    }
+                }
+                Some(PairMapper::calibrated(&left.0, &right.0))
+            }
+        };
+        Ok(Self { sizes, fisheye })
+    }
+}
+
+/// A fisheye camera's MEI calibration from the sequence's `calibration/<camera>.yaml`.
+fn calibration_of(seq: &Sequence, camera: &str) -> Result<(MeiCalibration, PathBuf)> {
+    let name = format!("{camera}.yaml");
+    let file = seq.calibration.iter().find(|c| c.name == name).ok_or_else(|| Error::Layout {
+        root: seq.root.clone(),
+        layout: seq.kind.name().into(),
+        missing: format!("calibration/{name}"),
+        hint: Some("--camera fisheye-calibrated needs KITTI-360's fisheye calibration (calibration/image_02.yaml and image_03.yaml); --camera fisheye-release needs none".into()),
+    })?;
+    Ok((MeiCalibration::read(&file.path)?, file.path.clone()))
+}
+
+/// Read and decode one camera image, checking its size against the sequence's first.
+fn read_camera(path: &Path, index: u64, first: (u32, u32, u64)) -> Result<(RgbImage, Vec<u8>)> {
+    let bytes = read_file(path)?;
+    let img = decode_image(path, &bytes).map_err(|e| e.with_frame(index))?;
+    let (w, h, first) = first;
+    if (img.width, img.height) != (w, h) {
+        return Err(Error::invalid_frame(
+            path,
+            index,
+            format!(
+                "camera image is {}x{} but the sequence's first (frame {first}) is {w}x{h}",
+                img.width, img.height
+            ),
+        ));
+    }
+    Ok((img, bytes))
+}
+
+/// An input file and the blake3 hash of its content.
+pub type InputHash = (PathBuf, String);
+
+/// One frame from its files; also returns each input file with its content hash.
 pub fn process_frame(
     src: &FrameSource,
     params: &PreprocessParams,
-    image_size: Option<(u32, u32, u64)>,
-) -> Result<(Frame, FrameStats, [String; 2])> {
+    setup: &CameraSetup,
+) -> Result<(Frame, FrameStats, Vec<InputHash>)> {
     let scan_bytes = read_file(&src.scan_path)?;
     let scan = parse_scan(&src.scan_path, &scan_bytes).map_err(|e| e.with_frame(src.index))?;
-    let image_bytes = read_file(&src.image_path)?;
-    let camera =
-        decode_image(&src.image_path, &image_bytes).map_err(|e| e.with_frame(src.index))?;
-    // One camera: every image of a sequence has the size of the first.
-    if let Some((w, h, first)) = image_size {
-        if (camera.width, camera.height) != (w, h) {
+    let mut hashes = vec![(src.scan_path.clone(), hash_bytes(&scan_bytes))];
+    let (camera, image_bytes) = read_camera(&src.image_path, src.index, setup.sizes[0])?;
+    hashes.push((src.image_path.clone(), hash_bytes(&image_bytes)));
+    let camera = match (&setup.fisheye, &src.right_image_path) {
+        (None, _) => camera,
+        (Some(mapper), Some(right_path)) => {
+            let (right, right_bytes) = read_camera(right_path, src.index, setup.sizes[1])?;
+            hashes.push((right_path.clone(), hash_bytes(&right_bytes)));
+            let (data, width, height) = mapper.pair(
+                (&camera.data, camera.width, camera.height),
+                (&right.data, right.width, right.height),
+            );
+            RgbImage {
+                width,
+                height,
+                data,
+            }
+        }
+        (Some(_), None) => {
             return Err(Error::invalid_frame(
                 &src.image_path,
                 src.index,
-                format!(
-                    "camera image is {}x{} but the sequence's first (frame {first}) is {w}x{h}",
-                    camera.width, camera.height
-                ),
-            ));
+                "no right fisheye image",
+            ))
         }
-    }
+    };
     let range = project(&scan.points, &params.projection);
     let stats = FrameStats {
         points: scan.points.len() as u64 + scan.non_finite_dropped as u64,
@@ -137,11 +283,7 @@ pub fn process_frame(
         ),
         pose: src.pose,
     };
-    Ok((
-        frame,
-        stats,
-        [hash_bytes(&scan_bytes), hash_bytes(&image_bytes)],
-    ))
+    Ok((frame, stats, hashes))
 }
 
 pub struct Outcome {
@@ -171,6 +313,19 @@ pub fn run(
             seq.frames.len()
         )));
     }
+    if params.camera.is_fisheye() != seq.fisheye_gaps.is_some() {
+        return Err(Error::Usage(format!(
+            "--camera {} needs the sequence opened {}",
+            params.camera.name(),
+            if params.camera.is_fisheye() {
+                "with its fisheye images (liploc_datasets::open_fisheye)"
+            } else {
+                "with its perspective camera"
+            }
+        )));
+    }
+    // Before the output is created: a bad calibration or first image writes nothing.
+    let setup = CameraSetup::new(seq, frames[0], params.camera)?;
     let mut writer = FramesWriter::create(out)?;
     let mut provenance = Provenance::new(
         TOOL,
@@ -184,10 +339,17 @@ pub fn run(
                 "scans_without_image": seq.unpaired.scans_without_image.iter().map(|(n, _)| n).collect::<Vec<_>>(),
                 "images_without_scan": seq.unpaired.images_without_scan.iter().map(|(n, _)| n).collect::<Vec<_>>(),
             },
+            // Fisheye input: frames left out for a missing image, and images taken from
+            // the frame before (frame number, camera).
+            "fisheye_gaps": seq.fisheye_gaps,
         }),
     );
     for c in &seq.calibration {
-        liploc_datasets::calib::check_numeric(&c.path)?;
+        if c.name.ends_with(".yaml") {
+            MeiCalibration::read(&c.path)?;
+        } else {
+            liploc_datasets::calib::check_numeric(&c.path)?;
+        }
         let data = read_file(&c.path)?;
         writer.attach(&c.name, "text/plain", &data)?;
         provenance.inputs.push(liploc_core::provenance::InputHash {
@@ -199,20 +361,18 @@ pub fn run(
     let mut total = FrameStats::default();
     // Batches keep memory bounded while every core works; order is kept for the writer.
     let batch = (rayon::current_num_threads() * 8).max(8);
-    let first = frames[0];
-    let (w, h) = liploc_datasets::read_image_size(&first.image_path)
-        .map_err(|e| e.with_frame(first.index))?;
-    let image_size = Some((w, h, first.index));
     let mut done = 0;
     for chunk in frames.chunks(batch) {
         let results: Vec<Result<_>> = chunk
             .par_iter()
-            .map(|f| process_frame(f, params, image_size))
+            .map(|f| process_frame(f, params, &setup))
             .collect();
         for (src, result) in chunk.iter().zip(results) {
-            let (frame, stats, [scan_hash, image_hash]) = result?;
-            combined.add(&src.scan_path.display().to_string(), &scan_hash);
-            combined.add(&src.image_path.display().to_string(), &image_hash);
+            let (frame, stats, hashes) = result?;
+            debug_assert_eq!(frame.index, src.index);
+            for (path, hash) in hashes {
+                combined.add(&path.display().to_string(), &hash);
+            }
             writer.write_frame(&frame)?;
             total += stats;
         }
@@ -245,6 +405,10 @@ pub fn run(
             let mut stats = serde_json::to_value(total).expect("stats serialise");
             stats["scans_without_image"] = seq.unpaired.scans_without_image.len().into();
             stats["images_without_scan"] = seq.unpaired.images_without_scan.len().into();
+            if let Some(g) = &seq.fisheye_gaps {
+                stats["fisheye_frames_dropped"] = g.dropped.len().into();
+                stats["fisheye_images_from_previous"] = g.filled_from_previous.len().into();
+            }
             stats
         },
         provenance,

@@ -5,9 +5,9 @@ use clap::Parser;
 use liploc_cli::{one_of, progress_bar, usage, ImageSize, QuietArg, Shard, ThreadsArg};
 use liploc_core::atomic::write_atomic;
 use liploc_core::frames::FramesReader;
-use liploc_datasets::{open_sequence, DatasetKind};
+use liploc_datasets::{open_fisheye, open_sequence, DatasetKind, MissingFisheye};
 use liploc_lidar::{render_u8, EmptyPixel, ProjectionParams};
-use liploc_preprocess::{run, CameraResize, PreprocessParams, Selection};
+use liploc_preprocess::{run, CameraInput, CameraResize, PreprocessParams, Selection};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -48,6 +48,17 @@ struct Args {
     /// filter as wide as the scale).
     #[arg(long, value_enum, default_value_t = CameraResizeArg::Release)]
     camera_resize: CameraResizeArg,
+    /// Which camera (kitti360 only for the fisheye ones): perspective (image_00, or KITTI's
+    /// image_2), fisheye-release (image_02 | image_03 side by side, mapped as the authors'
+    /// release: ideal equidistant lens, 1400 x 1400 each, no calibration) or
+    /// fisheye-calibrated (the same pair through calibration/image_02.yaml and image_03.yaml).
+    #[arg(long, default_value = "perspective", value_parser = one_of::<CameraArg>(&["perspective", "fisheye-release", "fisheye-calibrated"]))]
+    camera: CameraArg,
+    /// Fisheye input: a scan whose image_02 or image_03 image is missing is dropped
+    /// (drop), or takes that camera's image of the frame before (previous, as the release
+    /// does); either is counted on stderr and in the frames file.
+    #[arg(long, default_value = "drop", value_parser = one_of::<MissingArg>(&["drop", "previous"]))]
+    missing_fisheye: MissingArg,
     /// Half-open range of frame numbers, e.g. 0..1000 (old spelling: --frames).
     #[arg(long, alias = "frames", value_name = "A..B", value_parser = parse_range)]
     frame_range: Option<(u64, u64)>,
@@ -85,6 +96,30 @@ enum CameraResizeArg {
     Antialias,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct CameraArg(CameraInput);
+
+impl std::str::FromStr for CameraArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.into()))
+            .map(CameraArg)
+            .map_err(|_| format!("unknown camera '{s}'"))
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct MissingArg(MissingFisheye);
+
+impl std::str::FromStr for MissingArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.into()))
+            .map(MissingArg)
+            .map_err(|_| format!("unknown choice '{s}'"))
+    }
+}
+
 /// Range PNG (release 8-bit rendering, empty = black) and camera PNG of one frame.
 fn dump_png(mcap: &Path, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let reader = FramesReader::open(mcap)?;
@@ -119,11 +154,31 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
             )));
         }
     }
+    let camera = args.camera.0;
+    if camera.is_fisheye() && args.dataset != DatasetKind::Kitti360 {
+        return Err(usage(format!(
+            "--camera {} is KITTI-360's fisheye pair; --dataset {} has none",
+            camera.name(),
+            args.dataset.name()
+        )));
+    }
     let started = Instant::now();
-    let seq = open_sequence(args.dataset, &args.root, &args.sequence)?;
+    let seq = if camera.is_fisheye() {
+        open_fisheye(&args.root, &args.sequence, args.missing_fisheye.0)?
+    } else {
+        open_sequence(args.dataset, &args.root, &args.sequence)?
+    };
     if args.strict {
         if let Some(e) = seq.unpaired.strict_error() {
             return Err(e.into());
+        }
+        if let Some((n, cameras)) = seq.fisheye_gaps.as_ref().and_then(|g| g.dropped.first()) {
+            return Err(liploc_core::Error::invalid_frame(
+                seq.unpaired.scan_dir.join(format!("{n:010}.bin")),
+                *n,
+                format!("scan has no {} fisheye image (--strict; without it such frames are dropped and counted)", cameras.join(" and ")),
+            )
+            .into());
         }
     } else if !seq.unpaired.is_empty() && !args.quiet.quiet {
         eprintln!(
@@ -132,6 +187,16 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
             seq.id,
             seq.unpaired.summary()
         );
+    }
+    if let Some(g) = seq.fisheye_gaps.as_ref().filter(|g| !g.is_empty()) {
+        if !args.quiet.quiet {
+            eprintln!(
+                "liploc-preprocess: {} {}: {}",
+                seq.kind.name(),
+                seq.id,
+                g.summary()
+            );
+        }
     }
     let projection = ProjectionParams {
         distance_threshold_m: args.distance_threshold,
@@ -150,6 +215,7 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
             CameraResizeArg::Release => CameraResize::Release,
             CameraResizeArg::Antialias => CameraResize::Antialias,
         },
+        camera,
     };
     let selection = Selection {
         frames: args.frame_range,

@@ -427,11 +427,12 @@ fn far_apart_places_differ_more_than_neighbours_in_both_modalities() {
         camera_height: 32,
         ..Default::default()
     };
+    let setup = liploc_preprocess::CameraSetup::new(&seq, &seq.frames[0], params.camera).unwrap();
     let frames: Vec<_> = seq
         .frames
         .iter()
         .map(|f| {
-            liploc_preprocess::process_frame(f, &params, None)
+            liploc_preprocess::process_frame(f, &params, &setup)
                 .unwrap()
                 .0
         })
