@@ -1,6 +1,6 @@
 //! Writing a drive in the KITTI odometry (+ SemanticKITTI poses) or KITTI-360 layout.
 
-use crate::sensors::{t_cam0_from_velo, Intrinsics, CAM2_OFFSET_M};
+use crate::sensors::{t_cam0_from_velo, FisheyeCamera, Intrinsics, CAM2_OFFSET_M};
 use liploc_core::atomic::write_atomic;
 use liploc_core::Result;
 use nalgebra::{Matrix3x4, Matrix4};
@@ -83,6 +83,13 @@ pub fn frame_paths(layout: Layout, root: &Path, seq: &str, index: u64) -> (PathB
     }
 }
 
+/// Where one frame's fisheye images go (KITTI-360): `image_02` (left), `image_03` (right).
+pub fn fisheye_paths(root: &Path, seq: &str, index: u64) -> [PathBuf; 2] {
+    let drive = kitti360_drive(seq);
+    ["image_02", "image_03"]
+        .map(|c| root.join(format!("data_2d_raw/{drive}/{c}/data_rgb/{index:010}.png")))
+}
+
 pub fn scan_bytes(points: &[[f32; 4]]) -> Vec<u8> {
     let mut out = Vec::with_capacity(points.len() * 16);
     for p in points {
@@ -119,6 +126,8 @@ pub struct SequenceFiles<'a> {
     pub world_from_velo: &'a [Matrix4<f64>],
     /// Frames (by position) written without a pose (KITTI-360 only).
     pub without_pose: &'a [bool],
+    /// KITTI-360 only: the fisheye cameras, whose calibration files are written.
+    pub fisheyes: Option<[FisheyeCamera; 2]>,
 }
 
 fn kitti360_time(seconds: f64) -> String {
@@ -186,9 +195,22 @@ pub fn write_sequence_files(f: &SequenceFiles) -> Result<()> {
                 &calib_dir.join("calib_cam_to_velo.txt"),
                 (row_line(&top3x4(&velo_from_cam0)) + "\n").as_bytes(),
             )?;
+            let mut cam_to_pose = format!("image_00: {}\n", row_line(&top3x4(&velo_from_cam0)));
+            for camera in f.fisheyes.iter().flatten() {
+                let c = &camera.calibration;
+                cam_to_pose += &format!(
+                    "{}: {}\n",
+                    c.camera_name,
+                    row_line(&top3x4(&camera.velo_from_cam))
+                );
+                write_atomic(
+                    &calib_dir.join(format!("{}.yaml", c.camera_name)),
+                    c.to_yaml().as_bytes(),
+                )?;
+            }
             write_atomic(
                 &calib_dir.join("calib_cam_to_pose.txt"),
-                format!("image_00: {}\n", row_line(&top3x4(&velo_from_cam0))).as_bytes(),
+                cam_to_pose.as_bytes(),
             )?;
             let poses: String = f
                 .indices

@@ -61,6 +61,10 @@ pub struct SynthConfig {
     /// Fraction of frames whose camera image is left out (the scan stays).
     #[serde(default)]
     pub image_dropout: f64,
+    /// KITTI-360 layout: also render the two fisheye cameras at this scale of their
+    /// 1400 x 1400 images (`None`: no fisheye images).
+    #[serde(default)]
+    pub fisheye_scale: Option<f64>,
 }
 
 impl SynthConfig {
@@ -96,7 +100,13 @@ impl SynthConfig {
             pose_dropout: 0.0,
             scan_dropout: 0.0,
             image_dropout: 0.0,
+            fisheye_scale: None,
         }
+    }
+
+    /// The fisheye cameras, when they are rendered.
+    pub fn fisheyes(&self) -> Option<[sensors::FisheyeCamera; 2]> {
+        self.fisheye_scale.map(sensors::kitti360_fisheyes)
     }
 
     pub fn intrinsics(&self) -> Intrinsics {
@@ -140,6 +150,14 @@ impl SynthConfig {
                 return bad(format!("{flag} must be in [0, 1)"));
             }
         }
+        if let Some(f) = self.fisheye_scale {
+            if self.layout != Layout::Kitti360 {
+                return bad("--fisheye: KITTI-360's fisheye cameras need --layout kitti360".into());
+            }
+            if f.is_nan() || f <= 0.0 || f > 1.0 {
+                return bad(format!("--fisheye-scale {f} must be in (0, 1]"));
+            }
+        }
         if self.sequences.is_empty() {
             return bad("no --sequences given".into());
         }
@@ -172,6 +190,24 @@ pub fn render_frame(
     (returns, rgb)
 }
 
+/// Render the two fisheye cameras' images (RGB8), left then right, when the config has
+/// them. Their noise is drawn apart from the perspective camera's, which stays the same.
+pub fn render_fisheye_pair(
+    config: &SynthConfig,
+    world: &world::World,
+    seq_no: usize,
+    index: u64,
+    rig: &Rig,
+    mut ids: Option<&mut [Vec<world::Target>; 2]>,
+) -> Option<[Vec<u8>; 2]> {
+    let cameras = config.fisheyes()?;
+    let mut rng = Rng::from_parts(&[config.seed, seq_no as u64, index, 0xf15e]);
+    Some([0, 1].map(|k| {
+        let ids = ids.as_deref_mut().map(|i| &mut i[k]);
+        sensors::render_fisheye(world, rig, &cameras[k], &config.lighting, &mut rng, ids)
+    }))
+}
+
 /// Render and write one frame; returns the number of LiDAR points.
 fn write_frame(
     config: &SynthConfig,
@@ -187,6 +223,20 @@ fn write_frame(
     let (scan_path, image_path) = frame_paths(config.layout, &config.out, seq, index);
     write_atomic(&scan_path, &scan_bytes(&points))?;
     write_atomic(&image_path, &png_bytes(&rgb, k.width, k.height))?;
+    if let (Some(images), Some(cameras)) = (
+        render_fisheye_pair(config, world, seq_no, index, rig, None),
+        config.fisheyes(),
+    ) {
+        for ((img, camera), path) in
+            images
+                .iter()
+                .zip(&cameras)
+                .zip(layout::fisheye_paths(&config.out, seq, index))
+        {
+            let c = &camera.calibration;
+            write_atomic(&path, &png_bytes(img, c.width, c.height))?;
+        }
+    }
     Ok(points.len())
 }
 
@@ -258,6 +308,7 @@ pub fn generate(config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Su
             timestamps_s: &timestamps_s,
             world_from_velo: &world_from_velo,
             without_pose: &without_pose,
+            fisheyes: config.fisheyes(),
         })?;
     }
     write_synth_json(config)?;

@@ -93,6 +93,13 @@ struct Args {
     /// Fraction of frames whose camera image is left out (the scan stays).
     #[arg(long, default_value_t = 0.0)]
     image_dropout: f64,
+    /// Also render KITTI-360's two fisheye cameras (image_02 left, image_03 right, MEI
+    /// model, 180 degrees) with their calibration files (kitti360 layout).
+    #[arg(long)]
+    fisheye: bool,
+    /// Fisheye image scale (1.0 = KITTI-360's 1400 x 1400).
+    #[arg(long, default_value_t = 0.25, value_name = "S")]
+    fisheye_scale: f64,
     #[command(flatten)]
     threads: ThreadsArg,
     #[command(flatten)]
@@ -134,6 +141,7 @@ fn run(a: Args) -> anyhow::Result<()> {
         pose_dropout: a.pose_dropout,
         scan_dropout: a.scan_dropout,
         image_dropout: a.image_dropout,
+        fisheye_scale: a.fisheye.then_some(a.fisheye_scale),
     };
     let total = (config.frames * config.sequences.len()) as u64;
     let bar = progress_bar(

@@ -1,5 +1,6 @@
 //! The KITTI sensor rig: a Velodyne HDL-64E and a pinhole colour camera, with the
-//! extrinsics written to the calibration files.
+//! extrinsics written to the calibration files; for KITTI-360, optionally its two
+//! fisheye cameras ([`kitti360_fisheyes`]).
 //!
 //! Frames (all right-handed): world (x, y on the ground, z up); Velodyne (x forward,
 //! y left, z up, 1.73 m above the ground); camera 0 (x right, y down, z forward,
@@ -241,25 +242,152 @@ pub fn render_camera(
     b: [f64; 3],
     lighting: &Lighting,
     rng: &mut Rng,
-    mut ids: Option<&mut Vec<Target>>,
+    ids: Option<&mut Vec<Target>>,
 ) -> Vec<u8> {
-    let l = lighting.light();
     let m = rig.world_from_cam0();
-    let rot = m.fixed_view::<3, 3>(0, 0).into_owned();
-    let origin_h = m * nalgebra::Vector4::new(-b[0], -b[1], -b[2], 1.0);
-    let origin = V3::new(origin_h.x, origin_h.y, origin_h.z);
-    let mut img = Vec::with_capacity((k.width * k.height * 3) as usize);
-    if let Some(ids) = ids.as_deref_mut() {
-        ids.clear();
-    }
-    for v in 0..k.height {
-        for u in 0..k.width {
-            let dc = Vector3::new(
+    let origin = m * nalgebra::Vector4::new(-b[0], -b[1], -b[2], 1.0);
+    let pose = (
+        m.fixed_view::<3, 3>(0, 0).into_owned(),
+        V3::new(origin.x, origin.y, origin.z),
+    );
+    render_rays(
+        world,
+        pose,
+        k.width,
+        k.height,
+        lighting,
+        rng,
+        ids,
+        |u, v| {
+            Some([
                 (u as f64 + 0.5 - k.cx) / k.fx,
                 (v as f64 + 0.5 - k.cy) / k.fy,
                 1.0,
-            );
-            let d = v3(rot * dc.normalize());
+            ])
+        },
+    )
+}
+
+/// A fisheye camera of the rig: its MEI calibration and where it sits on the car.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FisheyeCamera {
+    pub calibration: liploc_fisheye::MeiCalibration,
+    /// `T_velo_from_cam`: camera axes x right, y down, z along the optical axis.
+    pub velo_from_cam: Matrix4<f64>,
+}
+
+/// KITTI-360's two fisheye cameras, `image_02` looking left of the car and `image_03`
+/// looking right, each 0.75 m to its side of the Velodyne and 0.25 m below it, with
+/// MEI calibrations like KITTI-360's own, scaled by `scale` (1.0 = 1400 x 1400).
+#[allow(clippy::excessive_precision)] // written with the 17 digits the YAML files carry
+pub fn kitti360_fisheyes(scale: f64) -> [FisheyeCamera; 2] {
+    use liploc_fisheye::MeiCalibration;
+    let left = MeiCalibration {
+        camera_name: "image_02".into(),
+        width: 1400,
+        height: 1400,
+        xi: 2.2134047507854890,
+        k1: 1.6798235660113681e-02,
+        k2: 1.6548773243373522,
+        p1: 4.2223943394772046e-04,
+        p2: 4.2462134260997584e-04,
+        gamma1: 1.3363220825849971e+03,
+        gamma2: 1.3357883350012958e+03,
+        u0: 7.1694323510126321e+02,
+        v0: 7.0576498308221585e+02,
+    };
+    let right = MeiCalibration {
+        camera_name: "image_03".into(),
+        width: 1400,
+        height: 1400,
+        xi: 2.5535139132482758,
+        k1: 4.9370396274089505e-02,
+        k2: 4.5068455478645308,
+        p1: 1.3477698472982495e-03,
+        p2: -7.0340482615055284e-04,
+        gamma1: 1.4854388981875156e+03,
+        gamma2: 1.4849477411748708e+03,
+        u0: 6.9888316784030962e+02,
+        v0: 6.9814541887723055e+02,
+    };
+    // Columns: the camera's x, y, z axes in Velodyne coordinates (x forward, y left, z up).
+    let mount = |x: [f64; 3], z: [f64; 3], y_offset: f64| {
+        Matrix4::new(
+            x[0], 0.0, z[0], 0.0, //
+            x[1], 0.0, z[1], y_offset, //
+            x[2], -1.0, z[2], -0.25, //
+            0.0, 0.0, 0.0, 1.0,
+        )
+    };
+    [
+        FisheyeCamera {
+            calibration: left.scaled(scale),
+            velo_from_cam: mount([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], 0.75),
+        },
+        FisheyeCamera {
+            calibration: right.scaled(scale),
+            velo_from_cam: mount([-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], -0.75),
+        },
+    ]
+}
+
+/// Render one fisheye camera's image (RGB8): each pixel's ray through the MEI model,
+/// black outside the lens's image. `ids` as for [`render_camera`] (`Sky` outside).
+pub fn render_fisheye(
+    world: &World,
+    rig: &Rig,
+    camera: &FisheyeCamera,
+    lighting: &Lighting,
+    rng: &mut Rng,
+    ids: Option<&mut Vec<Target>>,
+) -> Vec<u8> {
+    let cal = &camera.calibration;
+    let m = rig.world_from_velo * camera.velo_from_cam;
+    let pose = (
+        m.fixed_view::<3, 3>(0, 0).into_owned(),
+        V3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+    );
+    render_rays(
+        world,
+        pose,
+        cal.width,
+        cal.height,
+        lighting,
+        rng,
+        ids,
+        |u, v| cal.unproject(u as f64, v as f64),
+    )
+}
+
+/// Trace and shade one ray per pixel from a camera at `(rotation, origin)` in the world;
+/// `ray(u, v)` gives the direction in camera coordinates, or `None` for a pixel that sees
+/// nothing (black).
+#[allow(clippy::too_many_arguments)]
+fn render_rays(
+    world: &World,
+    (rot, origin): (Matrix3<f64>, V3),
+    width: u32,
+    height: u32,
+    lighting: &Lighting,
+    rng: &mut Rng,
+    mut ids: Option<&mut Vec<Target>>,
+    ray: impl Fn(u32, u32) -> Option<[f64; 3]>,
+) -> Vec<u8> {
+    let l = lighting.light();
+    let mut img = Vec::with_capacity((width * height * 3) as usize);
+    if let Some(ids) = ids.as_deref_mut() {
+        ids.clear();
+    }
+    for v in 0..height {
+        for u in 0..width {
+            let Some(dc) = ray(u, v) else {
+                if let Some(ids) = ids.as_deref_mut() {
+                    ids.push(Target::Sky);
+                }
+                img.extend_from_slice(&[0, 0, 0]);
+                continue;
+            };
+            let d = v3(rot * Vector3::from(dc).normalize());
             let hit = world.trace(origin, d, 2000.0);
             if let Some(ids) = ids.as_deref_mut() {
                 ids.push(hit.target);

@@ -2,8 +2,11 @@
 //! through the written calibration, pose chaining with `Tr`, readable layouts, and places
 //! that differ from each other.
 
-use liploc_datasets::calib::read_odometry_calibration;
-use liploc_datasets::{open_sequence, read_image, read_scan, DatasetKind};
+use liploc_datasets::calib::{read_key_values, read_odometry_calibration, transform};
+use liploc_datasets::{
+    open_fisheye, open_sequence, read_image, read_scan, DatasetKind, MissingFisheye,
+};
+use liploc_fisheye::MeiCalibration;
 use liploc_synth::geometry::{Shape, V3};
 use liploc_synth::layout::{write_sequence_files, Layout, SequenceFiles};
 use liploc_synth::rng::Rng;
@@ -12,7 +15,7 @@ use liploc_synth::sensors::{
 };
 use liploc_synth::town::Town;
 use liploc_synth::world::{Ground, Kind, Material, Object, Surface, Target, World};
-use liploc_synth::{generate, render_frame, sequence_rigs, SynthConfig};
+use liploc_synth::{generate, render_fisheye_pair, render_frame, sequence_rigs, SynthConfig};
 use nalgebra::{Matrix4, Vector4};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -222,6 +225,78 @@ fn lidar_points_project_onto_the_same_object_through_the_written_calibration() {
 }
 
 #[test]
+fn fisheye_images_agree_with_lidar_through_the_mei_model_read_back_from_disk() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = SynthConfig::small(dir.path().to_path_buf());
+    config.layout = Layout::Kitti360;
+    config.sequences = vec!["0".into()];
+    config.frames = 2;
+    config.fisheye_scale = Some(0.25);
+    generate(&config, &|| {}).unwrap();
+    let seq = open_fisheye(dir.path(), "0", MissingFisheye::Drop).unwrap();
+    assert_eq!(seq.frames.len(), 2);
+    let cal_dir = dir.path().join("calibration");
+    let cam_to_pose = cal_dir.join("calib_cam_to_pose.txt");
+    let kv = read_key_values(&cam_to_pose).unwrap();
+    let town = Town::generate(config.town);
+    let world = town.world(config.parked_cars_seed);
+    let rigs = sequence_rigs(&config, &town, 0);
+    let (mut checked, mut agree, mut both_sides) = (0usize, 0usize, [0usize; 2]);
+    for (f, rig) in seq.frames.iter().zip(&rigs) {
+        let mut ids = [Vec::new(), Vec::new()];
+        let images = render_fisheye_pair(&config, &world, 0, f.index, rig, Some(&mut ids)).unwrap();
+        let (returns, _) = render_frame(&config, &world, 0, f.index, rig, None);
+        let written = [&f.image_path, f.right_image_path.as_ref().unwrap()];
+        for (k, camera) in ["image_02", "image_03"].iter().enumerate() {
+            // Everything from the files: the model, the mounting, the image.
+            let cal = MeiCalibration::read(&cal_dir.join(format!("{camera}.yaml"))).unwrap();
+            let velo_from_cam = transform(&cam_to_pose, &kv, camera).unwrap();
+            let cam_from_velo = velo_from_cam.try_inverse().unwrap();
+            let img = read_image(written[k]).unwrap();
+            assert_eq!(
+                (img.width, img.height, &img.data),
+                (cal.width, cal.height, &images[k])
+            );
+            for r in returns
+                .iter()
+                .filter(|r| matches!(r.target, Target::Object(_)))
+            {
+                let p = r.point;
+                let c = cam_from_velo * Vector4::new(p[0] as f64, p[1] as f64, p[2] as f64, 1.0);
+                if (c.x * c.x + c.y * c.y + c.z * c.z).sqrt() < 2.0 {
+                    continue;
+                }
+                let Some([u, v]) = cal.project([c.x, c.y, c.z]) else {
+                    continue;
+                };
+                let (u, v) = (u.round() as i64, v.round() as i64);
+                let (w, h) = (cal.width as i64, cal.height as i64);
+                if u < 1 || v < 1 || u >= w - 1 || v >= h - 1 {
+                    continue;
+                }
+                checked += 1;
+                both_sides[k] += 1;
+                // Object edges and the 0.75 m camera-LiDAR parallax: the 3x3 neighbourhood.
+                let hit = (-1i64..=1).any(|dv| {
+                    (-1i64..=1).any(|du| ids[k][((v + dv) * w + u + du) as usize] == r.target)
+                });
+                agree += hit as usize;
+            }
+        }
+    }
+    assert!(
+        both_sides.iter().all(|&n| n > 500),
+        "points in view per camera: {both_sides:?}"
+    );
+    let fraction = agree as f64 / checked as f64;
+    eprintln!("fisheye consistency: {agree} of {checked} ({both_sides:?})");
+    assert!(
+        fraction > 0.93,
+        "only {fraction:.3} of {checked} projected points land on their object"
+    );
+}
+
+#[test]
 fn poses_chain_with_tr_on_a_wall_facing_the_direction_of_travel() {
     // A wall across the road 40 m ahead, poles beside it; the car drives straight at it.
     let objects = vec![
@@ -264,6 +339,7 @@ fn poses_chain_with_tr_on_a_wall_facing_the_direction_of_travel() {
         timestamps_s: &[0.0, 0.1, 0.2, 0.3, 0.4, 0.5],
         world_from_velo: &rigs.iter().map(|r| r.world_from_velo).collect::<Vec<_>>(),
         without_pose: &[false; 6],
+        fisheyes: None,
     })
     .unwrap();
     // Everything below comes from the files: poses/00.txt and calib.txt's Tr.
