@@ -13,6 +13,7 @@ import sys
 
 FORMAT = "liploc.manifest/1"
 KINDS = {"kitti", "semantickitti", "kitti360", "kitti-raw", "synthetic"}
+CAMERAS = {"perspective", "fisheye-release", "fisheye-calibrated"}
 REQUIRED = ["format", "name", "description", "dataset", "train_sequences", "eval", "preprocess", "model", "train", "protocol"]
 
 
@@ -40,6 +41,17 @@ def load(path):
     for old in ("camera_input", "lidar_input"):
         if old in m.get("train", {}):
             fail(path, f"train.{old} (HxW) is now train.{old}_size, written WxH like every image size")
+    cams = m.get("cameras")
+    if cams is not None and (not isinstance(cams, list) or not cams or any(c not in CAMERAS for c in cams)):
+        fail(path, f"cameras must be a non-empty list of {sorted(CAMERAS)}")
+    if m["preprocess"].get("camera", "perspective") not in CAMERAS:
+        fail(path, f"preprocess.camera must be one of {sorted(CAMERAS)}")
+    if any(c != "perspective" for c in (cams or [m["preprocess"].get("camera", "perspective")])):
+        kind = m["dataset"]["kind"]
+        if not (kind == "kitti360" or (kind == "synthetic" and m["dataset"].get("layout", "kitti360") == "kitti360")):
+            fail(path, "fisheye cameras are KITTI-360's: dataset kitti360 or synthetic with layout kitti360")
+        if kind == "synthetic" and not m.get("synth", {}).get("fisheye_scale"):
+            fail(path, "fisheye cameras on the synthetic world need synth.fisheye_scale (they are rendered only then)")
     for e in m["eval"]:
         for k in ("query", "database"):
             if k not in e:
@@ -64,6 +76,10 @@ def mk(path, work, bin_dir):
     pre = m["preprocess"]
     out = [f"# generated from {path} by scripts/manifest.py; do not edit", ""]
     seqs = sorted(set(m["train_sequences"] + [e["query"] for e in m["eval"]] + [e["database"] for e in m["eval"]]))
+    # `cameras`: the same experiment once per camera input, each in $(WORK)/<name>/<camera>/,
+    # one table for all; without it, one run with `preprocess.camera` in $(WORK)/<name>/.
+    cameras = m.get("cameras") or [pre.get("camera", "perspective")]
+    per_camera = "cameras" in m
     pre_flags = f"--camera-size {pre.get('camera_size', '224x224')}"
     if pre.get("camera_resize"):
         pre_flags += f" --camera-resize {pre['camera_resize']}"
@@ -72,8 +88,14 @@ def mk(path, work, bin_dir):
     if not pre.get("crop", True):
         pre_flags += " --no-crop"
 
-    def frames(s):
-        return f"{w}/frames/{s}.mcap"
+    def vdir(cam):
+        return f"{w}/{cam}" if per_camera else w
+
+    def frames(s, cam):
+        return f"{vdir(cam)}/frames/{s}.mcap"
+
+    def camera_flag(cam):
+        return "" if cam == "perspective" else f" --camera {cam}"
 
     if kind == "synthetic":
         syn = m["synth"]
@@ -88,15 +110,20 @@ def mk(path, work, bin_dir):
                      f"--parked-cars-seed {d.get('parked_cars_seed', 0)} --seed {d.get('seed', 1)} -q")
             if d.get("reverse"):
                 flags += " --reverse"
+            if syn.get("fisheye_scale"):
+                flags += f" --fisheye --fisheye-scale {syn['fisheye_scale']}"
             # Each drive into its own folder: drives of one experiment never overwrite each
             # other. The raw world (about 0.7 GB a drive) is only the preprocessor's input and
             # is regenerated bit for bit from its seeds, so it goes once the frames exist
             # (KEEP_SYNTH=1 keeps it).
-            out += [f"{frames(s)}: | {bin_dir}/liploc-synth {bin_dir}/liploc-preprocess",
+            # One world, preprocessed once per camera (a grouped target: one recipe makes all).
+            targets = " ".join(frames(s, c) for c in cameras)
+            out += [f"{targets} &: | {bin_dir}/liploc-synth {bin_dir}/liploc-preprocess",
                     f"\trm -rf {root}-{s}",
-                    f"\t{bin_dir}/liploc-synth --out {root}-{s} {flags}",
-                    f"\t{bin_dir}/liploc-preprocess --dataset {prep_kind} --root {root}-{s} --sequence {s} {pre_flags} --out $@ -q",
-                    f"\t[ -n \"$(KEEP_SYNTH)\" ] || rm -rf {root}-{s}", ""]
+                    f"\t{bin_dir}/liploc-synth --out {root}-{s} {flags}"]
+            out += [f"\tmkdir -p {vdir(c)}/frames && {bin_dir}/liploc-preprocess --dataset {prep_kind} --root {root}-{s} "
+                    f"--sequence {s} {pre_flags}{camera_flag(c)} --out {frames(s, c)} -q" for c in cameras]
+            out += [f"\t[ -n \"$(KEEP_SYNTH)\" ] || rm -rf {root}-{s}", ""]
     else:
         # Which dataset each sequence comes from: training from `dataset` (and
         # `extra_train`), evaluation from `eval_dataset` when given (zero-shot).
@@ -114,73 +141,77 @@ def mk(path, work, bin_dir):
             src = source[s]
             var = src["root_var"]
             flags = pre_flags + (f" --shard 0/{stride}" if stride and s in m["train_sequences"] else "")
-            out += [f"{frames(s)}: | {bin_dir}/liploc-preprocess",
-                    f"\t@test -n \"$({var})\" || {{ echo 'error: {var} is not set: make table-{name} {var}=/path/to/dataset' >&2; exit 2; }}",
-                    f"\t{bin_dir}/liploc-preprocess --dataset {src['kind']} --root \"$({var})\" --sequence {s} {flags} --out $@ -q", ""]
-    t = m["train"]
-    train_flags = f"--model {m['model']} --recipe {m.get('recipe', 'liploc')}"
-    for k, flag in [("loss", "--loss"), ("epochs", "--epochs"), ("batch", "--batch"), ("camera_input_size", "--camera-input-size"),
-                    ("lidar_input_size", "--lidar-input-size"), ("lr_camera", "--lr-camera"), ("lr_lidar", "--lr-lidar"),
-                    ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment"),
-                    ("augment", "--augment"), ("val_fraction", "--val-fraction")]:
-        if t.get(k) is not None:
-            train_flags += f" {flag} {t[k]}"
-    if t.get("init_camera_var"):
-        train_flags += f" --init-camera \"$({t['init_camera_var']})\" --init-lidar \"$({t['init_camera_var']})\""
-    train_seqs = m["train_sequences"] + (m.get("extra_train") or {}).get("sequences", [])
-    train_frames = " ".join(frames(s) for s in train_seqs)
-    run = f"{w}/run"
-    init_dep = ""
-    if t.get("init_from_experiment"):
-        init = f"{work}/{t['init_from_experiment']}/run/model.safetensors"
-        train_flags += f" --init-release {init}"
-        init_dep = " " + init
-    # `complete` appears only when training finished, and records the inputs (blake3 of
-    # each frames file) the run was trained from. An interrupted run resumes from its last
-    # completed epoch; a run whose flags changed (the key) or whose frames changed (resume
-    # refuses them) starts over.
-    key = hashlib.sha256(f"{train_flags} {train_frames}".encode()).hexdigest()[:16]
-    out += [f"{run}/complete: {train_frames}{init_dep} {path} | {bin_dir}/liploc-train",
-            f"\tif [ -f {run}/state/latest ] && [ \"$$(cat {w}/train-key 2>/dev/null)\" = {key} ] "
-            f"&& {bin_dir}/liploc-train --resume {run} -q; then :; "
-            f"else echo {key} > {w}/train-key && "
-            f"{bin_dir}/liploc-train --frames {train_frames} --out {run} {train_flags} --force; fi",
-            f"\t$(PYTHON) scripts/manifest.py inputs {run} > $@.tmp && mv $@.tmp $@", ""]
+            for c in cameras:
+                out += [f"{frames(s, c)}: | {bin_dir}/liploc-preprocess",
+                        f"\t@test -n \"$({var})\" || {{ echo 'error: {var} is not set: make table-{name} {var}=/path/to/dataset' >&2; exit 2; }}",
+                        f"\t{bin_dir}/liploc-preprocess --dataset {src['kind']} --root \"$({var})\" --sequence {s} {flags}{camera_flag(c)} --out $@ -q", ""]
     reports = []
-    for e in m["eval"]:
-        q, d = e["query"], e["database"]
-        for direction, qm, dm in [("2d3d", "camera", "lidar"), ("3d2d", "lidar", "camera")]:
-            qe, de = f"{w}/emb/{q}.{qm}.emb.safetensors", f"{w}/emb/{d}.{dm}.emb.safetensors"
-            topk = f"{w}/topk/{q}-{d}.{direction}.topk.safetensors"
-            rep = f"{w}/reports/{q}-{d}.{direction}"
-            ref = e.get("reference") if direction == "2d3d" else e.get("reference_3d2d")
-            ref_flag = ""
-            if ref is not None:
-                ref_flag = " --reference " + ",".join("nan" if v is None else str(v) for v in ref)
-            out += [f"{topk}: {qe} {de}", f"\tmkdir -p {w}/topk",
-                    f"\t{bin_dir}/liploc-retrieve --query {qe} --database {de} --k 25 --out $@ -q", ""]
-            # Release-recipe experiments also carry the release's own scoring (raw dot
-            # product, translation y and z), which is what the paper's numbers measure.
-            release_deps, release_flag = "", ""
-            if m.get("recipe") == "release":
-                dot = topk.replace(".topk.", ".dot.topk.")
-                out += [f"{dot}: {qe} {de}", f"\tmkdir -p {w}/topk",
-                        f"\t{bin_dir}/liploc-retrieve --query {qe} --database {de} --k 25 --similarity dot --out $@ -q", ""]
-                release_deps, release_flag = f" {dot}", f" --release-topk {dot}"
-            out += [f"{rep}/report.json: {topk}{release_deps}",
-                    f"\t{bin_dir}/liploc-evaluate --topk {topk} --query {qe} --database {de} --out {rep} "
-                    f"--name {name} --query-frames {frames(q)} --database-frames {frames(d)}{ref_flag}{release_flag} -q", ""]
-            reports.append(rep)
-    embs = set()
-    for e in m["eval"]:
-        embs.add((e["query"], "camera"))
-        embs.add((e["query"], "lidar"))
-        embs.add((e["database"], "camera"))
-        embs.add((e["database"], "lidar"))
-    for s, mod in sorted(embs):
-        out += [f"{w}/emb/{s}.{mod}.emb.safetensors: {run}/complete {frames(s)}",
-                f"\tmkdir -p {w}/emb",
-                f"\t{bin_dir}/liploc-embed --checkpoint {run} --frames {frames(s)} --modality {mod} --out $@ -q", ""]
+    for cam in cameras:
+        v = vdir(cam)
+        label = f"{name} ({cam})" if per_camera else name
+        t = m["train"]
+        train_flags = f"--model {m['model']} --recipe {m.get('recipe', 'liploc')}"
+        for k, flag in [("loss", "--loss"), ("epochs", "--epochs"), ("batch", "--batch"), ("camera_input_size", "--camera-input-size"),
+                        ("lidar_input_size", "--lidar-input-size"), ("lr_camera", "--lr-camera"), ("lr_lidar", "--lr-lidar"),
+                        ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment"),
+                        ("augment", "--augment"), ("val_fraction", "--val-fraction")]:
+            if t.get(k) is not None:
+                train_flags += f" {flag} {t[k]}"
+        if t.get("init_camera_var"):
+            train_flags += f" --init-camera \"$({t['init_camera_var']})\" --init-lidar \"$({t['init_camera_var']})\""
+        train_seqs = m["train_sequences"] + (m.get("extra_train") or {}).get("sequences", [])
+        train_frames = " ".join(frames(s, cam) for s in train_seqs)
+        run = f"{v}/run"
+        init_dep = ""
+        if t.get("init_from_experiment"):
+            init = f"{work}/{t['init_from_experiment']}/run/model.safetensors"
+            train_flags += f" --init-release {init}"
+            init_dep = " " + init
+        # `complete` appears only when training finished, and records the inputs (blake3 of
+        # each frames file) the run was trained from. An interrupted run resumes from its last
+        # completed epoch; a run whose flags changed (the key) or whose frames changed (resume
+        # refuses them) starts over.
+        key = hashlib.sha256(f"{train_flags} {train_frames}".encode()).hexdigest()[:16]
+        out += [f"{run}/complete: {train_frames}{init_dep} {path} | {bin_dir}/liploc-train",
+                f"\tif [ -f {run}/state/latest ] && [ \"$$(cat {v}/train-key 2>/dev/null)\" = {key} ] "
+                f"&& {bin_dir}/liploc-train --resume {run} -q; then :; "
+                f"else echo {key} > {v}/train-key && "
+                f"{bin_dir}/liploc-train --frames {train_frames} --out {run} {train_flags} --force; fi",
+                f"\t$(PYTHON) scripts/manifest.py inputs {run} > $@.tmp && mv $@.tmp $@", ""]
+        for e in m["eval"]:
+            q, d = e["query"], e["database"]
+            for direction, qm, dm in [("2d3d", "camera", "lidar"), ("3d2d", "lidar", "camera")]:
+                qe, de = f"{v}/emb/{q}.{qm}.emb.safetensors", f"{v}/emb/{d}.{dm}.emb.safetensors"
+                topk = f"{v}/topk/{q}-{d}.{direction}.topk.safetensors"
+                rep = f"{v}/reports/{q}-{d}.{direction}"
+                ref = e.get("reference") if direction == "2d3d" else e.get("reference_3d2d")
+                ref_flag = ""
+                if ref is not None:
+                    ref_flag = " --reference " + ",".join("nan" if x is None else str(x) for x in ref)
+                out += [f"{topk}: {qe} {de}", f"\tmkdir -p {v}/topk",
+                        f"\t{bin_dir}/liploc-retrieve --query {qe} --database {de} --k 25 --out $@ -q", ""]
+                # Release-recipe experiments also carry the release's own scoring (raw dot
+                # product, translation y and z), which is what the paper's numbers measure.
+                release_deps, release_flag = "", ""
+                if m.get("recipe") == "release":
+                    dot = topk.replace(".topk.", ".dot.topk.")
+                    out += [f"{dot}: {qe} {de}", f"\tmkdir -p {v}/topk",
+                            f"\t{bin_dir}/liploc-retrieve --query {qe} --database {de} --k 25 --similarity dot --out $@ -q", ""]
+                    release_deps, release_flag = f" {dot}", f" --release-topk {dot}"
+                out += [f"{rep}/report.json: {topk}{release_deps}",
+                        f"\t{bin_dir}/liploc-evaluate --topk {topk} --query {qe} --database {de} --out {rep} "
+                        f"--name \"{label}\" --query-frames {frames(q, cam)} --database-frames {frames(d, cam)}{ref_flag}{release_flag} -q", ""]
+                reports.append(rep)
+        embs = set()
+        for e in m["eval"]:
+            embs.add((e["query"], "camera"))
+            embs.add((e["query"], "lidar"))
+            embs.add((e["database"], "camera"))
+            embs.add((e["database"], "lidar"))
+        for s, mod in sorted(embs):
+            out += [f"{v}/emb/{s}.{mod}.emb.safetensors: {run}/complete {frames(s, cam)}",
+                    f"\tmkdir -p {v}/emb",
+                    f"\t{bin_dir}/liploc-embed --checkpoint {run} --frames {frames(s, cam)} --modality {mod} --out $@ -q", ""]
     out += [f"{w}/table.md: " + " ".join(f"{r}/report.json" for r in reports),
             f"\t{bin_dir}/liploc-evaluate table " + " ".join(reports) + " --out $@", "",
             f"REPORTS_{name} := " + " ".join(reports), ""]

@@ -98,6 +98,7 @@ pub fn calibrated_map(cal: &MeiCalibration, size: u32) -> SampleMap {
 /// OpenCV's `cv2.remap(src, map_x, map_y, cv2.INTER_LINEAR)` on an 8-bit image with
 /// interleaved channels and the default constant (0) border, byte for byte: coordinates
 /// rounded to 1/32 pixel, weights in 15-bit fixed point, neighbours outside the image 0.
+/// For many images through one map, make a [`FixedMap`] once.
 pub fn remap_linear_u8(
     src: &[u8],
     width: u32,
@@ -105,43 +106,114 @@ pub fn remap_linear_u8(
     channels: usize,
     map: &SampleMap,
 ) -> Vec<u8> {
-    let (w, h) = (width as i64, height as i64);
-    assert_eq!(src.len(), (w * h) as usize * channels, "source bytes");
-    let out_w = map.width as usize;
-    let mut out = vec![0u8; out_w * map.height as usize * channels];
-    out.par_chunks_mut(out_w * channels)
-        .enumerate()
-        .for_each(|(row, dst)| {
-            for col in 0..out_w {
-                let i = row * out_w + col;
-                let (mx, my) = (map.x[i], map.y[i]);
+    FixedMap::new(map).apply(src, width, height, channels)
+}
+
+/// A [`SampleMap`] in OpenCV's fixed point: per output pixel, the top-left source pixel
+/// and the position inside it in 1/32 pixel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FixedMap {
+    pub width: u32,
+    pub height: u32,
+    taps: Vec<Tap>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Tap {
+    x: i32,
+    y: i32,
+    fx: u16,
+    fy: u16,
+}
+
+/// A tap that samples nothing (non-finite coordinates).
+const NO_TAP: Tap = Tap {
+    x: i32::MIN / 2,
+    y: i32::MIN / 2,
+    fx: 0,
+    fy: 0,
+};
+
+impl FixedMap {
+    pub fn new(map: &SampleMap) -> Self {
+        // cvRound: to nearest, ties to even; beyond any image it is clamped (black either way).
+        let fixed = |m: f32| (m * 32.0).round_ties_even().clamp(-1e9, 1e9) as i64;
+        let taps = map
+            .x
+            .iter()
+            .zip(&map.y)
+            .map(|(&mx, &my)| {
                 if !(mx.is_finite() && my.is_finite()) {
-                    continue;
+                    return NO_TAP;
                 }
-                let fixed = |m: f32| (m * 32.0).round_ties_even().clamp(-1e9, 1e9) as i64;
                 let (x, y) = (fixed(mx), fixed(my));
-                let (ix, iy, fx, fy) = (x >> 5, y >> 5, x & 31, y & 31);
-                if ix >= w || ix + 1 < 0 || iy >= h || iy + 1 < 0 {
-                    continue;
+                Tap {
+                    x: (x >> 5).clamp(i32::MIN as i64 / 2, i32::MAX as i64 / 2) as i32,
+                    y: (y >> 5).clamp(i32::MIN as i64 / 2, i32::MAX as i64 / 2) as i32,
+                    fx: (x & 31) as u16,
+                    fy: (y & 31) as u16,
                 }
-                // (1 - a)(1 - b) etc. in units of 1/32 x 1/32, times 32: 15 bits in all.
-                let weights = [
-                    (32 - fx) * (32 - fy) * 32,
-                    fx * (32 - fy) * 32,
-                    (32 - fx) * fy * 32,
-                    fx * fy * 32,
-                ];
-                let taps = [(ix, iy), (ix + 1, iy), (ix, iy + 1), (ix + 1, iy + 1)];
-                for c in 0..channels {
-                    let mut sum = 0i64;
-                    for (&(tx, ty), &wt) in taps.iter().zip(&weights) {
-                        if tx >= 0 && ty >= 0 && tx < w && ty < h {
-                            sum += wt * src[((ty * w + tx) as usize) * channels + c] as i64;
-                        }
+            })
+            .collect();
+        Self {
+            width: map.width,
+            height: map.height,
+            taps,
+        }
+    }
+
+    /// Sample `src` (`width` x `height`, `channels` interleaved) through the map.
+    pub fn apply(&self, src: &[u8], width: u32, height: u32, channels: usize) -> Vec<u8> {
+        let (w, h) = (width as i64, height as i64);
+        assert_eq!(src.len(), (w * h) as usize * channels, "source bytes");
+        let out_w = self.width as usize;
+        let mut out = vec![0u8; out_w * self.height as usize * channels];
+        let stride = w as usize * channels;
+        out.par_chunks_mut(out_w * channels)
+            .zip(self.taps.par_chunks(out_w))
+            .for_each(|(dst, taps)| {
+                for (px, t) in dst.chunks_exact_mut(channels).zip(taps) {
+                    let (x, y) = (t.x as i64, t.y as i64);
+                    if x >= w || x + 1 < 0 || y >= h || y + 1 < 0 {
+                        continue;
                     }
-                    dst[col * channels + c] = ((sum + (1 << 14)) >> 15).clamp(0, 255) as u8;
+                    // (1 - a)(1 - b) etc. in units of 1/32 x 1/32, times 32: 15 bits in all.
+                    let (fx, fy) = (t.fx as u32, t.fy as u32);
+                    let wt = [
+                        (32 - fx) * (32 - fy) * 32,
+                        fx * (32 - fy) * 32,
+                        (32 - fx) * fy * 32,
+                        fx * fy * 32,
+                    ];
+                    if x >= 0 && y >= 0 && x + 1 < w && y + 1 < h {
+                        let i = y as usize * stride + x as usize * channels;
+                        let (r0, r1) = (
+                            &src[i..i + 2 * channels],
+                            &src[i + stride..i + stride + 2 * channels],
+                        );
+                        for c in 0..channels {
+                            let sum = wt[0] * r0[c] as u32
+                                + wt[1] * r0[c + channels] as u32
+                                + wt[2] * r1[c] as u32
+                                + wt[3] * r1[c + channels] as u32;
+                            px[c] = ((sum + (1 << 14)) >> 15).min(255) as u8;
+                        }
+                        continue;
+                    }
+                    // At the border: neighbours outside the image count as 0.
+                    let taps = [(x, y), (x + 1, y), (x, y + 1), (x + 1, y + 1)];
+                    for (c, value) in px.iter_mut().enumerate() {
+                        let mut sum = 0u32;
+                        for (&(tx, ty), &k) in taps.iter().zip(&wt) {
+                            if tx >= 0 && ty >= 0 && tx < w && ty < h {
+                                sum += k * src[ty as usize * stride + tx as usize * channels + c]
+                                    as u32;
+                            }
+                        }
+                        *value = ((sum + (1 << 14)) >> 15).min(255) as u8;
+                    }
                 }
-            }
-        });
-    out
+            });
+        out
+    }
 }

@@ -9,7 +9,9 @@
 pub mod equirect;
 pub mod mei;
 
-pub use equirect::{calibrated_map, release_map, remap_linear_u8, SampleMap, RELEASE_SIZE};
+pub use equirect::{
+    calibrated_map, release_map, remap_linear_u8, FixedMap, SampleMap, RELEASE_SIZE,
+};
 pub use mei::MeiCalibration;
 
 use serde::{Deserialize, Serialize};
@@ -27,32 +29,32 @@ pub enum FisheyeProjection {
 /// The two cameras' maps, made once for a sequence and applied to every frame.
 #[derive(Debug, Clone)]
 pub struct PairMapper {
-    pub left: SampleMap,
-    pub right: SampleMap,
+    pub left: FixedMap,
+    pub right: FixedMap,
 }
 
 impl PairMapper {
     /// The release's mapping for fisheye images of this width, at its 1400 x 1400 size.
     pub fn release(left_width: u32, right_width: u32) -> Self {
         Self {
-            left: release_map(left_width, RELEASE_SIZE),
-            right: release_map(right_width, RELEASE_SIZE),
+            left: FixedMap::new(&release_map(left_width, RELEASE_SIZE)),
+            right: FixedMap::new(&release_map(right_width, RELEASE_SIZE)),
         }
     }
 
     /// Each camera through its calibration, at the release's size.
     pub fn calibrated(left: &MeiCalibration, right: &MeiCalibration) -> Self {
         Self {
-            left: calibrated_map(left, RELEASE_SIZE),
-            right: calibrated_map(right, RELEASE_SIZE),
+            left: FixedMap::new(&calibrated_map(left, RELEASE_SIZE)),
+            right: FixedMap::new(&calibrated_map(right, RELEASE_SIZE)),
         }
     }
 
     /// The side-by-side RGB pair (left camera, then right) of two RGB fisheye images,
     /// and its size.
     pub fn pair(&self, left: (&[u8], u32, u32), right: (&[u8], u32, u32)) -> (Vec<u8>, u32, u32) {
-        let l = remap_linear_u8(left.0, left.1, left.2, 3, &self.left);
-        let r = remap_linear_u8(right.0, right.1, right.2, 3, &self.right);
+        let l = self.left.apply(left.0, left.1, left.2, 3);
+        let r = self.right.apply(right.0, right.1, right.2, 3);
         side_by_side(&l, self.left.width, &r, self.right.width, self.left.height)
     }
 }

@@ -7,7 +7,8 @@ use liploc_core::map::Map;
 use liploc_core::provenance::{hash_file, InputHash, Provenance};
 use liploc_localize::output::{write_outputs, LOCALIZATION_FORMAT, RECORD_FILE};
 use liploc_localize::{
-    check_map, embed_frames, embed_images, image_files, CameraPrep, MapIndex, Queries, SearchParams,
+    camera_input, check_map, embed_frames, embed_images, image_files, CameraPrep, MapIndex,
+    Queries, SearchParams,
 };
 use liploc_model::device::check_cuda;
 use liploc_search::Similarity;
@@ -116,6 +117,14 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         &ck.config.preprocessing,
         &a.checkpoint.join("config.json"),
     )?;
+    let camera = camera_input(&ck.config.preprocessing).to_string();
+    if a.frames.is_none() && camera != "perspective" {
+        return Err(usage(format!(
+            "{} was trained on KITTI-360's {camera} fisheye pair; --images takes single \
+             perspective images: give --frames made by liploc-preprocess --camera {camera}",
+            a.checkpoint.display()
+        )));
+    }
     let files = match &a.frames {
         Some(_) => Vec::new(),
         None => image_files(&a.images)?,
@@ -133,7 +142,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     let batch = a.batch as usize;
     let embed_started = Instant::now();
     let queries: Queries = match &a.frames {
-        Some(f) => embed_frames(&ck, f, prep, batch, device, progress)?,
+        Some(f) => embed_frames(&ck, f, &camera, prep, batch, device, progress)?,
         None => embed_images(&ck, &files, prep, batch, device, progress)?,
     };
     let embed_s = embed_started.elapsed().as_secs_f64();

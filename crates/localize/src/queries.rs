@@ -25,6 +25,12 @@ pub struct CameraPrep {
     pub rule: CameraResize,
 }
 
+/// Which camera input a `preprocessing` record was made from (`perspective` when it
+/// predates the field).
+pub fn camera_input(p: &serde_json::Value) -> &str {
+    p["camera"].as_str().unwrap_or("perspective")
+}
+
 impl CameraPrep {
     /// From a checkpoint's (or frames file's) `preprocessing` record.
     pub fn from_preprocessing(p: &serde_json::Value, source: &Path) -> Result<Self> {
@@ -251,11 +257,13 @@ pub fn embed_images<B: Backend>(
     Ok(out)
 }
 
-/// Embed the camera images of a frames file; its frames must have been made at the
-/// checkpoint's camera size by its rule (`prep`), and be in frame order.
+/// Embed the camera images of a frames file; its frames must have been made from the
+/// checkpoint's camera input (`camera`), at its camera size by its rule (`prep`), and be
+/// in frame order.
 pub fn embed_frames<B: Backend>(
     ck: &Checkpoint<B>,
     path: &Path,
+    camera: &str,
     prep: CameraPrep,
     batch: usize,
     device: &B::Device,
@@ -263,6 +271,14 @@ pub fn embed_frames<B: Backend>(
 ) -> Result<Queries> {
     let reader = FramesReader::open(path)?;
     let made = CameraPrep::from_preprocessing(&reader.meta().preprocessing, path)?;
+    let made_from = camera_input(&reader.meta().preprocessing);
+    if made_from != camera {
+        return Err(Error::Usage(format!(
+            "{}: camera frames are from the {made_from} camera, the checkpoint was trained on {camera}; \
+             preprocess the drive with liploc-preprocess --camera {camera}",
+            path.display()
+        )));
+    }
     if made != prep {
         return Err(Error::Usage(format!(
             "{}: camera frames are {}x{} ({:?} resize), the checkpoint's {}x{} ({:?}); \

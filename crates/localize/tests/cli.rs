@@ -203,6 +203,28 @@ fn bad_inputs_are_refused_naming_the_file_and_nothing_is_written() {
     .unwrap();
     let o = localize(&s, &s.map, &["--frames", frames], &out);
     refused(&o, &["drive.mcap", "32x16", "48x16"]);
+    // A checkpoint trained on the fisheye pair: single images are refused, and so are
+    // perspective frames.
+    std::fs::write(
+        &config,
+        text.replace(
+            "\"camera_width\": 32",
+            "\"camera\": \"fisheye-release\", \"camera_width\": 32",
+        ),
+    )
+    .unwrap();
+    let o = localize(&s, &s.map, &["--images", images.to_str().unwrap()], &out);
+    refused(&o, &["fisheye-release", "--frames"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = localize(&s, &s.map, &["--frames", frames], &out);
+    refused(
+        &o,
+        &[
+            "drive.mcap",
+            "perspective camera",
+            "--camera fisheye-release",
+        ],
+    );
     std::fs::write(&config, text).unwrap();
 
     // Images and frames together, or neither: usage errors.
