@@ -124,6 +124,68 @@ fn every_manifest_follows_the_schema() {
     ] {
         get(n);
     }
+    assert_eq!(
+        get("synth_fisheye")["cameras"],
+        serde_json::json!(["perspective", "fisheye-release", "fisheye-calibrated"])
+    );
+}
+
+#[test]
+fn a_manifest_with_cameras_runs_once_per_camera_from_one_world() {
+    let o = Command::new("python3")
+        .arg(repo().join("scripts/manifest.py"))
+        .arg("mk")
+        .arg(repo().join("data-manifests/synth_fisheye.json"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mk = String::from_utf8_lossy(&o.stdout);
+    // Each drive is rendered once, with its fisheye cameras, and preprocessed per camera.
+    assert_eq!(mk.matches("liploc-synth --out").count(), 3, "{mk}");
+    assert_eq!(mk.matches("--fisheye --fisheye-scale 0.2").count(), 3);
+    for (camera, flag) in [
+        ("perspective", ""),
+        ("fisheye-release", " --camera fisheye-release"),
+        ("fisheye-calibrated", " --camera fisheye-calibrated"),
+    ] {
+        let frames = format!("--out work/synth_fisheye/{camera}/frames/0.mcap");
+        let line = mk
+            .lines()
+            .find(|l| l.contains(&frames))
+            .unwrap_or_else(|| panic!("{frames}"));
+        assert!(line.contains(&format!("antialias{flag} --out")), "{line}");
+        assert!(
+            mk.contains(&format!("--out work/synth_fisheye/{camera}/run ")),
+            "{camera}"
+        );
+        assert!(
+            mk.contains(&format!("--name \"synth_fisheye ({camera})\"")),
+            "{camera}"
+        );
+    }
+    let table = mk
+        .lines()
+        .find(|l| l.contains("liploc-evaluate table"))
+        .unwrap();
+    assert_eq!(table.matches("/reports/").count(), 6, "{table}");
+    // A fisheye camera needs the KITTI-360 layout and rendered fisheye images.
+    let dir = std::env::temp_dir().join(format!("liploc-harness-cameras-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("data-manifests/synth_fisheye.json")).unwrap(),
+    )
+    .unwrap();
+    m["synth"].as_object_mut().unwrap().remove("fisheye_scale");
+    let p = dir.join("synth_fisheye.json");
+    std::fs::write(&p, m.to_string()).unwrap();
+    let o = Command::new("python3")
+        .arg(repo().join("scripts/manifest.py"))
+        .args(["check", p.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("fisheye_scale"));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
