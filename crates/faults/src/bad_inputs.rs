@@ -102,8 +102,15 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<Case>> {
     let wk = dir.join("worldkitti");
     for (root, layout, seq) in [(&w360, "kitti360", "0"), (&wk, "kitti", "00")] {
         if !root.join("synth.json").exists() {
+            // The KITTI-360 world has its two fisheye cameras too (small: 140 x 140).
+            let fisheye: &[&str] = if layout == "kitti360" {
+                &["--fisheye", "--fisheye-scale", "0.1"]
+            } else {
+                &[]
+            };
             let o = Command::new(&synth)
                 .args(["--layout", layout, "--sequences", seq, "--frame-count", "4"])
+                .args(fisheye)
                 .args([
                     "--image-scale",
                     "0.2",
@@ -226,6 +233,84 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<Case>> {
                 b[at..at + 4].copy_from_slice(&1e30f32.to_le_bytes());
             }
             Ok(std::fs::write(&p, b)?)
+        },
+    )?);
+    // ---- preprocess: the fisheye pair (KITTI-360's image_02 / image_03) ----
+    let fisheye_image = |root: &Path, camera: &str, i: u32| {
+        root.join(format!("data_2d_raw/{DRIVE}/{camera}/data_rgb/{i:010}.png"))
+    };
+    let release = ["--camera", "fisheye-release"];
+    let calibrated = ["--camera", "fisheye-calibrated"];
+    cases.push(preprocess_case(
+        "fisheye: corrupt image_03 PNG",
+        1,
+        &["image_03/data_rgb/0000000002.png", "frame 2", "PNG"],
+        &release,
+        &|r| {
+            let p = fisheye_image(r, "image_03", 2);
+            let len = std::fs::metadata(&p)?.len() as usize;
+            truncate(p, len / 2)
+        },
+    )?);
+    cases.push(preprocess_case(
+        "fisheye: missing image_02 image: dropped and counted",
+        0,
+        &["1 frames dropped for a missing fisheye image (1: image_02)"],
+        &release,
+        &|r| Ok(std::fs::remove_file(fisheye_image(r, "image_02", 1))?),
+    )?);
+    cases.push(preprocess_case(
+        "fisheye: missing image_02 image, --strict",
+        1,
+        &["0000000001.bin", "no image_02 fisheye image", "--strict"],
+        &["--camera", "fisheye-release", "--strict"],
+        &|r| Ok(std::fs::remove_file(fisheye_image(r, "image_02", 1))?),
+    )?);
+    cases.push(preprocess_case(
+        "fisheye-calibrated: no calibration/image_02.yaml",
+        1,
+        &["calibration/image_02.yaml", "fisheye-release needs none"],
+        &calibrated,
+        &|r| Ok(std::fs::remove_file(r.join("calibration/image_02.yaml"))?),
+    )?);
+    cases.push(preprocess_case(
+        "fisheye-calibrated: a word for a number in image_03.yaml",
+        1,
+        &[
+            "image_03.yaml",
+            "distortion_parameters.k2",
+            "not a finite number",
+        ],
+        &calibrated,
+        &|r| {
+            let p = r.join("calibration/image_03.yaml");
+            let text = std::fs::read_to_string(&p)?;
+            let bad: String = text
+                .lines()
+                .map(|l| {
+                    if l.trim_start().starts_with("k2:") {
+                        "   k2: unknown"
+                    } else {
+                        l
+                    }
+                })
+                .collect::<Vec<_>>()
+                .join("\n");
+            Ok(std::fs::write(&p, bad)?)
+        },
+    )?);
+    cases.push(preprocess_case(
+        "fisheye-calibrated: image_02.yaml of another camera model",
+        1,
+        &["image_02.yaml", "only the MEI"],
+        &calibrated,
+        &|r| {
+            let p = r.join("calibration/image_02.yaml");
+            let text = std::fs::read_to_string(&p)?;
+            Ok(std::fs::write(
+                &p,
+                text.replace("model_type: MEI", "model_type: PINHOLE"),
+            )?)
         },
     )?);
     cases.push(preprocess_case(

@@ -36,10 +36,10 @@ fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
     // (cargo test --workspace relinks whatever changed; a lone `cargo test -p` may not).
     let model = ["model", "checkpoint", "lidar", "pth", "resize"];
     let table: [(&str, Vec<&str>); 7] = [
-        ("liploc-synth", vec!["synth"]),
+        ("liploc-synth", vec!["synth", "fisheye"]),
         (
             "liploc-preprocess",
-            vec!["preprocess", "datasets", "lidar", "resize"],
+            vec!["preprocess", "datasets", "lidar", "resize", "fisheye"],
         ),
         ("liploc-train", [&["train"][..], &model].concat()),
         ("liploc-embed", [&["embed"][..], &model].concat()),
