@@ -1,5 +1,7 @@
 //! Preprocess throughput on the real KITTI raw fixture, next to its two limits measured
-//! in the same run: reading the files only (I/O) and the range projection only.
+//! in the same run: reading the files only (I/O) and the range projection only; then the
+//! same scans with a KITTI-360-sized fisheye pair (two 1400 x 1400 PNGs) per frame, for
+//! both fisheye mappings, against the perspective rate of the same run.
 //! Run with `cargo bench -p liploc-preprocess`.
 
 use liploc_datasets::{open_sequence, read_scan, DatasetKind};
@@ -66,4 +68,89 @@ fn main() {
     );
     println!("ratios: full / I/O = {:.3}, full / projection = {:.3}, projection threads speed-up = {:.2}",
         full / io, full / proj, proj / proj1);
+    fisheye(&seq, full);
+}
+
+/// The fixture's scans in a KITTI-360 fisheye layout with 1400 x 1400 images of a
+/// textured pattern (PNG compresses it about as poorly as a photograph).
+fn fisheye(perspective: &liploc_datasets::Sequence, perspective_rate: f64) {
+    use liploc_preprocess::CameraInput;
+    let dir = tempfile::tempdir().unwrap();
+    let drive = "2013_05_28_drive_0000_sync";
+    let root = dir.path();
+    let mut poses = String::new();
+    for (n, f) in perspective.frames.iter().enumerate() {
+        let scan = root.join(format!(
+            "data_3d_raw/{drive}/velodyne_points/data/{n:010}.bin"
+        ));
+        std::fs::create_dir_all(scan.parent().unwrap()).unwrap();
+        std::fs::copy(&f.scan_path, &scan).unwrap();
+        for (k, camera) in ["image_02", "image_03"].iter().enumerate() {
+            let mut state = (n * 2 + k + 1) as u32;
+            let img = image::RgbImage::from_fn(1400, 1400, |x, y| {
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                let noise = (state >> 26) as u8;
+                image::Rgb([
+                    (x / 5) as u8 ^ noise,
+                    (y / 7) as u8,
+                    ((x + y) / 11) as u8 ^ noise,
+                ])
+            });
+            let p = root.join(format!("data_2d_raw/{drive}/{camera}/data_rgb/{n:010}.png"));
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            img.save(&p).unwrap();
+        }
+        poses += &format!("{n} 1 0 0 0 0 1 0 0 0 0 1 0\n");
+    }
+    std::fs::create_dir_all(root.join("calibration")).unwrap();
+    for camera in ["image_02", "image_03"] {
+        let cal = liploc_fisheye::MeiCalibration {
+            camera_name: camera.into(),
+            width: 1400,
+            height: 1400,
+            xi: 2.2,
+            k1: 0.017,
+            k2: 1.65,
+            p1: 4e-4,
+            p2: 4e-4,
+            gamma1: 1336.0,
+            gamma2: 1336.0,
+            u0: 700.0,
+            v0: 700.0,
+        };
+        std::fs::write(
+            root.join(format!("calibration/{camera}.yaml")),
+            cal.to_yaml(),
+        )
+        .unwrap();
+    }
+    let pose = root.join(format!("data_poses/{drive}/poses.txt"));
+    std::fs::create_dir_all(pose.parent().unwrap()).unwrap();
+    std::fs::write(pose, poses).unwrap();
+    let seq =
+        liploc_datasets::open_fisheye(root, "0", liploc_datasets::MissingFisheye::Drop).unwrap();
+    let n = seq.frames.len();
+    for camera in [CameraInput::FisheyeRelease, CameraInput::FisheyeCalibrated] {
+        let params = PreprocessParams {
+            camera,
+            ..PreprocessParams::default()
+        };
+        let started = Instant::now();
+        let setup = CameraSetup::new(&seq, &seq.frames[0], camera).unwrap();
+        println!(
+            "{:<44} {:>9.3} s (once per sequence)",
+            format!("{} maps", camera.name()),
+            started.elapsed().as_secs_f64()
+        );
+        let rate = rate(&format!("full preprocess, {}", camera.name()), n, || {
+            seq.frames.par_iter().for_each(|f| {
+                std::hint::black_box(process_frame(f, &params, &setup).unwrap());
+            })
+        });
+        println!(
+            "ratio: {} / perspective = {:.3}",
+            camera.name(),
+            rate / perspective_rate
+        );
+    }
 }

@@ -16,7 +16,9 @@ use std::time::Instant;
     name = "liploc-preprocess",
     version,
     about = "Convert one dataset sequence into a frames MCAP (range image + camera image + pose per frame)",
-    after_help = "Example:\n  liploc-preprocess --dataset kitti --root /data/kitti --sequence 08 --out frames/kitti-08.mcap\n\n\
+    after_help = "Examples:\n  liploc-preprocess --dataset kitti --root /data/kitti --sequence 08 --out frames/kitti-08.mcap\n  \
+# KITTI-360's two fisheye cameras side by side, mapped as the authors' release maps them\n  \
+liploc-preprocess --dataset kitti360 --root /data/kitti360 --sequence 0000 --camera fisheye-release --out frames/0000-fisheye.mcap\n\n\
 Layouts: kitti = sequences/XX/{velodyne,image_2,calib.txt,times.txt} + poses/XX.txt;\n\
 semantickitti = the same with sequences/XX/poses.txt; kitti360 = data_3d_raw, data_2d_raw, data_poses;\n\
 kitti-raw = <date>/<date>_drive_NNNN_sync/{velodyne_points,image_02,oxts}."
