@@ -176,6 +176,17 @@ pub enum MissingFisheye {
     Previous,
 }
 
+impl std::str::FromStr for MissingFisheye {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "drop" => Ok(MissingFisheye::Drop),
+            "previous" => Ok(MissingFisheye::Previous),
+            other => Err(format!("unknown choice '{other}' (drop, previous)")),
+        }
+    }
+}
+
 /// Frames of a fisheye sequence that missed an image of one or both cameras.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct FisheyeGaps {

@@ -12,7 +12,7 @@ pub mod mei;
 pub use equirect::{
     calibrated_map, release_map, remap_linear_u8, FixedMap, SampleMap, RELEASE_SIZE,
 };
-pub use mei::MeiCalibration;
+pub use mei::{kitti360_like_image_02, kitti360_like_image_03, MeiCalibration};
 
 use serde::{Deserialize, Serialize};
 

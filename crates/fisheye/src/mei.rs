@@ -212,6 +212,45 @@ impl MeiCalibration {
     }
 }
 
+/// A 1400 x 1400 left camera (`image_02`) with parameters of the size KITTI-360's carry:
+/// the synthetic world's fisheye, and a realistic case for tests and benches.
+#[allow(clippy::excessive_precision)] // written with the 17 digits the YAML files carry
+pub fn kitti360_like_image_02() -> MeiCalibration {
+    MeiCalibration {
+        camera_name: "image_02".into(),
+        width: 1400,
+        height: 1400,
+        xi: 2.2134047507854890,
+        k1: 1.6798235660113681e-02,
+        k2: 1.6548773243373522,
+        p1: 4.2223943394772046e-04,
+        p2: 4.2462134260997584e-04,
+        gamma1: 1.3363220825849971e+03,
+        gamma2: 1.3357883350012958e+03,
+        u0: 7.1694323510126321e+02,
+        v0: 7.0576498308221585e+02,
+    }
+}
+
+/// The right camera (`image_03`) to [`kitti360_like_image_02`].
+#[allow(clippy::excessive_precision)]
+pub fn kitti360_like_image_03() -> MeiCalibration {
+    MeiCalibration {
+        camera_name: "image_03".into(),
+        width: 1400,
+        height: 1400,
+        xi: 2.5535139132482758,
+        k1: 4.9370396274089505e-02,
+        k2: 4.5068455478645308,
+        p1: 1.3477698472982495e-03,
+        p2: -7.0340482615055284e-04,
+        gamma1: 1.4854388981875156e+03,
+        gamma2: 1.4849477411748708e+03,
+        u0: 6.9888316784030962e+02,
+        v0: 6.9814541887723055e+02,
+    }
+}
+
 /// The flat `key: value` pairs of an OpenCV YAML file, nested keys as `section.key`.
 /// Enough of YAML for OpenCV's `FileStorage` output: scalars, one level of mappings.
 fn parse_opencv_yaml(text: &str) -> std::result::Result<BTreeMap<String, String>, String> {
@@ -263,21 +302,8 @@ fn parse_opencv_yaml(text: &str) -> std::result::Result<BTreeMap<String, String>
 mod tests {
     use super::*;
 
-    pub(crate) fn kitti360_like() -> MeiCalibration {
-        MeiCalibration {
-            camera_name: "image_02".into(),
-            width: 1400,
-            height: 1400,
-            xi: 2.2134,
-            k1: 0.0168,
-            k2: 1.6549,
-            p1: 4.2e-4,
-            p2: 4.2e-4,
-            gamma1: 1336.3,
-            gamma2: 1335.8,
-            u0: 716.9,
-            v0: 705.8,
-        }
+    fn kitti360_like() -> MeiCalibration {
+        kitti360_like_image_02()
     }
 
     #[test]
@@ -367,17 +393,17 @@ mod tests {
             text.starts_with("%YAML:1.0\n---\nmodel_type: MEI\n"),
             "{text}"
         );
-        assert!(text.contains("   xi: 2.2134000000000000e+00\n"), "{text}");
+        assert!(text.contains("   xi: 2.2134047507854890e+00\n"), "{text}");
         let p = Path::new("image_02.yaml");
         assert_eq!(MeiCalibration::parse(p, &text).unwrap(), c);
         let err = |t: &str| MeiCalibration::parse(p, t).unwrap_err().to_string();
         assert!(err("model_type: MEI\n").contains("not an OpenCV YAML"));
         assert!(err(&text.replace("MEI", "KANNALA_BRANDT")).contains("only the MEI"));
         assert!(err(&text.replace("   k2:", "   k9:")).contains("distortion_parameters.k2"));
-        assert!(err(&text.replace("1.3363000000000000e+03", "nan")).contains("gamma1"));
+        assert!(err(&text.replace("1.3363220825849971e+03", "nan")).contains("gamma1"));
         assert!(err(&text.replace("image_width: 1400", "image_width: -3")).contains("image_width"));
         assert!(
-            err(&text.replace("gamma1: 1.3363000000000000e+03", "gamma1: -1.0"))
+            err(&text.replace("gamma1: 1.3363220825849971e+03", "gamma1: -1.0"))
                 .contains("positive")
         );
     }

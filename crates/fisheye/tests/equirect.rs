@@ -2,7 +2,7 @@
 //! formula in NumPy, and against closed forms on hand-made fisheye images.
 
 use liploc_fisheye::{
-    calibrated_map, release_map, remap_linear_u8, side_by_side, MeiCalibration, PairMapper,
+    calibrated_map, kitti360_like_image_02, release_map, remap_linear_u8, side_by_side, PairMapper,
     SampleMap, RELEASE_SIZE,
 };
 use serde_json::Value;
@@ -128,28 +128,11 @@ fn release_mapping_of_a_radial_pattern_has_its_closed_form() {
     );
 }
 
-fn kitti360_like(name: &str) -> MeiCalibration {
-    MeiCalibration {
-        camera_name: name.into(),
-        width: 1400,
-        height: 1400,
-        xi: 2.2134,
-        k1: 0.0168,
-        k2: 1.6549,
-        p1: 4.2e-4,
-        p2: 4.2e-4,
-        gamma1: 1336.3,
-        gamma2: 1335.8,
-        u0: 716.9,
-        v0: 705.8,
-    }
-}
-
 #[test]
 fn calibrated_mapping_undoes_the_mei_model() {
     // A fisheye image through the model: each pixel shows its ray's longitude (red) and
     // latitude (green) about the optical axis. Its equirectangular image must be two ramps.
-    let cal = kitti360_like("image_02").scaled(0.5);
+    let cal = kitti360_like_image_02().scaled(0.5);
     let (w, h) = (cal.width, cal.height);
     let mut img = vec![0u8; (w * h * 3) as usize];
     for v in 0..h {

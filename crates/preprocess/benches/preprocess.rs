@@ -104,19 +104,9 @@ fn fisheye(perspective: &liploc_datasets::Sequence, perspective_rate: f64) {
     }
     std::fs::create_dir_all(root.join("calibration")).unwrap();
     for camera in ["image_02", "image_03"] {
-        let cal = liploc_fisheye::MeiCalibration {
-            camera_name: camera.into(),
-            width: 1400,
-            height: 1400,
-            xi: 2.2,
-            k1: 0.017,
-            k2: 1.65,
-            p1: 4e-4,
-            p2: 4e-4,
-            gamma1: 1336.0,
-            gamma2: 1336.0,
-            u0: 700.0,
-            v0: 700.0,
+        let cal = match camera {
+            "image_02" => liploc_fisheye::kitti360_like_image_02(),
+            _ => liploc_fisheye::kitti360_like_image_03(),
         };
         std::fs::write(
             root.join(format!("calibration/{camera}.yaml")),

@@ -35,6 +35,22 @@ pub enum CameraInput {
     FisheyeCalibrated,
 }
 
+impl std::str::FromStr for CameraInput {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        [
+            CameraInput::Perspective,
+            CameraInput::FisheyeRelease,
+            CameraInput::FisheyeCalibrated,
+        ]
+        .into_iter()
+        .find(|c| c.name() == s)
+        .ok_or_else(|| {
+            format!("unknown camera '{s}' (perspective, fisheye-release, fisheye-calibrated)")
+        })
+    }
+}
+
 impl CameraInput {
     pub fn name(self) -> &'static str {
         match self {
@@ -415,4 +431,26 @@ pub fn run(
     };
     let meta = writer.finish(meta)?;
     Ok(Outcome { meta, stats: total })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn camera_names_are_the_recorded_ones() {
+        for c in [
+            CameraInput::Perspective,
+            CameraInput::FisheyeRelease,
+            CameraInput::FisheyeCalibrated,
+        ] {
+            // The frames file records the serde name; the flag takes the same word.
+            assert_eq!(serde_json::to_value(c).unwrap(), c.name());
+            assert_eq!(c.name().parse::<CameraInput>(), Ok(c));
+        }
+        assert!("fisheye"
+            .parse::<CameraInput>()
+            .unwrap_err()
+            .contains("fisheye-release"));
+    }
 }

@@ -54,13 +54,13 @@ struct Args {
     /// image_2), fisheye-release (image_02 | image_03 side by side, mapped as the authors'
     /// release: ideal equidistant lens, 1400 x 1400 each, no calibration) or
     /// fisheye-calibrated (the same pair through calibration/image_02.yaml and image_03.yaml).
-    #[arg(long, default_value = "perspective", value_parser = one_of::<CameraArg>(&["perspective", "fisheye-release", "fisheye-calibrated"]))]
-    camera: CameraArg,
+    #[arg(long, default_value = "perspective", value_parser = one_of::<CameraInput>(&["perspective", "fisheye-release", "fisheye-calibrated"]))]
+    camera: CameraInput,
     /// Fisheye input: a scan whose image_02 or image_03 image is missing is dropped
     /// (drop), or takes that camera's image of the frame before (previous, as the release
     /// does); either is counted on stderr and in the frames file.
-    #[arg(long, default_value = "drop", value_parser = one_of::<MissingArg>(&["drop", "previous"]))]
-    missing_fisheye: MissingArg,
+    #[arg(long, default_value = "drop", value_parser = one_of::<MissingFisheye>(&["drop", "previous"]))]
+    missing_fisheye: MissingFisheye,
     /// Half-open range of frame numbers, e.g. 0..1000 (old spelling: --frames).
     #[arg(long, alias = "frames", value_name = "A..B", value_parser = parse_range)]
     frame_range: Option<(u64, u64)>,
@@ -98,30 +98,6 @@ enum CameraResizeArg {
     Antialias,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct CameraArg(CameraInput);
-
-impl std::str::FromStr for CameraArg {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into()))
-            .map(CameraArg)
-            .map_err(|_| format!("unknown camera '{s}'"))
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct MissingArg(MissingFisheye);
-
-impl std::str::FromStr for MissingArg {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into()))
-            .map(MissingArg)
-            .map_err(|_| format!("unknown choice '{s}'"))
-    }
-}
-
 /// Range PNG (release 8-bit rendering, empty = black) and camera PNG of one frame.
 fn dump_png(mcap: &Path, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let reader = FramesReader::open(mcap)?;
@@ -156,7 +132,7 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
             )));
         }
     }
-    let camera = args.camera.0;
+    let camera = args.camera;
     if camera.is_fisheye() && args.dataset != DatasetKind::Kitti360 {
         return Err(usage(format!(
             "--camera {} is KITTI-360's fisheye pair; --dataset {} has none",
@@ -166,7 +142,7 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
     }
     let started = Instant::now();
     let seq = if camera.is_fisheye() {
-        open_fisheye(&args.root, &args.sequence, args.missing_fisheye.0)?
+        open_fisheye(&args.root, &args.sequence, args.missing_fisheye)?
     } else {
         open_sequence(args.dataset, &args.root, &args.sequence)?
     };

@@ -279,37 +279,11 @@ pub struct FisheyeCamera {
 /// KITTI-360's two fisheye cameras, `image_02` looking left of the car and `image_03`
 /// looking right, each 0.75 m to its side of the Velodyne and 0.25 m below it, with
 /// MEI calibrations like KITTI-360's own, scaled by `scale` (1.0 = 1400 x 1400).
-#[allow(clippy::excessive_precision)] // written with the 17 digits the YAML files carry
 pub fn kitti360_fisheyes(scale: f64) -> [FisheyeCamera; 2] {
-    use liploc_fisheye::MeiCalibration;
-    let left = MeiCalibration {
-        camera_name: "image_02".into(),
-        width: 1400,
-        height: 1400,
-        xi: 2.2134047507854890,
-        k1: 1.6798235660113681e-02,
-        k2: 1.6548773243373522,
-        p1: 4.2223943394772046e-04,
-        p2: 4.2462134260997584e-04,
-        gamma1: 1.3363220825849971e+03,
-        gamma2: 1.3357883350012958e+03,
-        u0: 7.1694323510126321e+02,
-        v0: 7.0576498308221585e+02,
-    };
-    let right = MeiCalibration {
-        camera_name: "image_03".into(),
-        width: 1400,
-        height: 1400,
-        xi: 2.5535139132482758,
-        k1: 4.9370396274089505e-02,
-        k2: 4.5068455478645308,
-        p1: 1.3477698472982495e-03,
-        p2: -7.0340482615055284e-04,
-        gamma1: 1.4854388981875156e+03,
-        gamma2: 1.4849477411748708e+03,
-        u0: 6.9888316784030962e+02,
-        v0: 6.9814541887723055e+02,
-    };
+    let (left, right) = (
+        liploc_fisheye::kitti360_like_image_02(),
+        liploc_fisheye::kitti360_like_image_03(),
+    );
     // Columns: the camera's x, y, z axes in Velodyne coordinates (x forward, y left, z up).
     let mount = |x: [f64; 3], z: [f64; 3], y_offset: f64| {
         Matrix4::new(
