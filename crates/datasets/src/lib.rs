@@ -201,19 +201,42 @@ impl FisheyeGaps {
         self.dropped.is_empty() && self.filled_from_previous.is_empty()
     }
 
-    /// One line for a user: how many of each, and the first frame numbers.
+    /// One line for a user: how many of each (those there are), and the first frames.
     pub fn summary(&self) -> String {
         let first = |v: Vec<String>| {
             let more = if v.len() > 5 { ", ..." } else { "" };
             v.into_iter().take(5).collect::<Vec<_>>().join(", ") + more
         };
-        format!(
-            "{} frames dropped for a missing fisheye image ({}), {} fisheye images taken from the frame before ({})",
-            self.dropped.len(),
-            first(self.dropped.iter().map(|(n, c)| format!("{n}: {}", c.join("+"))).collect()),
-            self.filled_from_previous.len(),
-            first(self.filled_from_previous.iter().map(|(n, c)| format!("{n}: {c}")).collect()),
-        )
+        let mut parts = Vec::new();
+        if !self.dropped.is_empty() {
+            parts.push(format!(
+                "{} frames dropped for a missing fisheye image ({})",
+                self.dropped.len(),
+                first(
+                    self.dropped
+                        .iter()
+                        .map(|(n, c)| format!("{n}: {}", c.join("+")))
+                        .collect()
+                )
+            ));
+        }
+        if !self.filled_from_previous.is_empty() {
+            parts.push(format!(
+                "{} fisheye images taken from the frame before ({})",
+                self.filled_from_previous.len(),
+                first(
+                    self.filled_from_previous
+                        .iter()
+                        .map(|(n, c)| format!("{n}: {c}"))
+                        .collect()
+                )
+            ));
+        }
+        if parts.is_empty() {
+            "no fisheye image missing".into()
+        } else {
+            parts.join(", ")
+        }
     }
 }
 
@@ -237,5 +260,30 @@ pub fn open_sequence(kind: DatasetKind, root: &Path, sequence: &str) -> Result<S
         DatasetKind::Kitti | DatasetKind::SemanticKitti => kitti::open(kind, root, sequence),
         DatasetKind::Kitti360 => kitti360::open(root, sequence),
         DatasetKind::KittiRaw => kitti_raw::open(root, sequence),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fisheye_gaps_summary_names_what_there_is() {
+        let mut g = FisheyeGaps::default();
+        assert_eq!(g.summary(), "no fisheye image missing");
+        g.dropped = (1..=7)
+            .map(|n| (n, vec!["image_02".to_string(), "image_03".into()]))
+            .collect();
+        assert_eq!(
+            g.summary(),
+            "7 frames dropped for a missing fisheye image (1: image_02+image_03, 2: image_02+image_03, \
+             3: image_02+image_03, 4: image_02+image_03, 5: image_02+image_03, ...)"
+        );
+        g.dropped.clear();
+        g.filled_from_previous = vec![(9, "image_03".into())];
+        assert_eq!(
+            g.summary(),
+            "1 fisheye images taken from the frame before (9: image_03)"
+        );
     }
 }
