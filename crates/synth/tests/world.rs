@@ -539,3 +539,16 @@ fn far_apart_places_differ_more_than_neighbours_in_both_modalities() {
         "camera images: far {far_c:.1} vs near {near_c:.1}"
     );
 }
+
+#[test]
+fn fisheye_cameras_need_the_kitti360_layout_and_a_sane_scale() {
+    let mut config = SynthConfig::small("unused".into());
+    config.fisheye_scale = Some(0.2);
+    let e = config.validate().unwrap_err().to_string();
+    assert!(e.contains("--layout kitti360"), "{e}");
+    config.layout = Layout::Kitti360;
+    assert!(config.validate().is_ok());
+    config.fisheye_scale = Some(1.5);
+    let e = config.validate().unwrap_err().to_string();
+    assert!(e.contains("--fisheye-scale 1.5"), "{e}");
+}
