@@ -94,14 +94,7 @@ pub const FISHEYE_CAMERAS: [&str; 2] = ["image_02", "image_03"];
 /// [`Sequence::unpaired`]. The cameras' calibration files (`image_02.yaml`,
 /// `image_03.yaml`) are listed when present.
 pub fn open_fisheye(root: &Path, sequence: &str, missing: MissingFisheye) -> Result<Sequence> {
-    if !root.is_dir() {
-        return Err(Error::Layout {
-            root: root.to_path_buf(),
-            layout: LAYOUT.into(),
-            missing: "the directory itself".into(),
-            hint: None,
-        });
-    }
+    crate::require_root(DatasetKind::Kitti360, root)?;
     let drive = drive_name(sequence);
     let drive3d = drive_dir(root, &drive, sequence)?;
     let scan_dir = drive3d.join("velodyne_points/data");
@@ -128,35 +121,31 @@ pub fn open_fisheye(root: &Path, sequence: &str, missing: MissingFisheye) -> Res
     let mut gaps = FisheyeGaps::default();
     let mut frames = Vec::with_capacity(scans.len());
     for (&n, scan) in &scans {
-        let mut pick = |images: &std::collections::BTreeMap<u64, PathBuf>, camera: &str| {
-            if let Some(p) = images.get(&n) {
-                return Some(p.clone());
-            }
-            let previous = n.checked_sub(1).and_then(|m| images.get(&m));
-            match (missing, previous) {
-                (MissingFisheye::Previous, Some(p)) => {
-                    gaps.filled_from_previous.push((n, camera.to_string()));
-                    Some(p.clone())
-                }
-                _ => None,
-            }
+        // Each camera's image of frame n: its own, or with `Previous` frame n-1's (filled).
+        let pick = |images: &std::collections::BTreeMap<u64, PathBuf>| match images.get(&n) {
+            Some(p) => Some((p.clone(), false)),
+            None if missing == MissingFisheye::Previous => n
+                .checked_sub(1)
+                .and_then(|m| images.get(&m))
+                .map(|p| (p.clone(), true)),
+            None => None,
         };
-        let (l, r) = (
-            pick(&left, FISHEYE_CAMERAS[0]),
-            pick(&right, FISHEYE_CAMERAS[1]),
-        );
-        match (l, r) {
-            (Some(l), Some(r)) => frames.push((n, scan.clone(), l, Some(r))),
-            (l, r) => {
-                // A frame left out fills nothing: forget fills recorded for it.
-                gaps.filled_from_previous.retain(|(m, _)| *m != n);
-                let mut cameras = Vec::new();
-                if l.is_none() {
-                    cameras.push(FISHEYE_CAMERAS[0].to_string());
+        match [pick(&left), pick(&right)] {
+            [Some((l, l_filled)), Some((r, r_filled))] => {
+                for (camera, filled) in FISHEYE_CAMERAS.iter().zip([l_filled, r_filled]) {
+                    if filled {
+                        gaps.filled_from_previous.push((n, camera.to_string()));
+                    }
                 }
-                if r.is_none() {
-                    cameras.push(FISHEYE_CAMERAS[1].to_string());
-                }
+                frames.push((n, scan.clone(), l, Some(r)));
+            }
+            picked => {
+                let cameras = FISHEYE_CAMERAS
+                    .iter()
+                    .zip(&picked)
+                    .filter(|(_, p)| p.is_none())
+                    .map(|(c, _)| c.to_string())
+                    .collect();
                 gaps.dropped.push((n, cameras));
             }
         }

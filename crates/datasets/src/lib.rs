@@ -246,16 +246,22 @@ impl Sequence {
     }
 }
 
+/// A dataset root that is not a directory is a layout error.
+fn require_root(kind: DatasetKind, root: &Path) -> Result<()> {
+    if root.is_dir() {
+        return Ok(());
+    }
+    Err(Error::Layout {
+        root: root.to_path_buf(),
+        layout: kind.name().into(),
+        missing: "the directory itself".into(),
+        hint: None,
+    })
+}
+
 /// Open one sequence of a dataset, checking its layout and listing its frames.
 pub fn open_sequence(kind: DatasetKind, root: &Path, sequence: &str) -> Result<Sequence> {
-    if !root.is_dir() {
-        return Err(Error::Layout {
-            root: root.to_path_buf(),
-            layout: kind.name().into(),
-            missing: "the directory itself".into(),
-            hint: None,
-        });
-    }
+    require_root(kind, root)?;
     match kind {
         DatasetKind::Kitti | DatasetKind::SemanticKitti => kitti::open(kind, root, sequence),
         DatasetKind::Kitti360 => kitti360::open(root, sequence),
