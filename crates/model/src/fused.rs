@@ -84,9 +84,20 @@ fn cpu_tensor<B: Backend, const D: usize>(data: Vec<f32>, shape: Shape) -> Tenso
     ))
 }
 
-fn contiguous_f32(t: &FlexTensor) -> Vec<f32> {
-    let c = t.to_contiguous();
-    c.as_slice::<f32>().expect("contiguous f32").to_vec()
+/// A CPU tensor's f32 values in row-major order, read in place when the tensor is
+/// contiguous (copied only from a strided view); cloning shares them.
+#[derive(Debug, Clone)]
+struct Values(FlexTensor);
+
+impl std::ops::Deref for Values {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        self.0.as_slice().expect("contiguous f32")
+    }
+}
+
+fn contiguous_f32(t: &FlexTensor) -> Values {
+    Values(t.to_contiguous())
 }
 
 fn flex(data: Vec<f32>, shape: Shape) -> FlexTensor {
@@ -119,12 +130,14 @@ pub fn layer_norm<B: Backend, const D: usize>(
     }
 }
 
-/// What the LayerNorm backward needs: the normalised input, 1/std per row, gamma.
+/// What the LayerNorm and BatchNorm backwards need: the normalised input, 1/std per row
+/// (channel), gamma, and beta when a ReLU follows (its mask is `xhat gamma + beta > 0`).
 #[derive(Debug, Clone)]
 struct NormState {
     xhat: Arc<Vec<f32>>,
     rstd: Arc<Vec<f32>>,
-    gamma: Arc<Vec<f32>>,
+    gamma: Values,
+    relu_beta: Option<Values>,
     shape: Shape,
 }
 
@@ -137,7 +150,9 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
     fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
         let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
-        let d = s.gamma.len();
+        // Slices bound once: a `Values` index in a loop would look the tensor up each time.
+        let (dy, gamma): (&[f32], &[f32]) = (&dy, &s.gamma);
+        let d = gamma.len();
         let rows = dy.len() / d;
         let mut dx = vec![0f32; dy.len()];
         // Per row: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma.
@@ -148,16 +163,16 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
             .for_each(|(((dx, dy), xh), &r)| {
                 let (mut sg, mut sgx) = (0f32, 0f32);
                 for i in 0..d {
-                    let g = dy[i] * s.gamma[i];
+                    let g = dy[i] * gamma[i];
                     sg += g;
                     sgx += g * xh[i];
                 }
                 let (mg, mgx) = (sg / d as f32, sgx / d as f32);
                 for i in 0..d {
-                    dx[i] = r * (dy[i] * s.gamma[i] - mg - xh[i] * mgx);
+                    dx[i] = r * (dy[i] * gamma[i] - mg - xh[i] * mgx);
                 }
             });
-        let (dgamma, dbeta) = column_sums(&dy, &s.xhat, rows, d);
+        let (dgamma, dbeta) = column_sums(dy, &s.xhat, rows, d);
         let [px, pg, pb] = ops.parents;
         if let Some(n) = px {
             grads.register::<CpuBackend>(n.id, flex(dx, s.shape.clone()));
@@ -172,9 +187,12 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
 }
 
 /// Over the rows of `dy` and `xhat` ([rows, d]): (sum of dy * xhat, sum of dy) per column.
+/// Fixed blocks of rows, one per thread, summed in block order (the same sums whichever
+/// thread ran which block).
 fn column_sums(dy: &[f32], xhat: &[f32], rows: usize, d: usize) -> (Vec<f32>, Vec<f32>) {
     let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
-    dy.par_chunks(chunk * d)
+    let blocks: Vec<(Vec<f32>, Vec<f32>)> = dy
+        .par_chunks(chunk * d)
         .zip(xhat.par_chunks(chunk * d))
         .map(|(dy, xh)| {
             let (mut dg, mut db) = (vec![0f32; d], vec![0f32; d]);
@@ -186,14 +204,13 @@ fn column_sums(dy: &[f32], xhat: &[f32], rows: usize, d: usize) -> (Vec<f32>, Ve
             }
             (dg, db)
         })
-        .reduce(
-            || (vec![0f32; d], vec![0f32; d]),
-            |(mut a, mut b), (c, e)| {
-                a.iter_mut().zip(&c).for_each(|(a, c)| *a += c);
-                b.iter_mut().zip(&e).for_each(|(b, e)| *b += e);
-                (a, b)
-            },
-        )
+        .collect();
+    let (mut dg, mut db) = (vec![0f32; d], vec![0f32; d]);
+    for (bg, bb) in blocks {
+        dg.iter_mut().zip(&bg).for_each(|(a, b)| *a += b);
+        db.iter_mut().zip(&bb).for_each(|(a, b)| *a += b);
+    }
+    (dg, db)
 }
 
 fn fused_layer_norm<const D: usize>(
@@ -207,6 +224,7 @@ fn fused_layer_norm<const D: usize>(
     let xs = contiguous_f32(&x.primitive);
     let g = contiguous_f32(&gamma.primitive);
     let b = contiguous_f32(&beta.primitive);
+    let (gs, bs): (&[f32], &[f32]) = (&g, &b);
     let d = g.len();
     let rows = xs.len() / d;
     let mut y = vec![0f32; xs.len()];
@@ -222,14 +240,15 @@ fn fused_layer_norm<const D: usize>(
             *r = 1.0 / (var + eps as f32).sqrt();
             for i in 0..d {
                 xh[i] = (x[i] - mean) * *r;
-                y[i] = xh[i] * g[i] + b[i];
+                y[i] = xh[i] * gs[i] + bs[i];
             }
         });
     let out = flex(y, shape.clone());
     record(LayerNormBackward, [&x, &gamma, &beta], out, || NormState {
         xhat: Arc::new(xhat),
         rstd: Arc::new(rstd),
-        gamma: Arc::new(g),
+        gamma: g,
+        relu_beta: None,
         shape,
     })
 }
@@ -238,16 +257,29 @@ fn fused_layer_norm<const D: usize>(
 /// statistics (biased variance, as burn's), running statistics updated as burn does
 /// (`running * (1 - momentum) + batch * momentum`).
 pub fn batch_norm<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    batch_norm_then(bn, x, false)
+}
+
+/// `relu(bn.forward(x))`, in one pass when fused (the ReLU's mask is recomputed from the
+/// normalised input in the backward, so nothing more is kept).
+pub fn batch_norm_relu<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    batch_norm_then(bn, x, true)
+}
+
+fn batch_norm_then<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>, relu: bool) -> Tensor<B, 4> {
     let fused = match (
         downcast::<_, Tensor<Ad, 4>>(x),
         (bn as &dyn Any).downcast_ref(),
     ) {
-        (Ok(x), Some(bn)) if x.dtype() == DType::F32 && enabled() => Ok(fused_batch_norm(bn, x)),
+        (Ok(x), Some(bn)) if x.dtype() == DType::F32 && enabled() => {
+            Ok(fused_batch_norm(bn, x, relu))
+        }
         (Ok(x), _) => Err(same::<_, Tensor<B, 4>>(x)),
         (Err(x), _) => Err(x),
     };
     match fused {
         Ok(y) => same(y),
+        Err(x) if relu => burn::tensor::activation::relu(bn.forward(x)),
         Err(x) => bn.forward(x),
     }
 }
@@ -264,15 +296,23 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
         let dims = s.shape.dims::<4>();
         let (n, c, hw) = (dims[0], dims[1], dims[2] * dims[3]);
         let m = (n * hw) as f32;
+        let (dy, xhat, gamma): (&[f32], &[f32], &[f32]) = (&dy, &s.xhat, &s.gamma);
+        // The gradient reaching the BatchNorm is dy through the ReLU's mask when one
+        // follows: 0 where `xhat gamma + beta <= 0`. Without one, beta = +inf keeps all.
+        let relu_beta = s.relu_beta.as_deref();
+        let beta = |ch: usize| relu_beta.map_or(f32::INFINITY, |b| b[ch]);
+        let through_relu = |d: f32, x: f32, g: f32, b: f32| if x * g + b > 0.0 { d } else { 0.0 };
         // Per channel, over N x H x W: the LayerNorm formula with the roles of rows and
         // columns exchanged.
         let sums: Vec<(f32, f32)> = (0..c)
             .into_par_iter()
             .map(|ch| {
                 let (mut sd, mut sdx) = (0f32, 0f32);
-                for b in 0..n {
-                    let o = (b * c + ch) * hw;
-                    for (d, x) in dy[o..o + hw].iter().zip(&s.xhat[o..o + hw]) {
+                let (g, b) = (gamma[ch], beta(ch));
+                for bi in 0..n {
+                    let o = (bi * c + ch) * hw;
+                    for (&d, &x) in dy[o..o + hw].iter().zip(&xhat[o..o + hw]) {
+                        let d = through_relu(d, x, g, b);
                         sd += d;
                         sdx += d * x;
                     }
@@ -284,10 +324,11 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
         dx.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
             let ch = plane % c;
             let (sd, sdx) = sums[ch];
-            let (g, r) = (s.gamma[ch], s.rstd[ch]);
+            let (g, b, r) = (gamma[ch], beta(ch), s.rstd[ch]);
             let o = plane * hw;
-            for (i, dx) in dx.iter_mut().enumerate() {
-                *dx = g * r * (dy[o + i] - sd / m - s.xhat[o + i] * sdx / m);
+            let (dy, xh) = (&dy[o..o + hw], &xhat[o..o + hw]);
+            for ((dx, &d), &x) in dx.iter_mut().zip(dy).zip(xh) {
+                *dx = g * r * (through_relu(d, x, g, b) - sd / m - x * sdx / m);
             }
         });
         let [px, pg, pb] = ops.parents;
@@ -305,7 +346,7 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
     }
 }
 
-fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>) -> Tensor<Ad, 4> {
+fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<Ad, 4> {
     let device = x.device();
     let [n, c, h, w] = x.dims();
     let hw = h * w;
@@ -319,10 +360,11 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>) -> Tensor<Ad, 4> {
     let xs = contiguous_f32(&x.primitive);
     let g = contiguous_f32(&gamma.primitive);
     let b = contiguous_f32(&beta.primitive);
+    let (xv, gv, bv): (&[f32], &[f32], &[f32]) = (&xs, &g, &b);
     let stats: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            let plane = |bi: usize| &xs[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
+            let plane = |bi: usize| &xv[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
             let mean = (0..n).map(|bi| plane(bi).iter().sum::<f32>()).sum::<f32>() / m;
             let var = (0..n)
                 .map(|bi| {
@@ -346,10 +388,14 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>) -> Tensor<Ad, 4> {
         .for_each(|(plane, (y, xh))| {
             let ch = plane % c;
             let (mean, r) = (stats[ch].0, rstd[ch]);
-            let x = &xs[plane * hw..(plane + 1) * hw];
+            let x = &xv[plane * hw..(plane + 1) * hw];
+            let (g, b) = (gv[ch], bv[ch]);
             for i in 0..hw {
                 xh[i] = (x[i] - mean) * r;
-                y[i] = xh[i] * g[ch] + b[ch];
+                y[i] = xh[i] * g + b;
+            }
+            if relu {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
         });
     // Running statistics, as burn updates them (outside the graph).
@@ -375,7 +421,8 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>) -> Tensor<Ad, 4> {
     record(BatchNormBackward, [&x, &gamma, &beta], out, || NormState {
         xhat: Arc::new(xhat),
         rstd: Arc::new(rstd),
-        gamma: Arc::new(g),
+        gamma: g,
+        relu_beta: relu.then_some(b),
         shape,
     })
 }
@@ -409,7 +456,8 @@ pub fn attention<B: Backend>(
 }
 
 /// `C = alpha * A B` for row-major views given by pointer offsets and row strides
-/// (column stride 1), or transposed (`*_t`: the view's rows are the matrix's columns).
+/// (column stride 1), or transposed (`*_t`: the view's rows are the matrix's columns);
+/// one thread (the callers split their work over the threads).
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -417,34 +465,80 @@ fn gemm(
     n: usize,
     alpha: f32,
     a: &[f32],
-    (rsa, csa): (usize, usize),
+    strides_a: (usize, usize),
     b: &[f32],
-    (rsb, csb): (usize, usize),
+    strides_b: (usize, usize),
     c: &mut [f32],
     rsc: usize,
+) {
+    let views = [(a, strides_a), (b, strides_b)];
+    product(m, k, n, alpha, views, c, rsc, Product::Overwrite, 1);
+}
+
+/// How a product meets its destination.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Product {
+    Overwrite,
+    /// `C += alpha A B`: sums over images without a buffer per image.
+    Add,
+}
+
+/// `C (=|+=) alpha A B` on `threads` threads (gemm splits the output into blocks, each
+/// summed over all of `k` by one thread, so the result does not depend on the number of
+/// threads or their timing).
+#[allow(clippy::too_many_arguments)]
+fn product(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    [(a, (rsa, csa)), (b, (rsb, csb))]: [(&[f32], (usize, usize)); 2],
+    c: &mut [f32],
+    rsc: usize,
+    into: Product,
+    threads: usize,
 ) {
     // The last element each view reaches lies inside its slice.
     assert!(m == 0 || k == 0 || (m - 1) * rsa + (k - 1) * csa < a.len());
     assert!(k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len());
     assert!(m == 0 || n == 0 || (m - 1) * rsc + n - 1 < c.len());
-    // SAFETY: the assertions above keep every element matrixmultiply reads or writes
-    // inside the slices; `c` is borrowed mutably, so nothing else aliases it.
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if into == Product::Overwrite {
+            c.chunks_mut(rsc).take(m).for_each(|r| r[..n].fill(0.0));
+        }
+        return;
+    }
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the assertions above keep every element gemm reads or writes inside the
+    // slices; `c` is borrowed mutably, so nothing else aliases it.
     unsafe {
-        matrixmultiply::sgemm(
+        gemm::gemm(
             m,
-            k,
             n,
-            alpha,
-            a.as_ptr(),
-            rsa as isize,
-            csa as isize,
-            b.as_ptr(),
-            rsb as isize,
-            csb as isize,
-            0.0,
+            k,
             c.as_mut_ptr(),
-            rsc as isize,
             1,
+            rsc as isize,
+            into == Product::Add,
+            a.as_ptr(),
+            csa as isize,
+            rsa as isize,
+            b.as_ptr(),
+            csb as isize,
+            rsb as isize,
+            1.0,
+            alpha,
+            false,
+            false,
+            false,
+            parallelism,
         );
     }
 }
@@ -452,14 +546,37 @@ fn gemm(
 fn softmax_rows(s: &mut [f32], n: usize) {
     for row in s.chunks_exact_mut(n) {
         let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-        let mut sum = 0f32;
-        for v in row.iter_mut() {
-            *v = (*v - max).exp();
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
+        let inv = 1.0 / row.iter().sum::<f32>();
         row.iter_mut().for_each(|v| *v *= inv);
     }
+}
+
+/// e^x for x <= 0 (softmax's shifted logits), within 2e-7 relative for x >= -87 and a
+/// tiny positive number below, where e^x underflows: x = n ln 2 + r with |r| <= ln 2 / 2,
+/// e^r by its Taylor polynomial to r^7, 2^n from the exponent bits. Only multiplications,
+/// additions and conversions, so it vectorises, unlike libm's scalar `expf`.
+fn exp_nonpositive(x: f32) -> f32 {
+    // 1.5 * 2^23: adding it rounds to the nearest integer in f32 (SSE2, no round op).
+    const ROUND: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 0.0);
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 5040.0;
+    for c in [
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + c;
+    }
+    f32::from_bits(((n as i32 + 127) << 23) as u32) * p
 }
 
 /// The attention output `[B, N, C]` and, when `keep`, the probabilities `[B, H, N, N]`.
@@ -507,7 +624,7 @@ fn attention_forward(
 
 #[derive(Debug, Clone)]
 struct AttentionState {
-    qkv: Arc<Vec<f32>>,
+    qkv: Values,
     probs: Arc<Vec<f32>>,
     dims: [usize; 4],
 }
@@ -599,45 +716,27 @@ fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
     let (out, probs) = attention_forward(&data, [b, n, c], heads, true);
     let out = flex(out, Shape::new([b, n, c]));
     record(AttentionBackward, [&qkv], out, || AttentionState {
-        qkv: Arc::new(data),
+        qkv: data,
         probs: Arc::new(probs),
         dims: [b, n, c, heads],
     })
 }
 
-/// [`gemm`] into a contiguous `m x n` output, its rows split across the worker threads.
+/// [`gemm`] into a contiguous `m x n` output on all the worker threads.
 #[allow(clippy::too_many_arguments)]
 fn par_gemm(
     m: usize,
     k: usize,
     n: usize,
     a: &[f32],
-    (rsa, csa): (usize, usize),
+    strides_a: (usize, usize),
     b: &[f32],
     strides_b: (usize, usize),
     c: &mut [f32],
 ) {
     let threads = rayon::current_num_threads();
-    if threads == 1 || m < 2 || m * k * n < 1 << 18 {
-        return gemm(m, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
-    }
-    // A few row blocks per thread, so that uneven blocks even out.
-    let rows = m.div_ceil(2 * threads);
-    c.par_chunks_mut(rows * n).enumerate().for_each(|(i, c)| {
-        let r0 = i * rows;
-        gemm(
-            c.len() / n,
-            k,
-            n,
-            1.0,
-            &a[r0 * rsa..],
-            (rsa, csa),
-            b,
-            strides_b,
-            c,
-            n,
-        );
-    });
+    let views = [(a, strides_a), (b, strides_b)];
+    product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
 }
 
 /// `l.forward(x)`: `x W + b` over the last axis; fused on the CPU backends (the three
@@ -695,8 +794,8 @@ fn linear_forward(x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
 
 #[derive(Debug, Clone)]
 struct LinearState {
-    x: Arc<Vec<f32>>,
-    w: Arc<Vec<f32>>,
+    x: Values,
+    w: Values,
     x_shape: Shape,
     d_out: usize,
 }
@@ -748,8 +847,8 @@ fn fused_linear<const D: usize>(l: &Linear<Ad>, x: Tensor<Ad, D>) -> Tensor<Ad, 
     let out = flex(y, Shape::new(dims));
     let d_out = bs.len();
     record(LinearBackward, [&x, &w, &b], out, || LinearState {
-        x: Arc::new(xs),
-        w: Arc::new(ws),
+        x: xs,
+        w: ws,
         x_shape,
         d_out,
     })
@@ -792,7 +891,7 @@ pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
     match downcast::<_, Tensor<CpuBackend, D>>(x) {
         Ok(x) => {
             let shape = x.shape();
-            let mut v = contiguous_f32(&x.into_primitive().tensor());
+            let mut v = contiguous_f32(&x.into_primitive().tensor()).to_vec();
             v.par_chunks_mut(4096)
                 .for_each(|c| c.iter_mut().for_each(|x| *x = gelu_value(*x)));
             cpu_tensor(v, shape)
@@ -810,11 +909,11 @@ fn gelu_value(x: f32) -> f32 {
 struct GeluBackward;
 
 impl Backward<CpuBackend, 1> for GeluBackward {
-    type State = (Arc<Vec<f32>>, Shape);
+    type State = (Values, Shape);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let (x, shape) = ops.state;
-        let mut dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let mut dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node)).to_vec();
         // d/dx x Phi(x) = Phi(x) + x phi(x)
         let k = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
         dy.par_chunks_mut(4096)
@@ -836,11 +935,12 @@ fn fused_gelu<const D: usize>(x: Tensor<Ad, D>) -> Tensor<Ad, D> {
     let x = primitive(x);
     let shape = x.primitive.layout().shape().clone();
     let xs = contiguous_f32(&x.primitive);
-    let mut y = xs.clone();
+    let mut y = vec![0f32; xs.len()];
     y.par_chunks_mut(4096)
-        .for_each(|c| c.iter_mut().for_each(|v| *v = gelu_value(*v)));
+        .zip(xs.par_chunks(4096))
+        .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, &x)| *y = gelu_value(x)));
     let out = flex(y, shape.clone());
-    record(GeluBackward, [&x], out, || (Arc::new(xs), shape))
+    record(GeluBackward, [&x], out, || (xs, shape))
 }
 
 #[cfg(test)]
@@ -862,6 +962,20 @@ mod tests {
 
     /// erf by its Taylor series (|x| < 3) and its asymptotic continued fraction beyond,
     /// in f64: an independent reference.
+    #[test]
+    fn the_fast_exp_is_within_3e7_of_the_exact_one() {
+        let mut worst = 0f64;
+        for i in 0..=870_000 {
+            let x = -(i as f32) * 1e-4;
+            let exact = (x as f64).exp();
+            worst = worst.max((exp_nonpositive(x) as f64 - exact).abs() / exact);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        let tiny = exp_nonpositive(-1e4);
+        assert!(tiny > 0.0 && tiny < 1e-37, "{tiny}");
+    }
+
     fn libm_erf(x: f64) -> f64 {
         if x.abs() < 3.0 {
             let (mut term, mut sum) = (x, x);
@@ -1061,8 +1175,8 @@ fn conv_forward(
 
 #[derive(Debug, Clone)]
 struct ConvState {
-    x: Arc<Vec<f32>>,
-    w: Arc<Vec<f32>>,
+    x: Values,
+    w: Values,
     n: usize,
     cout: usize,
     geometry: ConvGeometry,
@@ -1076,21 +1190,19 @@ impl ConvBackward {
         let g = s.geometry;
         let (k, p, cout, image) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w);
         // Per image: dW += dy_b cols_b^T, dcols = W^T dy_b folded into dx_b (only when the
-        // input wants a gradient); the weight gradients of the threads summed at the end.
+        // input wants a gradient). The images go in fixed groups, one per thread, each
+        // with its own weight gradient, summed in group order: the sums do not depend on
+        // which thread ran which group.
+        let per_group = s.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
         let mut dx = vec![0f32; s.n * image];
-        let (dw, db) = dx
-            .par_chunks_mut(image)
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+            .par_chunks_mut(per_group * image)
             .enumerate()
-            .fold(
-                || {
-                    (
-                        vec![0f32; cout * k],
-                        vec![0f32; cout],
-                        Vec::new(),
-                        Vec::new(),
-                    )
-                },
-                |(mut dw, mut db, mut cols, mut dcols), (b, dxb)| {
+            .map(|(group, dxg)| {
+                let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
+                let (mut cols, mut dcols) = (Vec::new(), Vec::new());
+                for (i, dxb) in dxg.chunks_mut(image).enumerate() {
+                    let b = group * per_group + i;
                     let xb = &s.x[b * image..(b + 1) * image];
                     let dyb = &dy[b * cout * p..(b + 1) * cout * p];
                     let colsb: &[f32] = if g.is_pointwise() {
@@ -1100,9 +1212,8 @@ impl ConvBackward {
                         g.unfold(xb, &mut cols);
                         &cols
                     };
-                    let mut part = vec![0f32; cout * k];
-                    gemm(cout, p, k, 1.0, dyb, (p, 1), colsb, (1, p), &mut part, k);
-                    dw.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
+                    let views = [(dyb, (p, 1)), (colsb, (1, p))];
+                    product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
                     for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
                         *d += row.iter().sum::<f32>();
                     }
@@ -1115,18 +1226,16 @@ impl ConvBackward {
                             g.fold(&dcols, dxb);
                         }
                     }
-                    (dw, db, cols, dcols)
-                },
-            )
-            .map(|(dw, db, _, _)| (dw, db))
-            .reduce(
-                || (vec![0f32; cout * k], vec![0f32; cout]),
-                |(mut a, mut b), (c, d)| {
-                    a.iter_mut().zip(&c).for_each(|(a, c)| *a += c);
-                    b.iter_mut().zip(&d).for_each(|(b, d)| *b += d);
-                    (a, b)
-                },
-            );
+                }
+                (dw, db)
+            })
+            .collect();
+        let mut partials = partials.into_iter();
+        let (mut dw, mut db) = partials.next().expect("at least one image");
+        for (pw, pb) in partials {
+            dw.iter_mut().zip(&pw).for_each(|(a, b)| *a += b);
+            db.iter_mut().zip(&pb).for_each(|(a, b)| *a += b);
+        }
         (dx, dw, db)
     }
 }
@@ -1164,8 +1273,8 @@ fn fused_conv2d(conv: &Conv2d<Ad>, x: Tensor<Ad, 4>, g: ConvGeometry) -> Tensor<
     let y = conv_forward(&xs, &ws, bs.as_deref(), n, cout, g);
     let out = flex(y, Shape::new([n, cout, g.ho, g.wo]));
     let state = || ConvState {
-        x: Arc::new(xs),
-        w: Arc::new(ws),
+        x: xs,
+        w: ws,
         n,
         cout,
         geometry: g,

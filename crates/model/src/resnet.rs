@@ -3,7 +3,7 @@
 //! 2048-d features.
 
 use crate::config::ResNetConfig;
-use crate::fused::{batch_norm, conv2d};
+use crate::fused::{batch_norm, batch_norm_relu, conv2d};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
@@ -76,8 +76,8 @@ impl<B: Backend> Bottleneck<B> {
             (Some(c), Some(b)) => batch_norm(b, conv2d(c, x.clone())),
             _ => x.clone(),
         };
-        let y = relu(batch_norm(&self.bn1, conv2d(&self.conv1, x)));
-        let y = relu(batch_norm(&self.bn2, conv2d(&self.conv2, y)));
+        let y = batch_norm_relu(&self.bn1, conv2d(&self.conv1, x));
+        let y = batch_norm_relu(&self.bn2, conv2d(&self.conv2, y));
         let y = batch_norm(&self.bn3, conv2d(&self.conv3, y));
         relu(y + shortcut)
     }
@@ -122,7 +122,7 @@ impl<B: Backend> ResNet<B> {
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
         let mut x = self
             .maxpool
-            .forward(relu(batch_norm(&self.bn1, conv2d(&self.conv1, x))));
+            .forward(batch_norm_relu(&self.bn1, conv2d(&self.conv1, x)));
         for layer in [&self.layer1, &self.layer2, &self.layer3, &self.layer4] {
             for b in layer {
                 x = b.forward(x);

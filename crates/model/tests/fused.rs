@@ -4,8 +4,9 @@
 
 use burn::module::{AutodiffModule, Param};
 use burn::nn::{BatchNormConfig, LayerNormConfig};
+use burn::tensor::activation::relu;
 use burn::tensor::{Distribution, Tensor};
-use liploc_model::fused::{batch_norm, layer_norm};
+use liploc_model::fused::{batch_norm, batch_norm_relu, layer_norm};
 use liploc_model::{CpuBackend, CpuTrainBackend as Ad};
 
 fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &str) {
@@ -73,6 +74,14 @@ fn layer_norm_matches_burn_in_values_and_gradients() {
 
 #[test]
 fn batch_norm_matches_burn_in_values_gradients_and_running_statistics() {
+    // Alone, and followed by a ReLU (fused into one pass, its mask recomputed in the
+    // backward), against burn's module and burn's relu.
+    for with_relu in [false, true] {
+        batch_norm_against_burn(with_relu);
+    }
+}
+
+fn batch_norm_against_burn(with_relu: bool) {
     let device = Default::default();
     let c = 6;
     let make = || {
@@ -88,10 +97,11 @@ fn batch_norm_matches_burn_in_values_gradients_and_running_statistics() {
     let up = Tensor::<Ad, 4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
     let run = |fused: bool, bn: &burn::nn::BatchNorm<Ad>| {
         let x = x0.clone().detach().require_grad();
-        let y = if fused {
-            batch_norm(bn, x.clone())
-        } else {
-            bn.forward(x.clone())
+        let y = match (fused, with_relu) {
+            (true, false) => batch_norm(bn, x.clone()),
+            (true, true) => batch_norm_relu(bn, x.clone()),
+            (false, false) => bn.forward(x.clone()),
+            (false, true) => relu(bn.forward(x.clone())),
         };
         let grads = (y.clone() * up.clone()).sum().backward();
         (
@@ -102,6 +112,12 @@ fn batch_norm_matches_burn_in_values_gradients_and_running_statistics() {
         )
     };
     let (a, b) = (run(true, &bn), run(false, &twin));
+    if with_relu {
+        // The mask matters: a good share of the outputs (and their gradients) are cut.
+        let y = a.0.clone().into_data().to_vec::<f32>().unwrap();
+        let zeros = y.iter().filter(|&&v| v == 0.0).count() as f64 / y.len() as f64;
+        assert!((0.2..0.8).contains(&zeros), "{zeros} of the outputs are 0");
+    }
     close(flat(a.0), flat(b.0), 1e-5, "y");
     close(flat(a.1), flat(b.1), 1e-4, "dx");
     close(a.2, b.2, 1e-4, "dgamma");
