@@ -100,6 +100,44 @@ fn contiguous_f32(t: &FlexTensor) -> Values {
     Values(t.to_contiguous())
 }
 
+/// The sum of `f(x)` over `xs` in 16 interleaved partial sums, so that the additions
+/// vectorise (a single running sum waits on each addition); the order is fixed, so the
+/// result is too.
+#[inline]
+fn sum_map(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 16];
+    let mut chunks = xs.chunks_exact(16);
+    for c in &mut chunks {
+        for i in 0..16 {
+            acc[i] += f(c[i]);
+        }
+    }
+    let rest: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    acc.iter().sum::<f32>() + rest
+}
+
+/// The sums of both parts of `f(a_i, b_i)`, as [`sum_map`] adds.
+#[inline]
+fn sum_pairs(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> (f32, f32)) -> (f32, f32) {
+    assert_eq!(a.len(), b.len());
+    let (mut s, mut t) = ([0f32; 16], [0f32; 16]);
+    let (mut ca, mut cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for i in 0..16 {
+            let (u, v) = f(x[i], y[i]);
+            s[i] += u;
+            t[i] += v;
+        }
+    }
+    let (mut rs, mut rt) = (0f32, 0f32);
+    for (&x, &y) in ca.remainder().iter().zip(cb.remainder()) {
+        let (u, v) = f(x, y);
+        rs += u;
+        rt += v;
+    }
+    (s.iter().sum::<f32>() + rs, t.iter().sum::<f32>() + rt)
+}
+
 fn flex(data: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(data, shape))
 }
@@ -235,8 +273,8 @@ fn fused_layer_norm<const D: usize>(
         .zip(rstd.par_iter_mut())
         .zip(xs.par_chunks(d))
         .for_each(|(((y, xh), r), x)| {
-            let mean = x.iter().sum::<f32>() / d as f32;
-            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let mean = sum_map(x, |v| v) / d as f32;
+            let var = sum_map(x, |v| (v - mean) * (v - mean)) / d as f32;
             *r = 1.0 / (var + eps as f32).sqrt();
             for i in 0..d {
                 xh[i] = (x[i] - mean) * *r;
@@ -311,11 +349,13 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
                 let (g, b) = (gamma[ch], beta(ch));
                 for bi in 0..n {
                     let o = (bi * c + ch) * hw;
-                    for (&d, &x) in dy[o..o + hw].iter().zip(&xhat[o..o + hw]) {
-                        let d = through_relu(d, x, g, b);
-                        sd += d;
-                        sdx += d * x;
-                    }
+                    let (plane_d, plane_dx) =
+                        sum_pairs(&dy[o..o + hw], &xhat[o..o + hw], |d, x| {
+                            let d = through_relu(d, x, g, b);
+                            (d, d * x)
+                        });
+                    sd += plane_d;
+                    sdx += plane_dx;
                 }
                 (sd, sdx)
             })
@@ -365,14 +405,9 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<
         .into_par_iter()
         .map(|ch| {
             let plane = |bi: usize| &xv[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
-            let mean = (0..n).map(|bi| plane(bi).iter().sum::<f32>()).sum::<f32>() / m;
+            let mean = (0..n).map(|bi| sum_map(plane(bi), |v| v)).sum::<f32>() / m;
             let var = (0..n)
-                .map(|bi| {
-                    plane(bi)
-                        .iter()
-                        .map(|v| (v - mean) * (v - mean))
-                        .sum::<f32>()
-                })
+                .map(|bi| sum_map(plane(bi), |v| (v - mean) * (v - mean)))
                 .sum::<f32>()
                 / m;
             (mean, var)
@@ -390,9 +425,9 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<
             let (mean, r) = (stats[ch].0, rstd[ch]);
             let x = &xv[plane * hw..(plane + 1) * hw];
             let (g, b) = (gv[ch], bv[ch]);
-            for i in 0..hw {
-                xh[i] = (x[i] - mean) * r;
-                y[i] = xh[i] * g + b;
+            for ((y, xh), &x) in y.iter_mut().zip(xh.iter_mut()).zip(x) {
+                *xh = (x - mean) * r;
+                *y = *xh * g + b;
             }
             if relu {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -547,7 +582,7 @@ fn softmax_rows(s: &mut [f32], n: usize) {
     for row in s.chunks_exact_mut(n) {
         let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         row.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
-        let inv = 1.0 / row.iter().sum::<f32>();
+        let inv = 1.0 / sum_map(row, |v| v);
         row.iter_mut().for_each(|v| *v *= inv);
     }
 }
@@ -921,7 +956,7 @@ impl Backward<CpuBackend, 1> for GeluBackward {
             .for_each(|(d, x)| {
                 for (d, &x) in d.iter_mut().zip(x) {
                     let cdf = 0.5 * (1.0 + erf_fast(x * std::f32::consts::FRAC_1_SQRT_2));
-                    *d *= cdf + x * k * (-0.5 * x * x).exp();
+                    *d *= cdf + x * k * exp_nonpositive(-0.5 * x * x);
                 }
             });
         let [parent] = ops.parents;
@@ -962,6 +997,27 @@ mod tests {
 
     /// erf by its Taylor series (|x| < 3) and its asymptotic continued fraction beyond,
     /// in f64: an independent reference.
+    #[test]
+    fn the_interleaved_sums_equal_plain_sums() {
+        // Lengths around the 16-lane blocks; values whose f32 sums are exact (multiples
+        // of 1/8 below 2^20), so any order must give the f64 sum.
+        for len in [0, 1, 15, 16, 17, 33, 100] {
+            let a: Vec<f32> = (0..len)
+                .map(|i| ((i * 37 % 23) as f32 - 11.0) / 8.0)
+                .collect();
+            let b: Vec<f32> = (0..len).map(|i| ((i * 11 % 7) as f32) / 2.0).collect();
+            let plain = |f: &dyn Fn(usize) -> f64| (0..len).map(f).sum::<f64>();
+            assert_eq!(sum_map(&a, |v| v) as f64, plain(&|i| a[i] as f64));
+            assert_eq!(
+                sum_map(&a, |v| 2.0 * v) as f64,
+                plain(&|i| 2.0 * a[i] as f64)
+            );
+            let (s, t) = sum_pairs(&a, &b, |x, y| (x + y, x * y));
+            assert_eq!(s as f64, plain(&|i| (a[i] + b[i]) as f64));
+            assert_eq!(t as f64, plain(&|i| (a[i] * b[i]) as f64));
+        }
+    }
+
     #[test]
     fn the_fast_exp_is_within_3e7_of_the_exact_one() {
         let mut worst = 0f64;
@@ -1024,6 +1080,19 @@ impl ConvGeometry {
         self.kh == 1 && self.kw == 1 && self.stride == [1, 1] && self.pad == [0, 0]
     }
 
+    /// The output columns `ox` whose input column `ox * sw + j - pw` lies inside the
+    /// image (the others read the padding).
+    fn inside(&self, j: usize) -> std::ops::Range<usize> {
+        let (sw, pw) = (self.stride[1], self.pad[1]);
+        let lo = pw.saturating_sub(j).div_ceil(sw).min(self.wo);
+        let hi = if self.w + pw > j {
+            ((self.w + pw - j - 1) / sw + 1).min(self.wo)
+        } else {
+            0
+        };
+        lo..hi.max(lo)
+    }
+
     /// `cols[K, P]` of one image `x[Cin, H, W]` (zeros where the kernel reaches the padding).
     fn unfold(&self, x: &[f32], cols: &mut [f32]) {
         let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
@@ -1031,21 +1100,24 @@ impl ConvGeometry {
             for i in 0..self.kh {
                 for j in 0..self.kw {
                     let row = &mut cols[((c * self.kh + i) * self.kw + j) * p..][..p];
+                    let cols_in = self.inside(j);
                     for oy in 0..self.ho {
                         let y = (oy * sh + i) as isize - ph as isize;
                         let out = &mut row[oy * self.wo..(oy + 1) * self.wo];
-                        if y < 0 || y >= self.h as isize {
+                        if y < 0 || y >= self.h as isize || cols_in.is_empty() {
                             out.fill(0.0);
                             continue;
                         }
                         let src = &x[(c * self.h + y as usize) * self.w..][..self.w];
-                        for (ox, o) in out.iter_mut().enumerate() {
-                            let xx = (ox * sw + j) as isize - pw as isize;
-                            *o = if xx < 0 || xx >= self.w as isize {
-                                0.0
-                            } else {
-                                src[xx as usize]
-                            };
+                        out[..cols_in.start].fill(0.0);
+                        out[cols_in.end..].fill(0.0);
+                        let first = cols_in.start * sw + j - pw;
+                        let out = &mut out[cols_in.clone()];
+                        if sw == 1 {
+                            out.copy_from_slice(&src[first..first + out.len()]);
+                        } else {
+                            let src = src[first..].iter().step_by(sw);
+                            out.iter_mut().zip(src).for_each(|(o, &v)| *o = v);
                         }
                     }
                 }
@@ -1060,17 +1132,21 @@ impl ConvGeometry {
             for i in 0..self.kh {
                 for j in 0..self.kw {
                     let row = &dcols[((c * self.kh + i) * self.kw + j) * p..][..p];
+                    let cols_in = self.inside(j);
                     for oy in 0..self.ho {
                         let y = (oy * sh + i) as isize - ph as isize;
-                        if y < 0 || y >= self.h as isize {
+                        if y < 0 || y >= self.h as isize || cols_in.is_empty() {
                             continue;
                         }
                         let dst = &mut dx[(c * self.h + y as usize) * self.w..][..self.w];
-                        for (ox, &g) in row[oy * self.wo..(oy + 1) * self.wo].iter().enumerate() {
-                            let xx = (ox * sw + j) as isize - pw as isize;
-                            if xx >= 0 && xx < self.w as isize {
-                                dst[xx as usize] += g;
-                            }
+                        let g = &row[oy * self.wo..(oy + 1) * self.wo][cols_in.clone()];
+                        let first = cols_in.start * sw + j - pw;
+                        if sw == 1 {
+                            let dst = &mut dst[first..first + g.len()];
+                            dst.iter_mut().zip(g).for_each(|(d, &g)| *d += g);
+                        } else {
+                            let dst = dst[first..].iter_mut().step_by(sw);
+                            dst.zip(g).for_each(|(d, &g)| *d += g);
                         }
                     }
                 }
@@ -1215,7 +1291,7 @@ impl ConvBackward {
                     let views = [(dyb, (p, 1)), (colsb, (1, p))];
                     product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
                     for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
-                        *d += row.iter().sum::<f32>();
+                        *d += sum_map(row, |v| v);
                     }
                     if want_x {
                         if g.is_pointwise() {
