@@ -169,14 +169,21 @@ pub fn layer_norm<B: Backend, const D: usize>(
 }
 
 /// What the LayerNorm and BatchNorm backwards need: the normalised input, 1/std per row
-/// (channel), gamma, and beta when a ReLU follows (its mask is `xhat gamma + beta > 0`).
+/// (channel), gamma, and what recomputes the mask of a ReLU that follows.
 #[derive(Debug, Clone)]
 struct NormState {
     xhat: Arc<Vec<f32>>,
     rstd: Arc<Vec<f32>>,
     gamma: Values,
-    relu_beta: Option<Values>,
+    relu: Option<ReluMask>,
     shape: Shape,
+}
+
+/// A following ReLU passes the gradient where `xhat gamma + beta (+ residual) > 0`.
+#[derive(Debug, Clone)]
+struct ReluMask {
+    beta: Values,
+    residual: Option<Values>,
 }
 
 #[derive(Debug)]
@@ -286,7 +293,7 @@ fn fused_layer_norm<const D: usize>(
         xhat: Arc::new(xhat),
         rstd: Arc::new(rstd),
         gamma: g,
-        relu_beta: None,
+        relu: None,
         shape,
     })
 }
@@ -295,31 +302,118 @@ fn fused_layer_norm<const D: usize>(
 /// statistics (biased variance, as burn's), running statistics updated as burn does
 /// (`running * (1 - momentum) + batch * momentum`).
 pub fn batch_norm<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
-    batch_norm_then(bn, x, false)
+    batch_norm_then(bn, x, After::Nothing)
 }
 
 /// `relu(bn.forward(x))`, in one pass when fused (the ReLU's mask is recomputed from the
 /// normalised input in the backward, so nothing more is kept).
 pub fn batch_norm_relu<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
-    batch_norm_then(bn, x, true)
+    batch_norm_then(bn, x, After::Relu)
 }
 
-fn batch_norm_then<B: Backend>(bn: &BatchNorm<B>, x: Tensor<B, 4>, relu: bool) -> Tensor<B, 4> {
-    let fused = match (
-        downcast::<_, Tensor<Ad, 4>>(x),
-        (bn as &dyn Any).downcast_ref(),
-    ) {
-        (Ok(x), Some(bn)) if x.dtype() == DType::F32 && enabled() => {
-            Ok(fused_batch_norm(bn, x, relu))
-        }
-        (Ok(x), _) => Err(same::<_, Tensor<B, 4>>(x)),
-        (Err(x), _) => Err(x),
-    };
-    match fused {
-        Ok(y) => same(y),
-        Err(x) if relu => burn::tensor::activation::relu(bn.forward(x)),
-        Err(x) => bn.forward(x),
+/// `relu(bn.forward(x) + residual)` (the end of a ResNet block), in one pass when fused.
+pub fn batch_norm_add_relu<B: Backend>(
+    bn: &BatchNorm<B>,
+    x: Tensor<B, 4>,
+    residual: Tensor<B, 4>,
+) -> Tensor<B, 4> {
+    batch_norm_then(bn, x, After::AddRelu(residual))
+}
+
+/// What follows the BatchNorm in the same pass.
+enum After<T> {
+    Nothing,
+    Relu,
+    AddRelu(T),
+}
+
+fn batch_norm_then<B: Backend>(
+    bn: &BatchNorm<B>,
+    x: Tensor<B, 4>,
+    after: After<Tensor<B, 4>>,
+) -> Tensor<B, 4> {
+    let cpu = (bn as &dyn Any).downcast_ref::<BatchNorm<Ad>>();
+    if let (Some(bn), true) = (cpu, x.dtype() == DType::F32 && enabled()) {
+        let after = match after {
+            After::Nothing => After::Nothing,
+            After::Relu => After::Relu,
+            After::AddRelu(r) => After::AddRelu(same::<_, Tensor<Ad, 4>>(r)),
+        };
+        return same(fused_batch_norm(bn, same(x), after));
     }
+    let y = bn.forward(x);
+    match after {
+        After::Nothing => y,
+        After::Relu => burn::tensor::activation::relu(y),
+        After::AddRelu(r) => burn::tensor::activation::relu(y + r),
+    }
+}
+
+/// The BatchNorm backward: `dx`, `dgamma`, `dbeta`, and, when a ReLU follows, the
+/// gradient at its input (which is the residual's, when one was added).
+fn batch_norm_backward(
+    s: &NormState,
+    dy: FlexTensor,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
+    let dims = s.shape.dims::<4>();
+    let (n, c, hw) = (dims[0], dims[1], dims[2] * dims[3]);
+    let m = (n * hw) as f32;
+    let (xhat, gamma): (&[f32], &[f32]) = (&s.xhat, &s.gamma);
+    let dy = contiguous_f32(&dy);
+    // Through the ReLU's mask first, when one follows.
+    let masked = s.relu.as_ref().map(|relu| {
+        let mut g = vec![0f32; dy.len()];
+        g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
+            let ch = plane % c;
+            let o = plane * hw..(plane + 1) * hw;
+            let (dy, xh) = (&dy[o.clone()], &xhat[o.clone()]);
+            let (ga, be) = (gamma[ch], relu.beta[ch]);
+            match &relu.residual {
+                Some(r) => {
+                    let r = &r[o];
+                    for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(xh).zip(r) {
+                        *g = if x * ga + be + r > 0.0 { d } else { 0.0 };
+                    }
+                }
+                None => {
+                    for ((g, &d), &x) in g.iter_mut().zip(dy).zip(xh) {
+                        *g = if x * ga + be > 0.0 { d } else { 0.0 };
+                    }
+                }
+            }
+        });
+        g
+    });
+    let dy: &[f32] = masked.as_deref().unwrap_or(&dy);
+    // Per channel, over N x H x W: the LayerNorm formula with the roles of rows and
+    // columns exchanged.
+    let sums: Vec<(f32, f32)> = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (mut sd, mut sdx) = (0f32, 0f32);
+            for bi in 0..n {
+                let o = (bi * c + ch) * hw;
+                let (d, dx) = sum_pairs(&dy[o..o + hw], &xhat[o..o + hw], |d, x| (d, d * x));
+                sd += d;
+                sdx += dx;
+            }
+            (sd, sdx)
+        })
+        .collect();
+    let mut dx = vec![0f32; dy.len()];
+    dx.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
+        let ch = plane % c;
+        let (sd, sdx) = sums[ch];
+        let (g, r) = (gamma[ch], s.rstd[ch]);
+        let o = plane * hw;
+        let (dy, xh) = (&dy[o..o + hw], &xhat[o..o + hw]);
+        for ((dx, &d), &x) in dx.iter_mut().zip(dy).zip(xh) {
+            *dx = g * r * (d - sd / m - x * sdx / m);
+        }
+    });
+    let dgamma = sums.iter().map(|s| s.1).collect();
+    let dbeta = sums.iter().map(|s| s.0).collect();
+    (dx, dgamma, dbeta, masked)
 }
 
 #[derive(Debug)]
@@ -330,63 +424,54 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
 
     fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
-        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
-        let dims = s.shape.dims::<4>();
-        let (n, c, hw) = (dims[0], dims[1], dims[2] * dims[3]);
-        let m = (n * hw) as f32;
-        let (dy, xhat, gamma): (&[f32], &[f32], &[f32]) = (&dy, &s.xhat, &s.gamma);
-        // The gradient reaching the BatchNorm is dy through the ReLU's mask when one
-        // follows: 0 where `xhat gamma + beta <= 0`. Without one, beta = +inf keeps all.
-        let relu_beta = s.relu_beta.as_deref();
-        let beta = |ch: usize| relu_beta.map_or(f32::INFINITY, |b| b[ch]);
-        let through_relu = |d: f32, x: f32, g: f32, b: f32| if x * g + b > 0.0 { d } else { 0.0 };
-        // Per channel, over N x H x W: the LayerNorm formula with the roles of rows and
-        // columns exchanged.
-        let sums: Vec<(f32, f32)> = (0..c)
-            .into_par_iter()
-            .map(|ch| {
-                let (mut sd, mut sdx) = (0f32, 0f32);
-                let (g, b) = (gamma[ch], beta(ch));
-                for bi in 0..n {
-                    let o = (bi * c + ch) * hw;
-                    let (plane_d, plane_dx) =
-                        sum_pairs(&dy[o..o + hw], &xhat[o..o + hw], |d, x| {
-                            let d = through_relu(d, x, g, b);
-                            (d, d * x)
-                        });
-                    sd += plane_d;
-                    sdx += plane_dx;
-                }
-                (sd, sdx)
-            })
-            .collect();
-        let mut dx = vec![0f32; dy.len()];
-        dx.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
-            let ch = plane % c;
-            let (sd, sdx) = sums[ch];
-            let (g, b, r) = (gamma[ch], beta(ch), s.rstd[ch]);
-            let o = plane * hw;
-            let (dy, xh) = (&dy[o..o + hw], &xhat[o..o + hw]);
-            for ((dx, &d), &x) in dx.iter_mut().zip(dy).zip(xh) {
-                *dx = g * r * (through_relu(d, x, g, b) - sd / m - x * sdx / m);
-            }
-        });
+        let (dx, dg, db, _) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
+        let c = dg.len();
         let [px, pg, pb] = ops.parents;
         if let Some(node) = px {
             grads.register::<CpuBackend>(node.id, flex(dx, s.shape.clone()));
         }
         if let Some(node) = pg {
-            let dg = sums.iter().map(|s| s.1).collect();
             grads.register::<CpuBackend>(node.id, flex(dg, Shape::new([c])));
         }
         if let Some(node) = pb {
-            let db = sums.iter().map(|s| s.0).collect();
             grads.register::<CpuBackend>(node.id, flex(db, Shape::new([c])));
         }
     }
 }
 
-fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<Ad, 4> {
+/// [`BatchNormBackward`] with the residual added before the ReLU (a fourth parent).
+#[derive(Debug)]
+struct BatchNormAddReluBackward;
+
+impl Backward<CpuBackend, 4> for BatchNormAddReluBackward {
+    type State = NormState;
+
+    fn backward(self, ops: Ops<NormState, 4>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let (dx, dg, db, dr) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
+        let c = dg.len();
+        let [px, pg, pb, pr] = ops.parents;
+        if let Some(node) = px {
+            grads.register::<CpuBackend>(node.id, flex(dx, s.shape.clone()));
+        }
+        if let Some(node) = pg {
+            grads.register::<CpuBackend>(node.id, flex(dg, Shape::new([c])));
+        }
+        if let Some(node) = pb {
+            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([c])));
+        }
+        if let Some(node) = pr {
+            let dr = dr.expect("the ReLU's gradient");
+            grads.register::<CpuBackend>(node.id, flex(dr, s.shape.clone()));
+        }
+    }
+}
+
+fn fused_batch_norm(
+    bn: &BatchNorm<Ad>,
+    x: Tensor<Ad, 4>,
+    after: After<Tensor<Ad, 4>>,
+) -> Tensor<Ad, 4> {
     let device = x.device();
     let [n, c, h, w] = x.dims();
     let hw = h * w;
@@ -400,7 +485,17 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<
     let xs = contiguous_f32(&x.primitive);
     let g = contiguous_f32(&gamma.primitive);
     let b = contiguous_f32(&beta.primitive);
+    let relu = !matches!(after, After::Nothing);
+    let residual = match after {
+        After::AddRelu(r) => {
+            assert_eq!(r.dims(), [n, c, h, w], "the residual's shape");
+            Some(primitive(r))
+        }
+        _ => None,
+    };
+    let rs = residual.as_ref().map(|r| contiguous_f32(&r.primitive));
     let (xv, gv, bv): (&[f32], &[f32], &[f32]) = (&xs, &g, &b);
+    let rv = rs.as_deref();
     let stats: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
@@ -429,6 +524,10 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<
                 *xh = (x - mean) * r;
                 *y = *xh * g + b;
             }
+            if let Some(res) = rv {
+                let res = &res[plane * hw..(plane + 1) * hw];
+                y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+            }
             if relu {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
@@ -453,13 +552,20 @@ fn fused_batch_norm(bn: &BatchNorm<Ad>, x: Tensor<Ad, 4>, relu: bool) -> Tensor<
     update(&bn.running_var, stats.iter().map(|s| s.1).collect());
 
     let out = flex(y, shape.clone());
-    record(BatchNormBackward, [&x, &gamma, &beta], out, || NormState {
+    let state = || NormState {
         xhat: Arc::new(xhat),
         rstd: Arc::new(rstd),
         gamma: g,
-        relu_beta: relu.then_some(b),
+        relu: relu.then(|| ReluMask {
+            beta: b,
+            residual: rs,
+        }),
         shape,
-    })
+    };
+    match &residual {
+        Some(r) => record(BatchNormAddReluBackward, [&x, &gamma, &beta, r], out, state),
+        None => record(BatchNormBackward, [&x, &gamma, &beta], out, state),
+    }
 }
 
 /// Multi-head self-attention from the fused qkv projection, in timm's layout: `qkv` is

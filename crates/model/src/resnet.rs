@@ -3,12 +3,11 @@
 //! 2048-d features.
 
 use crate::config::ResNetConfig;
-use crate::fused::{batch_norm, batch_norm_relu, conv2d};
+use crate::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, conv2d};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
@@ -78,8 +77,7 @@ impl<B: Backend> Bottleneck<B> {
         };
         let y = batch_norm_relu(&self.bn1, conv2d(&self.conv1, x));
         let y = batch_norm_relu(&self.bn2, conv2d(&self.conv2, y));
-        let y = batch_norm(&self.bn3, conv2d(&self.conv3, y));
-        relu(y + shortcut)
+        batch_norm_add_relu(&self.bn3, conv2d(&self.conv3, y), shortcut)
     }
 }
 

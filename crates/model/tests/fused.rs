@@ -6,7 +6,7 @@ use burn::module::{AutodiffModule, Param};
 use burn::nn::{BatchNormConfig, LayerNormConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Distribution, Tensor};
-use liploc_model::fused::{batch_norm, batch_norm_relu, layer_norm};
+use liploc_model::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, layer_norm};
 use liploc_model::{CpuBackend, CpuTrainBackend as Ad};
 
 fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &str) {
@@ -74,14 +74,14 @@ fn layer_norm_matches_burn_in_values_and_gradients() {
 
 #[test]
 fn batch_norm_matches_burn_in_values_gradients_and_running_statistics() {
-    // Alone, and followed by a ReLU (fused into one pass, its mask recomputed in the
-    // backward), against burn's module and burn's relu.
-    for with_relu in [false, true] {
-        batch_norm_against_burn(with_relu);
+    // Alone, followed by a ReLU, and with a residual added before the ReLU (fused into
+    // one pass, the mask recomputed in the backward), against burn's module, add and relu.
+    for (with_relu, with_residual) in [(false, false), (true, false), (true, true)] {
+        batch_norm_against_burn(with_relu, with_residual);
     }
 }
 
-fn batch_norm_against_burn(with_relu: bool) {
+fn batch_norm_against_burn(with_relu: bool, with_residual: bool) {
     let device = Default::default();
     let c = 6;
     let make = || {
@@ -95,13 +95,17 @@ fn batch_norm_against_burn(with_relu: bool) {
     let shape = [3, c, 5, 7];
     let x0 = Tensor::<Ad, 4>::random(shape, Distribution::Normal(-1.0, 3.0), &device);
     let up = Tensor::<Ad, 4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+    let r0 = Tensor::<Ad, 4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
     let run = |fused: bool, bn: &burn::nn::BatchNorm<Ad>| {
         let x = x0.clone().detach().require_grad();
-        let y = match (fused, with_relu) {
-            (true, false) => batch_norm(bn, x.clone()),
-            (true, true) => batch_norm_relu(bn, x.clone()),
-            (false, false) => bn.forward(x.clone()),
-            (false, true) => relu(bn.forward(x.clone())),
+        let r = r0.clone().detach().require_grad();
+        let y = match (fused, with_relu, with_residual) {
+            (true, false, _) => batch_norm(bn, x.clone()),
+            (true, true, false) => batch_norm_relu(bn, x.clone()),
+            (true, true, true) => batch_norm_add_relu(bn, x.clone(), r.clone()),
+            (false, false, _) => bn.forward(x.clone()),
+            (false, true, false) => relu(bn.forward(x.clone())),
+            (false, true, true) => relu(bn.forward(x.clone()) + r.clone()),
         };
         let grads = (y.clone() * up.clone()).sum().backward();
         (
@@ -109,6 +113,7 @@ fn batch_norm_against_burn(with_relu: bool) {
             x.grad(&grads).unwrap(),
             bn.gamma.val().grad(&grads).unwrap(),
             bn.beta.val().grad(&grads).unwrap(),
+            r.grad(&grads),
         )
     };
     let (a, b) = (run(true, &bn), run(false, &twin));
@@ -122,6 +127,9 @@ fn batch_norm_against_burn(with_relu: bool) {
     close(flat(a.1), flat(b.1), 1e-4, "dx");
     close(a.2, b.2, 1e-4, "dgamma");
     close(a.3, b.3, 1e-4, "dbeta");
+    if with_residual {
+        close(flat(a.4.unwrap()), flat(b.4.unwrap()), 1e-5, "dresidual");
+    }
     close(
         bn.running_mean.value().inner(),
         twin.running_mean.value().inner(),
