@@ -598,7 +598,8 @@ pub fn attention<B: Backend>(
 
 /// `C = alpha * A B` for row-major views given by pointer offsets and row strides
 /// (column stride 1), or transposed (`*_t`: the view's rows are the matrix's columns);
-/// one thread (the callers split their work over the threads).
+/// one thread (the callers split their work over the threads, each output element summed
+/// by one call, so the result does not depend on the threads' timing).
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -624,9 +625,9 @@ enum Product {
     Add,
 }
 
-/// `C (=|+=) alpha A B` on `threads` threads (gemm splits the output into blocks, each
-/// summed over all of `k` by one thread, so the result does not depend on the number of
-/// threads or their timing).
+/// `C (=|+=) alpha A B` by the `gemm` crate on `threads` threads (it splits the output in
+/// blocks, each summed over all of `k` by one thread): row-major views given by row and
+/// column strides.
 #[allow(clippy::too_many_arguments)]
 fn product(
     m: usize,
@@ -652,11 +653,6 @@ fn product(
         }
         return;
     }
-    let parallelism = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
     // SAFETY: the assertions above keep every element gemm reads or writes inside the
     // slices; `c` is borrowed mutably, so nothing else aliases it.
     unsafe {
@@ -679,7 +675,11 @@ fn product(
             false,
             false,
             false,
-            parallelism,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
         );
     }
 }
@@ -863,21 +863,34 @@ fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
     })
 }
 
-/// [`gemm`] into a contiguous `m x n` output on all the worker threads.
+/// [`gemm`] into a contiguous `m x n` output on all the worker threads: its rows split
+/// across them where there are enough (on these shapes faster than gemm's own threading),
+/// else gemm's own threading. Either way each output element is summed by one thread.
 #[allow(clippy::too_many_arguments)]
 fn par_gemm(
     m: usize,
     k: usize,
     n: usize,
     a: &[f32],
-    strides_a: (usize, usize),
+    (rsa, csa): (usize, usize),
     b: &[f32],
     strides_b: (usize, usize),
     c: &mut [f32],
 ) {
     let threads = rayon::current_num_threads();
-    let views = [(a, strides_a), (b, strides_b)];
-    product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+    if threads == 1 || m < 2 || m * k * n < 1 << 18 {
+        return gemm(m, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
+    }
+    // A few row blocks per thread, so that uneven blocks even out.
+    let rows = m.div_ceil(2 * threads);
+    if rows < 16 {
+        let views = [(a, (rsa, csa)), (b, strides_b)];
+        return product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+    }
+    c.par_chunks_mut(rows * n).enumerate().for_each(|(i, c)| {
+        let a = &a[i * rows * rsa..];
+        gemm(c.len() / n, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
+    });
 }
 
 /// `l.forward(x)`: `x W + b` over the last axis; fused on the CPU backends (the three
