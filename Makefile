@@ -1,6 +1,6 @@
 # liploc: build, test, benchmark, the CPU demo, and the paper's tables from data-manifests/.
 #
-#   make demo                     synthetic town -> recall table (2 cores, about 15 minutes with the build)
+#   make demo                     synthetic town -> recall table (2 cores, about 18 minutes with the build)
 #   make test                     what CI runs
 #   make table-exp_large KITTI_ROOT=/data/kitti
 #   make tables-synthetic         every synthetic manifest, one combined table

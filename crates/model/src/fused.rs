@@ -1,10 +1,12 @@
-//! Fused CPU kernels for training: LayerNorm and BatchNorm (train mode), forward and
-//! backward each in one pass over contiguous rows or channels, as autodiff operations of
-//! their own. burn builds both from about ten broadcasting element-wise operations whose
-//! backward walks strided views; on the CPU training backend ([`CpuTrainBackend`]) these
-//! kernels replace them. Every other backend (CUDA, inference on the CPU, f16) takes
-//! burn's modules unchanged: the choice is made at run time by the backend's type, so the
-//! model code stays generic.
+//! Fused CPU kernels for training: LayerNorm, BatchNorm (train mode, alone, with the ReLU
+//! after it, or with a ResNet block's residual and ReLU), attention, Linear, GELU and
+//! conv2d, forward and backward each in one pass over contiguous data, as autodiff
+//! operations of their own, their products by the `gemm` crate. burn builds the norms from
+//! about ten broadcasting element-wise operations whose backward walks strided views; on
+//! the CPU training backend ([`CpuTrainBackend`]) these kernels replace them. Every other
+//! backend (CUDA, f16) takes burn's modules unchanged: the choice is made at run time by
+//! the backend's type, so the model code stays generic. Sums run in a fixed order, so a
+//! step gives the same result whichever thread ran what.
 
 use crate::{CpuBackend, CpuTrainBackend};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
