@@ -13,6 +13,7 @@ use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::NodeId;
 use burn::backend::flex::FlexTensor;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear, PaddingConfig2d};
@@ -418,6 +419,25 @@ fn batch_norm_backward(
     (dx, dgamma, dbeta, masked)
 }
 
+/// Registers the BatchNorm gradients of the parents that want them: x, gamma, beta.
+fn register_batch_norm_grads(
+    grads: &mut Gradients,
+    [px, pg, pb]: [Option<NodeId>; 3],
+    s: &NormState,
+    (dx, dg, db): (Vec<f32>, Vec<f32>, Vec<f32>),
+) {
+    let c = dg.len();
+    if let Some(id) = px {
+        grads.register::<CpuBackend>(id, flex(dx, s.shape.clone()));
+    }
+    if let Some(id) = pg {
+        grads.register::<CpuBackend>(id, flex(dg, Shape::new([c])));
+    }
+    if let Some(id) = pb {
+        grads.register::<CpuBackend>(id, flex(db, Shape::new([c])));
+    }
+}
+
 #[derive(Debug)]
 struct BatchNormBackward;
 
@@ -427,17 +447,8 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
     fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
         let (dx, dg, db, _) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
-        let c = dg.len();
-        let [px, pg, pb] = ops.parents;
-        if let Some(node) = px {
-            grads.register::<CpuBackend>(node.id, flex(dx, s.shape.clone()));
-        }
-        if let Some(node) = pg {
-            grads.register::<CpuBackend>(node.id, flex(dg, Shape::new([c])));
-        }
-        if let Some(node) = pb {
-            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([c])));
-        }
+        let parents = ops.parents.map(|p| p.map(|n| n.id));
+        register_batch_norm_grads(grads, parents, &s, (dx, dg, db));
     }
 }
 
@@ -451,20 +462,11 @@ impl Backward<CpuBackend, 4> for BatchNormAddReluBackward {
     fn backward(self, ops: Ops<NormState, 4>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
         let (dx, dg, db, dr) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
-        let c = dg.len();
-        let [px, pg, pb, pr] = ops.parents;
-        if let Some(node) = px {
-            grads.register::<CpuBackend>(node.id, flex(dx, s.shape.clone()));
-        }
-        if let Some(node) = pg {
-            grads.register::<CpuBackend>(node.id, flex(dg, Shape::new([c])));
-        }
-        if let Some(node) = pb {
-            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([c])));
-        }
-        if let Some(node) = pr {
+        let [px, pg, pb, pr] = ops.parents.map(|p| p.map(|n| n.id));
+        register_batch_norm_grads(grads, [px, pg, pb], &s, (dx, dg, db));
+        if let Some(id) = pr {
             let dr = dr.expect("the ReLU's gradient");
-            grads.register::<CpuBackend>(node.id, flex(dr, s.shape.clone()));
+            grads.register::<CpuBackend>(id, flex(dr, s.shape.clone()));
         }
     }
 }
