@@ -253,12 +253,18 @@ fn column_sums(dy: &[f32], xhat: &[f32], rows: usize, d: usize) -> (Vec<f32>, Ve
             (dg, db)
         })
         .collect();
-    let (mut dg, mut db) = (vec![0f32; d], vec![0f32; d]);
-    for (bg, bb) in blocks {
-        dg.iter_mut().zip(&bg).for_each(|(a, b)| *a += b);
-        db.iter_mut().zip(&bb).for_each(|(a, b)| *a += b);
+    add_in_order(blocks, [d, d])
+}
+
+/// Pairs of partial sums, one per block of work, added in block order (so the totals do
+/// not depend on which thread computed which block); zeros of `lens` when there are none.
+fn add_in_order(blocks: Vec<(Vec<f32>, Vec<f32>)>, lens: [usize; 2]) -> (Vec<f32>, Vec<f32>) {
+    let (mut a, mut b) = (vec![0f32; lens[0]], vec![0f32; lens[1]]);
+    for (pa, pb) in blocks {
+        a.iter_mut().zip(&pa).for_each(|(s, v)| *s += v);
+        b.iter_mut().zip(&pb).for_each(|(s, v)| *s += v);
     }
-    (dg, db)
+    (a, b)
 }
 
 fn fused_layer_norm<const D: usize>(
@@ -697,7 +703,7 @@ fn softmax_rows(s: &mut [f32], n: usize) {
     }
 }
 
-/// e^x for x <= 0 (softmax's shifted logits), within 2e-7 relative for x >= -87 and a
+/// e^x for x <= 0 (softmax's shifted logits), within 3e-7 relative for x >= -87 and a
 /// tiny positive number below, where e^x underflows: x = n ln 2 + r with |r| <= ln 2 / 2,
 /// e^r by its Taylor polynomial to r^7, 2^n from the exponent bits. Only multiplications,
 /// additions and conversions, so it vectorises, unlike libm's scalar `expf`.
@@ -1118,8 +1124,6 @@ mod tests {
         assert!((erf_fast(10.0) - 1.0).abs() < 1e-6);
     }
 
-    /// erf by its Taylor series (|x| < 3) and its asymptotic continued fraction beyond,
-    /// in f64: an independent reference.
     #[test]
     fn the_interleaved_sums_equal_plain_sums() {
         // Lengths around the 16-lane blocks; values whose f32 sums are exact (multiples
@@ -1155,6 +1159,8 @@ mod tests {
         assert!(tiny > 0.0 && tiny < 1e-37, "{tiny}");
     }
 
+    /// erf by its Taylor series (|x| < 3) and its asymptotic continued fraction beyond,
+    /// in f64: an independent reference.
     fn libm_erf(x: f64) -> f64 {
         if x.abs() < 3.0 {
             let (mut term, mut sum) = (x, x);
@@ -1429,12 +1435,7 @@ impl ConvBackward {
                 (dw, db)
             })
             .collect();
-        let mut partials = partials.into_iter();
-        let (mut dw, mut db) = partials.next().expect("at least one image");
-        for (pw, pb) in partials {
-            dw.iter_mut().zip(&pw).for_each(|(a, b)| *a += b);
-            db.iter_mut().zip(&pb).for_each(|(a, b)| *a += b);
-        }
+        let (dw, db) = add_in_order(partials, [cout * k, cout]);
         (dx, dw, db)
     }
 }
