@@ -72,8 +72,8 @@ fn bench_on<B: AutodiffBackend>(
         positions: vec![None; batch],
     };
     let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head];
-    (model, _) = step(model, &mut opt, &mc, &b, lrs, device); // warm-up
-                                                              // The median step: this machine's other load comes and goes.
+    // Warm-up, then the median step: this machine's other load comes and goes.
+    (model, _) = step(model, &mut opt, &mc, &b, lrs, device);
     let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
         let t = Instant::now();

@@ -12,6 +12,7 @@
 //! The run directory it writes is `liploc.checkpoint/1`, defined in
 //! [`liploc_checkpoint`].
 
+pub mod adamw;
 pub mod config;
 pub mod data;
 pub mod logs;

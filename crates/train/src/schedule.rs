@@ -1,8 +1,8 @@
 //! The learning-rate schedule and the optimisers: the release's three AdamW groups
 //! (camera encoder, LiDAR encoder, heads) under PyTorch's ReduceLROnPlateau.
 
+use crate::adamw::FusedAdamW;
 use burn::optim::adaptor::OptimizerAdaptor;
-use burn::optim::{AdamW, AdamWConfig};
 use burn::tensor::backend::AutodiffBackend;
 use liploc_checkpoint::TrainConfig;
 use liploc_model::LipLoc;
@@ -51,7 +51,7 @@ impl Default for Plateau {
     }
 }
 
-pub(crate) type Adam<B> = OptimizerAdaptor<AdamW, LipLoc<B>, B>;
+pub(crate) type Adam<B> = OptimizerAdaptor<FusedAdamW, LipLoc<B>, B>;
 
 /// One AdamW per parameter group.
 pub struct Optimizers<B: AutodiffBackend> {
@@ -62,18 +62,13 @@ pub struct Optimizers<B: AutodiffBackend> {
 
 pub fn optimizers<B: AutodiffBackend>(cfg: &TrainConfig) -> Optimizers<B> {
     // PyTorch AdamW defaults (eps 1e-8); weight decay only on the heads, as the release.
-    let base = || {
-        AdamWConfig::new()
-            .with_epsilon(1e-8)
-            .with_beta_1(0.9)
-            .with_beta_2(0.999)
+    let adamw = |weight_decay: f64| {
+        OptimizerAdaptor::from(FusedAdamW::new(0.9, 0.999, 1e-8, weight_decay as f32))
     };
     Optimizers {
-        camera: base().with_weight_decay(0.0).init(),
-        lidar: base().with_weight_decay(0.0).init(),
-        heads: base()
-            .with_weight_decay(cfg.weight_decay_head as f32)
-            .init(),
+        camera: adamw(0.0),
+        lidar: adamw(0.0),
+        heads: adamw(cfg.weight_decay_head),
     }
 }
 
