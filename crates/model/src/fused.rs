@@ -1360,15 +1360,14 @@ fn conv_forward(
     let mut y = vec![0f32; n * cout * p];
     y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
         let xb = &x[b * image..(b + 1) * image];
-        let mut cols = Vec::new();
-        let cols: &[f32] = if g.is_pointwise() {
-            xb
+        if g.is_pointwise() {
+            gemm(cout, k, p, 1.0, w, (k, 1), xb, (p, 1), y, p);
         } else {
-            cols.resize(k * p, 0.0);
-            g.unfold(xb, &mut cols);
-            &cols
-        };
-        gemm(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
+            with_scratch([k * p, 0], |[cols, _]| {
+                g.unfold(xb, cols);
+                gemm(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
+            });
+        }
         if let Some(bias) = bias {
             for (row, &bv) in y.chunks_exact_mut(p).zip(bias) {
                 row.iter_mut().for_each(|v| *v += bv);
@@ -1376,6 +1375,30 @@ fn conv_forward(
         }
     });
     y
+}
+
+thread_local! {
+    /// Each worker thread's buffers for unfolded columns, kept between calls: a fresh
+    /// zeroed buffer per image was a tenth of the convolutions' time (zeroing and page
+    /// faults), and every user overwrites all it reads.
+    static SCRATCH: std::cell::RefCell<[Vec<f32>; 2]> = const { std::cell::RefCell::new([Vec::new(), Vec::new()]) };
+}
+
+/// `f` with two scratch buffers of `lens` (their contents are left from earlier use).
+fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) -> R) -> R {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut bufs) => {
+            let [a, b] = &mut *bufs;
+            for (buf, &len) in [&mut *a, &mut *b].into_iter().zip(&lens) {
+                if buf.len() < len {
+                    buf.resize(len, 0.0);
+                }
+            }
+            f([&mut a[..lens[0]], &mut b[..lens[1]]])
+        }
+        // Only if a caller nests (none does today): buffers of its own.
+        Err(_) => f([&mut vec![0.0; lens[0]][..], &mut vec![0.0; lens[1]][..]]),
+    })
 }
 
 #[derive(Debug, Clone)]
@@ -1405,33 +1428,33 @@ impl ConvBackward {
             .enumerate()
             .map(|(group, dxg)| {
                 let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
-                let (mut cols, mut dcols) = (Vec::new(), Vec::new());
-                for (i, dxb) in dxg.chunks_mut(image).enumerate() {
-                    let b = group * per_group + i;
-                    let xb = &s.x[b * image..(b + 1) * image];
-                    let dyb = &dy[b * cout * p..(b + 1) * cout * p];
-                    let colsb: &[f32] = if g.is_pointwise() {
-                        xb
-                    } else {
-                        cols.resize(k * p, 0.0);
-                        g.unfold(xb, &mut cols);
-                        &cols
-                    };
-                    let views = [(dyb, (p, 1)), (colsb, (1, p))];
-                    product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
-                    for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
-                        *d += sum_map(row, |v| v);
-                    }
-                    if want_x {
-                        if g.is_pointwise() {
-                            gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
+                let unfolded = if g.is_pointwise() { 0 } else { k * p };
+                with_scratch([unfolded, unfolded], |[cols, dcols]| {
+                    for (i, dxb) in dxg.chunks_mut(image).enumerate() {
+                        let b = group * per_group + i;
+                        let xb = &s.x[b * image..(b + 1) * image];
+                        let dyb = &dy[b * cout * p..(b + 1) * cout * p];
+                        let colsb: &[f32] = if g.is_pointwise() {
+                            xb
                         } else {
-                            dcols.resize(k * p, 0.0);
-                            gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), &mut dcols, p);
-                            g.fold(&dcols, dxb);
+                            g.unfold(xb, cols);
+                            cols
+                        };
+                        let views = [(dyb, (p, 1)), (colsb, (1, p))];
+                        product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
+                        for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
+                            *d += sum_map(row, |v| v);
+                        }
+                        if want_x {
+                            if g.is_pointwise() {
+                                gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
+                            } else {
+                                gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dcols, p);
+                                g.fold(dcols, dxb);
+                            }
                         }
                     }
-                }
+                });
                 (dw, db)
             })
             .collect();
