@@ -72,26 +72,38 @@ fn update(c: Coefficients, first: bool, p: &mut [f32], g: &[f32], m: &mut [f32],
         .zip(g.par_chunks(CHUNK))
         .zip(m.par_chunks_mut(CHUNK))
         .zip(v.par_chunks_mut(CHUNK));
-    // Zipped iterators (no bounds checks) and the branch outside the loop, so it
-    // vectorises; without decay the factor 1 leaves p exactly as it is.
-    let decay = c.decay.unwrap_or(1.0);
-    let step = |p: &mut f32, m: f32, v: f32| {
-        let delta = (m / c.correction_1) / ((v / c.correction_2).sqrt() + c.epsilon);
-        *p = *p * decay - delta * c.lr;
-    };
-    chunks.for_each(|(((p, g), m), v)| {
-        let values = p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut()));
+    // Slices of one length (no bounds checks), the scalars in locals and the branch
+    // outside the loop, so that it vectorises; without decay the factor 1 leaves p
+    // exactly as it is.
+    let Coefficients {
+        beta_1,
+        beta_2,
+        factor_1,
+        factor_2,
+        correction_1,
+        correction_2,
+        epsilon,
+        decay,
+        lr,
+    } = c;
+    let decay = decay.unwrap_or(1.0);
+    chunks.for_each(move |(((p, g), m), v)| {
+        let n = p.len();
+        let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
         if first {
-            values.for_each(|((p, &g), (m, v))| {
-                (*m, *v) = (g * c.factor_1, (g * g) * c.factor_2);
-                step(p, *m, *v);
-            })
+            for i in 0..n {
+                m[i] = g[i] * factor_1;
+                v[i] = (g[i] * g[i]) * factor_2;
+            }
         } else {
-            values.for_each(|((p, &g), (m, v))| {
-                *m = *m * c.beta_1 + g * c.factor_1;
-                *v = *v * c.beta_2 + (g * g) * c.factor_2;
-                step(p, *m, *v);
-            })
+            for i in 0..n {
+                m[i] = m[i] * beta_1 + g[i] * factor_1;
+                v[i] = v[i] * beta_2 + (g[i] * g[i]) * factor_2;
+            }
+        }
+        for i in 0..n {
+            let delta = (m[i] / correction_1) / ((v[i] / correction_2).sqrt() + epsilon);
+            p[i] = p[i] * decay - delta * lr;
         }
     });
 }
