@@ -72,9 +72,43 @@ fn update(c: Coefficients, first: bool, p: &mut [f32], g: &[f32], m: &mut [f32],
         .zip(g.par_chunks(CHUNK))
         .zip(m.par_chunks_mut(CHUNK))
         .zip(v.par_chunks_mut(CHUNK));
-    // Slices of one length (no bounds checks), the scalars in locals and the branch
-    // outside the loop, so that it vectorises; without decay the factor 1 leaves p
-    // exactly as it is.
+    chunks.for_each(move |(((p, g), m), v)| {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: this CPU has AVX, just checked.
+            return unsafe { update_chunk_avx(c, first, p, g, m, v) };
+        }
+        update_chunk(c, first, p, g, m, v)
+    });
+}
+
+/// [`update_chunk`] with 8-lane vectors (the default target has 4): the same operations
+/// lane by lane, so the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn update_chunk_avx(
+    c: Coefficients,
+    first: bool,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) {
+    update_chunk(c, first, p, g, m, v)
+}
+
+// Slices of one length (no bounds checks), the scalars in locals and the branch outside
+// the loops, so that they vectorise; without decay the factor 1 leaves p exactly as it
+// is.
+#[inline(always)]
+fn update_chunk(
+    c: Coefficients,
+    first: bool,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) {
     let Coefficients {
         beta_1,
         beta_2,
@@ -87,25 +121,23 @@ fn update(c: Coefficients, first: bool, p: &mut [f32], g: &[f32], m: &mut [f32],
         lr,
     } = c;
     let decay = decay.unwrap_or(1.0);
-    chunks.for_each(move |(((p, g), m), v)| {
-        let n = p.len();
-        let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
-        if first {
-            for i in 0..n {
-                m[i] = g[i] * factor_1;
-                v[i] = (g[i] * g[i]) * factor_2;
-            }
-        } else {
-            for i in 0..n {
-                m[i] = m[i] * beta_1 + g[i] * factor_1;
-                v[i] = v[i] * beta_2 + (g[i] * g[i]) * factor_2;
-            }
-        }
+    let n = p.len();
+    let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+    if first {
         for i in 0..n {
-            let delta = (m[i] / correction_1) / ((v[i] / correction_2).sqrt() + epsilon);
-            p[i] = p[i] * decay - delta * lr;
+            m[i] = g[i] * factor_1;
+            v[i] = (g[i] * g[i]) * factor_2;
         }
-    });
+    } else {
+        for i in 0..n {
+            m[i] = m[i] * beta_1 + g[i] * factor_1;
+            v[i] = v[i] * beta_2 + (g[i] * g[i]) * factor_2;
+        }
+    }
+    for i in 0..n {
+        let delta = (m[i] / correction_1) / ((v[i] / correction_2).sqrt() + epsilon);
+        p[i] = p[i] * decay - delta * lr;
+    }
 }
 
 /// The tensor's buffer, for this update to write: burn's own when nothing else holds it,
