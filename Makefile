@@ -65,18 +65,24 @@ torch-parity:
 # `worst liploc/PyTorch ratio: X.XX`. "without fused kernels" is burn's own modules, in
 # the same run. The data loader's figure comes from a small synthetic frames file.
 BENCH_VS_TORCH := $(WORK)/bench-vs-torch
+# Rounds of the two halves, alternating (burn's unfused modules in the first only): the
+# VM's neighbours change its speed by 10 to 20 % within minutes, so each side's figure is
+# its fastest round.
+BENCH_ROUNDS ?= 2
 bench-vs-torch: build
 	mkdir -p $(BENCH_VS_TORCH)
 	[ -f $(BENCH_VS_TORCH)/frames.mcap ] || { $(BIN)/liploc-synth --out $(BENCH_VS_TORCH)/synth --layout kitti360 \
 	  --sequences 0 --frame-count 300 -q && $(BIN)/liploc-preprocess --dataset kitti360 --root $(BENCH_VS_TORCH)/synth \
 	  --sequence 0 --camera-size 160x64 --out $(BENCH_VS_TORCH)/frames.mcap -q && rm -rf $(BENCH_VS_TORCH)/synth; }
-	LIPLOC_BENCH_UNFUSED=1 LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) $(if $(QUICK),LIPLOC_BENCH_QUICK=1) \
-	  $(CARGO) bench -p liploc-train --bench train_step > $(BENCH_VS_TORCH)/liploc.txt \
-	  || { cat $(BENCH_VS_TORCH)/liploc.txt; exit 1; }
-	cat $(BENCH_VS_TORCH)/liploc.txt
-	$(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) $(if $(QUICK),quick) > $(BENCH_VS_TORCH)/pytorch.txt \
-	  || { cat $(BENCH_VS_TORCH)/pytorch.txt; exit 1; }
-	cat $(BENCH_VS_TORCH)/pytorch.txt
+	rm -f $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
+	for round in $$(seq $(BENCH_ROUNDS)); do \
+	  env $$([ $$round = 1 ] && echo LIPLOC_BENCH_UNFUSED=1) LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) \
+	    $(if $(QUICK),LIPLOC_BENCH_QUICK=1) $(CARGO) bench -p liploc-train --bench train_step >> $(BENCH_VS_TORCH)/liploc.txt \
+	    || { cat $(BENCH_VS_TORCH)/liploc.txt; exit 1; }; \
+	  $(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) $(if $(QUICK),quick) >> $(BENCH_VS_TORCH)/pytorch.txt \
+	    || { cat $(BENCH_VS_TORCH)/pytorch.txt; exit 1; }; \
+	done
+	cat $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
 	@echo
 	@$(PYTHON) scripts/torch-parity/speed_table.py $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt \
 	  > $(BENCH_VS_TORCH)/table.md

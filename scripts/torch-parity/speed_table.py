@@ -1,7 +1,8 @@
 """The training-step table of `make bench-vs-torch`: liploc's `cargo bench -p liploc-train
 --bench train_step` output and PyTorch's `bench_step.py` output (run one after the other
-on the same machine) side by side, with the ratio liploc / PyTorch per config. The last
-line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
+on the same machine) side by side, with the ratio liploc / PyTorch per config. Where the
+outputs hold several rounds (the halves alternating), each side's figure is its fastest
+round. The last line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
 Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
 import re
 import sys
@@ -10,20 +11,23 @@ STEP = re.compile(r"^(cpu|burn|pytorch)\s+(\S+)\s+camera \[(\d+), (\d+)\] lidar 
 
 
 def steps(path):
-    found, other = {}, []
+    found, rounds, other = {}, {}, []
     for line in open(path):
         m = STEP.match(line.strip())
         if m:
             who, arch, ch, cw, lh, lw, batch, sec = m.groups()
             key = (arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))
-            found[(who, key)] = float(sec)
+            found[(who, key)] = min(float(sec), found.get((who, key), float("inf")))
+            rounds[(who, key)] = rounds.get((who, key), 0) + 1
         elif line.startswith(("data loader", "torch ", "threads")):
-            other.append(line.strip())
-    return found, other
+            # The first round's line of each kind.
+            if not any(o.split(":")[0] == line.split(":")[0] for o in other):
+                other.append(line.strip())
+    return found, max(rounds.values(), default=0), other
 
 
-ours, ours_other = steps(sys.argv[1])
-theirs, theirs_other = steps(sys.argv[2])
+ours, rounds, ours_other = steps(sys.argv[1])
+theirs, _, theirs_other = steps(sys.argv[2])
 print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) |")
 print("| --- | --- | --- | --- | --- |")
 worst = 0.0
@@ -42,4 +46,6 @@ for (who, key), sec in ours.items():
 for line in ours_other + theirs_other:
     print(f"\n{line}", end="")
 print()
+if rounds > 1:
+    print(f"rounds: {rounds}, liploc and PyTorch alternating; each figure the fastest round's median step")
 print(f"worst liploc/PyTorch ratio: {worst:.2f}")
