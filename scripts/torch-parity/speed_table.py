@@ -21,7 +21,7 @@ def steps(path):
             rounds[(who, key)] = rounds.get((who, key), 0) + 1
         elif line.startswith(("data loader", "torch ", "threads")):
             # The first round's line of each kind.
-            if not any(o.split(":")[0] == line.split(":")[0] for o in other):
+            if not any(o.split(":")[0] == line.strip().split(":")[0] for o in other):
                 other.append(line.strip())
     return found, max(rounds.values(), default=0), other
 
