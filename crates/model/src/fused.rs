@@ -22,6 +22,7 @@ use burn::tensor::ops::FloatTensor;
 use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
 use rayon::prelude::*;
 use std::any::Any;
+use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
@@ -171,12 +172,24 @@ pub fn layer_norm<B: Backend, const D: usize>(
     }
 }
 
-/// What the LayerNorm and BatchNorm backwards need: the normalised input, 1/std per row
-/// (channel), gamma, and what recomputes the mask of a ReLU that follows.
+/// What the LayerNorm backward needs: the normalised input, 1/std per row, gamma.
 #[derive(Debug, Clone)]
 struct NormState {
     xhat: Arc<Vec<f32>>,
     rstd: Arc<Vec<f32>>,
+    gamma: Values,
+    shape: Shape,
+}
+
+/// What the BatchNorm backward needs: the input itself (its buffer, shared) with the
+/// batch mean and 1/std per channel, from which it recomputes the normalised input (so
+/// the forward writes no normalised copy), gamma, and what recomputes the mask of a ReLU
+/// that follows.
+#[derive(Debug, Clone)]
+struct BatchNormState {
+    x: Values,
+    mean: Vec<f32>,
+    rstd: Vec<f32>,
     gamma: Values,
     relu: Option<ReluMask>,
     shape: Shape,
@@ -302,7 +315,6 @@ fn fused_layer_norm<const D: usize>(
         xhat: Arc::new(xhat),
         rstd: Arc::new(rstd),
         gamma: g,
-        relu: None,
         shape,
     })
 }
@@ -361,48 +373,63 @@ fn batch_norm_then<B: Backend>(
 /// The BatchNorm backward: `dx`, `dgamma`, `dbeta`, and, when a ReLU follows, the
 /// gradient at its input (which is the residual's, when one was added).
 fn batch_norm_backward(
-    s: &NormState,
+    s: &BatchNormState,
     dy: FlexTensor,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
     let dims = s.shape.dims::<4>();
     let (n, c, hw) = (dims[0], dims[1], dims[2] * dims[3]);
     let m = (n * hw) as f32;
-    let (xhat, gamma): (&[f32], &[f32]) = (&s.xhat, &s.gamma);
+    let (x, gamma): (&[f32], &[f32]) = (&s.x, &s.gamma);
     let dy = contiguous_f32(&dy);
-    // Through the ReLU's mask first, when one follows.
-    let masked = s.relu.as_ref().map(|relu| {
-        let mut g = vec![0f32; dy.len()];
-        g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
-            let ch = plane % c;
-            let o = plane * hw..(plane + 1) * hw;
-            let (dy, xh) = (&dy[o.clone()], &xhat[o.clone()]);
-            let (ga, be) = (gamma[ch], relu.beta[ch]);
-            match &relu.residual {
-                Some(r) => {
-                    let r = &r[o];
-                    for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(xh).zip(r) {
-                        *g = if x * ga + be + r > 0.0 { d } else { 0.0 };
-                    }
+    // A ReLU after a residual: its masked gradient is the residual's gradient too, so it
+    // is made once. A ReLU alone: its mask is applied as the gradient is read (below).
+    let masked = match &s.relu {
+        Some(ReluMask {
+            beta,
+            residual: Some(r),
+        }) => {
+            let mut g = vec![0f32; dy.len()];
+            g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
+                let ch = plane % c;
+                let o = plane * hw..(plane + 1) * hw;
+                let (dy, x, r) = (&dy[o.clone()], &x[o.clone()], &r[o]);
+                let (mean, rs, ga, be) = (s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]);
+                for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
+                    *g = if (x - mean) * rs * ga + be + r > 0.0 {
+                        d
+                    } else {
+                        0.0
+                    };
                 }
-                None => {
-                    for ((g, &d), &x) in g.iter_mut().zip(dy).zip(xh) {
-                        *g = if x * ga + be > 0.0 { d } else { 0.0 };
-                    }
-                }
-            }
-        });
-        g
-    });
+            });
+            Some(g)
+        }
+        _ => None,
+    };
+    // The gradient passes where `xhat * a + b > 0`: the ReLU's own mask, or (a, b) = (0,
+    // 1), which passes everything, where it was applied already or there is none.
+    let mask = |ch: usize| match &s.relu {
+        Some(ReluMask {
+            beta,
+            residual: None,
+        }) => (gamma[ch], beta[ch]),
+        _ => (0.0, 1.0),
+    };
     let dy: &[f32] = masked.as_deref().unwrap_or(&dy);
     // Per channel, over N x H x W: the LayerNorm formula with the roles of rows and
     // columns exchanged.
     let sums: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
+            let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
             let (mut sd, mut sdx) = (0f32, 0f32);
             for bi in 0..n {
-                let o = (bi * c + ch) * hw;
-                let (d, dx) = sum_pairs(&dy[o..o + hw], &xhat[o..o + hw], |d, x| (d, d * x));
+                let o = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
+                let (d, dx) = sum_pairs(&dy[o.clone()], &x[o], |d, x| {
+                    let xh = (x - mean) * rs;
+                    let d = if xh * a + b > 0.0 { d } else { 0.0 };
+                    (d, d * xh)
+                });
                 sd += d;
                 sdx += dx;
             }
@@ -413,11 +440,13 @@ fn batch_norm_backward(
     dx.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
         let ch = plane % c;
         let (sd, sdx) = sums[ch];
-        let (g, r) = (gamma[ch], s.rstd[ch]);
-        let o = plane * hw;
-        let (dy, xh) = (&dy[o..o + hw], &xhat[o..o + hw]);
-        for ((dx, &d), &x) in dx.iter_mut().zip(dy).zip(xh) {
-            *dx = g * r * (d - sd / m - x * sdx / m);
+        let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
+        let scale = gamma[ch] * rs;
+        let o = plane * hw..(plane + 1) * hw;
+        for ((dx, &d), &x) in dx.iter_mut().zip(&dy[o.clone()]).zip(&x[o]) {
+            let xh = (x - mean) * rs;
+            let d = if xh * a + b > 0.0 { d } else { 0.0 };
+            *dx = scale * (d - sd / m - xh * sdx / m);
         }
     });
     let dgamma = sums.iter().map(|s| s.1).collect();
@@ -429,7 +458,7 @@ fn batch_norm_backward(
 fn register_batch_norm_grads(
     grads: &mut Gradients,
     [px, pg, pb]: [Option<NodeId>; 3],
-    s: &NormState,
+    s: &BatchNormState,
     (dx, dg, db): (Vec<f32>, Vec<f32>, Vec<f32>),
 ) {
     let c = dg.len();
@@ -448,9 +477,9 @@ fn register_batch_norm_grads(
 struct BatchNormBackward;
 
 impl Backward<CpuBackend, 3> for BatchNormBackward {
-    type State = NormState;
+    type State = BatchNormState;
 
-    fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+    fn backward(self, ops: Ops<BatchNormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
         let (dx, dg, db, _) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
         let parents = ops.parents.map(|p| p.map(|n| n.id));
@@ -463,9 +492,9 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
 struct BatchNormAddReluBackward;
 
 impl Backward<CpuBackend, 4> for BatchNormAddReluBackward {
-    type State = NormState;
+    type State = BatchNormState;
 
-    fn backward(self, ops: Ops<NormState, 4>, grads: &mut Gradients, _: &mut Checkpointer) {
+    fn backward(self, ops: Ops<BatchNormState, 4>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
         let (dx, dg, db, dr) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
         let [px, pg, pb, pr] = ops.parents.map(|p| p.map(|n| n.id));
@@ -521,27 +550,22 @@ fn fused_batch_norm(
     let eps = bn.epsilon as f32;
     let rstd: Vec<f32> = stats.iter().map(|&(_, v)| 1.0 / (v + eps).sqrt()).collect();
     let mut y = vec![0f32; xs.len()];
-    let mut xhat = vec![0f32; xs.len()];
-    y.par_chunks_mut(hw)
-        .zip(xhat.par_chunks_mut(hw))
-        .enumerate()
-        .for_each(|(plane, (y, xh))| {
-            let ch = plane % c;
-            let (mean, r) = (stats[ch].0, rstd[ch]);
-            let x = &xv[plane * hw..(plane + 1) * hw];
-            let (g, b) = (gv[ch], bv[ch]);
-            for ((y, xh), &x) in y.iter_mut().zip(xh.iter_mut()).zip(x) {
-                *xh = (x - mean) * r;
-                *y = *xh * g + b;
-            }
-            if let Some(res) = rv {
-                let res = &res[plane * hw..(plane + 1) * hw];
-                y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-            }
-            if relu {
-                y.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-        });
+    y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
+        let ch = plane % c;
+        let (mean, r) = (stats[ch].0, rstd[ch]);
+        let x = &xv[plane * hw..(plane + 1) * hw];
+        let (g, b) = (gv[ch], bv[ch]);
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y = (x - mean) * r * g + b;
+        }
+        if let Some(res) = rv {
+            let res = &res[plane * hw..(plane + 1) * hw];
+            y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+        }
+        if relu {
+            y.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+    });
     // Running statistics, as burn updates them (outside the graph).
     let mo = bn.momentum;
     let update = |running: &burn::module::RunningState<Tensor<Ad, 1>>, batch: Vec<f32>| {
@@ -562,9 +586,10 @@ fn fused_batch_norm(
     update(&bn.running_var, stats.iter().map(|s| s.1).collect());
 
     let out = flex(y, shape.clone());
-    let state = || NormState {
-        xhat: Arc::new(xhat),
-        rstd: Arc::new(rstd),
+    let state = || BatchNormState {
+        x: xs,
+        mean: stats.iter().map(|s| s.0).collect(),
+        rstd,
         gamma: g,
         relu: relu.then(|| ReluMask {
             beta: b,
@@ -1182,6 +1207,11 @@ mod tests {
     }
 }
 
+/// A convolution runs the whole batch as one product below this many output pixels per
+/// image and from this many weights on (see [`ConvGeometry::batched`]).
+const BATCHED_BELOW_PIXELS: usize = 100;
+const BATCHED_FROM_WEIGHTS: usize = 1 << 19;
+
 /// The geometry of a 2-D convolution (groups 1, dilation 1, symmetric padding).
 #[derive(Debug, Clone, Copy)]
 struct ConvGeometry {
@@ -1222,13 +1252,24 @@ impl ConvGeometry {
         lo..hi.max(lo)
     }
 
-    /// `cols[K, P]` of one image `x[Cin, H, W]` (zeros where the kernel reaches the padding).
-    fn unfold(&self, x: &[f32], cols: &mut [f32]) {
+    /// Whether all the batch's images go through one product, their columns side by
+    /// side: per image, a product this thin with this many weights spends its time
+    /// packing the weights and rewriting the weight gradient rather than multiplying
+    /// (ResNet-50's last stage, 7 x 7 pixels: 10 to 25 % faster batched; wider images
+    /// and smaller weights are faster per image).
+    fn batched(&self, cout: usize) -> bool {
+        self.p() < BATCHED_BELOW_PIXELS && cout * self.k() >= BATCHED_FROM_WEIGHTS
+    }
+
+    /// The rows of `channels` of `cols[K, P]` for one image `x[Cin, H, W]` (zeros where
+    /// the kernel reaches the padding): `cols` starts at the first of these rows, and
+    /// rows lie `ld` apart.
+    fn unfold(&self, x: &[f32], cols: &mut [f32], ld: usize, channels: Range<usize>) {
         let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
-        for c in 0..self.cin {
+        for (c_row, c) in channels.enumerate() {
             for i in 0..self.kh {
                 for j in 0..self.kw {
-                    let row = &mut cols[((c * self.kh + i) * self.kw + j) * p..][..p];
+                    let row = &mut cols[((c_row * self.kh + i) * self.kw + j) * ld..][..p];
                     let cols_in = self.inside(j);
                     for oy in 0..self.ho {
                         let y = (oy * sh + i) as isize - ph as isize;
@@ -1254,13 +1295,31 @@ impl ConvGeometry {
         }
     }
 
-    /// The adjoint of [`ConvGeometry::unfold`]: `dx[Cin, H, W] += fold(dcols)`.
-    fn fold(&self, dcols: &[f32], dx: &mut [f32]) {
+    /// The unfolded columns of the `n` images of `x`, side by side: `cols[K, n P]`.
+    fn unfold_batch(&self, x: &[f32], n: usize, cols: &mut [f32]) {
+        let (p, image, taps) = (self.p(), self.cin * self.h * self.w, self.kh * self.kw);
+        let ld = n * p;
+        // Blocks of whole channels, a few per thread (each image's columns of a row are
+        // written by the task that owns the row).
+        let per_task = self.cin.div_ceil(4 * rayon::current_num_threads()).max(1);
+        cols.par_chunks_mut(per_task * taps * ld)
+            .enumerate()
+            .for_each(|(t, rows)| {
+                let channels = t * per_task..((t + 1) * per_task).min(self.cin);
+                for (b, x) in x.chunks_exact(image).take(n).enumerate() {
+                    self.unfold(x, &mut rows[b * p..], ld, channels.clone());
+                }
+            });
+    }
+
+    /// The adjoint of [`ConvGeometry::unfold`] over all channels: `dx[Cin, H, W] +=
+    /// fold(dcols)`, the rows of `dcols` `ld` apart.
+    fn fold(&self, dcols: &[f32], ld: usize, dx: &mut [f32]) {
         let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
         for c in 0..self.cin {
             for i in 0..self.kh {
                 for j in 0..self.kw {
-                    let row = &dcols[((c * self.kh + i) * self.kw + j) * p..][..p];
+                    let row = &dcols[((c * self.kh + i) * self.kw + j) * ld..][..p];
                     let cols_in = self.inside(j);
                     for oy in 0..self.ho {
                         let y = (oy * sh + i) as isize - ph as isize;
@@ -1358,13 +1417,29 @@ fn conv_forward(
 ) -> Vec<f32> {
     let (k, p, image) = (g.k(), g.p(), g.cin * g.h * g.w);
     let mut y = vec![0f32; n * cout * p];
+    if g.batched(cout) {
+        let ld = n * p;
+        with_scratch([k * ld, cout * ld], |[cols, ys]| {
+            g.unfold_batch(x, n, cols);
+            par_gemm(cout, k, ld, w, (k, 1), cols, (ld, 1), ys);
+            y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
+                for (co, row) in y.chunks_exact_mut(p).enumerate() {
+                    row.copy_from_slice(&ys[co * ld + b * p..][..p]);
+                    if let Some(bias) = bias {
+                        row.iter_mut().for_each(|v| *v += bias[co]);
+                    }
+                }
+            });
+        });
+        return y;
+    }
     y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
         let xb = &x[b * image..(b + 1) * image];
         if g.is_pointwise() {
             gemm(cout, k, p, 1.0, w, (k, 1), xb, (p, 1), y, p);
         } else {
             with_scratch([k * p, 0], |[cols, _]| {
-                g.unfold(xb, cols);
+                g.unfold(xb, cols, p, 0..g.cin);
                 gemm(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
             });
         }
@@ -1416,6 +1491,9 @@ struct ConvBackward;
 impl ConvBackward {
     fn run(s: &ConvState, dy: &[f32], want_x: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let g = s.geometry;
+        if g.batched(s.cout) {
+            return Self::run_batched(s, dy, want_x);
+        }
         let (k, p, cout, image) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w);
         // Per image: dW += dy_b cols_b^T, dcols = W^T dy_b folded into dx_b (only when the
         // input wants a gradient). The images go in fixed groups, one per thread, each
@@ -1437,7 +1515,7 @@ impl ConvBackward {
                         let colsb: &[f32] = if g.is_pointwise() {
                             xb
                         } else {
-                            g.unfold(xb, cols);
+                            g.unfold(xb, cols, p, 0..g.cin);
                             cols
                         };
                         let views = [(dyb, (p, 1)), (colsb, (1, p))];
@@ -1450,7 +1528,7 @@ impl ConvBackward {
                                 gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
                             } else {
                                 gemm(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dcols, p);
-                                g.fold(dcols, dxb);
+                                g.fold(dcols, p, dxb);
                             }
                         }
                     }
@@ -1459,6 +1537,40 @@ impl ConvBackward {
             })
             .collect();
         let (dw, db) = add_in_order(partials, [cout * k, cout]);
+        (dx, dw, db)
+    }
+
+    /// [`ConvBackward::run`] with all the images in one product each: `dy` and the
+    /// unfolded input with the images side by side, `dW = dy cols^T`, `dcols = W^T dy`
+    /// (in the columns' buffer, which `dW` no longer needs) folded back per image.
+    fn run_batched(s: &ConvState, dy: &[f32], want_x: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let g = s.geometry;
+        let (k, p, cout, image, n) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w, s.n);
+        let ld = n * p;
+        let mut dx = vec![0f32; if want_x { n * image } else { 0 }];
+        let mut dw = vec![0f32; cout * k];
+        let db = with_scratch([cout * ld, k * ld], |[dys, cols]| {
+            let db: Vec<f32> = dys
+                .par_chunks_mut(ld)
+                .enumerate()
+                .map(|(co, row)| {
+                    for (b, seg) in row.chunks_exact_mut(p).enumerate() {
+                        seg.copy_from_slice(&dy[(b * cout + co) * p..][..p]);
+                    }
+                    sum_map(row, |v| v)
+                })
+                .collect();
+            g.unfold_batch(&s.x, n, cols);
+            par_gemm(cout, ld, k, dys, (ld, 1), cols, (1, ld), &mut dw);
+            if want_x {
+                par_gemm(k, cout, ld, &s.w, (1, k), dys, (ld, 1), cols);
+                let cols = &*cols;
+                dx.par_chunks_mut(image)
+                    .enumerate()
+                    .for_each(|(b, dxb)| g.fold(&cols[b * p..], ld, dxb));
+            }
+            db
+        });
         (dx, dw, db)
     }
 }

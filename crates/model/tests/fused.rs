@@ -263,7 +263,9 @@ fn conv2d_matches_burn_in_values_and_gradients() {
     use liploc_model::fused::conv2d;
     let device = Default::default();
     // (cin, cout, kernel, stride, padding, bias, input h x w): ResNet's 3x3, strided 3x3,
-    // pointwise, strided pointwise, the 7x7 stem, and ViT's patch embedding.
+    // pointwise, strided pointwise, the 7x7 stem, and ViT's patch embedding, one image
+    // per product; then a 3x3 and a strided pointwise with as many weights and as few
+    // pixels as ResNet-50's last stage, which run the batch as one product.
     let cases = [
         (5, 7, 3, 1, 1, false, [9, 11]),
         (4, 6, 3, 2, 1, false, [10, 13]),
@@ -271,6 +273,8 @@ fn conv2d_matches_burn_in_values_and_gradients() {
         (6, 8, 1, 2, 0, false, [7, 9]),
         (3, 4, 7, 2, 3, false, [16, 18]),
         (3, 10, 4, 4, 0, true, [12, 16]),
+        (512, 128, 3, 1, 1, true, [5, 4]),
+        (1024, 512, 1, 2, 0, false, [6, 5]),
     ];
     for (cin, cout, k, s, p, bias, [h, w]) in cases {
         let padding = if p == 0 {
