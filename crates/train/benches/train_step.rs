@@ -126,6 +126,8 @@ fn gpu() {
 }
 
 fn main() {
+    // The allocator policy the stage binaries run under.
+    liploc_cli::keep_freed_memory();
     if std::env::var("LIPLOC_BENCH_DEVICE").as_deref() == Ok("cuda") {
         #[cfg(feature = "cuda")]
         return gpu();
