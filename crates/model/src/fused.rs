@@ -104,6 +104,22 @@ fn contiguous_f32(t: &FlexTensor) -> Values {
     Values(t.to_contiguous())
 }
 
+/// An incoming gradient as a buffer that the backward overwrites with the gradient at an
+/// input of the same shape: burn's own buffer when nothing else holds it (no new one to
+/// allocate and zero), else a copy.
+fn overwritable(dy: FlexTensor) -> FlexTensor {
+    match dy.layout().contiguous_offsets() {
+        Some(_) => dy,
+        None => dy.to_contiguous(),
+    }
+}
+
+/// The values of a tensor made by [`overwritable`], to write.
+fn values_mut(t: &mut FlexTensor) -> &mut [f32] {
+    let (start, end) = t.layout().contiguous_offsets().expect("contiguous");
+    &mut t.storage_mut::<f32>()[start..end]
+}
+
 /// The sum of `f(x)` over `xs` in 16 interleaved partial sums, so that the additions
 /// vectorise (a single running sum waits on each addition); the order is fixed, so the
 /// result is too.
@@ -178,7 +194,6 @@ struct NormState {
     xhat: Arc<Vec<f32>>,
     rstd: Arc<Vec<f32>>,
     gamma: Values,
-    shape: Shape,
 }
 
 /// What the BatchNorm backward needs: the input itself (its buffer, shared) with the
@@ -210,18 +225,19 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
 
     fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
-        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        // dx is written over dy, each row after the column sums have read it.
+        let mut dx = overwritable(grads.consume::<CpuBackend>(&ops.node));
+        let dy = values_mut(&mut dx);
         // Slices bound once: a `Values` index in a loop would look the tensor up each time.
-        let (dy, gamma): (&[f32], &[f32]) = (&dy, &s.gamma);
+        let gamma: &[f32] = &s.gamma;
         let d = gamma.len();
         let rows = dy.len() / d;
-        let mut dx = vec![0f32; dy.len()];
+        let (dgamma, dbeta) = column_sums(dy, &s.xhat, rows, d);
         // Per row: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma.
-        dx.par_chunks_mut(d)
-            .zip(dy.par_chunks(d))
+        dy.par_chunks_mut(d)
             .zip(s.xhat.par_chunks(d))
             .zip(s.rstd.par_iter())
-            .for_each(|(((dx, dy), xh), &r)| {
+            .for_each(|((dy, xh), &r)| {
                 let (mut sg, mut sgx) = (0f32, 0f32);
                 for i in 0..d {
                     let g = dy[i] * gamma[i];
@@ -230,13 +246,12 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
                 }
                 let (mg, mgx) = (sg / d as f32, sgx / d as f32);
                 for i in 0..d {
-                    dx[i] = r * (dy[i] * gamma[i] - mg - xh[i] * mgx);
+                    dy[i] = r * (dy[i] * gamma[i] - mg - xh[i] * mgx);
                 }
             });
-        let (dgamma, dbeta) = column_sums(dy, &s.xhat, rows, d);
         let [px, pg, pb] = ops.parents;
         if let Some(n) = px {
-            grads.register::<CpuBackend>(n.id, flex(dx, s.shape.clone()));
+            grads.register::<CpuBackend>(n.id, dx);
         }
         if let Some(n) = pg {
             grads.register::<CpuBackend>(n.id, flex(dgamma, Shape::new([d])));
@@ -310,12 +325,11 @@ fn fused_layer_norm<const D: usize>(
                 y[i] = xh[i] * gs[i] + bs[i];
             }
         });
-    let out = flex(y, shape.clone());
+    let out = flex(y, shape);
     record(LayerNormBackward, [&x, &gamma, &beta], out, || NormState {
         xhat: Arc::new(xhat),
         rstd: Arc::new(rstd),
         gamma: g,
-        shape,
     })
 }
 
@@ -375,12 +389,14 @@ fn batch_norm_then<B: Backend>(
 fn batch_norm_backward(
     s: &BatchNormState,
     dy: FlexTensor,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
+) -> (FlexTensor, Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
     let dims = s.shape.dims::<4>();
     let (n, c, hw) = (dims[0], dims[1], dims[2] * dims[3]);
     let m = (n * hw) as f32;
     let (x, gamma): (&[f32], &[f32]) = (&s.x, &s.gamma);
-    let dy = contiguous_f32(&dy);
+    // dx is written over dy, each element after the sums have read it.
+    let mut dx = overwritable(dy);
+    let dy = values_mut(&mut dx);
     // A ReLU after a residual: its masked gradient is the residual's gradient too, so it
     // is made once. A ReLU alone: its mask is applied as the gradient is read (below).
     let masked = match &s.relu {
@@ -389,6 +405,7 @@ fn batch_norm_backward(
             residual: Some(r),
         }) => {
             let mut g = vec![0f32; dy.len()];
+            let dy = &*dy;
             g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
                 let ch = plane % c;
                 let o = plane * hw..(plane + 1) * hw;
@@ -415,9 +432,9 @@ fn batch_norm_backward(
         }) => (gamma[ch], beta[ch]),
         _ => (0.0, 1.0),
     };
-    let dy: &[f32] = masked.as_deref().unwrap_or(&dy);
     // Per channel, over N x H x W: the LayerNorm formula with the roles of rows and
     // columns exchanged.
+    let g: &[f32] = masked.as_deref().unwrap_or(dy);
     let sums: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
@@ -425,7 +442,7 @@ fn batch_norm_backward(
             let (mut sd, mut sdx) = (0f32, 0f32);
             for bi in 0..n {
                 let o = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
-                let (d, dx) = sum_pairs(&dy[o.clone()], &x[o], |d, x| {
+                let (d, dx) = sum_pairs(&g[o.clone()], &x[o], |d, x| {
                     let xh = (x - mean) * rs;
                     let d = if xh * a + b > 0.0 { d } else { 0.0 };
                     (d, d * xh)
@@ -436,17 +453,26 @@ fn batch_norm_backward(
             (sd, sdx)
         })
         .collect();
-    let mut dx = vec![0f32; dy.len()];
-    dx.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
+    let masked_ref = masked.as_deref();
+    dy.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
         let ch = plane % c;
         let (sd, sdx) = sums[ch];
         let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
         let scale = gamma[ch] * rs;
         let o = plane * hw..(plane + 1) * hw;
-        for ((dx, &d), &x) in dx.iter_mut().zip(&dy[o.clone()]).zip(&x[o]) {
+        let x = &x[o.clone()];
+        let step = |d: f32, x: f32| {
             let xh = (x - mean) * rs;
             let d = if xh * a + b > 0.0 { d } else { 0.0 };
-            *dx = scale * (d - sd / m - xh * sdx / m);
+            scale * (d - sd / m - xh * sdx / m)
+        };
+        match masked_ref {
+            Some(g) => dx
+                .iter_mut()
+                .zip(&g[o])
+                .zip(x)
+                .for_each(|((dx, &d), &x)| *dx = step(d, x)),
+            None => dx.iter_mut().zip(x).for_each(|(dx, &x)| *dx = step(*dx, x)),
         }
     });
     let dgamma = sums.iter().map(|s| s.1).collect();
@@ -458,12 +484,11 @@ fn batch_norm_backward(
 fn register_batch_norm_grads(
     grads: &mut Gradients,
     [px, pg, pb]: [Option<NodeId>; 3],
-    s: &BatchNormState,
-    (dx, dg, db): (Vec<f32>, Vec<f32>, Vec<f32>),
+    (dx, dg, db): (FlexTensor, Vec<f32>, Vec<f32>),
 ) {
     let c = dg.len();
     if let Some(id) = px {
-        grads.register::<CpuBackend>(id, flex(dx, s.shape.clone()));
+        grads.register::<CpuBackend>(id, dx);
     }
     if let Some(id) = pg {
         grads.register::<CpuBackend>(id, flex(dg, Shape::new([c])));
@@ -483,7 +508,7 @@ impl Backward<CpuBackend, 3> for BatchNormBackward {
         let s = ops.state;
         let (dx, dg, db, _) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
         let parents = ops.parents.map(|p| p.map(|n| n.id));
-        register_batch_norm_grads(grads, parents, &s, (dx, dg, db));
+        register_batch_norm_grads(grads, parents, (dx, dg, db));
     }
 }
 
@@ -498,7 +523,7 @@ impl Backward<CpuBackend, 4> for BatchNormAddReluBackward {
         let s = ops.state;
         let (dx, dg, db, dr) = batch_norm_backward(&s, grads.consume::<CpuBackend>(&ops.node));
         let [px, pg, pb, pr] = ops.parents.map(|p| p.map(|n| n.id));
-        register_batch_norm_grads(grads, [px, pg, pb], &s, (dx, dg, db));
+        register_batch_norm_grads(grads, [px, pg, pb], (dx, dg, db));
         if let Some(id) = pr {
             let dr = dr.expect("the ReLU's gradient");
             grads.register::<CpuBackend>(id, flex(dr, s.shape.clone()));
@@ -1102,7 +1127,8 @@ impl Backward<CpuBackend, 1> for GeluBackward {
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let (x, shape) = ops.state;
-        let mut dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node)).to_vec();
+        let mut dx = overwritable(grads.consume::<CpuBackend>(&ops.node));
+        let dy = values_mut(&mut dx);
         // d/dx x Phi(x) = Phi(x) + x phi(x)
         let k = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
         dy.par_chunks_mut(4096)
@@ -1115,7 +1141,8 @@ impl Backward<CpuBackend, 1> for GeluBackward {
             });
         let [parent] = ops.parents;
         if let Some(node) = parent {
-            grads.register::<CpuBackend>(node.id, flex(dy, shape));
+            debug_assert_eq!(dx.layout().shape(), &shape);
+            grads.register::<CpuBackend>(node.id, dx);
         }
     }
 }
@@ -1369,9 +1396,10 @@ fn conv_geometry<B: Backend>(conv: &Conv2d<B>, [_, cin, h, w]: [usize; 4]) -> Op
 }
 
 /// `conv.forward(x)` for `[N, C, H, W]`: on the CPU backends an unfold (im2col) and one
-/// sgemm per image, images over the worker threads, and for training a backward of the
-/// same shape (the weight gradient summed over images, the input gradient folded back);
-/// burn's module elsewhere, and for grouped or dilated convolutions.
+/// sgemm per image, images over the worker threads (or, for few pixels and many weights,
+/// the whole batch's columns side by side in one product), and for training a backward
+/// of the same shape (the weight gradient summed over images, the input gradient folded
+/// back); burn's module elsewhere, and for grouped or dilated convolutions.
 pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
     let geometry = conv_geometry(conv, x.dims());
     let Some(g) = geometry.filter(|_| x.dtype() == DType::F32 && enabled()) else {
