@@ -104,18 +104,18 @@ fn contiguous_f32(t: &FlexTensor) -> Values {
     Values(t.to_contiguous())
 }
 
-/// An incoming gradient as a buffer that the backward overwrites with the gradient at an
-/// input of the same shape: burn's own buffer when nothing else holds it (no new one to
-/// allocate and zero), else a copy.
-fn overwritable(dy: FlexTensor) -> FlexTensor {
-    match dy.layout().contiguous_offsets() {
-        Some(_) => dy,
-        None => dy.to_contiguous(),
+/// A CPU tensor as a contiguous buffer to overwrite in place (a backward's incoming
+/// gradient, an optimiser's parameter): burn's own buffer when nothing else holds it (no
+/// new one to allocate and zero), else a copy (`storage_mut` copies a shared buffer).
+pub fn overwritable(t: FlexTensor) -> FlexTensor {
+    match t.layout().contiguous_offsets() {
+        Some(_) => t,
+        None => t.to_contiguous(),
     }
 }
 
-/// The values of a tensor made by [`overwritable`], to write.
-fn values_mut(t: &mut FlexTensor) -> &mut [f32] {
+/// The f32 values of a tensor made by [`overwritable`], to write.
+pub fn values_mut(t: &mut FlexTensor) -> &mut [f32] {
     let (start, end) = t.layout().contiguous_offsets().expect("contiguous");
     &mut t.storage_mut::<f32>()[start..end]
 }

@@ -13,6 +13,7 @@ use burn::optim::{
 };
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorPrimitive};
+use liploc_model::fused::{overwritable, values_mut};
 use liploc_model::CpuBackend;
 use rayon::prelude::*;
 use std::any::Any;
@@ -140,19 +141,9 @@ fn update_chunk(
     }
 }
 
-/// The tensor's buffer, for this update to write: burn's own when nothing else holds it,
-/// else a copy (`storage_mut` copies a shared buffer).
+/// The tensor's buffer, for this update to write.
 fn writable<const D: usize>(t: Tensor<CpuBackend, D>) -> FlexTensor {
-    let t = t.into_primitive().tensor();
-    match t.layout().contiguous_offsets() {
-        Some(_) => t,
-        None => t.to_contiguous(),
-    }
-}
-
-fn values_mut(t: &mut FlexTensor) -> &mut [f32] {
-    let (start, end) = t.layout().contiguous_offsets().expect("made contiguous");
-    &mut t.storage_mut::<f32>()[start..end]
+    overwritable(t.into_primitive().tensor())
 }
 
 fn zeros_like(t: &FlexTensor) -> FlexTensor {
