@@ -1,6 +1,6 @@
 # liploc: build, test, benchmark, the CPU demo, and the paper's tables from data-manifests/.
 #
-#   make demo                     synthetic town -> recall table (2 cores, about 18 minutes with the build)
+#   make demo                     synthetic town -> recall table (README: its time on a 2-core machine)
 #   make test                     what CI runs
 #   make table-exp_large KITTI_ROOT=/data/kitti
 #   make tables-synthetic         every synthetic manifest, one combined table
@@ -21,10 +21,13 @@ SYNTHETIC := $(basename $(notdir $(wildcard data-manifests/synth_*.json)))
 
 .PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults
 
-build: $(BINARIES)
-
-$(BINARIES) &:
+# Cargo knows which sources changed, so every target that needs the binaries asks it
+# (phony: make's own timestamps would miss a source change and run stale binaries).
+build:
 	$(CARGO) build --release --workspace --bins
+
+# The manifests' generated rules name the binaries as (order-only) prerequisites.
+$(BINARIES): build ;
 
 test:
 	$(CARGO) test --workspace
@@ -65,9 +68,9 @@ torch-parity:
 # `worst liploc/PyTorch ratio: X.XX`. "without fused kernels" is burn's own modules, in
 # the same run. The data loader's figure comes from a small synthetic frames file.
 BENCH_VS_TORCH := $(WORK)/bench-vs-torch
-# Rounds of the two halves, alternating (burn's unfused modules in the first only): the
-# VM's neighbours change its speed by 10 to 20 % within minutes, so each side's figure is
-# its fastest round.
+# Rounds of the two halves, alternating (burn's unfused modules in the first only): on a
+# shared (virtual) machine the speed drifts within minutes, so each side's figure is its
+# fastest round.
 BENCH_ROUNDS ?= 2
 bench-vs-torch: build
 	mkdir -p $(BENCH_VS_TORCH)
@@ -96,9 +99,9 @@ demo:
 
 # What scripts/gpu/check.sh needs on a GPU machine without a toolchain: stripped CUDA
 # builds of liploc-train and the train-step bench (xz), and a 600-frame synthetic frames
-# file; about 40 MiB in all, under the device tool's carry limit.
+# file; about 40 MiB in all.
 GPU_CARRY := target/gpu-carry
-gpu-carry: $(BIN)/liploc-synth $(BIN)/liploc-preprocess
+gpu-carry: build
 	CUDARC_CUDA_VERSION=13000 CARGO_PROFILE_RELEASE_DEBUG=false CARGO_PROFILE_RELEASE_STRIP=true \
 	  $(CARGO) build --release -p liploc-train --features cuda --bins --benches --target-dir target/cuda-strip
 	@mkdir -p $(GPU_CARRY)

@@ -76,25 +76,30 @@ echo
 cat "$D/table.md"
 echo
 # Sequence fusion (liploc-retrieve --sequence-length): the query drive's last L frames
-# matched along the map's; one line with the best L.
-r1() { python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["directions"][0]["recall"]["recall"][0])' "$1/report.json"; }
-best_l=1
-best_r=$(r1 "$D/report-2d3d")
+# matched along the map's, one table row per length. The length liploc-localize uses is
+# fixed in advance (LOCALIZE_SEQUENCE_LENGTH), not picked from these scores: choosing it
+# on the scored drive would be tuning on the test data.
+LOCALIZE_SEQUENCE_LENGTH=${LOCALIZE_SEQUENCE_LENGTH:-10}
+r1() { python3 -c 'import json, sys; print("%.3f" % json.load(open(sys.argv[1]))["directions"][0]["recall"]["recall"][0])' "$1/report.json"; }
+echo "2D->3D recall@1 with sequence fusion (every length reported, none chosen):"
+echo
+echo "| sequence length | R@1 |"
+echo "| --- | --- |"
+echo "| 1 | $(r1 "$D/report-2d3d") |"
 for l in ${SEQUENCE_LENGTHS:-3 5 10 20}; do
   "$BIN/liploc-retrieve" --query "$D/query.camera.emb.safetensors" --database "$D/map.lidar.emb.safetensors" \
     --k 25 --sequence-length "$l" --out "$D/2d3d.seq$l.topk.safetensors" -q
   "$BIN/liploc-evaluate" --topk "$D/2d3d.seq$l.topk.safetensors" --query "$D/query.camera.emb.safetensors" \
     --database "$D/map.lidar.emb.safetensors" --out "$D/report-2d3d-seq$l" --name "demo, sequence of $l" -q
-  r=$(r1 "$D/report-2d3d-seq$l")
-  if python3 -c "import sys; sys.exit(0 if $r > $best_r else 1)"; then best_l=$l; best_r=$r; fi
+  echo "| $l | $(r1 "$D/report-2d3d-seq$l") |"
 done
-printf '2D->3D recall@1 with sequence fusion: %.3f at sequence length %s (single frame: see the table)\n' "$best_r" "$best_l"
+echo
 # The same job as a user has it: a map file of the mapping drive, and the query drive's
-# camera images placed in it by liploc-localize (fused over the best length found above).
+# camera images placed in it by liploc-localize (fused over LOCALIZE_SEQUENCE_LENGTH).
 "$BIN/liploc-embed" map --checkpoint "$D/run" --frames "$D/frames-0.mcap" --out "$D/town.map.safetensors" -q
 "$BIN/liploc-localize" --checkpoint "$D/run" --map "$D/town.map.safetensors" --frames "$D/frames-1.mcap" \
-  --sequence-length "$best_l" --out "$D/localization" -q
-python3 -c 'import json, sys; s = json.load(open(sys.argv[1]))["summary"]; print("liploc-localize: {} of {} query images within 20 m, median error {:.1f} m (sequence of {}; {}/poses.jsonl, localization.mcap)".format(s["within_20m"], s["with_ground_truth"], s["median_error_m"], sys.argv[2], sys.argv[3]))' \
-  "$D/localization/localization.json" "$best_l" "$D/localization"
+  --sequence-length "$LOCALIZE_SEQUENCE_LENGTH" --out "$D/localization" -q
+python3 -c 'import json, sys; s = json.load(open(sys.argv[1]))["summary"]; print("liploc-localize: {} of {} query images within 20 m, median error {:.1f} m (sequence of {}, fixed in advance; {}/poses.jsonl, localization.mcap)".format(s["within_20m"], s["with_ground_truth"], s["median_error_m"], sys.argv[2], sys.argv[3]))' \
+  "$D/localization/localization.json" "$LOCALIZE_SEQUENCE_LENGTH" "$D/localization"
 echo
 echo "pipeline time: $(( $(date +%s) - start )) s (reports in $D/report-2d3d, $D/report-3d2d)"

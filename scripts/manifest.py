@@ -108,6 +108,8 @@ def mk(path, work, bin_dir):
                      f"--style {d.get('style', 'downtown')} --town {d['town']} --route-seed {d['route_seed']} "
                      f"--time-of-day {d.get('time_of_day', 12)} --lane-offset {d.get('lane_offset', 0)} "
                      f"--parked-cars-seed {d.get('parked_cars_seed', 0)} --seed {d.get('seed', 1)} -q")
+            if d.get("palette"):
+                flags += f" --palette {d['palette']}"
             if d.get("reverse"):
                 flags += " --reverse"
             if syn.get("fisheye_scale"):
@@ -154,7 +156,8 @@ def mk(path, work, bin_dir):
         for k, flag in [("loss", "--loss"), ("epochs", "--epochs"), ("batch", "--batch"), ("camera_input_size", "--camera-input-size"),
                         ("lidar_input_size", "--lidar-input-size"), ("lr_camera", "--lr-camera"), ("lr_lidar", "--lr-lidar"),
                         ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment"),
-                        ("augment", "--augment"), ("val_fraction", "--val-fraction")]:
+                        ("augment", "--augment"), ("val_fraction", "--val-fraction"), ("pooling", "--pooling"),
+                        ("gem_p", "--gem-p"), ("positive_radius_m", "--positive-radius")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
         if t.get("init_camera_var"):

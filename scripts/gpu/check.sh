@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The prepared device run (issue 4), for a machine with one NVIDIA GPU and its driver but
-# no Rust toolchain. `make gpu-carry` builds what it needs into target/gpu-carry/ here:
+# The GPU check, for a machine with one NVIDIA GPU and its driver but no Rust toolchain.
+# `make gpu-carry` builds what it needs into target/gpu-carry/ on a build machine:
 # xz-compressed CUDA builds of liploc-train and of the train-step bench, and a synthetic
-# frames file. Then, with the device tool: carry target/gpu-carry and run
+# frames file. Copy target/gpu-carry to the GPU machine and run
 #   bash scripts/gpu/check.sh target/gpu-carry
 # It writes to $OUT (or ./gpu-out): nvidia-smi, the bench (ViT-S @224 batch 32, f32 and
 # bf16), a 200-step smoke run, and the exit code of each part, which are kept separate

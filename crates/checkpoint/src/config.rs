@@ -34,6 +34,10 @@ pub struct TrainConfig {
     pub cache_mb: usize,
     /// Stop an epoch after this many steps (smoke runs, benchmarks).
     pub max_steps_per_epoch: Option<usize>,
+    /// Multi-positive InfoNCE: frames of one file within this distance (m, ground plane)
+    /// are positives of each other (absent in configs from before the setting: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub positive_radius_m: Option<f64>,
 }
 
 impl TrainConfig {
@@ -56,6 +60,7 @@ impl TrainConfig {
             prefetch: 4,
             cache_mb: 4096,
             max_steps_per_epoch: None,
+            positive_radius_m: None,
         }
     }
 }
@@ -94,6 +99,19 @@ impl TrainConfig {
         }
         if self.workers == 0 || self.prefetch == 0 {
             return Err("workers and prefetch must be at least 1".into());
+        }
+        if let Some(r) = self.positive_radius_m {
+            if !(r >= 0.0 && r.is_finite()) {
+                return Err(format!(
+                    "positive radius {r} m must be a finite number >= 0"
+                ));
+            }
+            if self.model.loss != liploc_model::LossKind::Infonce {
+                return Err(format!(
+                    "a positive radius needs the infonce loss, not {:?}",
+                    self.model.loss
+                ));
+            }
         }
         Ok(())
     }

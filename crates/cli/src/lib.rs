@@ -9,7 +9,7 @@
 //!   2 for a usage error ([`usage`] or [`liploc_core::Error::Usage`]; clap's own parse
 //!   errors exit 2 too);
 //! - [`assert_documented`]: every binary's test that each option has help text;
-//! - [`keep_freed_memory`]: the allocator policy every stage runs under.
+//! - [`keep_freed_memory`]: the allocator policy every stage's `main` sets first.
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 pub use indicatif::ProgressBar;
@@ -224,7 +224,6 @@ pub fn exit_code(e: &anyhow::Error) -> i32 {
 /// error printed as `<name>: error: ...`.
 pub fn run_main<A: clap::Parser>(name: &str, run: impl FnOnce(A) -> anyhow::Result<()>) -> ! {
     let args = A::parse();
-    keep_freed_memory();
     match run(args) {
         Ok(()) => std::process::exit(0),
         Err(e) => {
@@ -237,8 +236,8 @@ pub fn run_main<A: clap::Parser>(name: &str, run: impl FnOnce(A) -> anyhow::Resu
 /// Keep freed memory in the process for reuse instead of returning it to the system
 /// (glibc's malloc: every block up to 32 MiB from the heap, the heap never trimmed). A
 /// training step allocates and frees the same tensors of tens of MiB every batch; by
-/// default glibc maps each anew, and the kernel's zeroing of the fresh pages and their
-/// faults took 6 to 8 % of a ResNet step. Whether the policy was applied (only on glibc).
+/// default glibc maps each anew, and the kernel zeroes and faults in the fresh pages
+/// (measured in docs/results/train-speed.md). Whether the policy was applied (only on glibc).
 pub fn keep_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -252,12 +251,15 @@ pub fn keep_freed_memory() -> bool {
     false
 }
 
-/// A stage binary's `main` (parse, run, exit through [`run_main`]) and its test that every
-/// option has help text: `liploc_cli::stage_main!("liploc-embed", Cli, run);`.
+/// A stage binary's `main` (the allocator policy, then parse, run, exit through
+/// [`run_main`]) and its test that every option has help text:
+/// `liploc_cli::stage_main!("liploc-embed", Cli, run);`.
 #[macro_export]
 macro_rules! stage_main {
     ($name:literal, $args:ty, $run:expr) => {
         fn main() {
+            // Every stage runs under the same allocator policy, set before anything allocates.
+            $crate::keep_freed_memory();
             $crate::run_main::<$args>($name, $run)
         }
 

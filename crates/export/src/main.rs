@@ -49,7 +49,13 @@ fn run(a: Args) -> anyhow::Result<()> {
         )));
     }
     let ckpt = load_checkpoint::<CpuBackend>(&a.run, &a.weights, &Default::default())?;
+    // The keys always fit the release's class; a setting it lacks is said, and recorded.
+    let differences = ckpt.config.train.model.release_differences();
+    for d in &differences {
+        eprintln!("liploc-export: note: the release's PyTorch class loads these weights, but: {d}");
+    }
     let provenance = serde_json::json!({
+        "release_differences": differences,
         "format": FORMAT,
         "tool": "liploc-export",
         "tool_version": env!("CARGO_PKG_VERSION"),

@@ -87,7 +87,9 @@ fn export_writes_the_release_key_set_and_reads_back_as_init() {
         assert_eq!(e, reference);
     }
 
-    // The .pth starts a run as the release's best.pth would.
+    // The .pth starts a run as the release's best.pth would: with every learning rate 0,
+    // the run's weights are the .pth's, so its embeddings are the exported run's (a run
+    // that ignored the init would have fresh random weights).
     let init = InitWeights {
         full: Some(pth.clone()),
         ..Default::default()
@@ -96,16 +98,35 @@ fn export_writes_the_release_key_set_and_reads_back_as_init() {
         train_files: vec![frames],
         val_files: vec![],
     };
+    let mut frozen = cfg.clone();
+    (frozen.lr_camera, frozen.lr_lidar, frozen.lr_head) = (0.0, 0.0, 0.0);
+    let again = dir.path().join("again");
     train::<liploc_model::CpuTrainBackend>(
-        &cfg,
+        &frozen,
         &data,
-        &dir.path().join("again"),
+        &again,
         &init,
         liploc_train::Start::New,
         &Default::default(),
         &mut Silent,
     )
     .unwrap();
+    let restarted = liploc_checkpoint::load_checkpoint::<liploc_model::CpuBackend>(
+        &again,
+        "model.safetensors",
+        &Default::default(),
+    )
+    .unwrap();
+    let e: Vec<f32> = restarted
+        .model
+        .embed_camera(x.clone(), true)
+        .into_data()
+        .to_vec()
+        .unwrap();
+    assert_eq!(
+        e, reference,
+        "the run did not start from the exported weights"
+    );
 
     // An unknown extension is refused before anything is written.
     let bad = dir.path().join("best.bin");

@@ -158,9 +158,39 @@ pub fn check_output(p: &Pipeline, s: &StageRun) -> Result<()> {
             let bytes = std::fs::read(out)?;
             safetensors::SafeTensors::deserialize(&bytes).context("partial export")?;
         }
+        "embed-map" => {
+            liploc_core::map::Map::read(out)?;
+        }
+        "localize" => {
+            let v: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.join("localization.json"))?)?;
+            if v["format"] != "liploc.localization/1" {
+                bail!("localization.json has format {}", v["format"]);
+            }
+            for line in std::fs::read_to_string(out.join("poses.jsonl"))?.lines() {
+                serde_json::from_str::<serde_json::Value>(line).context("partial poses.jsonl")?;
+            }
+            // A finished MCAP file ends with the format's magic bytes, as it starts.
+            let mcap = std::fs::read(out.join("localization.mcap"))?;
+            if !mcap.ends_with(b"\x89MCAP0\r\n") {
+                bail!("localization.mcap is not a finished MCAP file");
+            }
+        }
         other => bail!("no check for stage {other}"),
     }
     Ok(())
+}
+
+/// A localization directory's snapshot with `timing_s` taken out of localization.json.
+fn without_timing(mut files: BTreeMap<String, Vec<u8>>) -> Result<BTreeMap<String, Vec<u8>>> {
+    if let Some(bytes) = files.get_mut("localization.json") {
+        let mut v: serde_json::Value = serde_json::from_slice(bytes)?;
+        if let Some(o) = v.as_object_mut() {
+            o.remove("timing_s");
+        }
+        *bytes = serde_json::to_vec(&v)?;
+    }
+    Ok(files)
 }
 
 /// Per-epoch (train loss, validation loss) of a run directory.
@@ -218,6 +248,12 @@ fn compare(s: &StageRun, reference: &Path) -> Result<()> {
     let (a, b) = (snapshot(reference)?, snapshot(&s.output)?);
     let a: BTreeMap<_, _> = a.into_iter().filter(|(k, _)| !is_temporary(k)).collect();
     let b: BTreeMap<_, _> = b.into_iter().filter(|(k, _)| !is_temporary(k)).collect();
+    // The localization record's timings are the one thing a rerun may change.
+    let (a, b) = if s.stage == "localize" {
+        (without_timing(a)?, without_timing(b)?)
+    } else {
+        (a, b)
+    };
     if a.keys().ne(b.keys()) {
         bail!("other files than an uninterrupted run");
     }

@@ -1,5 +1,5 @@
-//! A small pipeline (synthetic world, frames, run, embeddings, top-K, report, export)
-//! made with the stage binaries, and the command of each stage.
+//! A small pipeline (synthetic world, frames, run, embeddings, top-K, report, export, map,
+//! localization) made with the stage binaries, and the command of each stage.
 
 use anyhow::{bail, Context, Result};
 use std::ffi::OsString;
@@ -86,6 +86,7 @@ impl Pipeline {
             "liploc-retrieve",
             "liploc-evaluate",
             "liploc-export",
+            "liploc-localize",
         ] {
             if !bin.join(b).is_file() {
                 bail!(
@@ -266,6 +267,39 @@ impl Pipeline {
                 program: self.exe("liploc-export"),
                 args: args(&[&p("run"), &"--out", &p("best.safetensors")]),
                 output: p("best.safetensors"),
+            },
+            StageRun {
+                stage: "embed-map",
+                program: self.exe("liploc-embed"),
+                args: args(&[
+                    &"map",
+                    &"--checkpoint",
+                    &p("run"),
+                    &"--frames",
+                    &p("f0.mcap"),
+                    &"--out",
+                    &p("town.map.safetensors"),
+                    &"-q",
+                ]),
+                output: p("town.map.safetensors"),
+            },
+            StageRun {
+                stage: "localize",
+                program: self.exe("liploc-localize"),
+                args: args(&[
+                    &"--checkpoint",
+                    &p("run"),
+                    &"--map",
+                    &p("town.map.safetensors"),
+                    &"--frames",
+                    &p("f1.mcap"),
+                    &"--sequence-length",
+                    &"3",
+                    &"--out",
+                    &p("loc"),
+                    &"-q",
+                ]),
+                output: p("loc"),
             },
         ]
     }

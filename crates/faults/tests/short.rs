@@ -2,6 +2,7 @@
 //! bad-input catalogue, on the binaries `cargo test --workspace` builds beside this test.
 
 use liploc_faults::{bad_inputs, kills, report, Pipeline};
+use liploc_repo_checks::{crate_graph, reachable};
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
@@ -31,30 +32,35 @@ fn newest_source(dir: &Path) -> SystemTime {
 #[test]
 fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
     let bin = bin_dir();
-    let crates = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    // Each binary with the crates it is built from: it must be newer than their sources
-    // (cargo test --workspace relinks whatever changed; a lone `cargo test -p` may not).
-    let model = ["model", "checkpoint", "lidar", "pth", "resize"];
-    let table: [(&str, Vec<&str>); 7] = [
-        ("liploc-synth", vec!["synth", "fisheye"]),
-        (
-            "liploc-preprocess",
-            vec!["preprocess", "datasets", "lidar", "resize", "fisheye"],
-        ),
-        ("liploc-train", [&["train"][..], &model].concat()),
-        ("liploc-embed", [&["embed"][..], &model].concat()),
-        ("liploc-retrieve", vec!["retrieve", "search"]),
-        ("liploc-evaluate", vec!["evaluate", "lidar"]),
-        ("liploc-export", [&["export"][..], &model].concat()),
-    ];
-    for (b, own) in &table {
-        let sources = own
+    // Each stage binary must be newer than the sources of its crate and of every liploc
+    // crate it depends on (read from the Cargo.toml files): cargo test --workspace relinks
+    // whatever changed; a lone `cargo test -p` may not.
+    let graph = crate_graph(&Path::new(env!("CARGO_MANIFEST_DIR")).join(".."));
+    let work = tempfile::tempdir().unwrap();
+    let p = Pipeline::new(&bin, work.path()).unwrap();
+    let mut binaries: Vec<String> = p
+        .stages()
+        .iter()
+        .map(|s| {
+            s.program
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+                .into_owned()
+        })
+        .collect();
+    binaries.sort();
+    binaries.dedup();
+    for name in &binaries {
+        let name = name.as_str();
+        assert!(graph.contains_key(name), "{name} is no workspace crate");
+        let sources = reachable(&graph, name)
             .iter()
-            .chain(&["core", "cli"])
-            .map(|c| newest_source(&crates.join(c).join("src")))
+            .chain(std::iter::once(&name.to_string()))
+            .map(|c| newest_source(&graph[c].dir.join("src")))
             .max()
             .unwrap();
-        let path = bin.join(b);
+        let path = bin.join(name);
         let built = std::fs::metadata(&path)
             .unwrap_or_else(|_| panic!("{} is missing: run the whole suite (`make test`, i.e. cargo test --workspace), which builds every stage binary", path.display()))
             .modified()
@@ -65,8 +71,6 @@ fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
             path.display()
         );
     }
-    let work = tempfile::tempdir().unwrap();
-    let p = Pipeline::new(&bin, work.path()).unwrap();
     let mut outcomes = Vec::new();
     for s in p.stages() {
         outcomes.push(kills::kill_stage(&p, &s, 2, 7).unwrap());

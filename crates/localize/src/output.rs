@@ -8,7 +8,7 @@
 //!   (`foxglove.RawImage`, `rgb8`), the estimate on `/localization/pose` and the ground
 //!   truth on `/ground_truth/pose` (`foxglove.PoseInFrame`, frame `world`); once at the
 //!   first query's time, the map's poses on `/map/poses` (`foxglove.PosesInFrame`); a
-//!   metadata record `liploc.localization` with the run record;
+//!   metadata record `liploc.localization` with the run record (less its timings);
 //! - `localization.json`: the run record: format, parameters, inputs with hashes,
 //!   summary.
 
@@ -244,6 +244,12 @@ fn write_mcap(
         "version".to_string(),
         LOCALIZATION_FORMAT.version.to_string(),
     );
+    // Without the timings (localization.json has them): the same inputs give the same
+    // MCAP bytes, so a rerun after a kill is checked for identity.
+    let mut record = record.clone();
+    if let Some(r) = record.as_object_mut() {
+        r.remove("timing_s");
+    }
     meta.insert("record".to_string(), record.to_string());
     w.write_metadata(&mcap::records::Metadata {
         name: LOCALIZATION_FORMAT.name.to_string(),

@@ -160,9 +160,10 @@ fn png_images_of_another_drive_are_placed_in_the_map_within_20_m() {
         "{within} of {} within 20 m; errors {errors:.0?}",
         errors.len()
     );
+    // Measured 86 % (seeded training, the same on every thread count); chance is ~20 %.
     assert!(
-        within * 2 > errors.len(),
-        "only {within} of {} within 20 m",
+        within * 4 >= errors.len() * 3,
+        "only {within} of {} within 20 m (at least 75 % expected)",
         errors.len()
     );
 
@@ -189,8 +190,13 @@ fn png_images_of_another_drive_are_placed_in_the_map_within_20_m() {
         })
         .count();
     eprintln!("fused over 5: {within_fused} of {FRAMES} within 20 m");
+    // Measured 98 %: fusion must place at least 90 %, and never fewer than one frame does.
     assert!(
-        within_fused * 2 > FRAMES,
-        "fused: only {within_fused} of {FRAMES} within 20 m"
+        within_fused * 10 >= FRAMES * 9,
+        "fused: only {within_fused} of {FRAMES} within 20 m (at least 90 % expected)"
+    );
+    assert!(
+        within_fused >= within,
+        "fusion placed fewer images ({within_fused}) than single frames ({within})"
     );
 }

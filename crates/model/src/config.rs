@@ -112,6 +112,23 @@ impl std::str::FromStr for LossKind {
     }
 }
 
+/// How a ResNet's last feature map becomes one vector (see [`crate::pool`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Pooling {
+    /// Global average pool (timm's ResNet, the release).
+    #[default]
+    Average,
+    /// Generalised mean with a fixed exponent.
+    Gem { p: f32 },
+}
+
+impl Pooling {
+    pub fn is_average(&self) -> bool {
+        *self == Pooling::Average
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Temperature {
@@ -138,6 +155,10 @@ pub struct ModelConfig {
     pub loss: LossKind,
     pub temperature: Temperature,
     pub triplet_margin: f32,
+    /// Global pooling of ResNet features (absent in configs from before the setting:
+    /// the average).
+    #[serde(default, skip_serializing_if = "Pooling::is_average")]
+    pub pooling: Pooling,
 }
 
 impl ModelConfig {
@@ -163,6 +184,7 @@ impl ModelConfig {
                 max: 100.0,
             },
             triplet_margin: 0.2,
+            pooling: Pooling::Average,
         })
     }
 
@@ -181,7 +203,30 @@ impl ModelConfig {
             .unwrap_or_else(|| self.backbone.feature_dim())
     }
 
+    /// What the release's PyTorch class would compute differently with these weights
+    /// (its keys load all the same): empty for the release's own architecture.
+    pub fn release_differences(&self) -> Vec<String> {
+        let mut d = Vec::new();
+        if let Pooling::Gem { p } = self.pooling {
+            d.push(format!(
+                "GeM pooling (p = {p}): the release's class average-pools, so its embeddings differ"
+            ));
+        }
+        d
+    }
+
     pub fn validate(&self) -> Result<(), String> {
+        match self.pooling {
+            Pooling::Gem { p } if !(p.is_finite() && p >= 1.0) => {
+                return Err(format!("GeM exponent {p} must be a finite number >= 1"));
+            }
+            Pooling::Gem { .. } if !matches!(self.backbone, Backbone::Resnet(_)) => {
+                return Err(
+                    "GeM pooling applies to ResNet backbones (a ViT uses its class token)".into(),
+                );
+            }
+            _ => {}
+        }
         for (what, [h, w]) in [("camera", self.camera_input), ("lidar", self.lidar_input)] {
             if h == 0 || w == 0 {
                 return Err(format!("{what} input size must be positive"));

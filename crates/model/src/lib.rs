@@ -10,12 +10,13 @@ pub mod device;
 pub mod fused;
 pub mod loss;
 pub mod model;
+pub mod pool;
 pub mod resnet;
 pub mod transforms;
 pub mod vit;
 pub mod weights;
 
-pub use config::{Backbone, LossKind, ModelConfig, Temperature};
+pub use config::{Backbone, LossKind, ModelConfig, Pooling, Temperature};
 pub use model::LipLoc;
 
 pub type CpuBackend = burn::backend::Flex;

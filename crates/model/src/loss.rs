@@ -3,6 +3,10 @@
 //!
 //! - InfoNCE (paper): logits = s * L C^T; mean of the row-wise and column-wise cross
 //!   entropy with the diagonal as target.
+//! - Multi-positive InfoNCE: the same, but every pair marked positive (frames of one
+//!   drive within a radius of each other, which are near duplicates of one place) shares
+//!   the target of its row: row i's target is uniform over its positives, so consecutive
+//!   frames are not pushed apart as negatives. With only the diagonal marked, InfoNCE.
 //! - Soft CLIP (release): the same logits (s = 1 / T), targets
 //!   softmax((C C^T + L L^T) / 2 * T) row-wise, cross entropy in both directions against
 //!   them. The release divides the logits by T and multiplies the targets' similarities
@@ -34,6 +38,23 @@ pub fn infonce<B: Backend>(
     let logits = lidar.matmul(camera.transpose()) * scale.unsqueeze_dim(1);
     let target = eye::<B>(n, &logits.device());
     let l = soft_cross_entropy(logits.clone(), target.clone()).mean();
+    let c = soft_cross_entropy(logits.transpose(), target).mean();
+    (l + c).div_scalar(2.0)
+}
+
+/// [`infonce`] with several positives per row: `positives` is a symmetric [N, N] 0/1
+/// matrix with ones on the diagonal; each row's (and column's) target is its positives,
+/// each weighted 1 / (their count).
+pub fn infonce_multi_positive<B: Backend>(
+    lidar: Tensor<B, 2>,
+    camera: Tensor<B, 2>,
+    scale: Tensor<B, 1>,
+    positives: Tensor<B, 2>,
+) -> Tensor<B, 1> {
+    let logits = lidar.matmul(camera.transpose()) * scale.unsqueeze_dim(1);
+    let target = positives.clone() / positives.sum_dim(1);
+    let l = soft_cross_entropy(logits.clone(), target.clone()).mean();
+    // The mask is symmetric, so the columns' targets are the rows' transposed.
     let c = soft_cross_entropy(logits.transpose(), target).mean();
     (l + c).div_scalar(2.0)
 }

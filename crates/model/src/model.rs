@@ -3,7 +3,7 @@
 //! (Linear -> GELU -> Linear -> Dropout -> residual -> LayerNorm) into a shared space.
 //! Field names equal the release's `state_dict` keys (`encoder_camera.model.blocks.0...`).
 
-use crate::config::{Backbone, ModelConfig, Temperature};
+use crate::config::{Backbone, ModelConfig, Pooling, Temperature};
 use crate::resnet::ResNet;
 use crate::vit::Vit;
 use burn::module::{Module, Param};
@@ -18,6 +18,9 @@ pub struct ImageEncoder<B: Backend> {
     pub model_vit: Option<Vit<B>>,
     pub model_resnet: Option<ResNet<B>>,
     pub fc: Option<Linear<B>>,
+    /// How the ResNet's feature map is pooled (configuration, not a weight).
+    #[module(skip)]
+    pooling: Pooling,
 }
 
 #[derive(Module, Debug)]
@@ -51,13 +54,14 @@ impl<B: Backend> ImageEncoder<B> {
             fc: cfg
                 .encoder_fc
                 .map(|out| LinearConfig::new(cfg.backbone.feature_dim(), out).init(device)),
+            pooling: cfg.pooling,
         }
     }
 
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
         let features = match (&self.model_vit, &self.model_resnet) {
             (Some(v), _) => v.forward(x),
-            (_, Some(r)) => r.forward(x),
+            (_, Some(r)) => crate::pool::global_pool(r.features(x), self.pooling),
             _ => unreachable!("an encoder has a backbone"),
         };
         match &self.fc {

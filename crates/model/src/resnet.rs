@@ -2,7 +2,7 @@
 //! on the 3x3 convolution, `downsample.0/1`), globally average-pooled. ResNet-50 gives
 //! 2048-d features.
 
-use crate::config::ResNetConfig;
+use crate::config::{Pooling, ResNetConfig};
 use crate::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, conv2d};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -118,6 +118,11 @@ impl<B: Backend> ResNet<B> {
 
     /// [B, 3, H, W] -> [B, 32 * base_width] (global average pool).
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
+        crate::pool::global_pool(self.features(x), Pooling::Average)
+    }
+
+    /// [B, 3, H, W] -> the last stage's feature map, [B, 32 * base_width, H / 32, W / 32].
+    pub fn features(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let mut x = self
             .maxpool
             .forward(batch_norm_relu(&self.bn1, conv2d(&self.conv1, x)));
@@ -126,7 +131,6 @@ impl<B: Backend> ResNet<B> {
                 x = b.forward(x);
             }
         }
-        let [b, c, h, w] = x.dims();
-        x.reshape([b, c, h * w]).mean_dim(2).reshape([b, c])
+        x
     }
 }

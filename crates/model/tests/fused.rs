@@ -145,16 +145,60 @@ fn batch_norm_against_burn(with_relu: bool, with_residual: bool) {
 }
 
 #[test]
-fn other_backends_take_burns_modules() {
-    // Inference on the CPU (no autodiff): the same values as the module's.
+fn norms_on_the_inference_backend_match_burn() {
+    // LayerNorm with a scale and shift that matter.
     let device = Default::default();
-    let ln = LayerNormConfig::new(8).init::<CpuBackend>(&device);
-    let x = Tensor::<CpuBackend, 2>::random([4, 8], Distribution::Normal(0.0, 1.0), &device);
+    let mut ln = LayerNormConfig::new(40).init::<CpuBackend>(&device);
+    ln.gamma = Param::from_tensor(Tensor::random(
+        [40],
+        Distribution::Normal(1.0, 0.3),
+        &device,
+    ));
+    ln.beta = Some(Param::from_tensor(Tensor::random(
+        [40],
+        Distribution::Normal(0.0, 0.3),
+        &device,
+    )));
+    let x = Tensor::<CpuBackend, 3>::random([3, 5, 40], Distribution::Normal(0.5, 2.0), &device);
     close(
         flat(layer_norm(&ln, x.clone(), 1e-5)),
         flat(ln.forward(x)),
-        0.0,
-        "inference",
+        1e-5,
+        "LayerNorm inference",
+    );
+
+    // BatchNorm with running statistics away from (0, 1): two training-mode passes of
+    // burn's own module move them, then the inference copy normalises with them.
+    let mut bn = BatchNormConfig::new(6).init::<Ad>(&device);
+    bn.gamma = Param::from_tensor(Tensor::random([6], Distribution::Normal(1.0, 0.3), &device));
+    bn.beta = Param::from_tensor(Tensor::random([6], Distribution::Normal(0.0, 0.3), &device));
+    for _ in 0..2 {
+        let x = Tensor::<Ad, 4>::random([4, 6, 5, 7], Distribution::Normal(1.5, 3.0), &device);
+        let _ = bn.forward(x);
+    }
+    let bn = bn.valid();
+    let mean = bn.running_mean.value().into_data().to_vec::<f32>().unwrap();
+    assert!(mean.iter().all(|m| m.abs() > 0.05), "running mean {mean:?}");
+    let x = Tensor::<CpuBackend, 4>::random([2, 6, 5, 7], Distribution::Normal(1.0, 2.0), &device);
+    let r = Tensor::<CpuBackend, 4>::random([2, 6, 5, 7], Distribution::Normal(0.0, 1.0), &device);
+    let burn_y = bn.forward(x.clone());
+    close(
+        flat(batch_norm(&bn, x.clone())),
+        flat(burn_y.clone()),
+        1e-5,
+        "BatchNorm inference",
+    );
+    close(
+        flat(batch_norm_relu(&bn, x.clone())),
+        flat(relu(burn_y.clone())),
+        1e-5,
+        "BatchNorm + ReLU inference",
+    );
+    close(
+        flat(batch_norm_add_relu(&bn, x, r.clone())),
+        flat(relu(burn_y + r)),
+        1e-5,
+        "BatchNorm + residual + ReLU inference",
     );
 }
 
@@ -312,6 +356,9 @@ fn conv2d_matches_burn_in_values_and_gradients() {
         close(flat(a.0), flat(b.0), 1e-5, &what);
         close(flat(a.1), flat(b.1), 1e-4, &format!("dx {what}"));
         close(flat(a.2), flat(b.2), 1e-4, &format!("dW {what}"));
+        // A missing bias gradient fails here, rather than skipping the comparison.
+        assert_eq!(a.3.is_some(), bias, "fused bias gradient present {what}");
+        assert_eq!(b.3.is_some(), bias, "burn's bias gradient present {what}");
         if let (Some(x), Some(y)) = (a.3, b.3) {
             close(x, y, 1e-4, &format!("db {what}"));
         }

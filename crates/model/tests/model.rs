@@ -66,6 +66,65 @@ fn log_softmax_row(r: &[f64]) -> Vec<f64> {
 }
 
 #[test]
+fn multi_positive_infonce_equals_direct_computation() {
+    // Rows 0 and 1 are one place (positives of each other), row 2 another: row 0's
+    // target is (1/2, 1/2, 0), row 2's (0, 0, 1); the same for the columns.
+    let l = [[1.0f32, 0.0], [0.6, 0.8], [-0.5, 0.5]];
+    let c = [[0.9f32, 0.1], [0.0, 1.0], [-1.0, 0.2]];
+    let s = 2.5f64;
+    let positive = [[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let dot = |a: &[f32; 2], b: &[f32; 2]| (a[0] * b[0] + a[1] * b[1]) as f64;
+    let direction = |logit: &dyn Fn(usize, usize) -> f64| {
+        (0..3)
+            .map(|i| {
+                let row: Vec<f64> = (0..3).map(|j| logit(i, j)).collect();
+                let ls = log_softmax_row(&row);
+                let count: f64 = positive[i].iter().sum();
+                (0..3).map(|j| -positive[i][j] / count * ls[j]).sum::<f64>()
+            })
+            .sum::<f64>()
+            / 3.0
+    };
+    let l2c = direction(&|i, j| s * dot(&l[i], &c[j]));
+    let c2l = direction(&|i, j| s * dot(&l[j], &c[i]));
+    let expected = (l2c + c2l) / 2.0;
+    let dev = Default::default();
+    let scale = Tensor::<B, 1>::from_floats([s as f32], &dev);
+    let mask = Tensor::<B, 2>::from_data(
+        TensorData::new(
+            positive
+                .iter()
+                .flatten()
+                .map(|&v| v as f32)
+                .collect::<Vec<_>>(),
+            [3, 3],
+        ),
+        &dev,
+    );
+    let got = scalar(loss::infonce_multi_positive(
+        t2(&l),
+        t2(&c),
+        scale.clone(),
+        mask,
+    ));
+    assert!(
+        (got - expected).abs() < 1e-5,
+        "multi-positive {got} vs {expected}"
+    );
+    // With the diagonal alone it is InfoNCE.
+    let eye = Tensor::<B, 2>::eye(3, &dev);
+    let one = scalar(loss::infonce_multi_positive(
+        t2(&l),
+        t2(&c),
+        scale.clone(),
+        eye,
+    ));
+    let plain = scalar(loss::infonce(t2(&l), t2(&c), scale));
+    assert!((one - plain).abs() < 1e-6, "{one} vs {plain}");
+    assert!((got - plain).abs() > 1e-3, "the positives change the loss");
+}
+
+#[test]
 fn losses_equal_direct_computation() {
     let l = [[1.0f32, 0.0], [0.6, 0.8], [-0.5, 0.5]];
     let c = [[0.9f32, 0.1], [0.0, 1.0], [-1.0, 0.2]];

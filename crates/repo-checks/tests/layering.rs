@@ -2,7 +2,8 @@
 //! normal dependencies), so reading a checkpoint never pulls in the trainer. Read from
 //! the workspace's Cargo.toml files.
 
-use std::collections::{BTreeMap, BTreeSet};
+use liploc_repo_checks::{crate_graph, reachable, CrateNode};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 const STAGES: [&str; 8] = [
@@ -16,45 +17,8 @@ const STAGES: [&str; 8] = [
     "liploc-localize",
 ];
 
-/// Package name -> the liploc crates in its `[dependencies]` (not dev or build).
-fn graph() -> BTreeMap<String, BTreeSet<String>> {
-    let crates = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut g = BTreeMap::new();
-    for entry in std::fs::read_dir(&crates).unwrap() {
-        let manifest = entry.unwrap().path().join("Cargo.toml");
-        let Ok(text) = std::fs::read_to_string(&manifest) else {
-            continue;
-        };
-        let (mut name, mut section, mut deps) = (None, String::new(), BTreeSet::new());
-        for line in text.lines().map(str::trim) {
-            if line.starts_with('[') {
-                section = line.to_string();
-                continue;
-            }
-            let key = line.split(['=', '.', ' ']).next().unwrap_or("");
-            if section == "[package]" && key == "name" {
-                name = line.split('"').nth(1).map(str::to_string);
-            }
-            if section == "[dependencies]" && key.starts_with("liploc-") {
-                deps.insert(key.to_string());
-            }
-        }
-        g.insert(name.expect("a package name"), deps);
-    }
-    g
-}
-
-fn reachable(g: &BTreeMap<String, BTreeSet<String>>, from: &str) -> BTreeSet<String> {
-    let mut seen = BTreeSet::new();
-    let mut todo = vec![from.to_string()];
-    while let Some(c) = todo.pop() {
-        for d in g.get(&c).into_iter().flatten() {
-            if seen.insert(d.clone()) {
-                todo.push(d.clone());
-            }
-        }
-    }
-    seen
+fn graph() -> BTreeMap<String, CrateNode> {
+    crate_graph(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".."))
 }
 
 #[test]
@@ -98,7 +62,7 @@ fn no_stage_depends_on_another_stage() {
 #[test]
 fn the_parser_sees_dependencies_and_only_them() {
     let g = graph();
-    let embed = &g["liploc-embed"];
+    let embed = &g["liploc-embed"].deps;
     assert!(embed.contains("liploc-checkpoint") && embed.contains("liploc-cli"));
     // testkit is a dev-dependency of embed: not in its normal dependencies.
     assert!(!embed.contains("liploc-testkit"));

@@ -110,7 +110,8 @@ fn run(a: &Args) -> anyhow::Result<String> {
     }
     let limit = usable - usize::from(a.exclude_self);
     if a.k > limit {
-        bail!(
+        // A request that does not fit the data: a usage error (exit 2), as elsewhere.
+        return Err(usage(format!(
             "--k {} is larger than the database ({} frames with a pose{})",
             a.k,
             usable,
@@ -119,7 +120,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
             } else {
                 ""
             }
-        );
+        )));
     }
     if q.is_empty() {
         bail!("{}: no query embeddings", a.query.display());

@@ -65,17 +65,18 @@ fn runs_and_refuses_bad_inputs() {
     assert_eq!((t.queries, t.k, t.index.len()), (10, 5, 50));
     assert_eq!(t.similarity, "cosine");
 
-    for (db, k, needle) in [
-        ("d4", "5", "8-d embeddings but"),
-        ("other", "5", "ck1 vs ck2"),
-        ("d", "31", "larger than the database"),
-        ("noposes", "5", "no frame with a pose"),
-        ("ok.topk", "5", "expected format liploc.embeddings/1"),
+    // Bad files exit 1; a request that does not fit the data (k above the map) exits 2.
+    for (db, k, needle, code) in [
+        ("d4", "5", "8-d embeddings but", 1),
+        ("other", "5", "ck1 vs ck2", 1),
+        ("d", "31", "larger than the database", 2),
+        ("noposes", "5", "no frame with a pose", 1),
+        ("ok.topk", "5", "expected format liploc.embeddings/1", 1),
     ] {
         let out = p(&format!("bad-{db}.topk"));
         let o = retrieve(&p("q"), &p(db), k, &out);
         let err = String::from_utf8_lossy(&o.stderr);
-        assert_eq!(o.status.code(), Some(1), "{db}: {err}");
+        assert_eq!(o.status.code(), Some(code), "{db}: {err}");
         assert!(err.contains(needle), "{db}: '{needle}' not in {err}");
         assert!(!out.exists(), "{db}: output written");
     }

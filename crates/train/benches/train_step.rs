@@ -70,6 +70,7 @@ fn bench_on<B: AutodiffBackend>(
         negative_camera: None,
         negative_lidar: None,
         positions: vec![None; batch],
+        positives: None,
     };
     let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head];
     // Warm-up, then the median step: this machine's other load comes and goes.
@@ -99,6 +100,7 @@ fn loader(path: &str) {
             input: InputConfig::liploc(),
             augment: true,
             negatives: false,
+            positive_radius_m: None,
             seed: 0,
             epoch: 0,
         };

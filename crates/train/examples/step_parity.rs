@@ -71,6 +71,7 @@ fn run(a: &[String]) -> Res<()> {
         negative_camera: None,
         negative_lidar: None,
         positions: vec![None; n],
+        positives: None,
     };
     let mut opt = optimizers::<B>(&tc);
     let lrs = [tc.lr_camera, tc.lr_lidar, tc.lr_head];

@@ -1,8 +1,8 @@
 //! AdamW with the update done in one pass per parameter on the CPU backend.
 //!
 //! burn's `AdamW` runs the update as about a dozen element-wise tensor operations per
-//! parameter, each a pass over memory and most a fresh buffer; on the small models that
-//! was a sixth of the training step. [`FusedAdamW`] computes the same numbers (the same
+//! parameter, each a pass over memory and most a fresh buffer, a large share of a small
+//! model's step (docs/results/train-speed.md). [`FusedAdamW`] computes the same numbers (the same
 //! f32 operations in the same order, so bit for bit the same parameters and moments) in
 //! one pass, in place where the buffers are not shared, and keeps burn's state record, so
 //! saved optimiser states load either way. Other backends get burn's `AdamW` itself.
@@ -13,10 +13,9 @@ use burn::optim::{
 };
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorPrimitive};
-use liploc_model::fused::{overwritable, values_mut};
+use liploc_model::fused::cpu::{downcast, overwritable, same, values_mut};
 use liploc_model::CpuBackend;
 use rayon::prelude::*;
-use std::any::Any;
 
 /// AdamW (PyTorch's decoupled weight decay; no AMSGrad, no cautious decay).
 #[derive(Clone)]
@@ -154,14 +153,6 @@ fn from_flex<const D: usize>(t: FlexTensor) -> Tensor<CpuBackend, D> {
     Tensor::from_primitive(TensorPrimitive::Float(t))
 }
 
-fn downcast<T: 'static, U: 'static>(x: T) -> Result<U, T> {
-    let mut slot = Some(x);
-    match (&mut slot as &mut dyn Any).downcast_mut::<Option<U>>() {
-        Some(u) => Ok(u.take().expect("just filled")),
-        None => Err(slot.take().expect("just filled")),
-    }
-}
-
 impl<B: Backend> SimpleOptimizer<B> for FusedAdamW {
     type State<const D: usize> = AdamWState<B, D>;
 
@@ -173,9 +164,7 @@ impl<B: Backend> SimpleOptimizer<B> for FusedAdamW {
         state: Option<Self::State<D>>,
     ) -> (Tensor<B, D>, Option<Self::State<D>>) {
         let cpu = |t: Tensor<B, D>| downcast::<_, Tensor<CpuBackend, D>>(t);
-        let back = |t: Tensor<CpuBackend, D>| {
-            downcast::<_, Tensor<B, D>>(t).unwrap_or_else(|_| unreachable!("B is the CPU backend"))
-        };
+        let back = |t: Tensor<CpuBackend, D>| same::<_, Tensor<B, D>>(t);
         let (tensor, grad) = match (cpu(tensor), cpu(grad)) {
             (Ok(t), Ok(g)) if t.dtype() == burn::tensor::DType::F32 => (t, g),
             (t, g) => {

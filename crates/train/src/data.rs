@@ -121,6 +121,8 @@ pub struct Batch {
     pub negative_camera: Option<Vec<f32>>,
     pub negative_lidar: Option<Vec<f32>>,
     pub positions: Vec<Option<[f64; 3]>>,
+    /// Multi-positive InfoNCE's [n, n] 0/1 mask (see [`positive_mask`]), when asked for.
+    pub positives: Option<Vec<f32>>,
 }
 
 #[derive(Clone)]
@@ -130,6 +132,8 @@ pub struct BatchSpec {
     pub input: InputConfig,
     pub augment: bool,
     pub negatives: bool,
+    /// Build [`Batch::positives`] with this radius (m).
+    pub positive_radius_m: Option<f64>,
     pub seed: u64,
     pub epoch: usize,
 }
@@ -148,6 +152,9 @@ pub fn make_batch(
         negative_camera: spec.negatives.then(Vec::new),
         negative_lidar: spec.negatives.then(Vec::new),
         positions: Vec::new(),
+        positives: spec
+            .positive_radius_m
+            .map(|r| positive_mask(set, members, r)),
     };
     for (k, &i) in members.iter().enumerate() {
         let frame = set.frame(i)?;
@@ -184,6 +191,43 @@ pub fn make_batch(
         }
     }
     Ok(b)
+}
+
+/// The batch's positive pairs as an [n, n] 0/1 mask (row-major): each frame with itself,
+/// and two frames of the same frames file whose positions lie within `radius` m on the
+/// ground plane. Frames of different files are never positives: files need not share a
+/// world frame (KITTI odometry poses start at each sequence's origin), and frames without
+/// a pose are positives of themselves only.
+pub fn positive_mask(set: &FrameSet, members: &[usize], radius: f64) -> Vec<f32> {
+    let places: Vec<(usize, Option<[f64; 3]>)> = members
+        .iter()
+        .map(|&i| (set.samples[i].file, set.samples[i].position))
+        .collect();
+    mask_of_places(&places, set.ground_axes, radius)
+}
+
+/// [`positive_mask`] of (file, position) per batch member.
+fn mask_of_places(
+    places: &[(usize, Option<[f64; 3]>)],
+    [a, b]: [usize; 2],
+    radius: f64,
+) -> Vec<f32> {
+    let n = places.len();
+    let mut mask = vec![0f32; n * n];
+    for (r, (fi, pi)) in places.iter().enumerate() {
+        for (c, (fj, pj)) in places.iter().enumerate() {
+            let near = match (pi, pj) {
+                (Some(p), Some(q)) if fi == fj => {
+                    ((p[a] - q[a]).powi(2) + (p[b] - q[b]).powi(2)).sqrt() <= radius
+                }
+                _ => false,
+            };
+            if r == c || near {
+                mask[r * n + c] = 1.0;
+            }
+        }
+    }
+    mask
 }
 
 /// Triplet negatives lie farther than this from the anchor (the evaluation threshold), so
@@ -306,4 +350,37 @@ pub fn release_split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usi
     val.sort_unstable();
     train.sort_unstable();
     (train, val)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mask_of_places;
+
+    #[test]
+    fn positives_are_near_frames_of_one_file() {
+        // Ground axes x and z (KITTI's camera frame): y is height and must not count.
+        let places = [
+            (0, Some([0.0, 0.0, 0.0])),
+            (0, Some([3.0, 100.0, 4.0])), // 5 m from the first on the ground
+            (0, Some([6.0, 0.0, 8.0])),   // 10 m from the first, 5 m from the second
+            (1, Some([0.0, 0.0, 0.0])),   // another file: never a positive of file 0
+            (0, None),                    // no pose: itself only
+        ];
+        let m = mask_of_places(&places, [0, 2], 5.0);
+        #[rustfmt::skip]
+        let want = [
+            1., 1., 0., 0., 0.,
+            1., 1., 1., 0., 0.,
+            0., 1., 1., 0., 0.,
+            0., 0., 0., 1., 0.,
+            0., 0., 0., 0., 1.,
+        ];
+        assert_eq!(m, want);
+        // Radius 0: the diagonal, plain InfoNCE.
+        let m = mask_of_places(&places, [0, 2], 0.0);
+        let eye: Vec<f32> = (0..25)
+            .map(|k| if k % 6 == 0 { 1.0 } else { 0.0 })
+            .collect();
+        assert_eq!(m, eye);
+    }
 }

@@ -238,6 +238,7 @@ fn train_epoch<B: AutodiffBackend>(
         input: cfg.input,
         augment: true,
         negatives: cfg.model.loss == LossKind::Triplet,
+        positive_radius_m: cfg.positive_radius_m,
         seed: cfg.seed,
         epoch,
     };

@@ -7,7 +7,7 @@ use liploc_checkpoint::CheckpointConfig;
 use liploc_cli::{one_of, progress_bar, usage, Device, ImageSize, ProgressBar, QuietArg};
 use liploc_model::device::check_cuda;
 use liploc_model::transforms::{CameraAugment, CoarseDropout, InputConfig, LidarAugment};
-use liploc_model::{Backbone, LossKind, ModelConfig, Temperature};
+use liploc_model::{Backbone, LossKind, ModelConfig, Pooling, Temperature};
 use liploc_train::{train, EpochMetrics, InitWeights, Observer, Start, TrainConfig, TrainData};
 use std::path::PathBuf;
 
@@ -92,6 +92,18 @@ struct Args {
     /// LiDAR augmentation: azimuth roll (px), range jitter, point dropout, e.g. 8,0.01,0.05
     #[arg(long, value_name = "ROLL,JITTER,DROPOUT")]
     lidar_augment: Option<String>,
+    /// Pooling of ResNet features: average (timm, the release) or gem (generalised mean,
+    /// exponent --gem-p) [default: average].
+    #[arg(long, value_enum)]
+    pooling: Option<PoolingArg>,
+    /// GeM's exponent (>= 1) with --pooling gem.
+    #[arg(long, default_value_t = 3.0, requires = "pooling")]
+    gem_p: f32,
+    /// Multi-positive InfoNCE: frames of one frames file within this many metres of each
+    /// other in a batch are positives of each other rather than negatives (near duplicates
+    /// of one place); needs poses and the infonce loss.
+    #[arg(long, value_name = "METRES")]
+    positive_radius: Option<f64>,
     /// Initial weights of the camera encoder (timm checkpoint, .safetensors or .pth).
     #[arg(long, value_name = "FILE")]
     init_camera: Option<PathBuf>,
@@ -129,6 +141,14 @@ enum Recipe {
     Liploc,
     /// The authors' soft targets, temperature 1, unnormalised, coarse dropout only.
     Release,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum PoolingArg {
+    /// Global average pool.
+    Average,
+    /// Generalised mean (GeM) with exponent --gem-p.
+    Gem,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -324,6 +344,14 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     set!(cfg.cache_mb, a.cache_mb);
     if a.max_steps.is_some() {
         cfg.max_steps_per_epoch = a.max_steps;
+    }
+    match a.pooling {
+        None => {}
+        Some(PoolingArg::Average) => cfg.model.pooling = Pooling::Average,
+        Some(PoolingArg::Gem) => cfg.model.pooling = Pooling::Gem { p: a.gem_p },
+    }
+    if a.positive_radius.is_some() {
+        cfg.positive_radius_m = a.positive_radius;
     }
     if let Some(s) = &a.lidar_augment {
         cfg.input.lidar_augment = parse_lidar_augment(s).ok_or_else(|| {

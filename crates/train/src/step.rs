@@ -47,7 +47,14 @@ pub fn batch_loss<B: Backend>(
     let (cam, lid) = (camera(&b.camera), lidar(&b.lidar));
     let scale = model.logit_multiplier(&cfg.temperature);
     let l = match cfg.loss {
-        LossKind::Infonce => loss::infonce(lid.clone(), cam.clone(), scale),
+        LossKind::Infonce => match &b.positives {
+            Some(mask) => {
+                let data = TensorData::new(mask.clone(), [b.n, b.n]);
+                let mask = Tensor::from_data(data, device);
+                loss::infonce_multi_positive(lid.clone(), cam.clone(), scale, mask)
+            }
+            None => loss::infonce(lid.clone(), cam.clone(), scale),
+        },
         LossKind::SoftClip => loss::soft_clip(lid.clone(), cam.clone(), scale),
         LossKind::Triplet => {
             // The batch builder adds negatives whenever the loss is triplet.

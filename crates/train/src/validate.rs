@@ -138,6 +138,7 @@ pub fn validate<B: Backend>(
         input: cfg.input,
         augment: false,
         negatives: m.loss == LossKind::Triplet,
+        positive_radius_m: cfg.positive_radius_m,
         seed: cfg.val_seed,
         epoch: 0,
     };

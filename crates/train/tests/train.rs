@@ -44,6 +44,7 @@ fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
         input: cfg.input,
         augment: false,
         negatives: false,
+        positive_radius_m: None,
         seed: 0,
         epoch: 0,
     };

@@ -1,0 +1,189 @@
+//! Multi-head self-attention from timm's fused qkv projection.
+
+use super::approx::exp_nonpositive;
+use super::cpu::{contiguous_f32, cpu_tensor, flex, primitive, record, same, Values};
+use super::dispatch::{route, Route};
+use super::gemm::matmul;
+use super::reduce::sum_map;
+use crate::{CpuBackend, CpuTrainBackend as Ad};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::tensor::backend::Backend;
+use burn::tensor::{Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// Multi-head self-attention from the fused qkv projection, in timm's layout: `qkv` is
+/// `[B, N, 3C]` holding q, k, v each as `H` heads of `C / H` (`reshape(B, N, 3, H, Dh)`),
+/// the result `[B, N, C]` with the heads side by side, `softmax(q k^T * Dh^-0.5) v`. On the
+/// CPU backends every head's products run on strided views of `qkv` (no permuted copies)
+/// and the backward is one pass per head; elsewhere `unfused` computes it.
+pub fn attention<B: Backend>(
+    qkv: Tensor<B, 3>,
+    heads: usize,
+    unfused: impl FnOnce(Tensor<B, 3>) -> Tensor<B, 3>,
+) -> Tensor<B, 3> {
+    match route(qkv) {
+        Route::Train(t) => same(fused_attention(t, heads)),
+        Route::Infer(t) => {
+            let [b, n, c3] = t.dims();
+            let data = contiguous_f32(&t.into_primitive().tensor());
+            let (out, _) = attention_forward(&data, [b, n, c3 / 3], heads, false);
+            cpu_tensor(out, Shape::new([b, n, c3 / 3]))
+        }
+        Route::Burn(t) => unfused(t),
+    }
+}
+
+pub(crate) fn softmax_rows(s: &mut [f32], n: usize) {
+    for row in s.chunks_exact_mut(n) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        row.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
+        let inv = 1.0 / sum_map(row, |v| v);
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// The attention output `[B, N, C]` and, when `keep`, the probabilities `[B, H, N, N]`.
+pub(crate) fn attention_forward(
+    qkv: &[f32],
+    [b, n, c]: [usize; 3],
+    heads: usize,
+    keep: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let dh = c / heads;
+    let scale = (dh as f32).powf(-0.5);
+    let mut out = vec![0f32; b * n * c];
+    // The probabilities of every head (the backward needs them; without `keep` they are
+    // only scratch).
+    let mut probs = vec![0f32; b * heads * n * n];
+    out.par_chunks_mut(n * c)
+        .zip(probs.par_chunks_mut(heads * n * n))
+        .enumerate()
+        .for_each(|(bi, (out, p))| {
+            let x = &qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+            for h in 0..heads {
+                let s = &mut p[h * n * n..(h + 1) * n * n];
+                let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+                matmul(n, dh, n, scale, q, (3 * c, 1), k, (1, 3 * c), s, n);
+                softmax_rows(s, n);
+                matmul(
+                    n,
+                    n,
+                    dh,
+                    1.0,
+                    s,
+                    (n, 1),
+                    v,
+                    (3 * c, 1),
+                    &mut out[h * dh..],
+                    c,
+                );
+            }
+        });
+    if !keep {
+        probs = Vec::new();
+    }
+    (out, probs)
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct AttentionState {
+    qkv: Values,
+    probs: Arc<Vec<f32>>,
+    dims: [usize; 4],
+}
+
+#[derive(Debug)]
+pub(crate) struct AttentionBackward;
+
+impl Backward<CpuBackend, 1> for AttentionBackward {
+    type State = AttentionState;
+
+    fn backward(self, ops: Ops<AttentionState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let [b, n, c, heads] = s.dims;
+        let dh = c / heads;
+        let scale = (dh as f32).powf(-0.5);
+        let dout = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let mut dqkv = vec![0f32; b * n * 3 * c];
+        dqkv.par_chunks_mut(n * 3 * c)
+            .enumerate()
+            .for_each(|(bi, dx)| {
+                let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+                let go = &dout[bi * n * c..(bi + 1) * n * c];
+                let mut ds = vec![0f32; n * n];
+                for h in 0..heads {
+                    let p = &s.probs[(bi * heads + h) * n * n..(bi * heads + h + 1) * n * n];
+                    let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+                    let g = &go[h * dh..];
+                    // dV = P^T dO
+                    matmul(
+                        n,
+                        n,
+                        dh,
+                        1.0,
+                        p,
+                        (1, n),
+                        g,
+                        (c, 1),
+                        &mut dx[2 * c + h * dh..],
+                        3 * c,
+                    );
+                    // dP = dO V^T, then dS = P (dP - rowsum(dP P))
+                    matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
+                    for (dsr, pr) in ds.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
+                        let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                        dsr.iter_mut()
+                            .zip(pr)
+                            .for_each(|(d, p)| *d = p * (*d - dot));
+                    }
+                    // dQ = scale dS K, dK = scale dS^T Q
+                    matmul(
+                        n,
+                        n,
+                        dh,
+                        scale,
+                        &ds,
+                        (n, 1),
+                        k,
+                        (3 * c, 1),
+                        &mut dx[h * dh..],
+                        3 * c,
+                    );
+                    matmul(
+                        n,
+                        n,
+                        dh,
+                        scale,
+                        &ds,
+                        (1, n),
+                        q,
+                        (3 * c, 1),
+                        &mut dx[c + h * dh..],
+                        3 * c,
+                    );
+                }
+            });
+        let [parent] = ops.parents;
+        if let Some(node) = parent {
+            grads.register::<CpuBackend>(node.id, flex(dqkv, Shape::new([b, n, 3 * c])));
+        }
+    }
+}
+
+pub(crate) fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
+    let [b, n, c3] = qkv.dims();
+    let c = c3 / 3;
+    let qkv = primitive(qkv);
+    let data = contiguous_f32(&qkv.primitive);
+    // The probabilities are kept for the backward (training is the tracked case).
+    let (out, probs) = attention_forward(&data, [b, n, c], heads, true);
+    let out = flex(out, Shape::new([b, n, c]));
+    record(AttentionBackward, [&qkv], out, || AttentionState {
+        qkv: data,
+        probs: Arc::new(probs),
+        dims: [b, n, c, heads],
+    })
+}

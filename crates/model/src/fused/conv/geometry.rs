@@ -1,0 +1,171 @@
+//! A convolution's geometry and the unfold (im2col) and fold of its input.
+
+use burn::nn::conv::Conv2d;
+use burn::nn::PaddingConfig2d;
+use burn::tensor::backend::Backend;
+use rayon::prelude::*;
+use std::ops::Range;
+
+/// A convolution runs the whole batch as one product below this many output pixels per
+/// image and from this many weights on (see [`ConvGeometry::batched`]).
+pub(crate) const BATCHED_BELOW_PIXELS: usize = 100;
+pub(crate) const BATCHED_FROM_WEIGHTS: usize = 1 << 19;
+
+/// The geometry of a 2-D convolution (groups 1, dilation 1, symmetric padding).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ConvGeometry {
+    pub(crate) cin: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) kh: usize,
+    pub(crate) kw: usize,
+    pub(crate) stride: [usize; 2],
+    pub(crate) pad: [usize; 2],
+    pub(crate) ho: usize,
+    pub(crate) wo: usize,
+}
+
+impl ConvGeometry {
+    /// Rows of the unfolded input (`Cin * kh * kw`).
+    pub(crate) fn k(&self) -> usize {
+        self.cin * self.kh * self.kw
+    }
+    pub(crate) fn p(&self) -> usize {
+        self.ho * self.wo
+    }
+    /// A 1x1 convolution of stride 1 without padding reads the input as it is.
+    pub(crate) fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == [1, 1] && self.pad == [0, 0]
+    }
+
+    /// The output columns `ox` whose input column `ox * sw + j - pw` lies inside the
+    /// image (the others read the padding).
+    pub(crate) fn inside(&self, j: usize) -> std::ops::Range<usize> {
+        let (sw, pw) = (self.stride[1], self.pad[1]);
+        let lo = pw.saturating_sub(j).div_ceil(sw).min(self.wo);
+        let hi = if self.w + pw > j {
+            ((self.w + pw - j - 1) / sw + 1).min(self.wo)
+        } else {
+            0
+        };
+        lo..hi.max(lo)
+    }
+
+    /// Whether all the batch's images go through one product, their columns side by
+    /// side: per image, a product this thin with this many weights spends its time
+    /// packing the weights and rewriting the weight gradient rather than multiplying
+    /// (ResNet-50's last stage, 7 x 7 pixels; wider images and smaller weights go per
+    /// image; measurements: docs/results/train-speed.md).
+    pub(crate) fn batched(&self, cout: usize) -> bool {
+        self.p() < BATCHED_BELOW_PIXELS && cout * self.k() >= BATCHED_FROM_WEIGHTS
+    }
+
+    /// The rows of `channels` of `cols[K, P]` for one image `x[Cin, H, W]` (zeros where
+    /// the kernel reaches the padding): `cols` starts at the first of these rows, and
+    /// rows lie `ld` apart.
+    pub(crate) fn unfold(&self, x: &[f32], cols: &mut [f32], ld: usize, channels: Range<usize>) {
+        let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
+        for (c_row, c) in channels.enumerate() {
+            for i in 0..self.kh {
+                for j in 0..self.kw {
+                    let row = &mut cols[((c_row * self.kh + i) * self.kw + j) * ld..][..p];
+                    let cols_in = self.inside(j);
+                    for oy in 0..self.ho {
+                        let y = (oy * sh + i) as isize - ph as isize;
+                        let out = &mut row[oy * self.wo..(oy + 1) * self.wo];
+                        if y < 0 || y >= self.h as isize || cols_in.is_empty() {
+                            out.fill(0.0);
+                            continue;
+                        }
+                        let src = &x[(c * self.h + y as usize) * self.w..][..self.w];
+                        out[..cols_in.start].fill(0.0);
+                        out[cols_in.end..].fill(0.0);
+                        let first = cols_in.start * sw + j - pw;
+                        let out = &mut out[cols_in.clone()];
+                        if sw == 1 {
+                            out.copy_from_slice(&src[first..first + out.len()]);
+                        } else {
+                            let src = src[first..].iter().step_by(sw);
+                            out.iter_mut().zip(src).for_each(|(o, &v)| *o = v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The unfolded columns of the `n` images of `x`, side by side: `cols[K, n P]`.
+    pub(crate) fn unfold_batch(&self, x: &[f32], n: usize, cols: &mut [f32]) {
+        let (p, image, taps) = (self.p(), self.cin * self.h * self.w, self.kh * self.kw);
+        let ld = n * p;
+        // Blocks of whole channels, a few per thread (each image's columns of a row are
+        // written by the task that owns the row).
+        let per_task = self.cin.div_ceil(4 * rayon::current_num_threads()).max(1);
+        cols.par_chunks_mut(per_task * taps * ld)
+            .enumerate()
+            .for_each(|(t, rows)| {
+                let channels = t * per_task..((t + 1) * per_task).min(self.cin);
+                for (b, x) in x.chunks_exact(image).take(n).enumerate() {
+                    self.unfold(x, &mut rows[b * p..], ld, channels.clone());
+                }
+            });
+    }
+
+    /// The adjoint of [`ConvGeometry::unfold`] over all channels: `dx[Cin, H, W] +=
+    /// fold(dcols)`, the rows of `dcols` `ld` apart.
+    pub(crate) fn fold(&self, dcols: &[f32], ld: usize, dx: &mut [f32]) {
+        let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
+        for c in 0..self.cin {
+            for i in 0..self.kh {
+                for j in 0..self.kw {
+                    let row = &dcols[((c * self.kh + i) * self.kw + j) * ld..][..p];
+                    let cols_in = self.inside(j);
+                    for oy in 0..self.ho {
+                        let y = (oy * sh + i) as isize - ph as isize;
+                        if y < 0 || y >= self.h as isize || cols_in.is_empty() {
+                            continue;
+                        }
+                        let dst = &mut dx[(c * self.h + y as usize) * self.w..][..self.w];
+                        let g = &row[oy * self.wo..(oy + 1) * self.wo][cols_in.clone()];
+                        let first = cols_in.start * sw + j - pw;
+                        if sw == 1 {
+                            let dst = &mut dst[first..first + g.len()];
+                            dst.iter_mut().zip(g).for_each(|(d, &g)| *d += g);
+                        } else {
+                            let dst = dst[first..].iter_mut().step_by(sw);
+                            dst.zip(g).for_each(|(d, &g)| *d += g);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The geometry of `conv` on an input of `dims`, when the fused kernel covers it.
+pub(crate) fn conv_geometry<B: Backend>(
+    conv: &Conv2d<B>,
+    [_, cin, h, w]: [usize; 4],
+) -> Option<ConvGeometry> {
+    let [kh, kw] = conv.kernel_size;
+    let pad = match conv.padding {
+        PaddingConfig2d::Valid => [0, 0],
+        PaddingConfig2d::Explicit(t, l, b, r) if t == b && l == r => [t, l],
+        _ => return None,
+    };
+    if conv.groups != 1 || conv.dilation != [1, 1] || h + 2 * pad[0] < kh || w + 2 * pad[1] < kw {
+        return None;
+    }
+    let [sh, sw] = conv.stride;
+    Some(ConvGeometry {
+        cin,
+        h,
+        w,
+        kh,
+        kw,
+        stride: [sh, sw],
+        pad,
+        ho: (h + 2 * pad[0] - kh) / sh + 1,
+        wo: (w + 2 * pad[1] - kw) / sw + 1,
+    })
+}

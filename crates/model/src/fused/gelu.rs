@@ -1,0 +1,74 @@
+//! Exact GELU, `x Phi(x)`, element-wise forward and backward.
+
+use super::approx::{erf_fast, exp_nonpositive};
+use super::cpu::{
+    contiguous_f32, cpu_tensor, flex, overwritable, primitive, record, same, values_mut, Values,
+};
+use super::dispatch::{route, Route};
+use crate::{CpuBackend, CpuTrainBackend as Ad};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::tensor::backend::Backend;
+use burn::tensor::{Shape, Tensor};
+use rayon::prelude::*;
+
+/// Exact GELU, `x Phi(x)` (timm's and PyTorch's default), fused on the CPU backends.
+pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    match route(x) {
+        Route::Train(x) => same(fused_gelu(x)),
+        Route::Infer(x) => {
+            let shape = x.shape();
+            let mut v = contiguous_f32(&x.into_primitive().tensor()).to_vec();
+            v.par_chunks_mut(4096)
+                .for_each(|c| c.iter_mut().for_each(|x| *x = gelu_value(*x)));
+            cpu_tensor(v, shape)
+        }
+        Route::Burn(x) => burn::tensor::activation::gelu(x),
+    }
+}
+
+#[inline]
+pub(crate) fn gelu_value(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf_fast(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[derive(Debug)]
+pub(crate) struct GeluBackward;
+
+impl Backward<CpuBackend, 1> for GeluBackward {
+    type State = (Values, Shape);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, shape) = ops.state;
+        let mut dx = overwritable(grads.consume::<CpuBackend>(&ops.node));
+        let dy = values_mut(&mut dx);
+        // d/dx x Phi(x) = Phi(x) + x phi(x)
+        let k = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+        dy.par_chunks_mut(4096)
+            .zip(x.par_chunks(4096))
+            .for_each(|(d, x)| {
+                for (d, &x) in d.iter_mut().zip(x) {
+                    let cdf = 0.5 * (1.0 + erf_fast(x * std::f32::consts::FRAC_1_SQRT_2));
+                    *d *= cdf + x * k * exp_nonpositive(-0.5 * x * x);
+                }
+            });
+        let [parent] = ops.parents;
+        if let Some(node) = parent {
+            debug_assert_eq!(dx.layout().shape(), &shape);
+            grads.register::<CpuBackend>(node.id, dx);
+        }
+    }
+}
+
+pub(crate) fn fused_gelu<const D: usize>(x: Tensor<Ad, D>) -> Tensor<Ad, D> {
+    let x = primitive(x);
+    let shape = x.primitive.layout().shape().clone();
+    let xs = contiguous_f32(&x.primitive);
+    let mut y = vec![0f32; xs.len()];
+    y.par_chunks_mut(4096)
+        .zip(xs.par_chunks(4096))
+        .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, &x)| *y = gelu_value(x)));
+    let out = flex(y, shape.clone());
+    record(GeluBackward, [&x], out, || (xs, shape))
+}

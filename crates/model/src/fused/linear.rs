@@ -1,0 +1,111 @@
+//! Linear (`x W + b` over the last axis), forward and backward as row-blocked products.
+
+use super::cpu::{contiguous_f32, cpu_tensor, flex, primitive, record, same, same_ref, Values};
+use super::dispatch::{route, Route};
+use super::gemm::{matmul, par_matmul};
+use crate::{CpuBackend, CpuTrainBackend as Ad};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::nn::Linear;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Shape, Tensor};
+use rayon::prelude::*;
+
+/// `l.forward(x)`: `x W + b` over the last axis; fused on the CPU backends (the three
+/// products of forward and backward as row-blocked sgemm over the worker threads, the
+/// bias added in the same pass), burn's module elsewhere.
+pub fn linear<B: Backend, const D: usize>(l: &Linear<B>, x: Tensor<B, D>) -> Tensor<B, D> {
+    if l.bias.is_none() {
+        return l.forward(x);
+    }
+    match route(x) {
+        Route::Train(x) => same(fused_linear(same_ref(l), x)),
+        Route::Infer(x) => {
+            let l: &Linear<CpuBackend> = same_ref(l);
+            let values = |t: Tensor<CpuBackend, 2>| contiguous_f32(&t.into_primitive().tensor());
+            let mut dims = x.dims();
+            let xs = contiguous_f32(&x.into_primitive().tensor());
+            let w = values(l.weight.val());
+            let bias = l.bias.as_ref().expect("a bias").val();
+            let bias = contiguous_f32(&bias.into_primitive().tensor());
+            dims[D - 1] = bias.len();
+            cpu_tensor(linear_forward(&xs, &w, &bias), Shape::new(dims))
+        }
+        Route::Burn(x) => l.forward(x),
+    }
+}
+
+/// `x [M, in] W [in, out] + bias`.
+pub(crate) fn linear_forward(x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
+    let out = bias.len();
+    let d_in = w.len() / out;
+    let m = x.len() / d_in;
+    let mut y = vec![0f32; m * out];
+    par_matmul(m, d_in, out, x, (d_in, 1), w, (out, 1), &mut y);
+    y.par_chunks_mut(out)
+        .for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b));
+    y
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct LinearState {
+    x: Values,
+    w: Values,
+    x_shape: Shape,
+    d_out: usize,
+}
+
+#[derive(Debug)]
+pub(crate) struct LinearBackward;
+
+impl Backward<CpuBackend, 3> for LinearBackward {
+    type State = LinearState;
+
+    fn backward(self, ops: Ops<LinearState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let s = ops.state;
+        let out = s.d_out;
+        let d_in = s.w.len() / out;
+        let m = s.x.len() / d_in;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let [px, pw, pb] = ops.parents;
+        if let Some(node) = px {
+            // dx = dy W^T
+            let mut dx = vec![0f32; m * d_in];
+            par_matmul(m, out, d_in, &dy, (out, 1), &s.w, (1, out), &mut dx);
+            grads.register::<CpuBackend>(node.id, flex(dx, s.x_shape.clone()));
+        }
+        if let Some(node) = pw {
+            // dW = x^T dy
+            let mut dw = vec![0f32; d_in * out];
+            par_matmul(d_in, m, out, &s.x, (1, d_in), &dy, (out, 1), &mut dw);
+            grads.register::<CpuBackend>(node.id, flex(dw, Shape::new([d_in, out])));
+        }
+        if let Some(node) = pb {
+            let ones = vec![1f32; m];
+            let mut db = vec![0f32; out];
+            matmul(1, m, out, 1.0, &ones, (m, 1), &dy, (out, 1), &mut db, out);
+            grads.register::<CpuBackend>(node.id, flex(db, Shape::new([out])));
+        }
+    }
+}
+
+pub(crate) fn fused_linear<const D: usize>(l: &Linear<Ad>, x: Tensor<Ad, D>) -> Tensor<Ad, D> {
+    let mut dims = x.dims();
+    let (x, w) = (primitive(x), primitive(l.weight.val()));
+    let b = primitive(l.bias.as_ref().expect("a bias").val());
+    let x_shape = x.primitive.layout().shape().clone();
+    let xs = contiguous_f32(&x.primitive);
+    let ws = contiguous_f32(&w.primitive);
+    let bs = contiguous_f32(&b.primitive);
+    let y = linear_forward(&xs, &ws, &bs);
+    dims[D - 1] = bs.len();
+    let out = flex(y, Shape::new(dims));
+    let d_out = bs.len();
+    record(LinearBackward, [&x, &w, &b], out, || LinearState {
+        x: xs,
+        w: ws,
+        x_shape,
+        d_out,
+    })
+}

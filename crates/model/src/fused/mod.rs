@@ -1,0 +1,33 @@
+//! Fused CPU kernels: LayerNorm, BatchNorm (train mode, alone, with the ReLU after it, or
+//! with a ResNet block's residual and ReLU), attention, Linear, GELU and conv2d, forward
+//! and backward each in one pass over contiguous data, as autodiff operations of their
+//! own, their products by the `gemm` crate. burn builds the norms from about ten
+//! broadcasting element-wise operations whose backward walks strided views; on the CPU
+//! backends these kernels replace them. Every other backend (CUDA, f16) takes burn's
+//! modules unchanged: [`dispatch`] makes the choice at run time by the backend's type, so
+//! the model code stays generic. Sums run in a fixed order, so a step gives the same
+//! result whichever thread ran what.
+//!
+//! One file a job: [`cpu`] (downcasts, buffers, the autodiff record), [`dispatch`] (which
+//! path a tensor takes), [`reduce`] (ordered sums), [`approx`] (vectorising exp and erf),
+//! [`gemm`] (products), then one file per kernel.
+
+mod approx;
+mod attention;
+mod batch_norm;
+mod conv;
+pub mod cpu;
+pub mod dispatch;
+mod gelu;
+mod gemm;
+mod layer_norm;
+mod linear;
+mod reduce;
+
+pub use attention::attention;
+pub use batch_norm::{batch_norm, batch_norm_add_relu, batch_norm_relu};
+pub use conv::conv2d;
+pub use dispatch::set_enabled;
+pub use gelu::gelu;
+pub use layer_norm::layer_norm;
+pub use linear::linear;
