@@ -11,7 +11,8 @@
 #   e.g. scripts/generalise.sh gem 1 --pooling gem
 #
 # Settings (variables): BIN, FRAMES (the manifest's frames folder), OUT, MODEL, EPOCHS, LR,
-# BATCH. Flags given after SEED are added to the training command (not ones set here).
+# BATCH, TRAIN_SEQUENCES (default: all 16 training drives). Flags given after SEED are
+# added to the training command (not ones set here).
 set -euo pipefail
 BIN=${BIN:-target/release}
 FRAMES=${FRAMES:-work/synth_generalise/frames}
@@ -24,11 +25,13 @@ BATCH=${BATCH:-32}
 name=$1 seed=$2
 shift 2
 run=$OUT/$name-s$seed
+TRAIN_SEQUENCES=${TRAIN_SEQUENCES:-10 11 12 13 14 15 16 17 20 21 22 23 24 25 26 27}
 train=()
-for s in 10 11 12 13 14 15 16 17 20 21 22 23 24 25 26 27; do train+=("$FRAMES/$s.mcap"); done
+for s in $TRAIN_SEQUENCES; do train+=("$FRAMES/$s.mcap"); done
 for f in "${train[@]}" "$FRAMES"/{30,31,40,41}.mcap; do
   [ -f "$f" ] || { echo "$f missing: make the manifest's frames first (make table-synth_generalise)" >&2; exit 1; }
 done
+[ "$TRAIN_SEQUENCES" = "10 11 12 13 14 15 16 17 20 21 22 23 24 25 26 27" ] || TRAIN_SEQUENCES_NOTE=" drives: $TRAIN_SEQUENCES"
 mkdir -p "$run"
 # A run trained for fewer epochs is continued (--resume repeats an uninterrupted run
 # exactly), so one run gives the recall-against-training-time curve; the seconds add up.
@@ -64,7 +67,7 @@ for pair in 30:30 31:31 40:30 41:31; do
     reports+=("$rep/report.json")
   done
 done
-python3 - "$name" "$seed" "$(cat "$run/train-seconds")" "$EPOCHS" "MODEL=$MODEL LR=$LR $*" "${reports[@]}" <<'PY' | tee -a "$OUT/results.jsonl"
+python3 - "$name" "$seed" "$(cat "$run/train-seconds")" "$EPOCHS" "MODEL=$MODEL LR=$LR${TRAIN_SEQUENCES_NOTE:-} $*" "${reports[@]}" <<'PY' | tee -a "$OUT/results.jsonl"
 import json, sys
 name, seed, secs, epochs, flags, paths = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6:]
 out = {"name": name, "seed": seed, "epochs": epochs, "train_s": secs, "flags": flags, "pairs": []}
