@@ -49,12 +49,6 @@ fn export_writes_the_release_key_set_and_reads_back_as_init() {
         keys.sort();
         assert_eq!(keys, want);
     }
-    let ckpt = liploc_checkpoint::load_checkpoint::<liploc_model::CpuBackend>(
-        &run_dir,
-        "model.safetensors",
-        &Default::default(),
-    )
-    .unwrap();
     let x = burn::tensor::Tensor::<liploc_model::CpuBackend, 4>::from_data(
         burn::tensor::TensorData::new(
             (0..3 * 16 * 32)
@@ -64,12 +58,21 @@ fn export_writes_the_release_key_set_and_reads_back_as_init() {
         ),
         &Default::default(),
     );
-    let reference: Vec<f32> = ckpt
-        .model
-        .embed_camera(x.clone(), true)
-        .into_data()
-        .to_vec()
+    // The camera embedding of `x` by a run directory's best weights.
+    let run_embedding = |run: &Path| -> Vec<f32> {
+        let ckpt = liploc_checkpoint::load_checkpoint::<liploc_model::CpuBackend>(
+            run,
+            "model.safetensors",
+            &Default::default(),
+        )
         .unwrap();
+        ckpt.model
+            .embed_camera(x.clone(), true)
+            .into_data()
+            .to_vec()
+            .unwrap()
+    };
+    let reference = run_embedding(&run_dir);
     for source in [&from_pth, &from_st] {
         let fresh = LipLoc::<liploc_model::CpuBackend>::new(&cfg.model, &Default::default());
         let (fresh, report) = load_from(fresh, source, "", "");
@@ -111,20 +114,9 @@ fn export_writes_the_release_key_set_and_reads_back_as_init() {
         &mut Silent,
     )
     .unwrap();
-    let restarted = liploc_checkpoint::load_checkpoint::<liploc_model::CpuBackend>(
-        &again,
-        "model.safetensors",
-        &Default::default(),
-    )
-    .unwrap();
-    let e: Vec<f32> = restarted
-        .model
-        .embed_camera(x.clone(), true)
-        .into_data()
-        .to_vec()
-        .unwrap();
     assert_eq!(
-        e, reference,
+        run_embedding(&again),
+        reference,
         "the run did not start from the exported weights"
     );
 

@@ -1,7 +1,7 @@
 //! Multi-head self-attention from timm's fused qkv projection.
 
 use super::approx::exp_nonpositive;
-use super::cpu::{contiguous_f32, cpu_tensor, flex, primitive, record, same, Values};
+use super::cpu::{contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, Values};
 use super::dispatch::{route, Route};
 use super::gemm::matmul;
 use super::reduce::sum_map;
@@ -28,7 +28,7 @@ pub fn attention<B: Backend>(
         Route::Train(t) => same(fused_attention(t, heads)),
         Route::Infer(t) => {
             let [b, n, c3] = t.dims();
-            let data = contiguous_f32(&t.into_primitive().tensor());
+            let data = cpu_values(t);
             let (out, _) = attention_forward(&data, [b, n, c3 / 3], heads, false);
             cpu_tensor(out, Shape::new([b, n, c3 / 3]))
         }

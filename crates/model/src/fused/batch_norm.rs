@@ -2,8 +2,8 @@
 //! ResNet block's residual and ReLU, forward and backward in one pass each.
 
 use super::cpu::{
-    contiguous_f32, cpu_tensor, flex, overwritable, primitive, record, same, same_ref, values_mut,
-    Values,
+    contiguous_f32, cpu_tensor, cpu_values, flex, overwritable, primitive, record, same, same_ref,
+    values_mut, Values,
 };
 use super::dispatch::{route, Route};
 use super::reduce::{sum_map, sum_pairs};
@@ -106,21 +106,20 @@ fn batch_norm_inference(
 ) -> Tensor<CpuBackend, 4> {
     let [n, c, h, w] = x.dims();
     let hw = h * w;
-    let values = |t: Tensor<CpuBackend, 1>| contiguous_f32(&t.into_primitive().tensor());
     let (mean, var) = (
-        values(bn.running_mean.value()),
-        values(bn.running_var.value()),
+        cpu_values(bn.running_mean.value()),
+        cpu_values(bn.running_var.value()),
     );
-    let (gamma, beta) = (values(bn.gamma.val()), values(bn.beta.val()));
+    let (gamma, beta) = (cpu_values(bn.gamma.val()), cpu_values(bn.beta.val()));
     let relu = !matches!(after, After::Nothing);
     let residual = match after {
         After::AddRelu(r) => {
             assert_eq!(r.dims(), [n, c, h, w], "the residual's shape");
-            Some(contiguous_f32(&r.into_primitive().tensor()))
+            Some(cpu_values(r))
         }
         _ => None,
     };
-    let xs = contiguous_f32(&x.into_primitive().tensor());
+    let xs = cpu_values(x);
     let eps = bn.epsilon as f32;
     let mut y = vec![0f32; xs.len()];
     y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {

@@ -81,6 +81,11 @@ pub(crate) fn contiguous_f32(t: &FlexTensor) -> Values {
     Values(t.to_contiguous())
 }
 
+/// An inference-backend tensor's f32 values, as [`contiguous_f32`] reads them.
+pub(crate) fn cpu_values<const D: usize>(t: Tensor<CpuBackend, D>) -> Values {
+    contiguous_f32(&t.into_primitive().tensor())
+}
+
 /// A CPU tensor as a contiguous buffer to overwrite in place (a backward's incoming
 /// gradient, an optimiser's parameter): burn's own buffer when nothing else holds it (no
 /// new one to allocate and zero), else a copy (`storage_mut` copies a shared buffer).

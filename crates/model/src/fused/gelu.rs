@@ -2,7 +2,8 @@
 
 use super::approx::{erf_fast, exp_nonpositive};
 use super::cpu::{
-    contiguous_f32, cpu_tensor, flex, overwritable, primitive, record, same, values_mut, Values,
+    contiguous_f32, cpu_tensor, cpu_values, flex, overwritable, primitive, record, same,
+    values_mut, Values,
 };
 use super::dispatch::{route, Route};
 use crate::{CpuBackend, CpuTrainBackend as Ad};
@@ -19,7 +20,7 @@ pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
         Route::Train(x) => same(fused_gelu(x)),
         Route::Infer(x) => {
             let shape = x.shape();
-            let mut v = contiguous_f32(&x.into_primitive().tensor()).to_vec();
+            let mut v = cpu_values(x).to_vec();
             v.par_chunks_mut(4096)
                 .for_each(|c| c.iter_mut().for_each(|x| *x = gelu_value(*x)));
             cpu_tensor(v, shape)

@@ -1,8 +1,8 @@
 //! LayerNorm over the last axis, forward and backward in one pass each.
 
 use super::cpu::{
-    contiguous_f32, cpu_tensor, flex, overwritable, primitive, record, same, same_ref, values_mut,
-    Values,
+    contiguous_f32, cpu_tensor, cpu_values, flex, overwritable, primitive, record, same, same_ref,
+    values_mut, Values,
 };
 use super::dispatch::{route, Route};
 use super::reduce::{column_sums, sum_map};
@@ -34,10 +34,10 @@ pub fn layer_norm<B: Backend, const D: usize>(
         Route::Infer(x) => {
             let ln: &LayerNorm<CpuBackend> = same_ref(ln);
             let shape = x.shape();
-            let values = |t: Tensor<CpuBackend, 1>| contiguous_f32(&t.into_primitive().tensor());
-            let xs = contiguous_f32(&x.into_primitive().tensor());
+            let xs = cpu_values(x);
             let beta = ln.beta.as_ref().expect("a shift").val();
-            let (y, _, _) = normalise_rows(&xs, &values(ln.gamma.val()), &values(beta), eps);
+            let (y, _, _) =
+                normalise_rows(&xs, &cpu_values(ln.gamma.val()), &cpu_values(beta), eps);
             cpu_tensor(y, shape)
         }
         Route::Burn(x) => ln.forward(x),

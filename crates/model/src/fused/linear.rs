@@ -1,6 +1,8 @@
 //! Linear (`x W + b` over the last axis), forward and backward as row-blocked products.
 
-use super::cpu::{contiguous_f32, cpu_tensor, flex, primitive, record, same, same_ref, Values};
+use super::cpu::{
+    contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref, Values,
+};
 use super::dispatch::{route, Route};
 use super::gemm::{matmul, par_matmul};
 use crate::{CpuBackend, CpuTrainBackend as Ad};
@@ -23,12 +25,11 @@ pub fn linear<B: Backend, const D: usize>(l: &Linear<B>, x: Tensor<B, D>) -> Ten
         Route::Train(x) => same(fused_linear(same_ref(l), x)),
         Route::Infer(x) => {
             let l: &Linear<CpuBackend> = same_ref(l);
-            let values = |t: Tensor<CpuBackend, 2>| contiguous_f32(&t.into_primitive().tensor());
             let mut dims = x.dims();
-            let xs = contiguous_f32(&x.into_primitive().tensor());
-            let w = values(l.weight.val());
+            let xs = cpu_values(x);
+            let w = cpu_values(l.weight.val());
             let bias = l.bias.as_ref().expect("a bias").val();
-            let bias = contiguous_f32(&bias.into_primitive().tensor());
+            let bias = cpu_values(bias);
             dims[D - 1] = bias.len();
             cpu_tensor(linear_forward(&xs, &w, &bias), Shape::new(dims))
         }

@@ -4,7 +4,7 @@
 mod backward;
 mod geometry;
 
-use super::cpu::{contiguous_f32, cpu_tensor, flex, primitive, record, same, same_ref};
+use super::cpu::{contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref};
 use super::dispatch::{route, Route};
 use super::gemm::{matmul, par_matmul};
 use crate::{CpuBackend, CpuTrainBackend as Ad};
@@ -29,10 +29,9 @@ pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
         Route::Infer(x) => {
             let conv: &Conv2d<CpuBackend> = same_ref(conv);
             let n = x.dims()[0];
-            let values = |t: Tensor<CpuBackend, 1>| contiguous_f32(&t.into_primitive().tensor());
-            let xs = contiguous_f32(&x.into_primitive().tensor());
-            let ws = contiguous_f32(&conv.weight.val().into_primitive().tensor());
-            let bias = conv.bias.as_ref().map(|b| values(b.val()));
+            let xs = cpu_values(x);
+            let ws = cpu_values(conv.weight.val());
+            let bias = conv.bias.as_ref().map(|b| cpu_values(b.val()));
             let cout = ws.len() / g.k();
             let y = conv_forward(&xs, &ws, bias.as_deref(), n, cout, g);
             cpu_tensor(y, Shape::new([n, cout, g.ho, g.wo]))
