@@ -157,7 +157,8 @@ def mk(path, work, bin_dir):
                         ("lidar_input_size", "--lidar-input-size"), ("lr_camera", "--lr-camera"), ("lr_lidar", "--lr-lidar"),
                         ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment"),
                         ("augment", "--augment"), ("val_fraction", "--val-fraction"), ("pooling", "--pooling"),
-                        ("gem_p", "--gem-p"), ("positive_radius_m", "--positive-radius")]:
+                        ("gem_p", "--gem-p"), ("vlad_clusters", "--vlad-clusters"), ("positive_radius_m", "--positive-radius"),
+                        ("batch_drives", "--batch-drives")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
         if t.get("init_camera_var"):

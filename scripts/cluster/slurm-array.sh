@@ -21,7 +21,11 @@ case "$stage" in
     mkdir -p logs "$WORK"
     pre=$(sbatch --parsable --array=0-$((SHARDS - 1)) --cpus-per-task=8 --time=02:00:00 "$0" preprocess)
     merge=$(sbatch --parsable --dependency=afterok:"$pre" --cpus-per-task=2 --time=00:30:00 "$0" merge-frames)
-    train=$(sbatch --parsable --dependency=afterok:"$merge" --gres=gpu:1 --cpus-per-task=8 --time=24:00:00 "$0" train)
+    # Preemptible: SIGTERM to this script 120 s before the time limit (or on preemption),
+    # forwarded to liploc-train, which stops after its current step (exit 75); the job
+    # then requeues itself and the next start resumes the run.
+    train=$(sbatch --parsable --dependency=afterok:"$merge" --gres=gpu:1 --cpus-per-task=8 --time=24:00:00 \
+      --signal=B:TERM@120 --requeue --open-mode=append "$0" train)
     emb=$(sbatch --parsable --dependency=afterok:"$train" --array=0-$((SHARDS - 1)) --cpus-per-task=8 --time=01:00:00 "$0" embed)
     sbatch --dependency=afterok:"$emb" --cpus-per-task=8 --time=00:30:00 "$0" evaluate
     ;;
@@ -40,7 +44,29 @@ case "$stage" in
   train)
     train_files=()
     for s in $TRAIN_SEQS; do train_files+=("$WORK"/frames/"$s".shard*.mcap); done
-    "$BIN/liploc-train" --frames "${train_files[@]}" --out "$WORK/run" --device cuda --epochs 50 --batch 32
+    if [ -e "$WORK/run/state/latest" ]; then
+      # A requeued job: go on from the last complete epoch.
+      cmd=("$BIN/liploc-train" --resume "$WORK/run")
+    else
+      cmd=("$BIN/liploc-train" --frames "${train_files[@]}" --out "$WORK/run" --force --device cuda --epochs 50 --batch 32)
+    fi
+    "${cmd[@]}" &
+    child=$!
+    # Slurm's --signal=B:TERM reaches this shell only: pass it on, then wait for the
+    # trainer to finish its step (bash runs the trap once `wait` is interrupted).
+    trap 'kill -TERM "$child" 2>/dev/null' TERM
+    code=0
+    wait "$child" || code=$?
+    if [ "$code" -gt 128 ] && kill -0 "$child" 2>/dev/null; then
+      code=0
+      wait "$child" || code=$?
+    fi
+    if [ "$code" -eq 75 ]; then
+      echo "liploc-train stopped for preemption; requeueing job ${SLURM_JOB_ID:-?}"
+      [ -n "${SLURM_JOB_ID:-}" ] && scontrol requeue "$SLURM_JOB_ID"
+      exit 0
+    fi
+    exit "$code"
     ;;
   embed)
     for m in camera lidar; do

@@ -38,6 +38,11 @@ pub struct TrainConfig {
     /// are positives of each other (absent in configs from before the setting: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub positive_radius_m: Option<f64>,
+    /// Batch composition: each batch holds `batch_size / k` frames of each of `k` frames
+    /// files (hard negatives: other places of one drive) instead of a random draw over all
+    /// files (absent in configs from before the setting: random).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_drives: Option<usize>,
 }
 
 impl TrainConfig {
@@ -61,6 +66,7 @@ impl TrainConfig {
             cache_mb: 4096,
             max_steps_per_epoch: None,
             positive_radius_m: None,
+            batch_drives: None,
         }
     }
 }
@@ -99,6 +105,15 @@ impl TrainConfig {
         }
         if self.workers == 0 || self.prefetch == 0 {
             return Err("workers and prefetch must be at least 1".into());
+        }
+        if let Some(k) = self.batch_drives {
+            let per_drive = self.batch_size / k.max(1);
+            if k == 0 || !self.batch_size.is_multiple_of(k) || per_drive < 2 {
+                return Err(format!(
+                    "batch_drives {k} must divide the batch size {} into groups of at least 2",
+                    self.batch_size
+                ));
+            }
         }
         if let Some(r) = self.positive_radius_m {
             if !(r >= 0.0 && r.is_finite()) {

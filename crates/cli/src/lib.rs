@@ -9,7 +9,10 @@
 //!   2 for a usage error ([`usage`] or [`liploc_core::Error::Usage`]; clap's own parse
 //!   errors exit 2 too);
 //! - [`assert_documented`]: every binary's test that each option has help text;
-//! - [`keep_freed_memory`]: the allocator policy every stage's `main` sets first.
+//! - [`keep_freed_memory`]: the allocator policy every stage's `main` sets first;
+//! - [`stop`]: SIGTERM and SIGINT (a clean stop at once, or between training steps).
+
+pub mod stop;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 pub use indicatif::ProgressBar;
@@ -204,8 +207,17 @@ pub fn usage(message: impl Into<String>) -> anyhow::Error {
     UsageError(message.into()).into()
 }
 
-/// The exit code for an error: 2 for a usage error anywhere in its chain, else 1.
+/// The exit code for an error: 2 for a usage error anywhere in its chain,
+/// [`stop::PREEMPTED_EXIT`] for a run stopped by a signal where it can resume, else 1.
 pub fn exit_code(e: &anyhow::Error) -> i32 {
+    if e.chain().any(|c| {
+        matches!(
+            c.downcast_ref::<liploc_core::Error>(),
+            Some(liploc_core::Error::Stopped(_))
+        )
+    }) {
+        return stop::PREEMPTED_EXIT;
+    }
     let is_usage = e.chain().any(|c| {
         c.downcast_ref::<UsageError>().is_some()
             || matches!(
@@ -258,8 +270,10 @@ pub fn keep_freed_memory() -> bool {
 macro_rules! stage_main {
     ($name:literal, $args:ty, $run:expr) => {
         fn main() {
-            // Every stage runs under the same allocator policy, set before anything allocates.
+            // Every stage runs under the same allocator policy, set before anything allocates,
+            // and stops cleanly on SIGTERM / SIGINT.
             $crate::keep_freed_memory();
+            $crate::stop::install();
             $crate::run_main::<$args>($name, $run)
         }
 

@@ -5,6 +5,41 @@ use crate::error::{Error, Result};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// This process's temporaries (files and directories) not yet renamed into place or
+/// removed: what a stage stopped by a signal removes before it exits.
+static PENDING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+fn pending() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    PENDING.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn track(tmp: &Path) {
+    pending().push(tmp.to_path_buf());
+}
+
+fn untrack(tmp: &Path) {
+    pending().retain(|p| p != tmp);
+}
+
+/// Remove every temporary this process has open (a stage stopped by SIGTERM or SIGINT
+/// leaves no `.tmp-` files behind); the targets keep their previous content.
+pub fn remove_pending_temporaries() {
+    remove_pending_where(|_| true);
+}
+
+fn remove_pending_where(chosen: impl Fn(&Path) -> bool) {
+    let mut pending = pending();
+    for p in pending.iter().filter(|p| chosen(p)) {
+        let _ = if p.is_dir() {
+            std::fs::remove_dir_all(p)
+        } else {
+            std::fs::remove_file(p)
+        };
+    }
+    pending.retain(|p| !chosen(p));
+}
 
 /// A file being written; becomes visible under its final name only on [`AtomicFile::commit`].
 /// Dropping it without committing removes the temporary file.
@@ -32,6 +67,7 @@ impl AtomicFile {
             &format!("{}.tmp-", name.to_string_lossy()),
         );
         let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        track(&tmp);
         Ok(Self {
             target: target.to_path_buf(),
             tmp,
@@ -55,8 +91,12 @@ impl AtomicFile {
             .map_err(|e| Error::io(&self.tmp, e.into_error()))?;
         file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
         drop(file);
-        std::fs::rename(&self.tmp, &self.target).map_err(|e| Error::io(&self.target, e))?;
-        Ok(())
+        let renamed = std::fs::rename(&self.tmp, &self.target);
+        if renamed.is_err() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+        untrack(&self.tmp);
+        renamed.map_err(|e| Error::io(&self.target, e))
     }
 }
 
@@ -64,6 +104,7 @@ impl Drop for AtomicFile {
     fn drop(&mut self) {
         if self.file.take().is_some() {
             let _ = std::fs::remove_file(&self.tmp);
+            untrack(&self.tmp);
         }
     }
 }
@@ -138,6 +179,7 @@ pub fn fresh_dir_beside(dest: &Path) -> Result<PathBuf> {
     let tmp = parent.join(format!("{prefix}{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    track(&tmp);
     Ok(tmp)
 }
 
@@ -184,6 +226,7 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
         }
         return Err(Error::io(dest, e));
     }
+    untrack(new);
     if had_old {
         std::fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
     }
@@ -193,6 +236,43 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pending_temporaries_are_those_not_yet_in_place() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.bin"), dir.path().join("b.bin"));
+        let mut open = AtomicFile::create(&a).unwrap();
+        open.writer().write_all(b"half").unwrap();
+        let mut done = AtomicFile::create(&b).unwrap();
+        done.writer().write_all(b"whole").unwrap();
+        done.commit().unwrap();
+        let building = fresh_dir_beside(&dir.path().join("report")).unwrap();
+        std::fs::write(building.join("r.json"), "{}").unwrap();
+        let names = || {
+            let mut n: Vec<String> = std::fs::read_dir(dir.path())
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            n.sort();
+            n
+        };
+        let pid = std::process::id();
+        assert_eq!(
+            names(),
+            [
+                format!(".report.tmp-{pid}"),
+                format!("a.bin.tmp-{pid}"),
+                "b.bin".to_string()
+            ]
+        );
+        // What a stage stopped by a signal does: the committed file stays, the rest goes
+        // (here only under this test's folder: tests of other files run beside it).
+        remove_pending_where(|p| p.starts_with(dir.path()));
+        assert_eq!(names(), ["b.bin"]);
+        assert_eq!(std::fs::read(&b).unwrap(), b"whole");
+        drop(open);
+        assert_eq!(names(), ["b.bin"]);
+    }
 
     #[test]
     fn fresh_dirs_sit_beside_their_destination_and_formats_are_recognised() {

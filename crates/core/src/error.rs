@@ -5,11 +5,12 @@ use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
+    /// The reason is part of the message and not a `source`, so that a printer of error
+    /// chains (`{:#}`) says it once.
+    #[error("{path}: {reason}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        reason: std::io::Error,
     },
     /// The file exists but its content is wrong (truncated, corrupt, inconsistent).
     #[error("{path}{}: {message}", frame_suffix(*.frame))]
@@ -36,6 +37,9 @@ pub enum Error {
     /// A request that does not fit the data (unknown sequence, frame out of range, ...).
     #[error("{0}")]
     Usage(String),
+    /// Stopped by a signal at a point the work can resume from (the message says how).
+    #[error("{0}")]
+    Stopped(String),
 }
 
 fn frame_suffix(frame: Option<u64>) -> String {
@@ -52,7 +56,7 @@ impl Error {
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.as_ref().to_path_buf(),
-            source,
+            reason: source,
         }
     }
 
@@ -84,10 +88,10 @@ impl Error {
                 frame: Some(frame),
                 message,
             },
-            Error::Io { path, source } => Error::Invalid {
+            Error::Io { path, reason } => Error::Invalid {
                 path,
                 frame: Some(frame),
-                message: source.to_string(),
+                message: reason.to_string(),
             },
             other => other,
         }
@@ -102,4 +106,23 @@ pub fn read_file(path: &Path) -> Result<Vec<u8>> {
 /// `std::fs::read_to_string` with the path in the error.
 pub fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_io_error_names_the_file_and_its_reason_once_in_a_chain() {
+        let e = read_file(Path::new("/no/such/dir/frames.mcap")).unwrap_err();
+        // What `{:#}` of an error chain prints: each link's message.
+        let mut chain = e.to_string();
+        let mut link: Option<&dyn std::error::Error> = std::error::Error::source(&e);
+        while let Some(l) = link {
+            chain += &format!(": {l}");
+            link = l.source();
+        }
+        assert!(chain.starts_with("/no/such/dir/frames.mcap: "), "{chain}");
+        assert_eq!(chain.matches("os error 2").count(), 1, "{chain}");
+    }
 }

@@ -49,13 +49,20 @@ fn run(a: Args) -> anyhow::Result<()> {
         )));
     }
     let ckpt = load_checkpoint::<CpuBackend>(&a.run, &a.weights, &Default::default())?;
-    // The keys always fit the release's class; a setting it lacks is said, and recorded.
-    let differences = ckpt.config.train.model.release_differences();
+    // A setting the release's class lacks is said, and recorded.
+    let model = &ckpt.config.train.model;
+    let differences = model.release_differences();
+    let loads = if model.release_has_keys() {
+        "loads these weights, but"
+    } else {
+        "cannot load these weights strict"
+    };
     for d in &differences {
-        eprintln!("liploc-export: note: the release's PyTorch class loads these weights, but: {d}");
+        eprintln!("liploc-export: note: the release's PyTorch class {loads}: {d}");
     }
     let provenance = serde_json::json!({
         "release_differences": differences,
+        "release_has_keys": model.release_has_keys(),
         "format": FORMAT,
         "tool": "liploc-export",
         "tool_version": env!("CARGO_PKG_VERSION"),

@@ -1,5 +1,7 @@
-//! kill -9 at seeded random moments, then: the output is absent or whole, the rerun
-//! completes, and it equals an uninterrupted run.
+//! kill -9 (or SIGTERM, as a scheduler's preemption) at seeded random moments, then: the
+//! output is absent or whole, the rerun completes, and it equals an uninterrupted run.
+//! After SIGTERM also: the stage exited with its documented code (143, the trainer 75)
+//! and left no temporary files.
 
 use crate::pipeline::{Pipeline, StageRun};
 use anyhow::{bail, Context, Result};
@@ -8,9 +10,23 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+/// How a stage is stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Signal {
+    /// SIGKILL: no chance to clean up.
+    #[default]
+    Kill,
+    /// SIGTERM: a clean stop (a scheduler's preemption).
+    Term,
+}
+
+/// The exit code of a stage stopped by SIGTERM: 128 + 15, the trainer 75 (resumable).
+const TERM_EXIT: i32 = 143;
+
 /// What the kills of one stage showed.
 #[derive(Debug, Clone, Default)]
 pub struct KillOutcome {
+    pub signal: Signal,
     pub stage: String,
     pub output: String,
     /// Kills tried, and how many of them landed while the process ran.
@@ -22,6 +38,8 @@ pub struct KillOutcome {
     /// Temporary files the killed processes left beside the output (ignored by reruns).
     pub leftover_temporaries: usize,
     pub reference_seconds: f64,
+    /// The longest time from SIGTERM to the process's exit.
+    pub max_stop_seconds: f64,
 }
 
 /// Every file under `root` (or `root` itself), by relative path.
@@ -193,6 +211,24 @@ fn without_timing(mut files: BTreeMap<String, Vec<u8>>) -> Result<BTreeMap<Strin
     Ok(files)
 }
 
+/// After SIGTERM: the documented exit code (a stage that had already finished exits 0),
+/// and no temporary files left behind.
+fn stopped_cleanly(s: &StageRun, code: Option<i32>, new_temporaries: usize) -> Result<()> {
+    let expected: &[i32] = if s.stage == "train" {
+        // 143 when the signal came before the training loop (reading the frames).
+        &[liploc_cli::stop::PREEMPTED_EXIT, TERM_EXIT, 0]
+    } else {
+        &[TERM_EXIT, 0]
+    };
+    if !code.is_some_and(|c| expected.contains(&c)) {
+        bail!("SIGTERM: exit {code:?}, expected one of {expected:?}");
+    }
+    if new_temporaries > 0 {
+        bail!("SIGTERM left {new_temporaries} temporary files");
+    }
+    Ok(())
+}
+
 /// Per-epoch (train loss, validation loss) of a run directory.
 fn losses(run: &Path) -> Result<Vec<(f64, f64)>> {
     let text = std::fs::read_to_string(run.join("metrics.jsonl"))?;
@@ -267,7 +303,13 @@ fn compare(s: &StageRun, reference: &Path) -> Result<()> {
 }
 
 /// Kill `s` `kills` times; its output exists (whole) afterwards, as for the next stage.
-pub fn kill_stage(p: &Pipeline, s: &StageRun, kills: usize, seed: u64) -> Result<KillOutcome> {
+pub fn kill_stage(
+    p: &Pipeline,
+    s: &StageRun,
+    kills: usize,
+    seed: u64,
+    signal: Signal,
+) -> Result<KillOutcome> {
     let reference: PathBuf = s.output.with_extension("reference");
     remove(&s.output);
     remove(&reference);
@@ -284,9 +326,11 @@ pub fn kill_stage(p: &Pipeline, s: &StageRun, kills: usize, seed: u64) -> Result
             .to_string_lossy()
             .into(),
         reference_seconds: t.as_secs_f64(),
+        signal,
         ..KillOutcome::default()
     };
-    let mut rng = Rng::from_parts(&[seed, s.output.to_string_lossy().len() as u64]);
+    let salt = u64::from(signal == Signal::Term);
+    let mut rng = Rng::from_parts(&[seed, s.output.to_string_lossy().len() as u64, salt]);
     let parent = s.output.parent().unwrap_or(Path::new(".")).to_path_buf();
     let before = temporaries(&parent);
     for k in 0..kills {
@@ -306,6 +350,12 @@ pub fn kill_stage(p: &Pipeline, s: &StageRun, kills: usize, seed: u64) -> Result
         // Odd kills of the trainer wait for a state directory being written.
         let on_state = s.stage == "train" && k % 2 == 1;
         let delay = t.mul_f64(rng.range(0.02, 0.98));
+        // SIGTERM before the handlers are installed (the first microseconds) would be
+        // the default action, a kill; the harness measures the handled stop.
+        let delay = match signal {
+            Signal::Term => delay.max(Duration::from_millis(20)),
+            Signal::Kill => delay,
+        };
         loop {
             if child.try_wait()?.is_some() {
                 break;
@@ -323,12 +373,32 @@ pub fn kill_stage(p: &Pipeline, s: &StageRun, kills: usize, seed: u64) -> Result
             std::thread::sleep(Duration::from_micros(if on_state { 200 } else { 1000 }));
         }
         outcome.tried += 1;
+        let mut stop = Ok(());
         if child.try_wait()?.is_none() {
-            child.kill()?;
             outcome.landed += 1;
+            match signal {
+                Signal::Kill => {
+                    child.kill()?;
+                    child.wait()?;
+                }
+                Signal::Term => {
+                    let sent = Instant::now();
+                    // SAFETY: kill(2) on our own child's pid, which has not been reaped.
+                    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+                    let status = child.wait()?;
+                    outcome.max_stop_seconds =
+                        outcome.max_stop_seconds.max(sent.elapsed().as_secs_f64());
+                    stop = stopped_cleanly(
+                        s,
+                        status.code(),
+                        temporaries(&parent).saturating_sub(before),
+                    );
+                }
+            }
         }
         child.wait()?;
-        let result = check_output(p, s)
+        let result = stop
+            .and_then(|_| check_output(p, s))
             .context("after the kill")
             .and_then(|_| rerun(p, s).context("rerun"))
             .and_then(|_| compare(s, &reference));

@@ -37,16 +37,18 @@ fn main() -> Result<()> {
     let a = Args::parse();
     let p = Pipeline::new(&a.bin, &a.work)?;
     let mut outcomes = Vec::new();
-    for s in p.stages() {
-        eprintln!(
-            "liploc-faults: {} kills of {} ({})",
-            a.kills,
-            s.stage,
-            s.output.display()
-        );
-        let o = kills::kill_stage(&p, &s, a.kills, a.seed)?;
-        eprintln!("  {} of {} survived", o.survived, o.tried);
-        outcomes.push(o);
+    for signal in [kills::Signal::Kill, kills::Signal::Term] {
+        for s in p.stages() {
+            eprintln!(
+                "liploc-faults: {} {signal:?} of {} ({})",
+                a.kills,
+                s.stage,
+                s.output.display()
+            );
+            let o = kills::kill_stage(&p, &s, a.kills, a.seed, signal)?;
+            eprintln!("  {} of {} survived", o.survived, o.tried);
+            outcomes.push(o);
+        }
     }
     eprintln!("liploc-faults: bad inputs");
     let cases = bad_inputs::run_all(&p, &a.work.join("bad"))?;

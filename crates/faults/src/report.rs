@@ -29,10 +29,22 @@ pub fn markdown(
          (within 1e-5). Every other kill lets the stage overwrite an earlier output, which \
          must survive whole.\n\n"
     );
-    s += "| stage | output | uninterrupted run | kills tried | landed while running | survived, output identical | leftover temporary files |\n| --- | --- | --- | --- | --- | --- | --- |\n";
+    s += "The same again with SIGTERM (a scheduler's preemption), which every stage handles: it \
+          must also exit with its documented code (143, as the default action; the trainer 75 \
+          after finishing its current step, its last complete epoch on disk) and leave no \
+          temporary file; the last column gives the longest time from the signal to the exit.\n\n";
+    s += "| signal | stage | output | uninterrupted run | kills tried | landed while running | survived, output identical | leftover temporary files | longest stop |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     for k in kills {
+        let stop = match k.signal {
+            crate::kills::Signal::Term => format!("{:.2} s", k.max_stop_seconds),
+            crate::kills::Signal::Kill => "-".into(),
+        };
         s += &format!(
-            "| {} | `{}` | {:.2} s | {} | {} | {} | {} |\n",
+            "| {} | {} | `{}` | {:.2} s | {} | {} | {} | {} | {stop} |\n",
+            match k.signal {
+                crate::kills::Signal::Kill => "SIGKILL",
+                crate::kills::Signal::Term => "SIGTERM",
+            },
             k.stage,
             k.output,
             k.reference_seconds,

@@ -72,9 +72,18 @@ fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
         );
     }
     let mut outcomes = Vec::new();
-    for s in p.stages() {
-        outcomes.push(kills::kill_stage(&p, &s, 2, 7).unwrap());
+    for signal in [kills::Signal::Kill, kills::Signal::Term] {
+        for s in p.stages() {
+            outcomes.push(kills::kill_stage(&p, &s, 2, 7, signal).unwrap());
+        }
     }
+    // SIGTERM landed on the trainer while it trained at least once: it stopped between
+    // steps (exit 75, checked per kill) rather than being killed.
+    let term_train = outcomes
+        .iter()
+        .find(|o| o.signal == kills::Signal::Term && o.stage == "train")
+        .unwrap();
+    assert!(term_train.landed > 0, "{term_train:?}");
     let cases = bad_inputs::run_all(&p, &work.path().join("bad")).unwrap();
     assert!(cases.len() >= 30, "{} cases", cases.len());
     let md = report::markdown(

@@ -121,6 +121,9 @@ pub enum Pooling {
     Average,
     /// Generalised mean with a fixed exponent.
     Gem { p: f32 },
+    /// NetVLAD with this many learned clusters (see [`crate::netvlad`]): a vector
+    /// `clusters` times the feature width.
+    Netvlad { clusters: usize },
 }
 
 impl Pooling {
@@ -198,9 +201,22 @@ impl ModelConfig {
         })
     }
 
+    /// Width of one encoder's pooled feature (the CLS token's for a ViT).
+    pub fn pooled_dim(&self) -> usize {
+        match self.pooling {
+            Pooling::Netvlad { clusters } => self.backbone.feature_dim() * clusters,
+            Pooling::Average | Pooling::Gem { .. } => self.backbone.feature_dim(),
+        }
+    }
+
     pub fn head_input_dim(&self) -> usize {
-        self.encoder_fc
-            .unwrap_or_else(|| self.backbone.feature_dim())
+        self.encoder_fc.unwrap_or_else(|| self.pooled_dim())
+    }
+
+    /// Whether the release's PyTorch class has every key of these weights (a strict load
+    /// succeeds): not with a head of liploc's own.
+    pub fn release_has_keys(&self) -> bool {
+        !matches!(self.pooling, Pooling::Netvlad { .. })
     }
 
     /// What the release's PyTorch class would compute differently with these weights
@@ -212,6 +228,12 @@ impl ModelConfig {
                 "GeM pooling (p = {p}): the release's class average-pools, so its embeddings differ"
             ));
         }
+        if let Pooling::Netvlad { clusters } = self.pooling {
+            d.push(format!(
+                "NetVLAD pooling ({clusters} clusters): the release's class has no encoder_*.vlad.* keys and a \
+                 head of another width, so a strict load fails"
+            ));
+        }
         d
     }
 
@@ -220,9 +242,15 @@ impl ModelConfig {
             Pooling::Gem { p } if !(p.is_finite() && p >= 1.0) => {
                 return Err(format!("GeM exponent {p} must be a finite number >= 1"));
             }
-            Pooling::Gem { .. } if !matches!(self.backbone, Backbone::Resnet(_)) => {
+            Pooling::Netvlad { clusters: 0 } => {
+                return Err("NetVLAD needs at least one cluster".into());
+            }
+            Pooling::Gem { .. } | Pooling::Netvlad { .. }
+                if !matches!(self.backbone, Backbone::Resnet(_)) =>
+            {
                 return Err(
-                    "GeM pooling applies to ResNet backbones (a ViT uses its class token)".into(),
+                    "GeM and NetVLAD pooling apply to ResNet backbones (a ViT uses its class token)"
+                        .into(),
                 );
             }
             _ => {}

@@ -10,6 +10,7 @@ pub mod device;
 pub mod fused;
 pub mod loss;
 pub mod model;
+pub mod netvlad;
 pub mod pool;
 pub mod resnet;
 pub mod transforms;

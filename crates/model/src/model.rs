@@ -4,6 +4,7 @@
 //! Field names equal the release's `state_dict` keys (`encoder_camera.model.blocks.0...`).
 
 use crate::config::{Backbone, ModelConfig, Pooling, Temperature};
+use crate::netvlad::NetVlad;
 use crate::resnet::ResNet;
 use crate::vit::Vit;
 use burn::module::{Module, Param};
@@ -18,6 +19,8 @@ pub struct ImageEncoder<B: Backend> {
     pub model_vit: Option<Vit<B>>,
     pub model_resnet: Option<ResNet<B>>,
     pub fc: Option<Linear<B>>,
+    /// NetVLAD's clusters, with `Pooling::Netvlad`.
+    pub vlad: Option<NetVlad<B>>,
     /// How the ResNet's feature map is pooled (configuration, not a weight).
     #[module(skip)]
     pooling: Pooling,
@@ -53,7 +56,13 @@ impl<B: Backend> ImageEncoder<B> {
             model_resnet,
             fc: cfg
                 .encoder_fc
-                .map(|out| LinearConfig::new(cfg.backbone.feature_dim(), out).init(device)),
+                .map(|out| LinearConfig::new(cfg.pooled_dim(), out).init(device)),
+            vlad: match cfg.pooling {
+                Pooling::Netvlad { clusters } => {
+                    Some(NetVlad::new(cfg.backbone.feature_dim(), clusters, device))
+                }
+                Pooling::Average | Pooling::Gem { .. } => None,
+            },
             pooling: cfg.pooling,
         }
     }
@@ -61,7 +70,10 @@ impl<B: Backend> ImageEncoder<B> {
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
         let features = match (&self.model_vit, &self.model_resnet) {
             (Some(v), _) => v.forward(x),
-            (_, Some(r)) => crate::pool::global_pool(r.features(x), self.pooling),
+            (_, Some(r)) => match &self.vlad {
+                Some(vlad) => vlad.forward(r.features(x)),
+                None => crate::pool::global_pool(r.features(x), self.pooling),
+            },
             _ => unreachable!("an encoder has a backbone"),
         };
         match &self.fc {

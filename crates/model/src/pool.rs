@@ -23,6 +23,7 @@ pub fn global_pool<B: Backend>(x: Tensor<B, 4>, pooling: Pooling) -> Tensor<B, 2
             .mean_dim(2)
             .powf_scalar(1.0 / p)
             .reshape([b, c]),
+        Pooling::Netvlad { .. } => unreachable!("NetVLAD pools through its module"),
     }
 }
 

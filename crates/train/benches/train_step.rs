@@ -27,19 +27,24 @@ fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps:
         if !fused && !unfused {
             continue;
         }
-        liploc_model::fused::set_enabled(fused);
-        let label = if fused { "cpu" } else { "burn" };
-        bench_on::<CpuTrainBackend>(
-            label,
-            arch,
-            camera,
-            lidar,
-            batch,
-            steps,
-            &Default::default(),
-        );
+        let run = || {
+            let label = if fused { "cpu" } else { "burn" };
+            bench_on::<CpuTrainBackend>(
+                label,
+                arch,
+                camera,
+                lidar,
+                batch,
+                steps,
+                &Default::default(),
+            )
+        };
+        if fused {
+            run()
+        } else {
+            liploc_model::fused::with_burn_modules(run)
+        }
     }
-    liploc_model::fused::set_enabled(true);
 }
 
 fn bench_on<B: AutodiffBackend>(

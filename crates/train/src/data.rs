@@ -272,11 +272,43 @@ pub fn negative_for(set: &FrameSet, i: usize, key: &[u64]) -> usize {
 /// last partial batch is dropped, as contrastive batches need N > 1).
 pub fn epoch_batches(n: usize, batch: usize, seed: u64, epoch: usize) -> Vec<Vec<usize>> {
     let mut order: Vec<usize> = (0..n).collect();
-    let mut rng = Rng::from_parts(&[seed, epoch as u64, 0x0de2]);
-    for i in (1..n).rev() {
-        order.swap(i, rng.below(i + 1));
-    }
+    shuffle(
+        &mut order,
+        &mut Rng::from_parts(&[seed, epoch as u64, 0x0de2]),
+    );
     order.chunks_exact(batch).map(|c| c.to_vec()).collect()
+}
+
+/// The epoch's order with each batch drawn from `drives` files (`file_of` gives each
+/// sample's file): every file's samples are shuffled and cut into groups of
+/// `batch / drives`, the groups are shuffled, and each run of `drives` groups is a batch.
+/// The negatives of a frame are then mostly other places of its own drive, the hard ones
+/// a map of that drive holds. A file's leftover samples (fewer than a group) and leftover
+/// groups wait for another epoch's cut.
+pub fn epoch_batches_by_drive(
+    file_of: &[usize],
+    batch: usize,
+    drives: usize,
+    seed: u64,
+    epoch: usize,
+) -> Vec<Vec<usize>> {
+    let group = batch / drives;
+    let files = file_of.iter().max().map_or(0, |m| m + 1);
+    let mut rng = Rng::from_parts(&[seed, epoch as u64, 0xd71e]);
+    let mut groups = Vec::new();
+    for f in 0..files {
+        let mut members: Vec<usize> = (0..file_of.len()).filter(|&i| file_of[i] == f).collect();
+        shuffle(&mut members, &mut rng);
+        groups.extend(members.chunks_exact(group).map(|c| c.to_vec()));
+    }
+    shuffle(&mut groups, &mut rng);
+    groups.chunks_exact(drives).map(|g| g.concat()).collect()
+}
+
+fn shuffle<T>(items: &mut [T], rng: &mut Rng) {
+    for i in (1..items.len()).rev() {
+        items.swap(i, rng.below(i + 1));
+    }
 }
 
 /// Batches built by `workers` threads, delivered in order through a queue of `prefetch`.
@@ -354,7 +386,32 @@ pub fn release_split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usi
 
 #[cfg(test)]
 mod tests {
-    use super::mask_of_places;
+    use super::{epoch_batches_by_drive, mask_of_places};
+
+    #[test]
+    fn batches_by_drive_hold_equal_groups_of_single_files() {
+        // Three files of 10, 7 and 5 samples, interleaved; batches of 6 from 2 files.
+        let by_file = |i: usize| match i {
+            0..=9 => 0,
+            10..=16 => 1,
+            _ => 2,
+        };
+        let file_of: Vec<usize> = (0..22).map(|i| by_file(i * 5 % 22)).collect();
+        let batches = epoch_batches_by_drive(&file_of, 6, 2, 7, 0);
+        // Groups of 3: 3 + 2 + 1 of the three files, paired into 3 batches.
+        assert_eq!(batches.len(), 3);
+        let mut seen = std::collections::HashSet::new();
+        for b in &batches {
+            assert_eq!(b.len(), 6);
+            for g in b.chunks(3) {
+                assert!(g.iter().all(|&i| file_of[i] == file_of[g[0]]), "{b:?}");
+            }
+            assert!(b.iter().all(|&i| seen.insert(i)), "a sample twice: {b:?}");
+        }
+        // Another epoch, another cut; the same epoch, the same one.
+        assert_ne!(batches, epoch_batches_by_drive(&file_of, 6, 2, 7, 1));
+        assert_eq!(batches, epoch_batches_by_drive(&file_of, 6, 2, 7, 0));
+    }
 
     #[test]
     fn positives_are_near_frames_of_one_file() {

@@ -41,7 +41,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use data::{epoch_batches, prefetch, release_split, BatchSpec, FrameSet};
+use data::{epoch_batches, epoch_batches_by_drive, prefetch, release_split, BatchSpec, FrameSet};
 use validate::{validate, Validation};
 
 /// The training loop, writing the run directory `out` (see [`Start`] for what may already
@@ -76,10 +76,16 @@ pub fn train<B: AutodiffBackend>(
     let best = Criterion::for_run(&val_set, data);
 
     for epoch in state.epoch..cfg.epochs {
+        if obs.should_stop() {
+            return Err(stopped(out, epoch));
+        }
         let started = Instant::now();
         let lrs = state.plateau.learning_rates(cfg);
-        let (m, train_loss, pairs) =
-            train_epoch(model, &mut opt, cfg, &train_set, epoch, lrs, device, obs)?;
+        let Some((m, train_loss, pairs)) =
+            train_epoch(model, &mut opt, cfg, &train_set, epoch, lrs, device, obs)?
+        else {
+            return Err(stopped(out, epoch));
+        };
         model = m;
         let train_secs = started.elapsed().as_secs_f64();
 
@@ -151,6 +157,20 @@ pub fn train<B: AutodiffBackend>(
     Ok(state.history)
 }
 
+/// A run stopped by a signal during `epoch`: what is on disk, and how to go on.
+fn stopped(out: &Path, epoch: usize) -> Error {
+    let kept = if epoch == 0 {
+        "no epoch was complete, so nothing is kept; start it again".to_string()
+    } else {
+        format!(
+            "its state after epoch {} is on disk; continue with --resume {}",
+            epoch - 1,
+            out.display()
+        )
+    };
+    Error::Stopped(format!("stopped by a signal during epoch {epoch}: {kept}"))
+}
+
 /// The training and validation frame sets: held-out files, or the release's random split
 /// of the training frames.
 fn open_sets(cfg: &TrainConfig, data: &TrainData) -> Result<(Arc<FrameSet>, Arc<FrameSet>)> {
@@ -209,7 +229,8 @@ fn begin<B: AutodiffBackend>(
     Ok((model, opt, ResumeState::new()))
 }
 
-/// One pass over the training batches; returns the model, the mean loss and the pairs seen.
+/// One pass over the training batches; returns the model, the mean loss and the pairs
+/// seen, or `None` when the observer asked to stop (the epoch abandoned).
 #[allow(clippy::too_many_arguments)]
 fn train_epoch<B: AutodiffBackend>(
     mut model: LipLoc<B>,
@@ -220,7 +241,7 @@ fn train_epoch<B: AutodiffBackend>(
     lrs: [f64; 3],
     device: &B::Device,
     obs: &mut dyn Observer,
-) -> Result<(LipLoc<B>, f64, usize)> {
+) -> Result<Option<(LipLoc<B>, f64, usize)>> {
     let started = Instant::now();
     // Dropout and every other random draw of this epoch depend on (seed, epoch) only, so a
     // resumed run repeats an uninterrupted one.
@@ -228,7 +249,13 @@ fn train_epoch<B: AutodiffBackend>(
         device,
         liploc_core::rng::hash(&[cfg.seed, epoch as u64, 0xe90c]),
     );
-    let mut batches = epoch_batches(train_set.len(), cfg.batch_size, cfg.seed, epoch);
+    let mut batches = match cfg.batch_drives {
+        None => epoch_batches(train_set.len(), cfg.batch_size, cfg.seed, epoch),
+        Some(k) => {
+            let file_of: Vec<usize> = train_set.samples.iter().map(|s| s.file).collect();
+            epoch_batches_by_drive(&file_of, cfg.batch_size, k, cfg.seed, epoch)
+        }
+    };
     if let Some(max) = cfg.max_steps_per_epoch {
         batches.truncate(max);
     }
@@ -257,8 +284,11 @@ fn train_epoch<B: AutodiffBackend>(
         steps += 1;
         pairs += batch.n;
         obs.step(value, pairs as f64 / started.elapsed().as_secs_f64());
+        if obs.should_stop() {
+            return Ok(None);
+        }
     }
-    Ok((model, loss_sum / steps.max(1) as f64, pairs))
+    Ok(Some((model, loss_sum / steps.max(1) as f64, pairs)))
 }
 
 /// Which validation metric picks the best weights: recall@1 at 20 m on held-out files

@@ -13,6 +13,11 @@ pub trait Observer {
     fn step(&mut self, _loss: f64, _pairs_per_s: f64) {}
     fn epoch_end(&mut self, _m: &EpochMetrics) {}
     fn warn(&mut self, _message: &str) {}
+    /// Whether to stop after the current step (a scheduler's SIGTERM): the run keeps its
+    /// last complete epoch on disk and [`crate::train`] returns `Error::Stopped`.
+    fn should_stop(&mut self) -> bool {
+        false
+    }
 }
 
 /// An observer that ignores everything (tests, benchmarks).

@@ -92,18 +92,26 @@ struct Args {
     /// LiDAR augmentation: azimuth roll (px), range jitter, point dropout, e.g. 8,0.01,0.05
     #[arg(long, value_name = "ROLL,JITTER,DROPOUT")]
     lidar_augment: Option<String>,
-    /// Pooling of ResNet features: average (timm, the release) or gem (generalised mean,
-    /// exponent --gem-p) [default: average].
+    /// Pooling of ResNet features: average (timm, the release), gem (generalised mean,
+    /// exponent --gem-p) or netvlad (--vlad-clusters learned clusters; a head the
+    /// release's class cannot load) [default: average].
     #[arg(long, value_enum)]
     pooling: Option<PoolingArg>,
     /// GeM's exponent (>= 1) with --pooling gem.
     #[arg(long, default_value_t = 3.0, requires = "pooling")]
     gem_p: f32,
+    /// NetVLAD's number of clusters with --pooling netvlad.
+    #[arg(long, default_value_t = 8, requires = "pooling")]
+    vlad_clusters: usize,
     /// Multi-positive InfoNCE: frames of one frames file within this many metres of each
     /// other in a batch are positives of each other rather than negatives (near duplicates
     /// of one place); needs poses and the infonce loss.
     #[arg(long, value_name = "METRES")]
     positive_radius: Option<f64>,
+    /// Batch composition: each batch holds batch/K frames of each of K frames files (hard
+    /// negatives from other places of one drive) [default: a random draw over all files].
+    #[arg(long, value_name = "K")]
+    batch_drives: Option<usize>,
     /// Initial weights of the camera encoder (timm checkpoint, .safetensors or .pth).
     #[arg(long, value_name = "FILE")]
     init_camera: Option<PathBuf>,
@@ -149,6 +157,8 @@ enum PoolingArg {
     Average,
     /// Generalised mean (GeM) with exponent --gem-p.
     Gem,
+    /// NetVLAD with --vlad-clusters clusters.
+    Netvlad,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -226,6 +236,9 @@ impl Observer for Progress {
     }
     fn warn(&mut self, message: &str) {
         self.bar.suspend(|| eprintln!("warning: {message}"));
+    }
+    fn should_stop(&mut self) -> bool {
+        liploc_cli::stop::requested()
     }
 }
 
@@ -349,6 +362,14 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
         None => {}
         Some(PoolingArg::Average) => cfg.model.pooling = Pooling::Average,
         Some(PoolingArg::Gem) => cfg.model.pooling = Pooling::Gem { p: a.gem_p },
+        Some(PoolingArg::Netvlad) => {
+            cfg.model.pooling = Pooling::Netvlad {
+                clusters: a.vlad_clusters,
+            }
+        }
+    }
+    if a.batch_drives.is_some() {
+        cfg.batch_drives = a.batch_drives;
     }
     if a.positive_radius.is_some() {
         cfg.positive_radius_m = a.positive_radius;
@@ -428,6 +449,8 @@ fn run(a: Args) -> anyhow::Result<()> {
             cfg.batch_size, cfg.epochs, cfg.lr_camera, cfg.lr_lidar, cfg.lr_head
         );
     }
+    // SIGTERM / SIGINT: finish the current step, keep the last complete epoch, exit 75.
+    liploc_cli::stop::stop_between_steps();
     let started = std::time::Instant::now();
     let history = match a.device {
         Device::Cpu => train::<liploc_model::CpuTrainBackend>(

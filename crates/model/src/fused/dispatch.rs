@@ -6,14 +6,25 @@ use super::cpu::downcast;
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::tensor::backend::Backend;
 use burn::tensor::{DType, Tensor};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::cell::Cell;
 
-static ENABLED: AtomicBool = AtomicBool::new(true);
+thread_local! {
+    /// Set within [`with_burn_modules`] on this thread only.
+    static BURN_MODULES: Cell<bool> = const { Cell::new(false) };
+}
 
-/// Turn the fused kernels off (burn's modules everywhere) or on again: only for the step
-/// benchmark, which times both in one process.
-pub fn set_enabled(on: bool) {
-    ENABLED.store(on, Ordering::Relaxed);
+/// Run `f` with burn's modules in place of the fused kernels for every layer called on
+/// this thread (the step benchmark times both in one process); other threads, and this
+/// one afterwards (also when `f` panics), keep the fused kernels.
+pub fn with_burn_modules<T>(f: impl FnOnce() -> T) -> T {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            BURN_MODULES.with(|b| b.set(self.0));
+        }
+    }
+    let _restore = Restore(BURN_MODULES.with(|b| b.replace(true)));
+    f()
 }
 
 /// A tensor of backend `B`, as the backend it is.
@@ -26,9 +37,9 @@ pub(crate) enum Route<B: Backend, const D: usize> {
     Burn(Tensor<B, D>),
 }
 
-/// The path `x` takes (f32 on a CPU backend, unless the kernels are turned off).
+/// The path `x` takes (f32 on a CPU backend, outside [`with_burn_modules`]).
 pub(crate) fn route<B: Backend, const D: usize>(x: Tensor<B, D>) -> Route<B, D> {
-    if x.dtype() != DType::F32 || !ENABLED.load(Ordering::Relaxed) {
+    if x.dtype() != DType::F32 || BURN_MODULES.with(Cell::get) {
         return Route::Burn(x);
     }
     match downcast::<_, Tensor<Ad, D>>(x) {
@@ -37,5 +48,38 @@ pub(crate) fn route<B: Backend, const D: usize>(x: Tensor<B, D>) -> Route<B, D> 
             Ok(t) => Route::Infer(t),
             Err(x) => Route::Burn(x),
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn path_of<B: Backend>(x: Tensor<B, 1>) -> &'static str {
+        match route(x) {
+            Route::Train(_) => "train",
+            Route::Infer(_) => "infer",
+            Route::Burn(_) => "burn",
+        }
+    }
+
+    #[test]
+    fn burn_modules_hold_within_the_closure_on_its_thread_only() {
+        let x = || Tensor::<Ad, 1>::from_floats([1.0, 2.0], &Default::default());
+        let y = || Tensor::<CpuBackend, 1>::from_floats([1.0], &Default::default());
+        assert_eq!(path_of(x()), "train");
+        assert_eq!(path_of(y()), "infer");
+        with_burn_modules(|| {
+            assert_eq!(path_of(x()), "burn");
+            assert_eq!(path_of(y()), "burn");
+            // Another thread keeps the fused kernels.
+            std::thread::spawn(move || assert_eq!(path_of(x()), "train"))
+                .join()
+                .unwrap();
+        });
+        assert_eq!(path_of(x()), "train");
+        // A panic inside still restores the kernels.
+        let _ = std::panic::catch_unwind(|| with_burn_modules(|| panic!("inside")));
+        assert_eq!(path_of(x()), "train");
     }
 }

@@ -27,7 +27,7 @@ mod reduce;
 pub use attention::attention;
 pub use batch_norm::{batch_norm, batch_norm_add_relu, batch_norm_relu};
 pub use conv::conv2d;
-pub use dispatch::set_enabled;
+pub use dispatch::with_burn_modules;
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
