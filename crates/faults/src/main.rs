@@ -19,7 +19,7 @@ struct Args {
     /// Scratch folder (the small pipeline and the broken inputs).
     #[arg(long, value_name = "DIR")]
     work: PathBuf,
-    /// Kills per stage run.
+    /// Kills per stage run and signal (SIGKILL, then SIGTERM).
     #[arg(long, default_value_t = 20)]
     kills: usize,
     /// Seed of the kill moments.
