@@ -243,7 +243,14 @@ mod tests {
         c.workers = 0;
         assert!(c.check().unwrap_err().contains("workers"));
         // Batches by drive: K must cut the batch (32) into equal groups of at least 2.
-        for (k, fits) in [(1, true), (4, true), (16, true), (0, false), (3, false), (32, false)] {
+        for (k, fits) in [
+            (1, true),
+            (4, true),
+            (16, true),
+            (0, false),
+            (3, false),
+            (32, false),
+        ] {
             let mut c = ok.clone();
             c.batch_drives = Some(k);
             assert_eq!(c.check().is_ok(), fits, "batch_drives {k}");

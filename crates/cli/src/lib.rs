@@ -362,7 +362,10 @@ mod tests {
         let io: anyhow::Error = liploc_core::Error::invalid("a.mcap", "truncated").into();
         assert_eq!(exit_code(&io), 1);
         let stopped: anyhow::Error = liploc_core::Error::Stopped("epoch 3".into()).into();
-        assert_eq!(exit_code(&stopped.context("training")), stop::PREEMPTED_EXIT);
+        assert_eq!(
+            exit_code(&stopped.context("training")),
+            stop::PREEMPTED_EXIT
+        );
     }
 
     #[derive(Parser)]

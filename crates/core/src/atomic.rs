@@ -183,6 +183,22 @@ pub fn fresh_dir_beside(dest: &Path) -> Result<PathBuf> {
     Ok(tmp)
 }
 
+/// Build a directory output whole: `build` fills a fresh directory beside `dest`
+/// ([`fresh_dir_beside`]), which then replaces `dest` ([`replace_dir`]). On an error from
+/// either, `dest` is as it was and the fresh directory is gone.
+pub fn write_dir<T, E: From<Error>>(
+    dest: &Path,
+    build: impl FnOnce(&Path) -> std::result::Result<T, E>,
+) -> std::result::Result<T, E> {
+    let tmp = fresh_dir_beside(dest)?;
+    let done = build(&tmp).and_then(|v| replace_dir(&tmp, dest).map(|_| v).map_err(E::from));
+    if done.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+        untrack(&tmp);
+    }
+    done
+}
+
 /// Whether `dir` is a directory whose `record` (a JSON file) names a `format` of the
 /// family `format_name` (`name/N`): a previous output of that stage, which it may replace.
 pub fn holds_format(dir: &Path, record: &str, format_name: &str) -> bool {
@@ -236,6 +252,36 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn write_dir_replaces_whole_or_leaves_the_old_output() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("report");
+        let put = |text: &'static str| {
+            move |d: &Path| -> Result<usize> {
+                std::fs::write(d.join("r.json"), text).map_err(|e| Error::io(d, e))?;
+                Ok(text.len())
+            }
+        };
+        assert_eq!(write_dir(&dest, put("first")).unwrap(), 5);
+        assert_eq!(write_dir(&dest, put("second")).unwrap(), 6);
+        // A build that fails half way: the old output stays, nothing else is left.
+        let failed = write_dir(&dest, |d: &Path| -> Result<()> {
+            std::fs::write(d.join("r.json"), "half").unwrap();
+            Err(Error::Usage("stopped".into()))
+        });
+        assert!(failed.is_err());
+        assert_eq!(
+            std::fs::read_to_string(dest.join("r.json")).unwrap(),
+            "second"
+        );
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(names, ["report"]);
+    }
 
     #[test]
     fn pending_temporaries_are_those_not_yet_in_place() {

@@ -387,9 +387,9 @@ fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
         .collect(),
         tool_version: env!("CARGO_PKG_VERSION").into(),
     };
-    // Write into a temporary directory, then rename it into place whole.
-    let tmp = liploc_core::atomic::fresh_dir_beside(&p.out)?;
-    let result = (|| -> anyhow::Result<()> {
+    // Built in a fresh directory, then swapped in whole: at every instant one complete
+    // report is at --out.
+    liploc_core::atomic::write_dir(&p.out, |tmp| -> anyhow::Result<()> {
         write_atomic(
             &tmp.join("report.json"),
             serde_json::to_string_pretty(&report)?.as_bytes(),
@@ -418,17 +418,8 @@ fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
             false,
         );
         write_atomic(&tmp.join("recall.svg"), svg.as_bytes())?;
-        strip(&a, &q, &d, &topk, &report, &tmp)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
-    // Swap whole directories: at every instant one complete report is at --out.
-    if let Err(e) = liploc_core::atomic::replace_dir(&tmp, &p.out) {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(anyhow::Error::new(e).context("moving the report into place"));
-    }
+        strip(&a, &q, &d, &topk, &report, tmp)
+    })?;
     let r = |i: usize| recall.recall.get(i).copied().unwrap_or(f64::NAN);
     Ok(format!(
         "wrote {}: {} {} R@1 {:.3} R@5 {:.3} R@20 {:.3} (chance R@1 {:.3}) over {} queries ({} without pose skipped), {} m, {}",

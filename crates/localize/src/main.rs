@@ -192,16 +192,9 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     });
 
     // Everything goes into a fresh directory beside --out, moved into place whole.
-    let tmp = liploc_core::atomic::fresh_dir_beside(&a.out)?;
-    let written = write_outputs(&tmp, &map, &queries, &results, record)
-        .and_then(|s| liploc_core::atomic::replace_dir(&tmp, &a.out).map(|_| s));
-    let summary = match written {
-        Ok(s) => s,
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e.into());
-        }
-    };
+    let summary = liploc_core::atomic::write_dir(&a.out, |tmp| {
+        write_outputs(tmp, &map, &queries, &results, record)
+    })?;
     if !a.quiet.quiet {
         let truth = match summary.median_error_m {
             Some(m) => format!(
