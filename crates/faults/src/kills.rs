@@ -377,10 +377,7 @@ pub fn kill_stage(
         if child.try_wait()?.is_none() {
             outcome.landed += 1;
             match signal {
-                Signal::Kill => {
-                    child.kill()?;
-                    child.wait()?;
-                }
+                Signal::Kill => child.kill()?,
                 Signal::Term => {
                     let sent = Instant::now();
                     // SAFETY: kill(2) on our own child's pid, which has not been reaped.

@@ -15,7 +15,8 @@ use burn::tensor::activation::softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Distribution, Tensor};
 
-/// The normalisations' floor on a norm (an all-zero residual stays zero).
+/// Intra-normalisation's floor on a norm (an all-zero residual stays zero), as
+/// [`crate::model::l2_normalize`]'s.
 const NORM_EPS: f32 = 1e-12;
 
 #[derive(Module, Debug)]
@@ -53,15 +54,7 @@ impl<B: Backend> NetVlad<B> {
         let mass = a.sum_dim(1).reshape([b, k, 1]);
         let centres = self.centroids.val().reshape([1, k, c]);
         let v = weighted - centres * mass;
-        let v = normalize_last(v);
-        let v = v.reshape([b, k * c]);
-        let norm = v
-            .clone()
-            .powf_scalar(2.0)
-            .sum_dim(1)
-            .sqrt()
-            .clamp_min(NORM_EPS);
-        v / norm
+        crate::model::l2_normalize(normalize_last(v).reshape([b, k * c]))
     }
 }
 
