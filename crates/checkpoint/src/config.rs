@@ -106,6 +106,10 @@ impl TrainConfig {
         if self.workers == 0 || self.prefetch == 0 {
             return Err("workers and prefetch must be at least 1".into());
         }
+        let m = self.input.mirror;
+        if !(0.0..=1.0).contains(&m) {
+            return Err(format!("mirror probability {m} must be in [0, 1]"));
+        }
         if let Some(k) = self.batch_drives {
             let per_drive = self.batch_size / k.max(1);
             if k == 0 || !self.batch_size.is_multiple_of(k) || per_drive < 2 {
@@ -129,6 +133,47 @@ impl TrainConfig {
             }
         }
         Ok(())
+    }
+}
+
+/// A setting that a resumed run would change, refused by [`TrainConfig::resume_change`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResumeChange {
+    /// Dotted key of the first differing setting, e.g. `model.pooling`.
+    pub key: String,
+    pub was: serde_json::Value,
+    pub now: serde_json::Value,
+}
+
+impl std::fmt::Display for ResumeChange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} would change ({} -> {})",
+            self.key, self.was, self.now
+        )
+    }
+}
+
+impl TrainConfig {
+    /// The resume rule: a resumed run repeats the run it continues, so only `epochs` may
+    /// differ from the `previous` run's settings. The first other difference, if any.
+    pub fn resume_change(&self, previous: &TrainConfig) -> Option<ResumeChange> {
+        let same_epochs = TrainConfig {
+            epochs: previous.epochs,
+            ..self.clone()
+        };
+        if same_epochs == *previous {
+            return None;
+        }
+        let was = serde_json::to_value(previous).expect("a config serialises");
+        let now = serde_json::to_value(&same_epochs).expect("a config serialises");
+        let key = liploc_core::json::differing_key(&was, &now).unwrap_or_else(|| "?".into());
+        Some(ResumeChange {
+            was: liploc_core::json::lookup(&was, &key).clone(),
+            now: liploc_core::json::lookup(&now, &key).clone(),
+            key,
+        })
     }
 }
 
@@ -242,6 +287,9 @@ mod tests {
         let mut c = ok.clone();
         c.workers = 0;
         assert!(c.check().unwrap_err().contains("workers"));
+        let mut c = ok.clone();
+        c.input.mirror = 1.5;
+        assert!(c.check().unwrap_err().contains("mirror probability 1.5"));
         // Batches by drive: K must cut the batch (32) into equal groups of at least 2.
         for (k, fits) in [
             (1, true),
@@ -255,5 +303,27 @@ mod tests {
             c.batch_drives = Some(k);
             assert_eq!(c.check().is_ok(), fits, "batch_drives {k}");
         }
+    }
+
+    #[test]
+    fn resume_may_change_the_epochs_only() {
+        let was = TrainConfig::new(
+            ModelConfig::new("resnet_nano").unwrap(),
+            InputConfig::liploc(),
+        );
+        let mut now = was.clone();
+        now.epochs += 10;
+        assert_eq!(now.resume_change(&was), None);
+        now.input.mirror = 0.5;
+        let change = now.resume_change(&was).expect("mirror differs");
+        assert_eq!(change.key, "input.mirror");
+        assert_eq!((change.was, change.now), (0.0.into(), 0.5.into()));
+        let mut now = was.clone();
+        now.model.pooling = liploc_model::Pooling::Gem { p: 3.0 };
+        assert!(now
+            .resume_change(&was)
+            .unwrap()
+            .key
+            .starts_with("model.pooling"));
     }
 }

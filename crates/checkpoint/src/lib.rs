@@ -21,6 +21,6 @@ mod encode;
 mod state;
 mod weights;
 
-pub use config::{CheckpointConfig, EpochMetrics, TrainConfig, CHECKPOINT_FORMAT};
+pub use config::{CheckpointConfig, EpochMetrics, ResumeChange, TrainConfig, CHECKPOINT_FORMAT};
 pub use state::StateDir;
 pub use weights::{load_checkpoint, model_bytes, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};

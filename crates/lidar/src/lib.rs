@@ -305,6 +305,20 @@ mod tests {
     }
 
     #[test]
+    fn default_crop_is_symmetric_about_straight_ahead() {
+        // Training mirrors camera and range image together (transforms::mirror_rows); that
+        // is a mirrored place only if a point and its mirror image (y -> -y) land in
+        // mirrored columns of the crop: c and 299 - c.
+        let p = ProjectionParams::default();
+        for deg in [0.3f32, 7.9, 21.5, 44.1, 59.7] {
+            let (x, y) = (10.0 * deg.to_radians().cos(), 10.0 * deg.to_radians().sin());
+            let (_, c, _) = only_pixel(&project(&[[x, y, 1.0, 0.0]], &p));
+            let (_, m, _) = only_pixel(&project(&[[x, -y, 1.0, 0.0]], &p));
+            assert_eq!(c + m, 299, "yaw {deg} deg: columns {c} and {m}");
+        }
+    }
+
+    #[test]
     fn default_crop_keeps_top_half_of_the_front_third() {
         let p = ProjectionParams::default();
         assert_eq!(p.output_size(), (300, 32));

@@ -110,6 +110,10 @@ pub struct InputConfig {
     /// this setting resized floats).
     #[serde(default)]
     pub lidar_resize: LidarResize,
+    /// Probability that a training pair is mirrored left to right, camera image and range
+    /// image together (see [`mirror_rows`]); 0 in checkpoints from before this setting.
+    #[serde(default)]
+    pub mirror: f32,
 }
 
 /// Resizing of the range image to the LiDAR encoder's input.
@@ -132,6 +136,7 @@ impl InputConfig {
             camera_augment: CameraAugment::NONE,
             lidar_augment: LidarAugment::NONE,
             lidar_resize: LidarResize::ReleaseU8,
+            mirror: 0.0,
         }
     }
     /// liploc's default: the release's pipeline plus the strong camera set, resizing the
@@ -335,6 +340,18 @@ pub fn camera_input(
     x
 }
 
+/// Mirror a planar [c, h, w] image left to right, in place (`x` holds rows of `w`).
+///
+/// Applied to both inputs of a pair, this makes the pair of a mirrored place: the camera's
+/// axis and the centre column of the range-image crop both point straight ahead, so a
+/// point at yaw a seen in column u moves to yaw -a in column w - 1 - u of both images.
+/// The mirrored town is a plausible new one, which trains like more towns.
+pub fn mirror_rows(x: &mut [f32], w: usize) {
+    for row in x.chunks_exact_mut(w) {
+        row.reverse();
+    }
+}
+
 /// Range image -> [3, h, w] model input (rendering replicated to three channels).
 pub fn lidar_input(
     img: &RangeImage,
@@ -399,6 +416,17 @@ pub fn lidar_input(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mirror_reverses_each_row_of_each_channel() {
+        // [2 channels, 2 rows, 3 columns]
+        let mut x: Vec<f32> = (0..12).map(|v| v as f32).collect();
+        mirror_rows(&mut x, 3);
+        let want = [2., 1., 0., 5., 4., 3., 8., 7., 6., 11., 10., 9.];
+        assert_eq!(x, want);
+        mirror_rows(&mut x, 3);
+        assert_eq!(x, (0..12).map(|v| v as f32).collect::<Vec<_>>());
+    }
 
     #[test]
     fn resize_by_hand() {

@@ -144,18 +144,11 @@ pub fn check_resumable(out: &Path, cfg: &TrainConfig) -> Result<()> {
             ));
         }
     }
-    let same_but_epochs = TrainConfig {
-        epochs: cfg.epochs,
-        ..previous.train.clone()
-    };
-    if same_but_epochs == *cfg {
-        return Ok(());
+    match cfg.resume_change(&previous.train) {
+        None => Ok(()),
+        Some(change) => Err(Error::Usage(format!(
+            "{} was trained with another configuration ({change}); resume with the same settings",
+            out.display()
+        ))),
     }
-    let a = serde_json::to_value(&previous.train).expect("a config serialises");
-    let b = serde_json::to_value(cfg).expect("a config serialises");
-    Err(Error::Usage(format!(
-        "{} was trained with another configuration ({} differs); resume with the same settings",
-        out.display(),
-        differing_key(&a, &b).unwrap_or_else(|| "?".into())
-    )))
 }

@@ -6,7 +6,7 @@
 use liploc_core::frames::{Frame, FramesReader};
 use liploc_core::rng::{hash, Rng};
 use liploc_core::{Error, Result};
-use liploc_model::transforms::{camera_input, lidar_input, InputConfig};
+use liploc_model::transforms::{camera_input, lidar_input, mirror_rows, InputConfig};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::mpsc::{sync_channel, Receiver};
@@ -161,15 +161,15 @@ pub fn make_batch(
         // Augmentation randomness depends on (seed, epoch, batch, slot) only.
         let mut rng = Rng::from_parts(&[spec.seed, spec.epoch as u64, batch_no as u64, k as u64]);
         let r = spec.augment.then_some(&mut rng);
-        b.camera.extend(camera_input(
-            &frame.camera,
-            spec.camera_size,
-            &spec.input,
-            r,
-        ));
+        let mut camera = camera_input(&frame.camera, spec.camera_size, &spec.input, r);
         let r = spec.augment.then_some(&mut rng);
-        b.lidar
-            .extend(lidar_input(&frame.range, spec.lidar_size, &spec.input, r));
+        let mut lidar = lidar_input(&frame.range, spec.lidar_size, &spec.input, r);
+        if spec.augment && mirrored(spec, batch_no, k) {
+            mirror_rows(&mut camera, spec.camera_size[1]);
+            mirror_rows(&mut lidar, spec.lidar_size[1]);
+        }
+        b.camera.extend(camera);
+        b.lidar.extend(lidar);
         b.positions.push(set.samples[i].position);
         if spec.negatives {
             let j = negative_for(
@@ -191,6 +191,21 @@ pub fn make_batch(
         }
     }
     Ok(b)
+}
+
+/// Whether slot `k` of batch `batch_no` is mirrored (both inputs, [`InputConfig::mirror`]).
+/// A stream of its own, so that runs without mirroring draw what they drew before.
+fn mirrored(spec: &BatchSpec, batch_no: usize, k: usize) -> bool {
+    const MIRROR_STREAM: u64 = 0x6d69_7272_6f72;
+    spec.input.mirror > 0.0
+        && Rng::from_parts(&[
+            spec.seed,
+            spec.epoch as u64,
+            batch_no as u64,
+            k as u64,
+            MIRROR_STREAM,
+        ])
+        .chance(spec.input.mirror as f64)
 }
 
 /// The batch's positive pairs as an [n, n] 0/1 mask (row-major): each frame with itself,

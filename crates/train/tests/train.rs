@@ -393,3 +393,52 @@ fn split_divides_one_decoded_set() {
     let (_, v) = uncached.split(&[0], &[7]).unwrap();
     assert_eq!(v.frame(0).unwrap().range, direct.frame(7).unwrap().range);
 }
+
+#[test]
+fn mirroring_flips_both_inputs_of_a_pair_together() {
+    use liploc_model::transforms::{mirror_rows, CameraAugment, CoarseDropout, LidarAugment};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("f.mcap");
+    frames_file(&path, 16, 3, true);
+    let set = FrameSet::open(&[path], 64).unwrap();
+    let mut input = tiny_config().input;
+    input.camera_augment = CameraAugment::NONE;
+    input.coarse_dropout = CoarseDropout::NONE;
+    input.lidar_augment = LidarAugment::NONE;
+    let (cs, ls) = ([16, 32], [8, 40]);
+    let spec = |input, augment| BatchSpec {
+        camera_size: cs,
+        lidar_size: ls,
+        input,
+        augment,
+        negatives: false,
+        positive_radius_m: None,
+        seed: 5,
+        epoch: 1,
+    };
+    let members: Vec<usize> = (0..16).collect();
+    let plain = make_batch(&set, &members, &spec(input, false), 0).unwrap();
+    input.mirror = 0.5;
+    let some = make_batch(&set, &members, &spec(input, true), 0).unwrap();
+    let (cn, ln) = (3 * cs[0] * cs[1], 3 * ls[0] * ls[1]);
+    let mut mirrored = 0;
+    for k in 0..16 {
+        let slot = |x: &[f32], n: usize| x[k * n..(k + 1) * n].to_vec();
+        let (c, l) = (slot(&plain.camera, cn), slot(&plain.lidar, ln));
+        let (mut cm, mut lm) = (c.clone(), l.clone());
+        mirror_rows(&mut cm, cs[1]);
+        mirror_rows(&mut lm, ls[1]);
+        assert_ne!(c, cm, "slot {k}: a test frame must not be symmetric");
+        let (got_c, got_l) = (slot(&some.camera, cn), slot(&some.lidar, ln));
+        if got_c == cm {
+            assert_eq!(got_l, lm, "slot {k}: camera mirrored, LiDAR not");
+            mirrored += 1;
+        } else {
+            assert_eq!((got_c, got_l), (c, l), "slot {k}: neither input mirrored");
+        }
+    }
+    assert!(
+        (3..=13).contains(&mirrored),
+        "{mirrored} of 16 mirrored at p = 0.5"
+    );
+}
