@@ -3,6 +3,7 @@
 //! `FileDescriptorSet`) that MCAP stores so the files open in Foxglove unchanged.
 //! Field numbers and types follow the Foxglove SDK's `.proto` files.
 
+use crate::images::{RangeImage, RgbImage};
 use prost::Message;
 use prost_types::field_descriptor_proto::{Label, Type};
 use prost_types::{DescriptorProto, FieldDescriptorProto, FileDescriptorProto, FileDescriptorSet};
@@ -92,8 +93,25 @@ pub struct PoseInFrame {
     pub pose: Option<FoxglovePose>,
 }
 
+/// A range image as a `32FC1` image message (metres, little-endian, 0 = no return).
+pub fn range_image(img: &RangeImage, ts: u64, frame_id: &str) -> RawImage {
+    let mut data = Vec::with_capacity(img.range_m.len() * 4);
+    for v in &img.range_m {
+        data.extend_from_slice(&v.to_le_bytes());
+    }
+    RawImage {
+        timestamp: Some(Timestamp::from_nanos(ts)),
+        frame_id: frame_id.into(),
+        width: img.width,
+        height: img.height,
+        encoding: "32FC1".into(),
+        step: img.width * 4,
+        data,
+    }
+}
+
 /// An `rgb8` image message.
-pub fn rgb_image(img: &crate::frames::RgbImage, ts: u64, frame_id: &str) -> RawImage {
+pub fn rgb_image(img: &RgbImage, ts: u64, frame_id: &str) -> RawImage {
     RawImage {
         timestamp: Some(Timestamp::from_nanos(ts)),
         frame_id: frame_id.into(),
@@ -181,6 +199,32 @@ fn timestamp_file() -> FileDescriptorProto {
 }
 
 /// Serialized `FileDescriptorSet` for `foxglove.RawImage`.
+/// The Foxglove message types liploc writes, each with its protobuf schema.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Schema {
+    RawImage,
+    PoseInFrame,
+    PosesInFrame,
+}
+
+impl Schema {
+    pub fn name(self) -> &'static str {
+        match self {
+            Schema::RawImage => "foxglove.RawImage",
+            Schema::PoseInFrame => "foxglove.PoseInFrame",
+            Schema::PosesInFrame => "foxglove.PosesInFrame",
+        }
+    }
+    /// The serialised `FileDescriptorSet` MCAP carries for the `protobuf` encoding.
+    pub fn descriptor(self) -> Vec<u8> {
+        match self {
+            Schema::RawImage => raw_image_schema(),
+            Schema::PoseInFrame => pose_in_frame_schema(),
+            Schema::PosesInFrame => poses_in_frame_schema(),
+        }
+    }
+}
+
 pub fn raw_image_schema() -> Vec<u8> {
     let raw = file(
         "foxglove/RawImage.proto",

@@ -10,12 +10,13 @@
 use crate::atomic::AtomicFile;
 use crate::error::{Error, Result};
 use crate::format::FormatTag;
-use crate::foxglove::{self, PoseInFrame, RawImage, Timestamp};
+use crate::foxglove::{self, PoseInFrame, RawImage, Schema};
+pub use crate::images::{RangeImage, RgbImage};
+use crate::mcap_out::{mcap_error as mcap_err, McapOut};
 use crate::pose::Pose;
 use crate::provenance::Provenance;
 use prost::Message as _;
 use serde::{Deserialize, Serialize};
-use std::borrow::Cow;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 
@@ -23,41 +24,6 @@ pub const FRAMES_FORMAT: FormatTag = FormatTag::new("liploc.frames", 1);
 pub const TOPIC_RANGE: &str = "/lidar/range";
 pub const TOPIC_CAMERA: &str = "/camera/image";
 pub const TOPIC_POSE: &str = "/pose";
-const METADATA_NAME: &str = "liploc.frames";
-
-/// A range image: row-major, metres, 0 where no point landed.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RangeImage {
-    pub width: u32,
-    pub height: u32,
-    pub range_m: Vec<f32>,
-}
-
-impl RangeImage {
-    pub fn zeros(width: u32, height: u32) -> Self {
-        Self {
-            width,
-            height,
-            range_m: vec![0.0; (width * height) as usize],
-        }
-    }
-    pub fn at(&self, row: u32, col: u32) -> f32 {
-        self.range_m[(row * self.width + col) as usize]
-    }
-    /// Fraction of pixels holding a return.
-    pub fn valid_fraction(&self) -> f64 {
-        let valid = self.range_m.iter().filter(|&&r| r > 0.0).count();
-        valid as f64 / self.range_m.len().max(1) as f64
-    }
-}
-
-/// An 8-bit RGB image, row-major, interleaved.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RgbImage {
-    pub width: u32,
-    pub height: u32,
-    pub data: Vec<u8>,
-}
 
 /// One preprocessed frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -103,26 +69,10 @@ pub struct FramesMeta {
     pub provenance: Provenance,
 }
 
-fn raw_image_from_range(img: &RangeImage, ts: u64) -> RawImage {
-    let mut data = Vec::with_capacity(img.range_m.len() * 4);
-    for v in &img.range_m {
-        data.extend_from_slice(&v.to_le_bytes());
-    }
-    RawImage {
-        timestamp: Some(Timestamp::from_nanos(ts)),
-        frame_id: "lidar".into(),
-        width: img.width,
-        height: img.height,
-        encoding: "32FC1".into(),
-        step: img.width * 4,
-        data,
-    }
-}
-
 /// Writes a frames MCAP atomically: nothing appears under the target name until
 /// [`FramesWriter::finish`] succeeds.
 pub struct FramesWriter {
-    mcap: mcap::Writer<AtomicFile>,
+    mcap: McapOut<AtomicFile>,
     path: PathBuf,
     range_channel: u16,
     camera_channel: u16,
@@ -131,10 +81,6 @@ pub struct FramesWriter {
     timestamps: Vec<u64>,
     without_pose: u64,
     version: u32,
-}
-
-fn mcap_err(path: &Path, e: mcap::McapError) -> Error {
-    Error::invalid(path, format!("MCAP: {e}"))
 }
 
 impl FramesWriter {
@@ -146,42 +92,14 @@ impl FramesWriter {
     #[doc(hidden)]
     pub fn create_with_version(path: &Path, version: u32) -> Result<Self> {
         let file = AtomicFile::create(path)?;
-        let mut mcap = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .profile("")
-            .library(format!("liploc-core {}", env!("CARGO_PKG_VERSION")))
-            .create(file)
-            .map_err(|e| mcap_err(path, e))?;
-        let raw_schema = mcap
-            .add_schema(
-                "foxglove.RawImage",
-                "protobuf",
-                &foxglove::raw_image_schema(),
-            )
-            .map_err(|e| mcap_err(path, e))?;
-        let pose_schema = mcap
-            .add_schema(
-                "foxglove.PoseInFrame",
-                "protobuf",
-                &foxglove::pose_in_frame_schema(),
-            )
-            .map_err(|e| mcap_err(path, e))?;
-        let none = BTreeMap::new();
-        let range_channel = mcap
-            .add_channel(raw_schema, TOPIC_RANGE, "protobuf", &none)
-            .map_err(|e| mcap_err(path, e))?;
-        let camera_channel = mcap
-            .add_channel(raw_schema, TOPIC_CAMERA, "protobuf", &none)
-            .map_err(|e| mcap_err(path, e))?;
-        let pose_channel = mcap
-            .add_channel(pose_schema, TOPIC_POSE, "protobuf", &none)
-            .map_err(|e| mcap_err(path, e))?;
+        let library = format!("liploc-core {}", env!("CARGO_PKG_VERSION"));
+        let mut mcap = McapOut::new(path, file, &library)?;
         Ok(Self {
+            range_channel: mcap.channel(TOPIC_RANGE, Schema::RawImage)?,
+            camera_channel: mcap.channel(TOPIC_CAMERA, Schema::RawImage)?,
+            pose_channel: mcap.channel(TOPIC_POSE, Schema::PoseInFrame)?,
             mcap,
             path: path.to_path_buf(),
-            range_channel,
-            camera_channel,
-            pose_channel,
             indices: Vec::new(),
             timestamps: Vec::new(),
             without_pose: 0,
@@ -191,15 +109,7 @@ impl FramesWriter {
 
     /// Attach a file (calibration) under its name.
     pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8]) -> Result<()> {
-        self.mcap
-            .attach(&mcap::Attachment {
-                log_time: 0,
-                create_time: 0,
-                name: name.to_string(),
-                media_type: media_type.to_string(),
-                data: Cow::Borrowed(data),
-            })
-            .map_err(|e| mcap_err(&self.path, e))
+        self.mcap.attach(name, media_type, data)
     }
 
     pub fn write_frame(&mut self, frame: &Frame) -> Result<()> {
@@ -207,22 +117,14 @@ impl FramesWriter {
             Error::invalid_frame(&self.path, frame.index, "frame index does not fit in u32")
         })?;
         let ts = frame.timestamp_ns;
-        let mut put = |channel_id: u16, bytes: Vec<u8>| {
-            self.mcap
-                .write_to_known_channel(
-                    &mcap::records::MessageHeader {
-                        channel_id,
-                        sequence,
-                        log_time: ts,
-                        publish_time: ts,
-                    },
-                    &bytes,
-                )
-                .map_err(|e| mcap_err(&self.path, e).with_frame(frame.index))
+        let mcap = &mut self.mcap;
+        let mut put = |channel: u16, bytes: Vec<u8>| {
+            mcap.put(channel, sequence, ts, &bytes)
+                .map_err(|e| e.with_frame(frame.index))
         };
         put(
             self.range_channel,
-            raw_image_from_range(&frame.range, ts).encode_to_vec(),
+            foxglove::range_image(&frame.range, ts, "lidar").encode_to_vec(),
         )?;
         put(
             self.camera_channel,
@@ -248,20 +150,9 @@ impl FramesWriter {
         meta.frame_indices = std::mem::take(&mut self.indices);
         meta.timestamps_ns = std::mem::take(&mut self.timestamps);
         let json = serde_json::to_string(&meta).expect("metadata serialises");
-        let mut record = BTreeMap::new();
-        record.insert("format".to_string(), FRAMES_FORMAT.name.to_string());
-        record.insert("version".to_string(), self.version.to_string());
-        record.insert("meta".to_string(), json);
-        let path = self.path.clone();
-        self.mcap
-            .write_metadata(&mcap::records::Metadata {
-                name: METADATA_NAME.to_string(),
-                metadata: record,
-            })
-            .map_err(|e| mcap_err(&path, e))?;
-        self.mcap.finish().map_err(|e| mcap_err(&path, e))?;
-        let file = self.mcap.into_inner();
-        file.commit()?;
+        let fields = BTreeMap::from([("meta".to_string(), json)]);
+        self.mcap.metadata(FRAMES_FORMAT, self.version, fields)?;
+        self.mcap.finish()?.commit()?;
         Ok(meta)
     }
 }
@@ -307,7 +198,7 @@ impl FramesReader {
         let index = summary
             .metadata_indexes
             .iter()
-            .find(|m| m.name == METADATA_NAME)
+            .find(|m| m.name == FRAMES_FORMAT.name)
             .ok_or_else(|| Error::Format {
                 path: path.to_path_buf(),
                 expected: FRAMES_FORMAT.to_string(),

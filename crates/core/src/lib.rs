@@ -3,6 +3,9 @@
 //!
 //! - [`frames`]: the frames MCAP (`liploc.frames/1`), writer and reader (random access
 //!   by frame through the MCAP index, and a streaming iterator).
+//! - [`images`]: the range image and the camera image of a frame.
+//! - [`mcap_out`]: the one MCAP writer setup (zstd, Foxglove schemas, channels, metadata).
+//! - [`foxglove`]: the Foxglove message types and schemas (a leaf: no liploc format).
 //! - [`format`]: format tags (`name/version`) and the version check every reader runs.
 //! - [`provenance`]: tool name/version, parameters and content hashes of inputs.
 //! - [`atomic`]: write-to-temporary-then-rename, so no stage leaves half a file.
@@ -28,8 +31,10 @@ pub mod error;
 pub mod format;
 pub mod foxglove;
 pub mod frames;
+pub mod images;
 pub mod json;
 pub mod map;
+pub mod mcap_out;
 pub mod plot;
 pub mod pose;
 pub mod provenance;

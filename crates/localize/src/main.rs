@@ -5,7 +5,9 @@ use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS}
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, SequenceArgs, ThreadsArg};
 use liploc_core::map::Map;
 use liploc_core::provenance::{hash_file, InputHash, Provenance};
-use liploc_localize::output::{write_outputs, LOCALIZATION_FORMAT, RECORD_FILE};
+use liploc_localize::output::{
+    write_outputs, LocalizationRecord, Timing, LOCALIZATION_FORMAT, RECORD_FILE,
+};
 use liploc_localize::{
     camera_input, check_map, embed_frames, embed_images, image_files, CameraPrep, MapIndex,
     Queries, SearchParams,
@@ -178,18 +180,28 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         blake3: ck.weights_hash.clone(),
     });
     provenance.inputs.extend(queries.inputs.iter().cloned());
-    let record = serde_json::json!({
-        "checkpoint": a.checkpoint,
-        "checkpoint_hash": ck.weights_hash,
-        "map": a.map,
-        "map_entries": map.len(),
-        "map_drives": map.drives,
-        "queries_from": if a.frames.is_some() { "frames" } else { "images" },
-        "query_count": queries.len(),
-        "ground_axes": map.ground_axes,
-        "timing_s": {"embed": embed_s, "search": search_s},
-        "provenance": provenance,
-    });
+    let record = LocalizationRecord {
+        format: LOCALIZATION_FORMAT.to_string(),
+        checkpoint: a.checkpoint.clone(),
+        checkpoint_hash: ck.weights_hash.clone(),
+        map: a.map.clone(),
+        map_entries: map.len(),
+        map_drives: map.drives.clone(),
+        queries_from: if a.frames.is_some() {
+            "frames"
+        } else {
+            "images"
+        }
+        .into(),
+        query_count: queries.len(),
+        ground_axes: map.ground_axes,
+        timing_s: Timing {
+            embed: embed_s,
+            search: search_s,
+        },
+        provenance,
+        summary: None,
+    };
 
     // Everything goes into a fresh directory beside --out, moved into place whole.
     let summary = liploc_core::atomic::write_dir(&a.out, |tmp| {

@@ -15,15 +15,17 @@
 use crate::{estimate, Candidate, Queries};
 use liploc_core::error::{Error, Result};
 use liploc_core::format::FormatTag;
-use liploc_core::foxglove::{self, PosesInFrame, Timestamp};
-use liploc_core::map::Map;
+use liploc_core::foxglove::{self, PosesInFrame, Schema, Timestamp};
+use liploc_core::map::{Map, MapDrive};
+use liploc_core::mcap_out::McapOut;
 use liploc_core::pose::Pose;
+use liploc_core::provenance::Provenance;
 use liploc_core::recall::Distance;
 use prost::Message as _;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub const LOCALIZATION_FORMAT: FormatTag = FormatTag::new("liploc.localization", 1);
 pub const POSES_FILE: &str = "poses.jsonl";
@@ -80,8 +82,36 @@ pub fn query_line(map: &Map, queries: &Queries, i: usize, candidates: &[Candidat
     })
 }
 
+/// `localization.json`, the run record (also in the MCAP's metadata, less its timings).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LocalizationRecord {
+    /// `liploc.localization/1`.
+    pub format: String,
+    pub checkpoint: PathBuf,
+    /// blake3 of the weights file used.
+    pub checkpoint_hash: String,
+    pub map: PathBuf,
+    pub map_entries: usize,
+    pub map_drives: Vec<MapDrive>,
+    /// `frames` (a frames MCAP) or `images` (camera images).
+    pub queries_from: String,
+    pub query_count: usize,
+    pub ground_axes: [usize; 2],
+    pub timing_s: Timing,
+    pub provenance: Provenance,
+    /// Filled in by [`write_outputs`].
+    pub summary: Option<Summary>,
+}
+
+/// Wall time of the two phases (s).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Timing {
+    pub embed: f64,
+    pub search: f64,
+}
+
 /// Figures over the queries with a ground truth.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Summary {
     pub queries: usize,
     pub with_ground_truth: usize,
@@ -91,14 +121,14 @@ pub struct Summary {
 }
 
 /// Write `poses.jsonl`, `localization.mcap` and `localization.json` into `dir` (a fresh
-/// directory the caller moves into place). `record` is the run record without its
-/// summary.
+/// directory the caller moves into place). `record` is the run record; its format and
+/// summary are filled in here.
 pub fn write_outputs(
     dir: &Path,
     map: &Map,
     queries: &Queries,
     results: &[Vec<Candidate>],
-    mut record: Value,
+    mut record: LocalizationRecord,
 ) -> Result<Summary> {
     assert_eq!(results.len(), queries.len(), "one result per query");
     let mut errors = Vec::new();
@@ -120,8 +150,8 @@ pub fn write_outputs(
         within_20m: errors.iter().filter(|&&e| e <= SUCCESS_M).count(),
         median_error_m: (!errors.is_empty()).then(|| errors[errors.len() / 2]),
     };
-    record["format"] = LOCALIZATION_FORMAT.to_string().into();
-    record["summary"] = serde_json::to_value(&summary).expect("serialises");
+    record.format = LOCALIZATION_FORMAT.to_string();
+    record.summary = Some(summary.clone());
     write_mcap(&dir.join(MCAP_FILE), map, queries, results, &record)?;
     let record_path = dir.join(RECORD_FILE);
     let text = serde_json::to_string_pretty(&record).expect("serialises") + "\n";
@@ -134,68 +164,20 @@ fn write_mcap(
     map: &Map,
     queries: &Queries,
     results: &[Vec<Candidate>],
-    record: &Value,
+    record: &LocalizationRecord,
 ) -> Result<()> {
-    let err = |e: mcap::McapError| Error::invalid(path, format!("MCAP: {e}"));
     let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .profile("")
-        .library(format!("liploc-localize {}", env!("CARGO_PKG_VERSION")))
-        .create(std::io::BufWriter::new(file))
-        .map_err(err)?;
-    let raw = w
-        .add_schema(
-            "foxglove.RawImage",
-            "protobuf",
-            &foxglove::raw_image_schema(),
-        )
-        .map_err(err)?;
-    let pose = w
-        .add_schema(
-            "foxglove.PoseInFrame",
-            "protobuf",
-            &foxglove::pose_in_frame_schema(),
-        )
-        .map_err(err)?;
-    let poses = w
-        .add_schema(
-            "foxglove.PosesInFrame",
-            "protobuf",
-            &foxglove::poses_in_frame_schema(),
-        )
-        .map_err(err)?;
-    let none = BTreeMap::new();
-    let image_ch = w
-        .add_channel(raw, TOPIC_IMAGE, "protobuf", &none)
-        .map_err(err)?;
-    let estimate_ch = w
-        .add_channel(pose, TOPIC_ESTIMATE, "protobuf", &none)
-        .map_err(err)?;
+    let library = format!("liploc-localize {}", env!("CARGO_PKG_VERSION"));
+    let mut w = McapOut::new(path, std::io::BufWriter::new(file), &library)?;
+    let image_ch = w.channel(TOPIC_IMAGE, Schema::RawImage)?;
+    let estimate_ch = w.channel(TOPIC_ESTIMATE, Schema::PoseInFrame)?;
     let has_truth = queries.list.iter().any(|q| q.ground_truth.is_some());
     let truth_ch = if has_truth {
-        Some(
-            w.add_channel(pose, TOPIC_GROUND_TRUTH, "protobuf", &none)
-                .map_err(err)?,
-        )
+        Some(w.channel(TOPIC_GROUND_TRUTH, Schema::PoseInFrame)?)
     } else {
         None
     };
-    let map_ch = w
-        .add_channel(poses, TOPIC_MAP, "protobuf", &none)
-        .map_err(err)?;
-    let put = |w: &mut mcap::Writer<_>, channel_id, sequence: usize, ts, bytes: Vec<u8>| {
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id,
-                sequence: sequence as u32,
-                log_time: ts,
-                publish_time: ts,
-            },
-            &bytes,
-        )
-        .map_err(err)
-    };
+    let map_ch = w.channel(TOPIC_MAP, Schema::PosesInFrame)?;
     let t0 = queries.list.first().map_or(0, |q| q.timestamp_ns);
     let map_poses = PosesInFrame {
         timestamp: Some(Timestamp::from_nanos(t0)),
@@ -207,57 +189,29 @@ fn write_mcap(
             .map(foxglove::foxglove_pose)
             .collect(),
     };
-    put(&mut w, map_ch, 0, t0, map_poses.encode_to_vec())?;
+    w.put(map_ch, 0, t0, &map_poses.encode_to_vec())?;
     queries.for_each_image(|i, img| {
         let q = &queries.list[i];
-        let ts = q.timestamp_ns;
-        put(
-            &mut w,
-            image_ch,
-            i,
-            ts,
-            foxglove::rgb_image(&img, ts, "camera").encode_to_vec(),
-        )?;
+        let (ts, seq) = (q.timestamp_ns, i as u32);
+        let image = foxglove::rgb_image(&img, ts, "camera");
+        w.put(image_ch, seq, ts, &image.encode_to_vec())?;
         if let Some(e) = estimate(map, &results[i]) {
-            put(
-                &mut w,
-                estimate_ch,
-                i,
-                ts,
-                foxglove::pose_in_frame(&e, ts, "world").encode_to_vec(),
-            )?;
+            let pose = foxglove::pose_in_frame(&e, ts, "world");
+            w.put(estimate_ch, seq, ts, &pose.encode_to_vec())?;
         }
         if let (Some(ch), Some(g)) = (truth_ch, q.ground_truth) {
-            put(
-                &mut w,
-                ch,
-                i,
-                ts,
-                foxglove::pose_in_frame(&g, ts, "world").encode_to_vec(),
-            )?;
+            let pose = foxglove::pose_in_frame(&g, ts, "world");
+            w.put(ch, seq, ts, &pose.encode_to_vec())?;
         }
         Ok(())
     })?;
-    let mut meta = BTreeMap::new();
-    meta.insert("format".to_string(), LOCALIZATION_FORMAT.name.to_string());
-    meta.insert(
-        "version".to_string(),
-        LOCALIZATION_FORMAT.version.to_string(),
-    );
     // Without the timings (localization.json has them): the same inputs give the same
     // MCAP bytes, so a rerun after a kill is checked for identity.
-    let mut record = record.clone();
+    let mut record = serde_json::to_value(record).expect("serialises");
     if let Some(r) = record.as_object_mut() {
         r.remove("timing_s");
     }
-    meta.insert("record".to_string(), record.to_string());
-    w.write_metadata(&mcap::records::Metadata {
-        name: LOCALIZATION_FORMAT.name.to_string(),
-        metadata: meta,
-    })
-    .map_err(err)?;
-    w.finish().map_err(err)?;
-    let mut buf = w.into_inner();
-    buf.flush().map_err(|e| Error::io(path, e))?;
-    Ok(())
+    let fields = BTreeMap::from([("record".to_string(), record.to_string())]);
+    w.metadata(LOCALIZATION_FORMAT, LOCALIZATION_FORMAT.version, fields)?;
+    w.finish()?.flush().map_err(|e| Error::io(path, e))
 }
