@@ -90,6 +90,11 @@ pub struct Args {
     /// Augmentation set (overrides the recipe's).
     #[arg(long, value_enum)]
     augment: Option<Augment>,
+    /// Camera augmentation: brightness/contrast/saturation jitter, hue shift (turns, up to
+    /// 0.5), gamma (>= 1), greyscale probability, affine scale and shift; replaces the
+    /// --augment set's camera part [strong: 0.5,0.05,1.5,0.2,0.08,0.06].
+    #[arg(long, value_name = "JITTER,HUE,GAMMA,GREY,SCALE,SHIFT")]
+    camera_augment: Option<String>,
     /// LiDAR augmentation: azimuth roll (px), range jitter, point dropout, e.g. 8,0.01,0.05
     #[arg(long, value_name = "ROLL,JITTER,DROPOUT")]
     lidar_augment: Option<String>,
@@ -176,6 +181,29 @@ enum Augment {
     Strong,
     /// The strong camera set only.
     Camera,
+}
+
+fn parse_camera_augment(s: &str) -> Option<CameraAugment> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse().ok())
+        .collect::<Option<_>>()?;
+    let [jitter, hue, gamma, greyscale_p, scale, shift] = v[..] else {
+        return None;
+    };
+    let a = CameraAugment {
+        jitter,
+        hue,
+        gamma,
+        greyscale_p,
+        scale,
+        shift,
+    };
+    let in_range = v.iter().all(|x| x.is_finite() && *x >= 0.0)
+        && gamma >= 1.0
+        && greyscale_p <= 1.0
+        && hue <= 0.5;
+    in_range.then_some(a)
 }
 
 fn parse_lidar_augment(s: &str) -> Option<LidarAugment> {
@@ -417,6 +445,14 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
         Some(Augment::Camera) => (CameraAugment::STRONG, CoarseDropout::NONE),
     };
     (cfg.input.camera_augment, cfg.input.coarse_dropout) = (camera, dropout);
+    if let Some(s) = &a.camera_augment {
+        cfg.input.camera_augment = parse_camera_augment(s).ok_or_else(|| {
+            usage(format!(
+                "--camera-augment '{s}': want six numbers >= 0, jitter,hue,gamma,grey,scale,shift \
+                 with hue <= 0.5, gamma >= 1, grey <= 1, e.g. 0.5,0.05,1.5,0.2,0.08,0.06"
+            ))
+        })?;
+    }
     cfg.check().map_err(usage)?;
     Ok(())
 }
@@ -457,7 +493,33 @@ mod tests {
             let e = Args::try_parse_from(["liploc-train"].iter().chain(&args)).unwrap_err();
             assert_eq!(e.exit_code(), 2, "{args:?}");
         }
-        let a = Args::try_parse_from(["liploc-train", "--lidar-augment", "8,0.01"]).unwrap();
-        assert_eq!(liploc_cli::exit_code(&build_config(&a).unwrap_err()), 2);
+        for args in [
+            ["--lidar-augment", "8,0.01"],
+            ["--camera-augment", "0.5,0.05,1.5,0.2,0.08"],
+            ["--camera-augment", "0.5,0.7,1.5,0.2,0.08,0.06"],
+            ["--camera-augment", "0.5,0.05,0.5,0.2,0.08,0.06"],
+        ] {
+            let a = Args::try_parse_from(["liploc-train"].iter().chain(&args)).unwrap();
+            let e = build_config(&a).unwrap_err();
+            assert_eq!(liploc_cli::exit_code(&e), 2, "{args:?}");
+        }
+        // Six numbers set the camera set whatever --augment says about it.
+        let args = [
+            "liploc-train",
+            "--augment",
+            "none",
+            "--camera-augment",
+            "0.1,0.5,1,0.5,0,0",
+        ];
+        let a = build_config(&Args::try_parse_from(args).unwrap()).unwrap();
+        let want = CameraAugment {
+            jitter: 0.1,
+            hue: 0.5,
+            gamma: 1.0,
+            greyscale_p: 0.5,
+            scale: 0.0,
+            shift: 0.0,
+        };
+        assert_eq!(a.input.camera_augment, want);
     }
 }
