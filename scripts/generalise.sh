@@ -11,8 +11,10 @@
 #   e.g. scripts/generalise.sh gem 1 --pooling gem
 #
 # Settings (variables): BIN, FRAMES (the manifest's frames folder), OUT, MODEL, EPOCHS, LR,
-# BATCH, TRAIN_SEQUENCES (default: all 16 training drives). Flags given after SEED are
-# added to the training command (not ones set here).
+# BATCH, TRAIN_SEQUENCES (default: all 16 training drives), SEQUENCE_LENGTH (default 1:
+# single-frame retrieval; L > 1 scores liploc-retrieve's sequence fusion over L query
+# frames instead, reported as NAME+seqL; a trained run is reused). Flags given after SEED
+# are added to the training command (not ones set here).
 set -euo pipefail
 BIN=${BIN:-target/release}
 FRAMES=${FRAMES:-work/synth_generalise/frames}
@@ -21,6 +23,7 @@ MODEL=${MODEL:-resnet_nano}
 EPOCHS=${EPOCHS:-20}
 LR=${LR:-1e-3}
 BATCH=${BATCH:-32}
+SEQ=${SEQUENCE_LENGTH:-1}
 [ $# -ge 2 ] || { echo "usage: $0 NAME SEED [liploc-train flags]" >&2; exit 2; }
 name=$1 seed=$2
 shift 2
@@ -60,13 +63,14 @@ for pair in 30:30 31:31 40:30 41:31; do
   for dir in 2d3d:camera:lidar 3d2d:lidar:camera; do
     IFS=: read -r tag qm dm <<< "$dir"
     qe=$(emb "$q" "$qm") de=$(emb "$d" "$dm")
-    rep="$run/reports/$q-$d.$tag"
-    "$BIN/liploc-retrieve" --query "$qe" --database "$de" --k 25 --out "$run/$q-$d.$tag.topk.safetensors" -q
-    "$BIN/liploc-evaluate" --topk "$run/$q-$d.$tag.topk.safetensors" --query "$qe" --database "$de" --out "$rep" \
+    rep="$run/reports/$q-$d.$tag.seq$SEQ" topk="$run/$q-$d.$tag.seq$SEQ.topk.safetensors"
+    "$BIN/liploc-retrieve" --query "$qe" --database "$de" --k 25 --sequence-length "$SEQ" --out "$topk" -q
+    "$BIN/liploc-evaluate" --topk "$topk" --query "$qe" --database "$de" --out "$rep" \
       --name "$name seed $seed" --query-frames "$FRAMES/$q.mcap" --database-frames "$FRAMES/$d.mcap" -q
     reports+=("$rep/report.json")
   done
 done
+[ "$SEQ" = 1 ] || name="$name+seq$SEQ"
 python3 - "$name" "$seed" "$(cat "$run/train-seconds")" "$EPOCHS" "MODEL=$MODEL LR=$LR${TRAIN_SEQUENCES_NOTE:-} $*" "${reports[@]}" <<'PY' | tee -a "$OUT/results.jsonl"
 import json, sys
 name, seed, secs, epochs, flags, paths = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6:]

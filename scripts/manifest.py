@@ -52,6 +52,9 @@ def load(path):
             fail(path, "fisheye cameras are KITTI-360's: dataset kitti360 or synthetic with layout kitti360")
         if kind == "synthetic" and not m.get("synth", {}).get("fisheye_scale"):
             fail(path, "fisheye cameras on the synthetic world need synth.fisheye_scale (they are rendered only then)")
+    lengths = m.get("sequence_lengths", [])
+    if not isinstance(lengths, list) or any(not isinstance(x, int) or isinstance(x, bool) or x < 2 for x in lengths):
+        fail(path, "sequence_lengths is a list of whole numbers >= 2 (query frames fused per search)")
     for e in m["eval"]:
         for k in ("query", "database"):
             if k not in e:
@@ -206,6 +209,17 @@ def mk(path, work, bin_dir):
                         f"\t{bin_dir}/liploc-evaluate --topk {topk} --query {qe} --database {de} --out {rep} "
                         f"--name \"{label}\" --query-frames {frames(q, cam)} --database-frames {frames(d, cam)}{ref_flag}{release_flag} -q", ""]
                 reports.append(rep)
+                # Sequence fusion over L query frames (liploc-retrieve --sequence-length),
+                # each length given in advance by the manifest, reported beside one frame.
+                for length in m.get("sequence_lengths", []):
+                    topk_l = topk.replace(".topk.", f".seq{length}.topk.")
+                    rep_l = f"{rep}.seq{length}"
+                    out += [f"{topk_l}: {qe} {de}", f"\tmkdir -p {v}/topk",
+                            f"\t{bin_dir}/liploc-retrieve --query {qe} --database {de} --k 25 --sequence-length {length} --out $@ -q", "",
+                            f"{rep_l}/report.json: {topk_l}",
+                            f"\t{bin_dir}/liploc-evaluate --topk {topk_l} --query {qe} --database {de} --out {rep_l} "
+                            f"--name \"{label}, sequence of {length}\" --query-frames {frames(q, cam)} --database-frames {frames(d, cam)} -q", ""]
+                    reports.append(rep_l)
         embs = set()
         for e in m["eval"]:
             embs.add((e["query"], "camera"))

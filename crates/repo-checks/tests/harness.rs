@@ -238,6 +238,28 @@ fn the_python_checker_and_generator_accept_every_manifest() {
             "{}",
             p.display()
         );
+        // Each fused length of the manifest is a retrieval and a report of its own.
+        let lengths =
+            serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&p).unwrap())
+                .unwrap()["sequence_lengths"]
+                .as_array()
+                .cloned()
+                .unwrap_or_default();
+        for l in &lengths {
+            let flag = format!("--sequence-length {l} ");
+            let report = format!(".seq{l}/report.json:");
+            assert!(
+                mk.contains(&flag) && mk.contains(&report),
+                "{}: length {l}",
+                p.display()
+            );
+        }
+        assert_eq!(
+            lengths.is_empty(),
+            !mk.contains("--sequence-length"),
+            "{}",
+            p.display()
+        );
     }
     // The marker's inputs come from a run's config.json.
     let run = tempfile_dir();
