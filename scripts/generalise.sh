@@ -11,10 +11,11 @@
 #   e.g. scripts/generalise.sh gem 1 --pooling gem
 #
 # Settings (variables): BIN, FRAMES (the manifest's frames folder), OUT, MODEL, EPOCHS, LR,
-# BATCH, TRAIN_SEQUENCES (default: all 16 training drives), SEQUENCE_LENGTH (default 1:
-# single-frame retrieval; L > 1 scores liploc-retrieve's sequence fusion over L query
-# frames instead, reported as NAME+seqL; a trained run is reused). Flags given after SEED
-# are added to the training command (not ones set here).
+# BATCH, LIDAR_SIZE (WxH, default 160x32), TRAIN_SEQUENCES (default: all 16 training
+# drives), SEQUENCE_LENGTH (default 1: single-frame retrieval; L > 1 scores
+# liploc-retrieve's sequence fusion over L query frames instead, reported as NAME+seqL; a
+# trained run is reused). Flags given after SEED are added to the training command (not
+# ones set here).
 set -euo pipefail
 BIN=${BIN:-target/release}
 FRAMES=${FRAMES:-work/synth_generalise/frames}
@@ -23,6 +24,7 @@ MODEL=${MODEL:-resnet_nano}
 EPOCHS=${EPOCHS:-20}
 LR=${LR:-1e-3}
 BATCH=${BATCH:-32}
+LIDAR_SIZE=${LIDAR_SIZE:-160x32}
 SEQ=${SEQUENCE_LENGTH:-1}
 [ $# -ge 2 ] || { echo "usage: $0 NAME SEED [liploc-train flags]" >&2; exit 2; }
 name=$1 seed=$2
@@ -35,6 +37,8 @@ for f in "${train[@]}" "$FRAMES"/{30,31,40,41}.mcap; do
   [ -f "$f" ] || { echo "$f missing: make the manifest's frames first (make table-synth_generalise)" >&2; exit 1; }
 done
 [ "$TRAIN_SEQUENCES" = "10 11 12 13 14 15 16 17 20 21 22 23 24 25 26 27" ] || TRAIN_SEQUENCES_NOTE=" drives: $TRAIN_SEQUENCES"
+[ "$BATCH" = 32 ] || BATCH_NOTE=" BATCH=$BATCH"
+[ "$LIDAR_SIZE" = 160x32 ] || BATCH_NOTE="${BATCH_NOTE:-} LIDAR_SIZE=$LIDAR_SIZE"
 mkdir -p "$run"
 # A run trained for fewer epochs is continued (--resume repeats an uninterrupted run
 # exactly), so one run gives the recall-against-training-time curve; the seconds add up.
@@ -45,7 +49,7 @@ if [ "$done_epochs" -lt "$EPOCHS" ]; then
     "$BIN/liploc-train" --resume "$run/run" --epochs "$EPOCHS" -q
   else
     "$BIN/liploc-train" --frames "${train[@]}" --out "$run/run" --force --model "$MODEL" --epochs "$EPOCHS" \
-      --batch "$BATCH" --camera-input-size 160x64 --lidar-input-size 160x32 --lr-camera "$LR" --lr-lidar "$LR" \
+      --batch "$BATCH" --camera-input-size 160x64 --lidar-input-size "$LIDAR_SIZE" --lr-camera "$LR" --lr-lidar "$LR" \
       --lr-head "$LR" --augment camera --val-fraction 0.1 --seed "$seed" -q "$@"
     echo 0 > "$run/train-seconds"
   fi
@@ -71,7 +75,7 @@ for pair in 30:30 31:31 40:30 41:31; do
   done
 done
 [ "$SEQ" = 1 ] || name="$name+seq$SEQ"
-python3 - "$name" "$seed" "$(cat "$run/train-seconds")" "$EPOCHS" "MODEL=$MODEL LR=$LR${TRAIN_SEQUENCES_NOTE:-} $*" "${reports[@]}" <<'PY' | tee -a "$OUT/results.jsonl"
+python3 - "$name" "$seed" "$(cat "$run/train-seconds")" "$EPOCHS" "MODEL=$MODEL LR=$LR${BATCH_NOTE:-}${TRAIN_SEQUENCES_NOTE:-} $*" "${reports[@]}" <<'PY' | tee -a "$OUT/results.jsonl"
 import json, sys
 name, seed, secs, epochs, flags, paths = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6:]
 out = {"name": name, "seed": seed, "epochs": epochs, "train_s": secs, "flags": flags, "pairs": []}
