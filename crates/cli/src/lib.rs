@@ -203,6 +203,22 @@ impl fmt::Display for UsageError {
 impl std::error::Error for UsageError {}
 
 /// A usage error as an `anyhow::Error` (exit code 2).
+/// Take `out`'s writer lock for `tool` (see `liploc_core::lock`), saying on stderr when
+/// it was taken over from a process that died. Hold the result until the output is done.
+pub fn lock_output(
+    out: &std::path::Path,
+    tool: &str,
+) -> anyhow::Result<liploc_core::lock::OutputLock> {
+    let lock = liploc_core::lock::OutputLock::acquire(out, tool)?;
+    if let Some(holder) = &lock.took_over {
+        eprintln!(
+            "{tool}: warning: took over the lock of {} from {holder}, which is no longer running",
+            out.display()
+        );
+    }
+    Ok(lock)
+}
+
 pub fn usage(message: impl Into<String>) -> anyhow::Error {
     UsageError(message.into()).into()
 }

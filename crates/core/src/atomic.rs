@@ -8,18 +8,19 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 /// This process's temporaries (files and directories) not yet renamed into place or
-/// removed: what a stage stopped by a signal removes before it exits.
+/// removed, and its lock files (`crate::lock`): what a stage stopped by a signal removes
+/// before it exits.
 static PENDING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
 
 fn pending() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
     PENDING.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn track(tmp: &Path) {
+pub(crate) fn track(tmp: &Path) {
     pending().push(tmp.to_path_buf());
 }
 
-fn untrack(tmp: &Path) {
+pub(crate) fn untrack(tmp: &Path) {
     pending().retain(|p| p != tmp);
 }
 

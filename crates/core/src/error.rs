@@ -37,6 +37,9 @@ pub enum Error {
     /// A request that does not fit the data (unknown sequence, frame out of range, ...).
     #[error("{0}")]
     Usage(String),
+    /// Another process is writing this output (its lock file names it).
+    #[error("{path} is being written by {holder}; wait for it to finish, or write elsewhere")]
+    Busy { path: PathBuf, holder: String },
     /// Stopped by a signal at a point the work can resume from (the message says how).
     #[error("{0}")]
     Stopped(String),

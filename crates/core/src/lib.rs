@@ -9,6 +9,7 @@
 //! - [`format`]: format tags (`name/version`) and the version check every reader runs.
 //! - [`provenance`]: tool name/version, parameters and content hashes of inputs.
 //! - [`atomic`]: write-to-temporary-then-rename, so no stage leaves half a file.
+//! - [`lock`]: one writer per output (an advisory lock file the kernel releases on exit).
 //! - [`error`]: one error type that names the file and frame.
 //! - [`recall`]: recall@K at a distance threshold (evaluation and training validation).
 //! - [`json`]: which key two JSON configurations differ in.
@@ -33,6 +34,7 @@ pub mod foxglove;
 pub mod frames;
 pub mod images;
 pub mod json;
+pub mod lock;
 pub mod map;
 pub mod mcap_out;
 pub mod plot;

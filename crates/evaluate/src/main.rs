@@ -257,6 +257,7 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
 
 fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
     check_replaceable(&p.out)?;
+    let _writer = liploc_cli::lock_output(&p.out, "liploc-evaluate")?;
     let topk = TopK::read(&p.topk)?;
     let q = Embeddings::read(&p.query)?;
     let d = Embeddings::read(&p.database)?;

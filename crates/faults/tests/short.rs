@@ -86,6 +86,14 @@ fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
     assert!(term_train.landed > 0, "{term_train:?}");
     let cases = bad_inputs::run_all(&p, &work.path().join("bad")).unwrap();
     assert!(cases.len() >= 30, "{} cases", cases.len());
+    for stage in ["train", "evaluate", "localize"] {
+        let refused =
+            |c: &&bad_inputs::CaseOutcome| c.stage == stage && c.name.starts_with("second");
+        assert!(
+            cases.iter().any(|c| refused(&c)),
+            "no second-writer case of {stage}"
+        );
+    }
     let md = report::markdown(
         &outcomes,
         &cases,

@@ -91,6 +91,7 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
 fn run(a: Args) -> anyhow::Result<()> {
     a.threads.apply()?;
     check_replaceable(&a.out)?;
+    let _writer = liploc_cli::lock_output(&a.out, "liploc-localize")?;
     if let Device::Cuda(index) = a.device {
         check_cuda(index, "liploc-localize").map_err(anyhow::Error::msg)?;
     }

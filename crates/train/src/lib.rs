@@ -56,6 +56,14 @@ pub fn train<B: AutodiffBackend>(
     obs: &mut dyn Observer,
 ) -> Result<Vec<EpochMetrics>> {
     cfg.check().map_err(Error::Usage)?;
+    // One writer per run directory; a lock left by a killed run is taken over.
+    let writer = liploc_core::lock::OutputLock::acquire(out, "liploc-train")?;
+    if let Some(holder) = &writer.took_over {
+        obs.warn(&format!(
+            "took over the lock of {} from {holder}, which is no longer running",
+            out.display()
+        ));
+    }
     config::prepare_out(out, start)?;
     if start == Start::Resume {
         config::check_resumable(out, cfg)?;

@@ -12,6 +12,7 @@ mod localize;
 mod preprocess;
 mod retrieve;
 mod train;
+mod writers;
 
 use crate::pipeline::Pipeline;
 use anyhow::{Context, Result};
@@ -63,8 +64,9 @@ impl Ctx<'_> {
     }
 }
 
-/// Build every case's broken inputs under `dir` (tiny worlds, copies of the pipeline's files).
-fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<Case>> {
+/// Build every case's broken inputs under `dir` (tiny worlds, copies of the pipeline's files),
+/// each with the output whose writer lock the harness holds while it runs, if any.
+fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<(Case, Option<PathBuf>)>> {
     let cx = Ctx {
         p,
         dir,
@@ -85,8 +87,9 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<Case>> {
         export::cases,
         localize::cases,
     ] {
-        cases.extend(stage(&cx)?);
+        cases.extend(stage(&cx)?.into_iter().map(|c| (c, None)));
     }
+    cases.extend(writers::cases(&cx)?);
     Ok(cases)
 }
 
@@ -94,8 +97,17 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<Case>> {
 pub fn run_all(p: &Pipeline, dir: &Path) -> Result<Vec<CaseOutcome>> {
     std::fs::create_dir_all(dir)?;
     let mut out = Vec::new();
-    for c in cases(p, dir).context("making the bad inputs")? {
+    for (c, locked) in cases(p, dir).context("making the bad inputs")? {
+        // A first writer, as far as the stage can tell: this process holds the lock.
+        let first_writer = match &locked {
+            Some(out) => Some(liploc_core::lock::OutputLock::acquire(
+                out,
+                "liploc-faults",
+            )?),
+            None => None,
+        };
         let o = Command::new(&c.program).args(&c.args).output()?;
+        drop(first_writer);
         let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
         let mut problems = Vec::new();
         if o.status.code() != Some(c.code) {
