@@ -31,8 +31,7 @@ pub fn install() {
             if between_steps && !REQUESTED.swap(true, Ordering::SeqCst) {
                 continue;
             }
-            liploc_core::atomic::remove_pending_temporaries();
-            std::process::exit(128 + signal);
+            liploc_core::atomic::exit_removing_temporaries(128 + signal);
         }
     });
 }

@@ -24,20 +24,40 @@ pub(crate) fn untrack(tmp: &Path) {
     pending().retain(|p| p != tmp);
 }
 
-/// Remove every temporary this process has open (a stage stopped by SIGTERM or SIGINT
-/// leaves no `.tmp-` files behind); the targets keep their previous content.
-pub fn remove_pending_temporaries() {
-    remove_pending_where(|_| true);
+/// Make a temporary with `make` and record it, under the registry's lock, so that the
+/// clean-up of [`exit_removing_temporaries`] (which holds the lock until the process is
+/// gone) finds every temporary that exists: none is made between its sweep and the exit.
+fn create_tracked<T>(tmp: &Path, make: impl FnOnce() -> std::io::Result<T>) -> Result<T> {
+    let mut pending = pending();
+    let made = make().map_err(|e| Error::io(tmp, e))?;
+    pending.push(tmp.to_path_buf());
+    Ok(made)
 }
 
+/// Remove every temporary this process has open and exit with `code` (a stage stopped by
+/// SIGTERM or SIGINT leaves no `.tmp-` files behind; the targets keep their previous
+/// content). Other threads cannot make a new temporary once the sweep has begun.
+pub fn exit_removing_temporaries(code: i32) -> ! {
+    let pending = pending();
+    for p in pending.iter() {
+        remove_path(p);
+    }
+    std::process::exit(code)
+}
+
+fn remove_path(p: &Path) {
+    let _ = if p.is_dir() {
+        std::fs::remove_dir_all(p)
+    } else {
+        std::fs::remove_file(p)
+    };
+}
+
+#[cfg(test)]
 fn remove_pending_where(chosen: impl Fn(&Path) -> bool) {
     let mut pending = pending();
     for p in pending.iter().filter(|p| chosen(p)) {
-        let _ = if p.is_dir() {
-            std::fs::remove_dir_all(p)
-        } else {
-            std::fs::remove_file(p)
-        };
+        remove_path(p);
     }
     pending.retain(|p| !chosen(p));
 }
@@ -67,8 +87,7 @@ impl AtomicFile {
             target.parent().unwrap_or(Path::new(".")),
             &format!("{}.tmp-", name.to_string_lossy()),
         );
-        let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        track(&tmp);
+        let file = create_tracked(&tmp, || File::create(&tmp))?;
         Ok(Self {
             target: target.to_path_buf(),
             tmp,
@@ -84,20 +103,22 @@ impl AtomicFile {
         self.file.as_mut().expect("AtomicFile used after commit")
     }
 
-    /// Flush, fsync and rename onto the target.
+    /// Flush, fsync and rename onto the target. On failure (a full disk shows here, at
+    /// the last flush) the temporary is removed and the target keeps its old content.
     pub fn commit(mut self) -> Result<()> {
         let writer = self.file.take().expect("AtomicFile committed twice");
-        let file = writer
+        let result = writer
             .into_inner()
-            .map_err(|e| Error::io(&self.tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
-        drop(file);
-        let renamed = std::fs::rename(&self.tmp, &self.target);
-        if renamed.is_err() {
+            .map_err(|e| Error::io(&self.tmp, e.into_error()))
+            .and_then(|file| file.sync_all().map_err(|e| Error::io(&self.tmp, e)))
+            .and_then(|()| {
+                std::fs::rename(&self.tmp, &self.target).map_err(|e| Error::io(&self.target, e))
+            });
+        if result.is_err() {
             let _ = std::fs::remove_file(&self.tmp);
         }
         untrack(&self.tmp);
-        renamed.map_err(|e| Error::io(&self.target, e))
+        result
     }
 }
 
@@ -179,8 +200,7 @@ pub fn fresh_dir_beside(dest: &Path) -> Result<PathBuf> {
     remove_stale_temporaries(parent, &prefix);
     let tmp = parent.join(format!("{prefix}{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    track(&tmp);
+    create_tracked(&tmp, || std::fs::create_dir(&tmp))?;
     Ok(tmp)
 }
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 pub enum Error {
     /// The reason is part of the message and not a `source`, so that a printer of error
     /// chains (`{:#}`) says it once.
-    #[error("{path}: {reason}")]
+    #[error("{path}: {reason}{}", space_hint(.reason))]
     Io {
         path: PathBuf,
         reason: std::io::Error,
@@ -43,6 +43,17 @@ pub enum Error {
     /// Stopped by a signal at a point the work can resume from (the message says how).
     #[error("{0}")]
     Stopped(String),
+}
+
+/// A full disk (or quota, or file-size limit) says what to do about it.
+fn space_hint(e: &std::io::Error) -> &'static str {
+    use std::io::ErrorKind::{FileTooLarge, QuotaExceeded, StorageFull};
+    match e.kind() {
+        StorageFull | QuotaExceeded | FileTooLarge => {
+            " (no space for the output: free some, or write elsewhere; the previous output is kept)"
+        }
+        _ => "",
+    }
 }
 
 fn frame_suffix(frame: Option<u64>) -> String {
@@ -94,7 +105,7 @@ impl Error {
             Error::Io { path, reason } => Error::Invalid {
                 path,
                 frame: Some(frame),
-                message: reason.to_string(),
+                message: format!("{reason}{}", space_hint(&reason)),
             },
             other => other,
         }
@@ -127,5 +138,18 @@ mod tests {
         }
         assert!(chain.starts_with("/no/such/dir/frames.mcap: "), "{chain}");
         assert_eq!(chain.matches("os error 2").count(), 1, "{chain}");
+        assert!(!chain.contains("no space"), "{chain}");
+    }
+
+    #[test]
+    fn a_full_disk_says_no_space() {
+        for code in [28 /* ENOSPC */, 27 /* EFBIG */] {
+            let e = Error::io("out/a.emb", std::io::Error::from_raw_os_error(code));
+            let msg = e.to_string();
+            assert!(
+                msg.starts_with("out/a.emb: ") && msg.contains("no space"),
+                "{msg}"
+            );
+        }
     }
 }

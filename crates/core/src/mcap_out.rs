@@ -104,6 +104,10 @@ impl<W: Write + Seek> McapOut<W> {
     }
 }
 
+/// An MCAP error naming `path`; an I/O error stays one (a full disk says so).
 pub fn mcap_error(path: &Path, e: mcap::McapError) -> Error {
-    Error::invalid(path, format!("MCAP: {e}"))
+    match e {
+        mcap::McapError::Io(io) => Error::io(path, io),
+        e => Error::invalid(path, format!("MCAP: {e}")),
+    }
 }

@@ -43,7 +43,7 @@ pub struct KillOutcome {
 }
 
 /// Every file under `root` (or `root` itself), by relative path.
-fn snapshot(root: &Path) -> Result<BTreeMap<String, Vec<u8>>> {
+pub(crate) fn snapshot(root: &Path) -> Result<BTreeMap<String, Vec<u8>>> {
     let mut out = BTreeMap::new();
     if root.is_file() {
         out.insert(String::new(), std::fs::read(root)?);
@@ -77,7 +77,7 @@ fn is_temporary(name: &str) -> bool {
 }
 
 /// Temporary files anywhere under `dir`.
-fn temporaries(dir: &Path) -> usize {
+pub(crate) fn temporaries(dir: &Path) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };

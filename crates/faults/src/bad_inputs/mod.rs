@@ -8,6 +8,7 @@ mod embed;
 mod evaluate;
 mod export;
 mod fixtures;
+mod full_disk;
 mod localize;
 mod preprocess;
 mod retrieve;
@@ -44,6 +45,15 @@ struct Case {
     output: PathBuf,
 }
 
+/// What the harness arranges around a case's run.
+pub(super) enum Setup {
+    None,
+    /// Hold the writer lock of this output (a first writer, as far as the stage can tell).
+    HeldLock(PathBuf),
+    /// Run the stage with this file-size limit, writes past it failing as on a full disk.
+    FileSizeLimit(u64),
+}
+
 /// What every stage's cases are built from.
 struct Ctx<'a> {
     p: &'a Pipeline,
@@ -66,7 +76,7 @@ impl Ctx<'_> {
 
 /// Build every case's broken inputs under `dir` (tiny worlds, copies of the pipeline's files),
 /// each with the output whose writer lock the harness holds while it runs, if any.
-fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<(Case, Option<PathBuf>)>> {
+fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<(Case, Setup)>> {
     let cx = Ctx {
         p,
         dir,
@@ -87,9 +97,10 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<(Case, Option<PathBuf>)>> {
         export::cases,
         localize::cases,
     ] {
-        cases.extend(stage(&cx)?.into_iter().map(|c| (c, None)));
+        cases.extend(stage(&cx)?.into_iter().map(|c| (c, Setup::None)));
     }
     cases.extend(writers::cases(&cx)?);
+    cases.extend(full_disk::cases(&cx)?);
     Ok(cases)
 }
 
@@ -97,16 +108,24 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<(Case, Option<PathBuf>)>> {
 pub fn run_all(p: &Pipeline, dir: &Path) -> Result<Vec<CaseOutcome>> {
     std::fs::create_dir_all(dir)?;
     let mut out = Vec::new();
-    for (c, locked) in cases(p, dir).context("making the bad inputs")? {
-        // A first writer, as far as the stage can tell: this process holds the lock.
-        let first_writer = match &locked {
-            Some(out) => Some(liploc_core::lock::OutputLock::acquire(
-                out,
-                "liploc-faults",
-            )?),
-            None => None,
-        };
-        let o = Command::new(&c.program).args(&c.args).output()?;
+    for (c, setup) in cases(p, dir).context("making the bad inputs")? {
+        let before = crate::kills::snapshot(&c.output).ok();
+        let parent = c.output.parent().unwrap_or(Path::new(".")).to_path_buf();
+        let temporaries = crate::kills::temporaries(&parent);
+        let mut command = Command::new(&c.program);
+        command.args(&c.args);
+        let mut first_writer = None;
+        match setup {
+            Setup::None => {}
+            Setup::HeldLock(ref out) => {
+                first_writer = Some(liploc_core::lock::OutputLock::acquire(
+                    out,
+                    "liploc-faults",
+                )?)
+            }
+            Setup::FileSizeLimit(bytes) => limit_file_size(&mut command, bytes),
+        }
+        let o = command.output()?;
         drop(first_writer);
         let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
         let mut problems = Vec::new();
@@ -118,8 +137,26 @@ pub fn run_all(p: &Pipeline, dir: &Path) -> Result<Vec<CaseOutcome>> {
                 problems.push(format!("message lacks '{n}'"));
             }
         }
-        if c.code != 0 && c.output.exists() {
-            problems.push(format!("{} was written", c.output.display()));
+        // A refused run leaves the output as it found it: absent, or the previous one.
+        if c.code != 0 {
+            match &before {
+                Some(previous)
+                    if crate::kills::snapshot(&c.output).ok().as_ref() != Some(previous) =>
+                {
+                    problems.push(format!("the previous {} changed", c.output.display()))
+                }
+                None if c.output.exists() => {
+                    problems.push(format!("{} was written", c.output.display()))
+                }
+                _ => {}
+            }
+        }
+        let left = crate::kills::temporaries(&parent).saturating_sub(temporaries);
+        if left > 0 {
+            problems.push(format!(
+                "{left} temporary files left in {}",
+                parent.display()
+            ));
         }
         if stderr.contains("panicked") || stderr.contains("RUST_BACKTRACE") {
             problems.push("panicked".into());
@@ -139,4 +176,24 @@ pub fn run_all(p: &Pipeline, dir: &Path) -> Result<Vec<CaseOutcome>> {
         });
     }
     Ok(out)
+}
+
+/// Writes past `bytes` fail with EFBIG in the child (SIGXFSZ ignored, so the write
+/// returns an error instead of killing the process), as writes to a full disk fail.
+fn limit_file_size(command: &mut Command, bytes: u64) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: between fork and exec only async-signal-safe calls (signal, setrlimit).
+    unsafe {
+        command.pre_exec(move || {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            let limit = libc::rlimit {
+                rlim_cur: bytes,
+                rlim_max: bytes,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
 }

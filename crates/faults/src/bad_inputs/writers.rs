@@ -2,7 +2,7 @@
 //! lock held by this harness while the stage runs) is refused, naming the holder, and
 //! writes nothing; a lock file left by a killed process is taken over with a warning.
 
-use super::{Case, Ctx};
+use super::{Case, Ctx, Setup};
 use crate::pipeline::{args as os, TINY_TRAINING};
 use anyhow::Result;
 use std::ffi::OsString;
@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 /// Each case with the output whose lock the harness holds while it runs (none: the lock
 /// file is only left behind, as SIGKILL leaves it).
-pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Option<PathBuf>)>> {
+pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Setup)>> {
     let p = cx.p;
     let holder = vec![
         "is being written by".to_string(),
@@ -39,7 +39,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Option<PathBuf>)>> {
             needles: holder.clone(),
             output: run.clone(),
         },
-        Some(run),
+        Setup::HeldLock(run),
     ));
 
     let evaluate = |out: &PathBuf| {
@@ -67,7 +67,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Option<PathBuf>)>> {
             needles: holder.clone(),
             output: report.join("report.json"),
         },
-        Some(report),
+        Setup::HeldLock(report),
     ));
 
     let d = cx.case_dir()?;
@@ -92,7 +92,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Option<PathBuf>)>> {
             needles: holder,
             output: loc.clone(),
         },
-        Some(loc),
+        Setup::HeldLock(loc),
     ));
 
     // What SIGKILL leaves: the lock file naming a dead process, and no lock held.
@@ -112,7 +112,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Option<PathBuf>)>> {
             needles: vec!["took over the lock".into(), "pid 4194300".into()],
             output: report.join("report.json"),
         },
-        None,
+        Setup::None,
     ));
     Ok(cases)
 }
