@@ -10,10 +10,14 @@
 //!   that reads it: the exit code must be 1 (2 for usage), the message must name the file,
 //!   and nothing may appear at the output path.
 //!
+//! - [`memory`]: peak resident memory of the streaming stages as the frames file grows
+//!   (`liploc-memory`).
+//!
 //! [`report`] turns both into `docs/results/reliability.md`.
 
 pub mod bad_inputs;
 pub mod kills;
+pub mod memory;
 pub mod pipeline;
 pub mod report;
 
