@@ -19,7 +19,7 @@ PYTHON ?= python3
 BINARIES := $(addprefix $(BIN)/,liploc-synth liploc-preprocess liploc-train liploc-export liploc-embed liploc-retrieve liploc-evaluate liploc-localize liploc-faults)
 SYNTHETIC := $(basename $(notdir $(wildcard data-manifests/synth_*.json)))
 
-.PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults
+.PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults memory
 
 # Cargo knows which sources changed, so every target that needs the binaries asks it
 # (phony: make's own timestamps would miss a source change and run stale binaries).
@@ -48,6 +48,15 @@ faults:
 	rm -rf $(WORK)/faults
 	$(BIN)/liploc-faults --bin $(BIN) --work $(WORK)/faults --kills $(KILLS) \
 	  --machine "$$(nproc) cores, $$(free -g | awk '/Mem:/{print $$2}') GiB, $$(uname -m)" --report docs/results/reliability.md
+
+# Peak memory of the streaming stages on frames files of 1k, 10k and 50k frames (the
+# demo's frames repeated; run `make demo` first, or set MEMORY_FRAMES and MEMORY_RUN).
+MEMORY_FRAMES ?= $(WORK)/demo/frames-1.mcap
+MEMORY_RUN ?= $(WORK)/demo/run
+memory:
+	$(CARGO) build --release --workspace --bins
+	$(BIN)/liploc-memory --bin $(BIN) --frames $(MEMORY_FRAMES) --checkpoint $(MEMORY_RUN) \
+	  --sizes 1000,10000,50000 --work $(WORK)/memory
 
 check-manifests:
 	$(PYTHON) scripts/manifest.py check data-manifests/*.json

@@ -428,6 +428,19 @@ impl FrameIter<'_> {
             let partial = self.partial.get_or_insert_with(PartialFrame::default);
             partial.add(&reader.path, &message)?;
         }
+        // Streaming reads each chunk once: its pages leave this process's resident set
+        // (the page cache keeps them), so reading a file end to end holds a chunk, not the
+        // file. Best effort: a kernel that refuses only keeps them resident.
+        let start = (chunk.chunk_start_offset as usize).min(reader.data.len());
+        let len = (chunk.chunk_length as usize).min(reader.data.len() - start);
+        // SAFETY: the mapping is a read-only view of a file nobody writes in place (see
+        // `open`); dropped pages read back the same bytes when touched again, and no
+        // borrow of this chunk's bytes outlives the loop above.
+        let _ = unsafe {
+            reader
+                .data
+                .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, len)
+        };
         Ok(())
     }
 }

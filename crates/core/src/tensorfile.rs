@@ -1,11 +1,13 @@
 //! Small safetensors helpers shared by the embeddings and top-K formats: typed tensors
 //! in, typed vectors out, shapes checked, format tag in the header metadata.
 
-use crate::atomic::write_atomic;
+use crate::atomic::AtomicFile;
 use crate::error::{read_file, Error, Result};
 use crate::format::FormatTag;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::borrow::Cow;
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// One tensor to write.
@@ -16,11 +18,24 @@ pub enum TensorData<'a> {
 }
 
 impl TensorData<'_> {
-    fn bytes(&self) -> (Dtype, Vec<u8>) {
+    /// The little-endian bytes safetensors stores: the data itself where the machine is
+    /// little-endian (no copy of a large output), converted elsewhere.
+    fn bytes(&self) -> (Dtype, Cow<'_, [u8]>) {
+        fn le<T: Copy, const N: usize>(v: &[T], to_le: fn(T) -> [u8; N]) -> Cow<'_, [u8]> {
+            if cfg!(target_endian = "little") {
+                // SAFETY: f32, f64 and i64 have no padding and every byte pattern of the
+                // slice is readable as u8; the view borrows `v` for its lifetime.
+                Cow::Borrowed(unsafe {
+                    std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v))
+                })
+            } else {
+                Cow::Owned(v.iter().flat_map(|&x| to_le(x)).collect())
+            }
+        }
         match self {
-            TensorData::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-            TensorData::F64(v) => (Dtype::F64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-            TensorData::I64(v) => (Dtype::I64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            TensorData::F32(v) => (Dtype::F32, le(v, f32::to_le_bytes)),
+            TensorData::F64(v) => (Dtype::F64, le(v, f64::to_le_bytes)),
+            TensorData::I64(v) => (Dtype::I64, le(v, i64::to_le_bytes)),
         }
     }
     fn len(&self) -> usize {
@@ -56,13 +71,19 @@ pub fn write_tensor_file(
         .map(|(n, d, s, b)| {
             (
                 n.clone(),
-                TensorView::new(*d, s.clone(), b).expect("consistent tensor"),
+                TensorView::new(*d, s.clone(), b.as_ref()).expect("consistent tensor"),
             )
         })
         .collect();
     let bytes = safetensors::serialize(views, Some(metadata))
         .map_err(|e| Error::invalid(path, format!("safetensors: {e}")))?;
-    write_atomic(path, &canonical_header(bytes))
+    // Header and data written apart: a large output is not copied once more.
+    let (header, data) = canonical_parts(&bytes).expect("the serialiser's own output");
+    let mut file = AtomicFile::create(path)?;
+    file.write_all(&header)
+        .and_then(|()| file.write_all(&bytes[data..]))
+        .map_err(|e| Error::io(path, e))?;
+    file.commit()
 }
 
 /// The same safetensors bytes with the JSON header's keys sorted: the serialiser writes
@@ -70,6 +91,20 @@ pub fn write_tensor_file(
 /// the same for the same inputs. Tensor offsets are relative to the data section, so the
 /// header may be rewritten.
 pub fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
+    match canonical_parts(&bytes) {
+        Some((header, data)) => {
+            let mut out = Vec::with_capacity(header.len() + bytes.len() - data);
+            out.extend(header);
+            out.extend(&bytes[data..]);
+            out
+        }
+        None => bytes,
+    }
+}
+
+/// The sorted header (with its length prefix) and where the data section of `bytes`
+/// starts; `None` when `bytes` is not a safetensors file.
+fn canonical_parts(bytes: &[u8]) -> Option<(Vec<u8>, usize)> {
     fn sorted(v: serde_json::Value) -> serde_json::Value {
         match v {
             serde_json::Value::Object(m) => {
@@ -82,28 +117,19 @@ pub fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
             other => other,
         }
     }
-    let Some(len) = bytes
+    let len = bytes
         .get(..8)
-        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
-    else {
-        return bytes;
-    };
-    let Some(Ok(header)) = bytes
-        .get(8..8 + len)
-        .map(serde_json::from_slice::<serde_json::Value>)
-    else {
-        return bytes;
-    };
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)?;
+    let header = serde_json::from_slice::<serde_json::Value>(bytes.get(8..8 + len)?).ok()?;
     let mut json = serde_json::to_vec(&sorted(header)).expect("JSON serialises");
     // The header is padded with spaces to 8 bytes, as the format asks.
     while !json.len().is_multiple_of(8) {
         json.push(b' ');
     }
-    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - len);
+    let mut out = Vec::with_capacity(8 + json.len());
     out.extend((json.len() as u64).to_le_bytes());
     out.extend(json);
-    out.extend(&bytes[8 + len..]);
-    out
+    Some((out, 8 + len))
 }
 
 /// A safetensors file read whole, its format checked.
