@@ -252,6 +252,9 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
     if let Some(parent) = dest.parent() {
         remove_stale_temporaries(parent, &format!(".{}.old-", name.to_string_lossy()));
     }
+    // Under the registry's lock: a signal's clean-up waits for the swap to finish rather
+    // than exiting between the two renames, with `dest` set aside.
+    let mut pending = pending();
     let had_old = dest.exists();
     if had_old {
         let _ = std::fs::remove_dir_all(&aside);
@@ -263,7 +266,7 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
         }
         return Err(Error::io(dest, e));
     }
-    untrack(new);
+    pending.retain(|p| p != new);
     if had_old {
         std::fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
     }
