@@ -69,7 +69,7 @@ pub fn markdown(
         }
     }
     s += "\nLeftover temporary files (`*.tmp-<pid>`, `.*.old-<pid>`) would be those of killed processes that no rerun removed: each stage removes the ones of dead processes beside its output when it writes (on Linux), and otherwise ignores them.\n\n";
-    s += "## Bad inputs\n\nEach case breaks one file or argument and runs the stage that reads it. Clean: the expected exit code (1 bad data, 2 usage; 0 where the input is handled, as non-finite points are dropped and counted), a message that names the file (and frame), and nothing at the output path.\n\n";
+    s += "## Bad inputs\n\nEach case breaks one file or argument and runs the stage that reads it. Clean: the expected exit code (1 bad data, 2 usage; 0 where the input is handled, as non-finite points are dropped and counted), a message that names the file (and frame), the output path as the case found it (nothing, or the previous output byte for byte) and no temporary file left. Second writers run while this harness holds the output's lock, as a first writer would; full disks run the stage under a file-size limit (`RLIMIT_FSIZE`, SIGXFSZ ignored) far below what it writes.\n\n";
     s += "| stage | case | exit (expected) | clean | first line of the message |\n| --- | --- | --- | --- | --- |\n";
     for c in cases {
         s += &format!(
