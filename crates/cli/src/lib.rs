@@ -210,11 +210,8 @@ pub fn lock_output(
     tool: &str,
 ) -> anyhow::Result<liploc_core::lock::OutputLock> {
     let lock = liploc_core::lock::OutputLock::acquire(out, tool)?;
-    if let Some(holder) = &lock.took_over {
-        eprintln!(
-            "{tool}: warning: took over the lock of {} from {holder}, which is no longer running",
-            out.display()
-        );
+    if let Some(warning) = lock.takeover_warning() {
+        eprintln!("{tool}: warning: {warning}");
     }
     Ok(lock)
 }

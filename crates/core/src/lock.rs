@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 pub struct OutputLock {
     file: File,
     path: PathBuf,
+    output: PathBuf,
     /// The holder named by a lock file whose process had died, when this lock took it over.
     pub took_over: Option<String>,
 }
@@ -86,6 +87,7 @@ impl OutputLock {
             return Ok(OutputLock {
                 file,
                 path,
+                output: output.to_path_buf(),
                 took_over,
             });
         }
@@ -93,6 +95,16 @@ impl OutputLock {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// What to warn of when this lock was taken over from a process that died.
+    pub fn takeover_warning(&self) -> Option<String> {
+        self.took_over.as_ref().map(|holder| {
+            format!(
+                "took over the lock of {} from {holder}, which is no longer running",
+                self.output.display()
+            )
+        })
     }
 }
 
@@ -158,6 +170,11 @@ mod tests {
         assert_eq!(
             lock.took_over.as_deref(),
             Some("liploc-train (pid 4242, host h, started 1 s)")
+        );
+        let warning = lock.takeover_warning().unwrap();
+        assert!(
+            warning.contains("run from liploc-train (pid 4242"),
+            "{warning}"
         );
         let text = std::fs::read_to_string(lock_path(&out)).unwrap();
         assert!(text.starts_with("liploc-train (pid "), "{text}");

@@ -58,11 +58,8 @@ pub fn train<B: AutodiffBackend>(
     cfg.check().map_err(Error::Usage)?;
     // One writer per run directory; a lock left by a killed run is taken over.
     let writer = liploc_core::lock::OutputLock::acquire(out, "liploc-train")?;
-    if let Some(holder) = &writer.took_over {
-        obs.warn(&format!(
-            "took over the lock of {} from {holder}, which is no longer running",
-            out.display()
-        ));
+    if let Some(warning) = writer.takeover_warning() {
+        obs.warn(&warning);
     }
     config::prepare_out(out, start)?;
     if start == Start::Resume {

@@ -4,6 +4,7 @@
 //! naming the file and "no space", the previous output unchanged, no temporary left.
 //! Training then resumes from its last complete state once the space is there.
 
+use super::fixtures::copy_tree;
 use super::{Case, Ctx, Setup};
 use crate::pipeline::args as os;
 use anyhow::{Context, Result};
@@ -74,15 +75,11 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Setup)>> {
     Ok(cases)
 }
 
+/// A copy of a pipeline output, file or directory.
 fn copy_all(from: &Path, to: &Path) -> Result<()> {
     if from.is_file() {
         std::fs::copy(from, to).with_context(|| format!("copying {}", from.display()))?;
         return Ok(());
     }
-    std::fs::create_dir_all(to)?;
-    for e in std::fs::read_dir(from)? {
-        let e = e?;
-        copy_all(&e.path(), &to.join(e.file_name()))?;
-    }
-    Ok(())
+    copy_tree(from, to)
 }
