@@ -43,6 +43,10 @@ pub struct TrainConfig {
     /// files (absent in configs from before the setting: random).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batch_drives: Option<usize>,
+    /// Weight averaging: from the end of this epoch (1-based) on, the run's best weights
+    /// are the mean of the weights after each epoch since (absent: the best epoch's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub average_from: Option<usize>,
 }
 
 impl TrainConfig {
@@ -67,6 +71,7 @@ impl TrainConfig {
             max_steps_per_epoch: None,
             positive_radius_m: None,
             batch_drives: None,
+            average_from: None,
         }
     }
 }
@@ -116,6 +121,14 @@ impl TrainConfig {
                 return Err(format!(
                     "batch_drives {k} must divide the batch size {} into groups of at least 2",
                     self.batch_size
+                ));
+            }
+        }
+        if let Some(n) = self.average_from {
+            if n == 0 || n > self.epochs {
+                return Err(format!(
+                    "average_from {n} must be an epoch of the run, 1 to {}",
+                    self.epochs
                 ));
             }
         }

@@ -19,7 +19,8 @@ use liploc_checkpoint::Checkpoint;
 use liploc_core::map::Map;
 use liploc_core::pose::Pose;
 use liploc_core::{Error, Result};
-use liploc_search::{drive_starts, l2_normalized, search_sequence, Rows, SequenceRule, Similarity};
+pub use liploc_search::SearchParams;
+use liploc_search::{ExactIndex, Rows, Similarity};
 use std::path::Path;
 
 /// Refuse a map that was not made by this checkpoint's weights, or whose embeddings do
@@ -69,36 +70,23 @@ pub struct Candidate {
     pub score: f32,
 }
 
-/// How the map is searched.
-#[derive(Debug, Clone)]
-pub struct SearchParams {
-    pub k: usize,
-    pub sequence_length: usize,
-    pub sequence_speeds: Vec<f32>,
-}
-
-/// A map made ready for many searches: vectors normalised once (for cosine), the mask
-/// of entries with a pose, where each drive starts.
+/// A map made ready for many searches: an exact index over its vectors (normalised once
+/// for cosine), returning only entries with a pose, fusing along each mapping drive.
 pub struct MapIndex<'a> {
     pub map: &'a Map,
-    similarity: Similarity,
-    vectors: Vec<f32>,
-    allowed: Vec<bool>,
-    drive_start: Vec<usize>,
+    index: ExactIndex,
 }
 
 impl<'a> MapIndex<'a> {
     pub fn new(map: &'a Map, similarity: Similarity) -> Self {
-        let vectors = match similarity {
-            Similarity::Cosine => l2_normalized(&map.vectors, map.dim),
-            Similarity::Dot => map.vectors.clone(),
+        let rows = Rows {
+            data: &map.vectors,
+            dim: map.dim,
         };
+        let allowed = map.poses.iter().map(Option::is_some).collect();
         MapIndex {
             map,
-            similarity,
-            vectors,
-            allowed: map.poses.iter().map(Option::is_some).collect(),
-            drive_start: drive_starts(&map.drive_of),
+            index: ExactIndex::new(rows, similarity, Some(allowed)).with_drives(&map.drive_of),
         }
     }
 
@@ -106,32 +94,11 @@ impl<'a> MapIndex<'a> {
     /// follows each mapping drive separately). Entries without a pose are never
     /// returned.
     pub fn search(&self, queries: &[f32], params: &SearchParams) -> Vec<Vec<Candidate>> {
-        let dim = self.map.dim;
-        let queries = match self.similarity {
-            Similarity::Cosine => l2_normalized(queries, dim),
-            Similarity::Dot => queries.to_vec(),
+        let queries = Rows {
+            data: queries,
+            dim: self.map.dim,
         };
-        let rule = SequenceRule {
-            length: params.sequence_length,
-            speeds: &params.sequence_speeds,
-            drive_start: Some(&self.drive_start),
-        };
-        // Both sides are normalised already for cosine: the dot product is the cosine.
-        let n = search_sequence(
-            Rows {
-                data: &queries,
-                dim,
-            },
-            Rows {
-                data: &self.vectors,
-                dim,
-            },
-            params.k,
-            Similarity::Dot,
-            rule,
-            Some(&self.allowed),
-            None,
-        );
+        let n = self.index.search(queries, params, None);
         let k = n.k.max(1);
         n.index
             .chunks(k)

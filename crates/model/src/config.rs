@@ -126,6 +126,25 @@ pub enum Pooling {
     Netvlad { clusters: usize },
 }
 
+/// The auxiliary range prediction objective (see [`crate::range_prediction`]): the camera
+/// encoder's pooled feature predicts the LiDAR input averaged over `cell` x `cell`-pixel
+/// cells; `weight` times the mean squared error is added to the contrastive loss.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RangePrediction {
+    pub weight: f32,
+    pub cell: usize,
+}
+
+impl RangePrediction {
+    /// The cell size of `--range-prediction`: 8 pixels, a 4 x 20 grid on a 32 x 160 input.
+    pub const DEFAULT_CELL: usize = 8;
+
+    /// Number of predicted cells for a LiDAR input of [h, w].
+    pub fn cells(&self, [h, w]: [usize; 2]) -> usize {
+        (h / self.cell) * (w / self.cell)
+    }
+}
+
 impl Pooling {
     pub fn is_average(&self) -> bool {
         *self == Pooling::Average
@@ -162,6 +181,9 @@ pub struct ModelConfig {
     /// the average).
     #[serde(default, skip_serializing_if = "Pooling::is_average")]
     pub pooling: Pooling,
+    /// The auxiliary range prediction objective; absent = none (contrastive loss alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_prediction: Option<RangePrediction>,
 }
 
 impl ModelConfig {
@@ -188,6 +210,7 @@ impl ModelConfig {
             },
             triplet_margin: 0.2,
             pooling: Pooling::Average,
+            range_prediction: None,
         })
     }
 
@@ -254,6 +277,21 @@ impl ModelConfig {
                 );
             }
             _ => {}
+        }
+        if let Some(r) = self.range_prediction {
+            let [h, w] = self.lidar_input;
+            if !(r.weight.is_finite() && r.weight > 0.0) {
+                return Err(format!(
+                    "range prediction weight {} must be a positive number",
+                    r.weight
+                ));
+            }
+            if r.cell == 0 || h % r.cell != 0 || w % r.cell != 0 {
+                return Err(format!(
+                    "range prediction cells of {} px must tile the lidar input {w}x{h}",
+                    r.cell
+                ));
+            }
         }
         for (what, [h, w]) in [("camera", self.camera_input), ("lidar", self.lidar_input)] {
             if h == 0 || w == 0 {

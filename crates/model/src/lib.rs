@@ -12,12 +12,13 @@ pub mod loss;
 pub mod model;
 pub mod netvlad;
 pub mod pool;
+pub mod range_prediction;
 pub mod resnet;
 pub mod transforms;
 pub mod vit;
 pub mod weights;
 
-pub use config::{Backbone, LossKind, ModelConfig, Pooling, Temperature};
+pub use config::{Backbone, LossKind, ModelConfig, Pooling, RangePrediction, Temperature};
 pub use model::LipLoc;
 
 pub type CpuBackend = burn::backend::Flex;

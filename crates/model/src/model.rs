@@ -43,6 +43,9 @@ pub struct LipLoc<B: Backend> {
     pub projection_lidar: ProjectionHead<B>,
     /// log of CLIP's logit scale (learnable temperature); unused with a fixed temperature.
     pub logit_scale: Param<Tensor<B, 1>>,
+    /// The range prediction objective's head (camera feature -> coarse LiDAR input), with
+    /// `ModelConfig::range_prediction`; used in training only, not a key of the release.
+    pub range_head_camera: Option<Linear<B>>,
 }
 
 impl<B: Backend> ImageEncoder<B> {
@@ -137,13 +140,33 @@ impl<B: Backend> LipLoc<B> {
                 device,
             ),
             logit_scale: Param::from_tensor(Tensor::from_floats([init], device)),
+            range_head_camera: cfg.range_prediction.map(|r| {
+                LinearConfig::new(cfg.head_input_dim(), r.cells(cfg.lidar_input)).init(device)
+            }),
         }
     }
 
     pub fn embed_camera(&self, x: Tensor<B, 4>, normalize: bool) -> Tensor<B, 2> {
-        let e = self
-            .projection_camera
-            .forward(self.encoder_camera.forward(x));
+        self.camera_head(self.encoder_camera.forward(x), normalize)
+    }
+
+    /// The camera embeddings and, with a range head, the predicted coarse LiDAR input
+    /// [N, cells] from the same encoder features (one forward pass for both).
+    pub fn embed_camera_predicting_range(
+        &self,
+        x: Tensor<B, 4>,
+        normalize: bool,
+    ) -> (Tensor<B, 2>, Option<Tensor<B, 2>>) {
+        let features = self.encoder_camera.forward(x);
+        let range = self
+            .range_head_camera
+            .as_ref()
+            .map(|head| crate::fused::linear(head, features.clone()));
+        (self.camera_head(features, normalize), range)
+    }
+
+    fn camera_head(&self, features: Tensor<B, 2>, normalize: bool) -> Tensor<B, 2> {
+        let e = self.projection_camera.forward(features);
         if normalize {
             l2_normalize(e)
         } else {

@@ -203,7 +203,11 @@ pub struct ImportReport {
 
 /// Keys of ours that the release's model does not have: left out of a release export,
 /// and allowed to be missing from a release checkpoint (they keep their initial value).
-pub const NOT_IN_RELEASE: [&str; 1] = ["logit_scale"];
+pub const NOT_IN_RELEASE: [&str; 3] = [
+    "logit_scale",
+    "range_head_camera.weight",
+    "range_head_camera.bias",
+];
 
 impl ImportReport {
     pub fn is_complete(&self) -> bool {
@@ -287,6 +291,23 @@ impl TensorSource {
             tensors.insert(key, (t.shape().to_vec(), data));
         }
         Ok(Self { tensors })
+    }
+
+    /// Tensors under PyTorch names, as [`named_tensors`] gives them.
+    pub fn from_named(tensors: &BTreeMap<String, NamedTensor>) -> Self {
+        let tensors = tensors
+            .iter()
+            .map(|(k, t)| (k.clone(), (t.shape.clone(), t.data.clone())))
+            .collect();
+        Self { tensors }
+    }
+
+    /// The tensors by name, the form [`named_tensors`] gives.
+    pub fn into_named(self) -> BTreeMap<String, NamedTensor> {
+        self.tensors
+            .into_iter()
+            .map(|(k, (shape, data))| (k, NamedTensor { shape, data }))
+            .collect()
     }
 
     /// A PyTorch checkpoint (`torch.save` zip: a timm `.pth`, the release's `best.pth`).

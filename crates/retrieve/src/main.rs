@@ -5,7 +5,7 @@ use clap::{Parser, ValueEnum};
 use liploc_cli::{one_of, usage, QuietArg, SequenceArgs, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, TopK};
 use liploc_core::provenance::{hash_file, Provenance};
-use liploc_search::{search_hnsw, search_sequence, Rows, SequenceRule, Similarity};
+use liploc_search::{ExactIndex, HnswIndex, Rows, SearchParams, Similarity};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -158,15 +158,15 @@ fn run(a: &Args) -> anyhow::Result<String> {
     let result =
         match (a.index, a.similarity) {
             (Index::Exact, sim) => {
-                let rule = SequenceRule {
-                    length,
-                    speeds,
-                    drive_start: None,
+                let params = SearchParams {
+                    k: a.k,
+                    sequence_length: length,
+                    sequence_speeds: speeds.clone(),
                 };
-                search_sequence(qr, dr, a.k, sim, rule, Some(&allowed), exclude.as_deref())
+                ExactIndex::new(dr, sim, Some(allowed)).search(qr, &params, exclude.as_deref())
             }
             (Index::Hnsw, Similarity::Cosine) => {
-                search_hnsw(qr, dr, a.k, Some(&allowed), exclude.as_deref(), a.ef)
+                HnswIndex::new(dr, Some(allowed), a.k, a.ef).search(qr, exclude.as_deref())
             }
             (Index::Hnsw, Similarity::Dot) => return Err(usage(
                 "--index hnsw searches by cosine only; use --similarity cosine or --index exact",

@@ -6,7 +6,9 @@
 
 use rayon::prelude::*;
 
+mod index;
 mod sequence;
+pub use index::{ExactIndex, HnswIndex, SearchParams};
 pub use sequence::{drive_starts, search_sequence, SequenceRule};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -142,6 +144,12 @@ fn block_scores(q: &[f32], d: &[f32], dim: usize, qb: usize, db: usize, scores: 
         }
         return;
     }
+    gemm_scores(q, d, dim, qb, db, scores);
+}
+
+/// [`block_scores`] by the matrix product alone. Each score is the same sum in the same
+/// order whichever rows share the call, so a product split by rows equals one product.
+fn gemm_scores(q: &[f32], d: &[f32], dim: usize, qb: usize, db: usize, scores: &mut [f32]) {
     // SAFETY: q holds at least qb*dim, d at least db*dim and scores at least qb*db
     // elements, row-major with the strides given; matrixmultiply reads and writes only
     // within them.
@@ -288,20 +296,11 @@ pub fn search_naive(queries: Rows, database: Rows, k: usize, similarity: Similar
     Neighbours { k, index, score }
 }
 
-/// A database vector for the approximate index: L2-normalised, distance 1 - cosine.
-#[derive(Clone)]
-struct Unit(Vec<f32>);
-
-impl instant_distance::Point for Unit {
-    fn distance(&self, other: &Self) -> f32 {
-        1.0 - self.0.iter().zip(&other.0).map(|(a, b)| a * b).sum::<f32>()
-    }
-}
-
 /// Approximate cosine search through an HNSW graph (instant-distance: pure Rust, no
 /// native build, seedable), for maps far larger than KITTI where exact search is too
 /// slow. `ef` is the search breadth (larger: slower, closer to exact). Masks as
-/// [`search`]; missing candidates are padded with -1 / -inf.
+/// [`search`]; missing candidates are padded with -1 / -inf. One call builds the graph
+/// and searches it: [`HnswIndex`] keeps the graph for many searches.
 pub fn search_hnsw(
     queries: Rows,
     database: Rows,
@@ -310,47 +309,7 @@ pub fn search_hnsw(
     exclude: Option<&[Option<usize>]>,
     ef: usize,
 ) -> Neighbours {
-    let dim = queries.dim;
-    let d = l2_normalized(database.data, dim);
-    let rows: Vec<usize> = (0..database.len())
-        .filter(|&r| allowed.is_none_or(|a| a[r]))
-        .collect();
-    let points: Vec<Unit> = rows
-        .iter()
-        .map(|&r| Unit(d[r * dim..(r + 1) * dim].to_vec()))
-        .collect();
-    let map = instant_distance::Builder::default()
-        .seed(42)
-        .ef_construction(ef.max(k + 1) * 2)
-        .ef_search(ef.max(k + 1))
-        .build(points, rows);
-    let q = l2_normalized(queries.data, dim);
-    let per_query: Vec<Vec<(f32, i64)>> = q
-        .par_chunks_exact(dim)
-        .enumerate()
-        .map(|(qi, v)| {
-            let mut s = instant_distance::Search::default();
-            let skip = exclude.and_then(|e| e[qi]);
-            let mut found: Vec<(f32, i64)> = map
-                .search(&Unit(v.to_vec()), &mut s)
-                .filter(|item| Some(*item.value) != skip)
-                .map(|item| (1.0 - item.distance, *item.value as i64))
-                .collect();
-            found.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-            found.truncate(k);
-            found
-        })
-        .collect();
-    let mut index = Vec::with_capacity(queries.len() * k);
-    let mut score = Vec::with_capacity(queries.len() * k);
-    for found in per_query {
-        for j in 0..k {
-            let (s, r) = found.get(j).copied().unwrap_or((f32::NEG_INFINITY, -1));
-            index.push(r);
-            score.push(s);
-        }
-    }
-    Neighbours { k, index, score }
+    HnswIndex::new(database, allowed.map(<[bool]>::to_vec), k, ef).search(queries, exclude)
 }
 
 #[cfg(test)]

@@ -54,6 +54,28 @@ pub fn drive_starts(drive_of: &[usize]) -> Vec<usize> {
         .collect()
 }
 
+/// `Q M^T` [nq x nm], blocks of query rows on all cores.
+fn similarity_matrix(q: &[f32], m: &[f32], dim: usize, nq: usize, nm: usize) -> Vec<f32> {
+    let mut sim = vec![0f32; nq * nm];
+    if nq == 0 || nm == 0 {
+        return sim;
+    }
+    if nq < crate::DIRECT_BELOW {
+        crate::block_scores(q, m, dim, nq, nm, &mut sim);
+        return sim;
+    }
+    sim.par_chunks_mut(ROW_BLOCK * nm)
+        .enumerate()
+        .for_each(|(b, rows)| {
+            let q0 = b * ROW_BLOCK;
+            crate::gemm_scores(&q[q0 * dim..], m, dim, rows.len() / nm, nm, rows);
+        });
+    sim
+}
+
+/// Query rows per block of the similarity matrix.
+const ROW_BLOCK: usize = 32;
+
 /// Top-`k` map rows per query under sequence fusion by `rule` (see the module).
 /// `allowed` masks map rows (e.g. without a pose), `exclude` one row per query.
 pub fn search_sequence(
@@ -85,10 +107,7 @@ pub fn search_sequence(
     };
     let (nq, nm) = (queries.len(), map.len());
     // The whole similarity matrix: fusion reads along its diagonals.
-    let mut sim = vec![0f32; nq * nm];
-    if nq > 0 && nm > 0 {
-        crate::block_scores(&q, &m, dim, nq, nm, &mut sim);
-    }
+    let sim = similarity_matrix(&q, &m, dim, nq, nm);
     let tops: Vec<RunningTopK> = (0..nq)
         .into_par_iter()
         .map(|i| {
@@ -123,6 +142,27 @@ pub fn search_sequence(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_threaded_similarity_matrix_is_the_one_product_bit_for_bit() {
+        // 150 query rows: four full row blocks and a remainder of 22; a 256-wide space.
+        let (nq, nm, dim) = (150, 97, 256);
+        let val = |i: usize| ((i * 7919) % 1013) as f32 / 1013.0 - 0.5;
+        let q: Vec<f32> = (0..nq * dim).map(val).collect();
+        let m: Vec<f32> = (0..nm * dim).map(|i| val(i + 5)).collect();
+        let mut one = vec![0f32; nq * nm];
+        crate::gemm_scores(&q, &m, dim, nq, nm, &mut one);
+        let threaded = similarity_matrix(&q, &m, dim, nq, nm);
+        assert!(threaded
+            .iter()
+            .zip(&one)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        // And it is the product: one entry by hand.
+        let want: f64 = (0..dim)
+            .map(|t| q[3 * dim + t] as f64 * m[5 * dim + t] as f64)
+            .sum();
+        assert!((threaded[3 * nm + 5] as f64 - want).abs() < 1e-4);
+    }
 
     /// Direct transcription of the rule, one pair at a time in f64.
     fn fused_reference(

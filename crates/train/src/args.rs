@@ -8,7 +8,7 @@ use clap::{Parser, ValueEnum};
 use liploc_checkpoint::CheckpointConfig;
 use liploc_cli::{one_of, usage, Device, ImageSize, QuietArg};
 use liploc_model::transforms::{CameraAugment, CoarseDropout, InputConfig, LidarAugment};
-use liploc_model::{Backbone, LossKind, ModelConfig, Pooling, Temperature};
+use liploc_model::{Backbone, LossKind, ModelConfig, Pooling, RangePrediction, Temperature};
 use liploc_train::{InitWeights, Start, TrainConfig, TrainData};
 use std::path::PathBuf;
 
@@ -107,6 +107,14 @@ pub struct Args {
     /// release's class cannot load) [default: average].
     #[arg(long, value_enum)]
     pooling: Option<PoolingArg>,
+    /// Weight averaging: from the end of epoch N (1-based) on, model.safetensors is the
+    /// mean of the weights after each epoch since, e.g. --epochs 20 --average-from 15.
+    #[arg(long, value_name = "N")]
+    average_from: Option<usize>,
+    /// Weight of the range prediction objective: the camera encoder's feature also predicts
+    /// the LiDAR input averaged over 8 x 8-pixel cells (mean squared error), e.g. 1.
+    #[arg(long, value_name = "WEIGHT", value_parser = positive)]
+    range_prediction: Option<f32>,
     /// GeM's exponent (>= 1) with --pooling gem.
     #[arg(long, default_value_t = 3.0, requires = "pooling")]
     gem_p: f32,
@@ -420,6 +428,15 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
                 clusters: a.vlad_clusters,
             }
         }
+    }
+    if a.average_from.is_some() {
+        cfg.average_from = a.average_from;
+    }
+    if let Some(weight) = a.range_prediction {
+        cfg.model.range_prediction = Some(RangePrediction {
+            weight,
+            cell: RangePrediction::DEFAULT_CELL,
+        });
     }
     if a.batch_drives.is_some() {
         cfg.batch_drives = a.batch_drives;

@@ -6,6 +6,7 @@
 //! - [`step`]: one optimisation step (both encoders, loss, backward, AdamW per group);
 //! - [`schedule`]: the three AdamW groups and the plateau schedule;
 //! - [`validate`]: validation metrics after each epoch;
+//! - [`average`]: the weight average of the last epochs (`--average-from`);
 //! - [`state`]: initial weights, and the resumable state saved after each epoch;
 //! - [`logs`]: progress callbacks, `metrics.jsonl` and plots.
 //!
@@ -13,6 +14,7 @@
 //! [`liploc_checkpoint`].
 
 pub mod adamw;
+pub mod average;
 pub mod config;
 pub mod data;
 pub mod logs;
@@ -77,7 +79,7 @@ pub fn train<B: AutodiffBackend>(
             })
         })
         .collect::<Result<Vec<_>>>()?;
-    let (mut model, mut opt, mut state) = begin::<B>(cfg, out, init, start, device)?;
+    let (mut model, mut opt, mut state, mut average) = begin::<B>(cfg, out, init, start, device)?;
     let best = Criterion::for_run(&val_set, data);
 
     for epoch in state.epoch..cfg.epochs {
@@ -128,13 +130,30 @@ pub fn train<B: AutodiffBackend>(
         // run that resumes from its last complete state.
         let bytes = model_bytes(&valid, &cfg.model);
         write_atomic(&out.join(LAST_WEIGHTS), &bytes)?;
-        let score = best.score(&v);
-        // Also when no best weights exist yet (a first epoch whose metric is not finite).
-        if score < state.best_metric || !out.join(BEST_WEIGHTS).is_file() {
-            state.best_metric = score;
+        let averaged = match cfg.average_from {
+            // From epoch N on the best weights are the average, scored by its validation.
+            Some(from) if epoch + 1 >= from => {
+                average.add(&valid);
+                let mean = average.apply(valid.clone());
+                let v = validate(&mean, cfg, &val_set, axes, device)?;
+                Some((model_bytes(&mean, &cfg.model), best.score(&v)))
+            }
+            _ => None,
+        };
+        if let Some((bytes, score)) = &averaged {
+            state.best_metric = *score;
             state.best_epoch = epoch;
-            write_atomic(&out.join(BEST_WEIGHTS), &bytes)?;
+            write_atomic(&out.join(BEST_WEIGHTS), bytes)?;
+        } else {
+            let score = best.score(&v);
+            // Also when no best weights exist yet (a first epoch whose metric is not finite).
+            if score < state.best_metric || !out.join(BEST_WEIGHTS).is_file() {
+                state.best_metric = score;
+                state.best_epoch = epoch;
+                write_atomic(&out.join(BEST_WEIGHTS), &bytes)?;
+            }
         }
+        state.averaged_epochs = average.epochs();
         state.epoch = epoch + 1;
         state.history.push(metrics.clone());
         // The config before the state: a run whose state exists always has its config, so
@@ -156,7 +175,7 @@ pub fn train<B: AutodiffBackend>(
         }
         .write(out)?;
         logs::write_logs(out, &state.history)?;
-        state::save_state(out, &model, &opt, &state)?;
+        state::save_state(out, &model, &opt, &state, averaged.map(|(bytes, _)| bytes))?;
         obs.epoch_end(&metrics);
     }
     Ok(state.history)
@@ -211,15 +230,20 @@ fn open_sets(cfg: &TrainConfig, data: &TrainData) -> Result<(Arc<FrameSet>, Arc<
     Ok((Arc::new(train_set), Arc::new(val_set)))
 }
 
-/// The model, optimisers and state to start from: fresh (with initial weights) or the
-/// run's last completed epoch.
+/// The model, optimisers, state and weight average to start from: fresh (with initial
+/// weights) or the run's last completed epoch.
 fn begin<B: AutodiffBackend>(
     cfg: &TrainConfig,
     out: &Path,
     init: &InitWeights,
     start: Start,
     device: &B::Device,
-) -> Result<(LipLoc<B>, Optimizers<B>, ResumeState)> {
+) -> Result<(
+    LipLoc<B>,
+    Optimizers<B>,
+    ResumeState,
+    average::WeightAverage,
+)> {
     B::seed(device, cfg.seed);
     let mut model: LipLoc<B> = LipLoc::new(&cfg.model, device);
     if let Temperature::Fixed { .. } = cfg.model.temperature {
@@ -231,7 +255,7 @@ fn begin<B: AutodiffBackend>(
     }
     let model = state::load_init(model, init)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    Ok((model, opt, ResumeState::new()))
+    Ok((model, opt, ResumeState::new(), Default::default()))
 }
 
 /// One pass over the training batches; returns the model, the mean loss and the pairs

@@ -13,6 +13,7 @@ use liploc_model::LipLoc;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+use crate::average::WeightAverage;
 use crate::schedule::{Optimizers, Plateau};
 
 /// Everything `--resume` restores besides the model and optimiser records (`state.json`).
@@ -23,6 +24,9 @@ pub struct ResumeState {
     pub best_metric: f64,
     pub best_epoch: usize,
     pub history: Vec<EpochMetrics>,
+    /// Epochs in the weight average (`average.safetensors` of the state; 0 = none).
+    #[serde(default)]
+    pub averaged_epochs: usize,
 }
 
 impl ResumeState {
@@ -33,6 +37,7 @@ impl ResumeState {
             best_metric: f64::INFINITY,
             best_epoch: 0,
             history: Vec::new(),
+            averaged_epochs: 0,
         }
     }
 }
@@ -88,13 +93,17 @@ fn recorder() -> NamedMpkBytesRecorder<FullPrecisionSettings> {
 const MODEL: &str = "model.mpk";
 const OPTIMIZERS: [&str; 3] = ["opt_camera.mpk", "opt_lidar.mpk", "opt_heads.mpk"];
 const STATE: &str = "state.json";
+/// The weight average's running mean (with `state.averaged_epochs` > 0).
+pub const AVERAGE: &str = "average.safetensors";
 
-/// Save the model, optimisers and `state` as the run's newest state directory.
+/// Save the model, optimisers, `state` and the weight average (as weights, when there is
+/// one) as the run's newest state directory.
 pub fn save_state<B: AutodiffBackend>(
     out: &Path,
     model: &LipLoc<B>,
     opt: &Optimizers<B>,
     state: &ResumeState,
+    average: Option<Vec<u8>>,
 ) -> Result<()> {
     let rec = recorder();
     let enc = |e: RecorderError| {
@@ -103,7 +112,7 @@ pub fn save_state<B: AutodiffBackend>(
             format!("cannot record training state: {e}"),
         )
     };
-    let files = [
+    let mut files = vec![
         (
             MODEL,
             Recorder::<B>::record(&rec, model.clone().into_record(), ()).map_err(enc)?,
@@ -125,17 +134,19 @@ pub fn save_state<B: AutodiffBackend>(
             serde_json::to_vec_pretty(state).expect("the state serialises"),
         ),
     ];
+    files.extend(average.map(|bytes| (AVERAGE, bytes)));
     StateDir::write(out, state.epoch, &files)?;
     Ok(())
 }
 
-/// Restore the model, optimisers and state of the run in `out` from its newest state.
+/// Restore the model, optimisers, state and weight average of the run in `out` from its
+/// newest state.
 pub fn load_state<B: AutodiffBackend>(
     out: &Path,
     model: LipLoc<B>,
     opt: Optimizers<B>,
     device: &B::Device,
-) -> Result<(LipLoc<B>, Optimizers<B>, ResumeState)> {
+) -> Result<(LipLoc<B>, Optimizers<B>, ResumeState, WeightAverage)> {
     let dir = StateDir::latest(out)?;
     let rec = recorder();
     let bad =
@@ -155,11 +166,16 @@ pub fn load_state<B: AutodiffBackend>(
         heads: heads
             .load_record(Recorder::<B>::load(&rec, load(OPTIMIZERS[2])?, device).map_err(bad)?),
     };
-    let state = serde_json::from_slice(&load(STATE)?).map_err(|e| {
+    let state: ResumeState = serde_json::from_slice(&load(STATE)?).map_err(|e| {
         Error::invalid(
             dir.dir.join(STATE),
             format!("cannot read training state: {e}"),
         )
     })?;
-    Ok((model, opt, state))
+    let average = match state.averaged_epochs {
+        0 => WeightAverage::default(),
+        n => WeightAverage::from_weights(n, &load(AVERAGE)?)
+            .map_err(|e| Error::invalid(dir.dir.join(AVERAGE), e))?,
+    };
+    Ok((model, opt, state, average))
 }

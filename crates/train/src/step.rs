@@ -4,12 +4,12 @@
 use burn::optim::{GradientsParams, Optimizer};
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData};
-use liploc_model::{loss, LipLoc, LossKind, ModelConfig};
+use liploc_model::{loss, range_prediction, LipLoc, LossKind, ModelConfig};
 
 use crate::data::Batch;
 use crate::schedule::Optimizers;
 
-fn to_tensor<B: Backend>(
+pub(crate) fn to_tensor<B: Backend>(
     data: Vec<f32>,
     n: usize,
     size: [usize; 2],
@@ -25,7 +25,8 @@ pub(crate) fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
         .expect("float data")
 }
 
-/// Loss of one batch under the configured loss, with the camera and LiDAR embeddings.
+/// Loss of one batch under the configured loss (plus the range prediction objective when
+/// configured), with the camera and LiDAR embeddings.
 pub fn batch_loss<B: Backend>(
     model: &LipLoc<B>,
     cfg: &ModelConfig,
@@ -44,7 +45,12 @@ pub fn batch_loss<B: Backend>(
             cfg.normalize,
         )
     };
-    let (cam, lid) = (camera(&b.camera), lidar(&b.lidar));
+    let lidar_x = to_tensor(b.lidar.clone(), b.n, cfg.lidar_input, device);
+    let (cam, predicted_range) = model.embed_camera_predicting_range(
+        to_tensor(b.camera.clone(), b.n, cfg.camera_input, device),
+        cfg.normalize,
+    );
+    let lid = model.embed_lidar(lidar_x.clone(), cfg.normalize);
     let scale = model.logit_multiplier(&cfg.temperature);
     let l = match cfg.loss {
         LossKind::Infonce => match &b.positives {
@@ -62,6 +68,13 @@ pub fn batch_loss<B: Backend>(
             let nl = lidar(b.negative_lidar.as_deref().expect("negatives"));
             loss::triplet(lid.clone(), cam.clone(), nl, nc, cfg.triplet_margin)
         }
+    };
+    let l = match (predicted_range, cfg.range_prediction) {
+        (Some(predicted), Some(r)) => {
+            let target = range_prediction::target(lidar_x, r.cell);
+            l + range_prediction::loss(predicted, target) * r.weight
+        }
+        _ => l,
     };
     (l, cam, lid)
 }

@@ -442,3 +442,170 @@ fn mirroring_flips_both_inputs_of_a_pair_together() {
         "{mirrored} of 16 mirrored at p = 0.5"
     );
 }
+
+/// The LiDAR input of a batch (N x [3, h, w]) averaged over cells of channel 0, by hand.
+fn cell_means(lidar: &[f32], n: usize, [h, w]: [usize; 2], cell: usize) -> Vec<f32> {
+    let mut out = Vec::new();
+    for i in 0..n {
+        let plane = &lidar[i * 3 * h * w..][..h * w];
+        for r in 0..h / cell {
+            for c in 0..w / cell {
+                let mut sum = 0.0;
+                for y in r * cell..(r + 1) * cell {
+                    for x in c * cell..(c + 1) * cell {
+                        sum += plane[y * w + x];
+                    }
+                }
+                out.push(sum / (cell * cell) as f32);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn range_prediction_adds_its_weighted_error_and_training_lowers_it() {
+    use burn::module::AutodiffModule;
+    use liploc_model::{CpuBackend, RangePrediction};
+    use liploc_train::step::batch_loss;
+    let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("f.mcap");
+    frames_file(&path, 16, 3, true);
+    let mut cfg = tiny_config();
+    cfg.model.range_prediction = Some(RangePrediction {
+        weight: 0.5,
+        cell: 4,
+    });
+    cfg.model.validate().unwrap();
+    let set = FrameSet::open(&[path], 64).unwrap();
+    let spec = BatchSpec {
+        camera_size: cfg.model.camera_input,
+        lidar_size: cfg.model.lidar_input,
+        input: cfg.input,
+        augment: false,
+        negatives: false,
+        positive_radius_m: None,
+        seed: 0,
+        epoch: 0,
+    };
+    let batch = make_batch(&set, &(0..8).collect::<Vec<_>>(), &spec, 0).unwrap();
+    let target = cell_means(&batch.lidar, batch.n, cfg.model.lidar_input, 4);
+    assert_eq!(target.len(), 8 * 2 * 10);
+    // The range error of a model's prediction on this batch, by hand from its output.
+    let error = |model: &LipLoc<CpuBackend>| -> f32 {
+        let x = burn::tensor::Tensor::<CpuBackend, 4>::from_data(
+            burn::tensor::TensorData::new(batch.camera.clone(), [8, 3, 16, 32]),
+            &Default::default(),
+        );
+        let (_, predicted) = model.embed_camera_predicting_range(x, true);
+        let p = predicted.unwrap().into_data().to_vec::<f32>().unwrap();
+        assert_eq!(p.len(), target.len());
+        p.iter()
+            .zip(&target)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f32>()
+            / p.len() as f32
+    };
+    // On the inference backend (no dropout) the loss is the contrastive loss plus 0.5 x
+    // the error; the contrastive loss alone is the same model's under a config without
+    // the objective.
+    let device = Default::default();
+    let model = LipLoc::<CpuBackend>::new(&cfg.model, &device);
+    let scalar = |t: burn::tensor::Tensor<CpuBackend, 1>| t.into_data().to_vec::<f32>().unwrap()[0];
+    let with = scalar(batch_loss(&model, &cfg.model, &batch, &device).0);
+    let mut plain = cfg.model.clone();
+    plain.range_prediction = None;
+    let without = scalar(batch_loss(&model, &plain, &batch, &device).0);
+    let e0 = error(&model);
+    assert!(
+        e0 > 0.01,
+        "an untrained head already predicts the range ({e0})"
+    );
+    assert!(
+        (with - (without + 0.5 * e0)).abs() < 1e-4 * with.abs().max(1.0),
+        "{with} != {without} + 0.5 x {e0}"
+    );
+    // Training steps lower the error (the head and the camera encoder learn it).
+    let mut model = LipLoc::<B>::new(&cfg.model, &device);
+    let e_start = error(&model.valid());
+    let mut opt = optimizers::<B>(&cfg);
+    for _ in 0..30 {
+        model = step(model, &mut opt, &cfg.model, &batch, [1e-3; 3], &device).0;
+    }
+    let e_end = error(&model.valid());
+    assert!(e_end < 0.5 * e_start, "range error {e_start} -> {e_end}");
+    // Cells that do not tile the input are refused.
+    let mut bad = cfg.model.clone();
+    bad.range_prediction = Some(RangePrediction {
+        weight: 1.0,
+        cell: 3,
+    });
+    assert!(bad.validate().unwrap_err().contains("tile"));
+}
+
+#[test]
+fn weight_average_is_the_mean_of_its_epochs_and_resumes() {
+    use liploc_model::weights::TensorSource;
+    let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("f.mcap");
+    frames_file(&path, 24, 2, true);
+    let files = vec![path];
+    let weights = |run: &str, file: &str| {
+        let bytes = std::fs::read(dir.path().join(run).join(file)).unwrap();
+        TensorSource::from_safetensors(&bytes).unwrap().into_named()
+    };
+    let mut cfg = tiny_config();
+    cfg.epochs = 3;
+    cfg.average_from = Some(2);
+    run(&cfg, &files, &dir.path().join("whole"), false).unwrap();
+    // Two epochs, then resumed to three: the average of one epoch is that epoch's weights,
+    // then the mean of epochs 2 and 3.
+    let mut first = cfg.clone();
+    first.epochs = 2;
+    run(&first, &files, &dir.path().join("b"), false).unwrap();
+    let w2 = weights("b", "last.safetensors");
+    let avg1 = weights("b", "model.safetensors");
+    assert!(avg1.iter().all(|(k, t)| t.data == w2[k].data));
+    run(&cfg, &files, &dir.path().join("b"), true).unwrap();
+    let w3 = weights("b", "last.safetensors");
+    let avg = weights("b", "model.safetensors");
+    let mut moved = 0.0f32;
+    for (k, t) in &avg {
+        for ((a, x2), x3) in t.data.iter().zip(&w2[k].data).zip(&w3[k].data) {
+            let mean = (x2 + x3) / 2.0;
+            assert!(
+                (a - mean).abs() <= 1e-6 * mean.abs().max(1.0),
+                "{k}: {a} != ({x2} + {x3}) / 2"
+            );
+            moved = moved.max((x3 - x2).abs());
+        }
+    }
+    assert!(
+        moved > 1e-4,
+        "epoch 3 did not change the weights, so the mean shows nothing"
+    );
+    // The resumed run's average is the uninterrupted run's.
+    let whole = weights("whole", "model.safetensors");
+    for (k, t) in &whole {
+        let d = t
+            .data
+            .iter()
+            .zip(&avg[k].data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(d < 1e-5, "{k} differs by {d} after a resume");
+    }
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("b/config.json")).unwrap()).unwrap();
+    assert_eq!(config["best_epoch"], 2);
+    assert_eq!(config["train"]["average_from"], 2);
+    // An average from past the run's end is refused.
+    let mut bad = cfg.clone();
+    bad.average_from = Some(4);
+    let err = run(&bad, &files, &dir.path().join("c"), false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("average_from"), "{err}");
+}

@@ -1,0 +1,248 @@
+//! The search as an index, the way faiss and hnswlib shape it: built once from the
+//! database (vectors normalised once for cosine, the rows that may be returned, where each
+//! mapping drive starts), then searched with [`SearchParams`] as often as needed.
+//! liploc-retrieve builds one per run, liploc-localize one per map.
+
+use crate::{l2_normalized, search_sequence, Neighbours, Rows, SequenceRule, Similarity};
+use rayon::prelude::*;
+
+/// How an index is searched: `k` results per query; with `sequence_length` above 1,
+/// sequence fusion over that many query frames at each of `sequence_speeds` (see
+/// [`crate::sequence`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SearchParams {
+    pub k: usize,
+    pub sequence_length: usize,
+    pub sequence_speeds: Vec<f32>,
+}
+
+impl SearchParams {
+    /// Single-frame search for the top `k`.
+    pub fn top(k: usize) -> Self {
+        SearchParams {
+            k,
+            sequence_length: 1,
+            sequence_speeds: vec![1.0],
+        }
+    }
+}
+
+/// Rows a search may return: all, or those marked true (e.g. frames with a pose).
+fn rows_allowed(allowed: Option<Vec<bool>>, len: usize) -> Option<Vec<bool>> {
+    if let Some(a) = &allowed {
+        assert_eq!(a.len(), len, "one mask entry per database row");
+    }
+    allowed
+}
+
+/// Exact search over a database, with sequence fusion.
+pub struct ExactIndex {
+    dim: usize,
+    similarity: Similarity,
+    /// The database as searched: L2-normalised for cosine, as given for dot.
+    vectors: Vec<f32>,
+    allowed: Option<Vec<bool>>,
+    drive_start: Option<Vec<usize>>,
+}
+
+impl ExactIndex {
+    /// `allowed`: the rows that may be returned (None: all).
+    pub fn new(database: Rows, similarity: Similarity, allowed: Option<Vec<bool>>) -> Self {
+        let vectors = match similarity {
+            Similarity::Cosine => l2_normalized(database.data, database.dim),
+            Similarity::Dot => database.data.to_vec(),
+        };
+        ExactIndex {
+            dim: database.dim,
+            similarity,
+            allowed: rows_allowed(allowed, database.len()),
+            vectors,
+            drive_start: None,
+        }
+    }
+
+    /// The database holds several drives, row `r` from drive `drive_of[r]` (rows of a
+    /// drive together, in frame order): sequence fusion follows each drive on its own.
+    pub fn with_drives(mut self, drive_of: &[usize]) -> Self {
+        assert_eq!(drive_of.len(), self.len(), "one drive per database row");
+        self.drive_start = Some(crate::drive_starts(drive_of));
+        self
+    }
+
+    pub fn len(&self) -> usize {
+        self.vectors.len() / self.dim.max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The top `params.k` rows of each query (queries in frame order of one drive when
+    /// fusing); `exclude` names one row per query never to return (a self-match).
+    pub fn search(
+        &self,
+        queries: Rows,
+        params: &SearchParams,
+        exclude: Option<&[Option<usize>]>,
+    ) -> Neighbours {
+        assert_eq!(queries.dim, self.dim, "dimensions differ");
+        let normalised;
+        let queries = match self.similarity {
+            Similarity::Cosine => {
+                normalised = l2_normalized(queries.data, self.dim);
+                Rows {
+                    data: &normalised,
+                    dim: self.dim,
+                }
+            }
+            Similarity::Dot => queries,
+        };
+        let rule = SequenceRule {
+            length: params.sequence_length,
+            speeds: &params.sequence_speeds,
+            drive_start: self.drive_start.as_deref(),
+        };
+        // Both sides are prepared: for cosine the dot product of the normalised vectors.
+        search_sequence(
+            queries,
+            Rows {
+                data: &self.vectors,
+                dim: self.dim,
+            },
+            params.k,
+            Similarity::Dot,
+            rule,
+            self.allowed.as_deref(),
+            exclude,
+        )
+    }
+}
+
+/// A database vector for the approximate index: L2-normalised, distance 1 - cosine.
+#[derive(Clone)]
+struct Unit(Vec<f32>);
+
+impl instant_distance::Point for Unit {
+    fn distance(&self, other: &Self) -> f32 {
+        1.0 - self.0.iter().zip(&other.0).map(|(a, b)| a * b).sum::<f32>()
+    }
+}
+
+/// Approximate cosine search through an HNSW graph (see [`crate::search_hnsw`]), single
+/// frames only; the graph is built once, for `k` results at breadth `ef`.
+pub struct HnswIndex {
+    dim: usize,
+    k: usize,
+    graph: instant_distance::HnswMap<Unit, usize>,
+}
+
+impl HnswIndex {
+    /// `allowed`: the rows that may be returned (None: all).
+    pub fn new(database: Rows, allowed: Option<Vec<bool>>, k: usize, ef: usize) -> Self {
+        let dim = database.dim;
+        let allowed = rows_allowed(allowed, database.len());
+        let d = l2_normalized(database.data, dim);
+        let rows: Vec<usize> = (0..database.len())
+            .filter(|&r| allowed.as_ref().is_none_or(|a| a[r]))
+            .collect();
+        let points: Vec<Unit> = rows
+            .iter()
+            .map(|&r| Unit(d[r * dim..(r + 1) * dim].to_vec()))
+            .collect();
+        let graph = instant_distance::Builder::default()
+            .seed(42)
+            .ef_construction(ef.max(k + 1) * 2)
+            .ef_search(ef.max(k + 1))
+            .build(points, rows);
+        HnswIndex { dim, k, graph }
+    }
+
+    /// The top `k` rows of each query; `exclude` as [`ExactIndex::search`].
+    pub fn search(&self, queries: Rows, exclude: Option<&[Option<usize>]>) -> Neighbours {
+        assert_eq!(queries.dim, self.dim, "dimensions differ");
+        let k = self.k;
+        let q = l2_normalized(queries.data, self.dim);
+        let per_query: Vec<Vec<(f32, i64)>> = q
+            .par_chunks_exact(self.dim)
+            .enumerate()
+            .map(|(qi, v)| {
+                let mut s = instant_distance::Search::default();
+                let skip = exclude.and_then(|e| e[qi]);
+                let mut found: Vec<(f32, i64)> = self
+                    .graph
+                    .search(&Unit(v.to_vec()), &mut s)
+                    .filter(|item| Some(*item.value) != skip)
+                    .map(|item| (1.0 - item.distance, *item.value as i64))
+                    .collect();
+                found.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+                found.truncate(k);
+                found
+            })
+            .collect();
+        let mut index = Vec::with_capacity(queries.len() * k);
+        let mut score = Vec::with_capacity(queries.len() * k);
+        for found in per_query {
+            for j in 0..k {
+                let (s, r) = found.get(j).copied().unwrap_or((f32::NEG_INFINITY, -1));
+                index.push(r);
+                score.push(s);
+            }
+        }
+        Neighbours { k, index, score }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::search;
+
+    fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n * dim)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_index_searches_as_the_functions_do() {
+        let (dim, nq, nd) = (16, 40, 300);
+        let (q, d) = (random(nq, dim, 3), random(nd, dim, 4));
+        let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
+        let allowed: Vec<bool> = (0..nd).map(|r| r % 7 != 0).collect();
+        let exclude: Vec<Option<usize>> = (0..nq).map(|i| Some(i * 3)).collect();
+        for sim in [Similarity::Cosine, Similarity::Dot] {
+            let index = ExactIndex::new(dr, sim, Some(allowed.clone()));
+            let got = index.search(qr, &SearchParams::top(10), Some(&exclude));
+            let want = search(qr, dr, 10, sim, Some(&allowed), Some(&exclude));
+            assert_eq!(got, want, "{sim:?}");
+            // Fusion over two drives of 150 rows each.
+            let drive_of: Vec<usize> = (0..nd).map(|r| r / 150).collect();
+            let index = index.with_drives(&drive_of);
+            let params = SearchParams {
+                k: 5,
+                sequence_length: 4,
+                sequence_speeds: vec![1.0, 1.5],
+            };
+            let starts = crate::drive_starts(&drive_of);
+            let rule = SequenceRule {
+                length: 4,
+                speeds: &params.sequence_speeds,
+                drive_start: Some(&starts),
+            };
+            let want = search_sequence(qr, dr, 5, sim, rule, Some(&allowed), None);
+            assert_eq!(index.search(qr, &params, None), want, "{sim:?} fused");
+        }
+        let hnsw = HnswIndex::new(dr, Some(allowed.clone()), 10, 32);
+        let want = crate::search_hnsw(qr, dr, 10, Some(&allowed), Some(&exclude), 32);
+        assert_eq!(hnsw.search(qr, Some(&exclude)), want);
+        // A masked row never comes back.
+        let got = hnsw.search(qr, None);
+        assert!(got.index.iter().all(|&r| r < 0 || allowed[r as usize]));
+    }
+}
