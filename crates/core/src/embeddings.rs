@@ -6,7 +6,8 @@
 use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::provenance::Provenance;
-use crate::tensorfile::{write_tensor_file, TensorData, TensorFile};
+use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
+use safetensors::tensor::Dtype;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -69,16 +70,8 @@ impl Embeddings {
         &self.vectors[i * self.dim..(i + 1) * self.dim]
     }
 
-    pub fn write(&self, path: &Path) -> Result<()> {
-        refuse_non_finite(
-            path,
-            &self.vectors,
-            self.dim,
-            &self.frames,
-            "the model produced NaN or infinity for this frame; nothing written",
-        )?;
-        let n = self.len();
-        let positions: Vec<f64> = self.positions.iter().flatten().copied().collect();
+    /// The header metadata: everything but the three tensors.
+    fn metadata(&self) -> HashMap<String, String> {
         let mut meta = HashMap::new();
         meta.insert("modality".into(), self.modality.name().into());
         meta.insert("dataset".into(), self.dataset.clone());
@@ -94,6 +87,44 @@ impl Embeddings {
             "provenance".into(),
             serde_json::to_string(&self.provenance).expect("serialises"),
         );
+        meta
+    }
+
+    /// A writer of these embeddings' file (`self` gives the header; its vectors are not
+    /// read) for `rows` rows pushed as they are made: memory stays that of one batch. The
+    /// file equals [`Self::write`]'s of the same rows byte for byte.
+    pub fn stream_to(&self, path: &Path, rows: usize) -> Result<EmbeddingsStream> {
+        let stream = TensorStream::create(
+            path,
+            EMBEDDINGS_FORMAT,
+            &[
+                ("embeddings", vec![rows, self.dim], Dtype::F32),
+                ("frame", vec![rows], Dtype::I64),
+                ("position", vec![rows, 3], Dtype::F64),
+            ],
+            self.metadata(),
+        )?;
+        Ok(EmbeddingsStream {
+            stream,
+            path: path.to_path_buf(),
+            dim: self.dim,
+            rows,
+            frames: Vec::with_capacity(rows),
+            positions: Vec::with_capacity(rows * 3),
+        })
+    }
+
+    pub fn write(&self, path: &Path) -> Result<()> {
+        refuse_non_finite(
+            path,
+            &self.vectors,
+            self.dim,
+            &self.frames,
+            "the model produced NaN or infinity for this frame; nothing written",
+        )?;
+        let n = self.len();
+        let positions: Vec<f64> = self.positions.iter().flatten().copied().collect();
+        let meta = self.metadata();
         write_tensor_file(
             path,
             EMBEDDINGS_FORMAT,
@@ -209,6 +240,67 @@ impl Embeddings {
 }
 
 /// Refuse `dim`-wide `vectors` with a non-finite value, naming the frame of its row.
+/// An embeddings file being written row block by row block ([`Embeddings::stream_to`]).
+pub struct EmbeddingsStream {
+    stream: TensorStream,
+    path: std::path::PathBuf,
+    dim: usize,
+    rows: usize,
+    frames: Vec<i64>,
+    positions: Vec<f64>,
+}
+
+impl EmbeddingsStream {
+    /// Appends rows: `vectors` [n, dim] of the frames `frames` at `positions`.
+    pub fn push(&mut self, vectors: &[f32], frames: &[i64], positions: &[[f64; 3]]) -> Result<()> {
+        assert_eq!(
+            vectors.len(),
+            frames.len() * self.dim,
+            "one vector per frame"
+        );
+        assert_eq!(positions.len(), frames.len(), "one position per frame");
+        if self.frames.len() + frames.len() > self.rows {
+            return Err(Error::invalid(
+                &self.path,
+                format!("more than the {} rows announced", self.rows),
+            ));
+        }
+        refuse_non_finite(
+            &self.path,
+            vectors,
+            self.dim,
+            frames,
+            "the model produced NaN or infinity for this frame; nothing written",
+        )?;
+        let at = self.frames.len() * self.dim;
+        self.stream
+            .write_at("embeddings", at, TensorData::F32(vectors))?;
+        self.frames.extend(frames);
+        self.positions.extend(positions.iter().flatten());
+        Ok(())
+    }
+
+    /// Writes the frame numbers and positions and renames the file into place; every
+    /// announced row must have come.
+    pub fn commit(mut self) -> Result<()> {
+        if self.frames.len() != self.rows {
+            return Err(Error::invalid(
+                &self.path,
+                format!(
+                    "{} of the {} rows announced came; nothing written",
+                    self.frames.len(),
+                    self.rows
+                ),
+            ));
+        }
+        self.stream
+            .write_at("frame", 0, TensorData::I64(&self.frames))?;
+        self.stream
+            .write_at("position", 0, TensorData::F64(&self.positions))?;
+        self.stream.commit()
+    }
+}
+
 pub(crate) fn refuse_non_finite(
     path: &Path,
     vectors: &[f32],
@@ -382,6 +474,52 @@ mod tests {
             "{err}"
         );
         assert_eq!(TopK::read(&t).unwrap().index, vec![0]);
+    }
+
+    #[test]
+    fn a_streamed_file_is_the_written_one_byte_for_byte() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = sample((0..7).collect());
+        let whole = dir.path().join("whole.safetensors");
+        e.write(&whole).unwrap();
+        // Rows pushed in blocks of 3, 3 and 1.
+        let streamed = dir.path().join("streamed.safetensors");
+        let mut s = e.stream_to(&streamed, 7).unwrap();
+        for rows in [0..3, 3..6, 6..7] {
+            s.push(
+                &e.vectors[rows.start * 3..rows.end * 3],
+                &e.frames[rows.clone()],
+                &e.positions[rows],
+            )
+            .unwrap();
+        }
+        assert!(!streamed.exists(), "visible before its last row");
+        s.commit().unwrap();
+        assert_eq!(
+            std::fs::read(&streamed).unwrap(),
+            std::fs::read(&whole).unwrap()
+        );
+        // Fewer rows than announced, or more: an error naming the file, nothing written.
+        let short = dir.path().join("short.safetensors");
+        let mut s = e.stream_to(&short, 7).unwrap();
+        s.push(&e.vectors[..3], &e.frames[..1], &e.positions[..1])
+            .unwrap();
+        let err = s.commit().unwrap_err().to_string();
+        assert!(
+            err.contains("short.safetensors") && err.contains("1 of the 7 rows"),
+            "{err}"
+        );
+        let mut s = e.stream_to(&short, 1).unwrap();
+        let err = s
+            .push(&e.vectors[..6], &e.frames[..2], &e.positions[..2])
+            .unwrap_err();
+        assert!(err.to_string().contains("more than the 1 rows"), "{err}");
+        drop(s);
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 2, "{left:?}");
     }
 
     #[test]

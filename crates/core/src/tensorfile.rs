@@ -86,6 +86,126 @@ pub fn write_tensor_file(
     file.commit()
 }
 
+/// Bytes of one element (the formats here hold whole-byte types only).
+fn byte_size(d: Dtype) -> usize {
+    d.bitsize() / 8
+}
+
+/// A tensor file written as its data comes, for outputs too large to hold: the shapes are
+/// known in advance, so the header (the bytes [`write_tensor_file`] would write for the
+/// same tensors) goes first, each tensor's data is written at its place as it is made,
+/// and the file is renamed into place once every byte is there.
+pub struct TensorStream {
+    file: AtomicFile,
+    /// Per tensor: dtype, byte offset in the file, byte length, bytes written.
+    tensors: HashMap<String, (Dtype, u64, usize, usize)>,
+}
+
+impl TensorStream {
+    pub fn create(
+        path: &Path,
+        tag: FormatTag,
+        tensors: &[(&str, Vec<usize>, Dtype)],
+        mut metadata: HashMap<String, String>,
+    ) -> Result<Self> {
+        metadata.insert("format".into(), tag.name.into());
+        metadata.insert("version".into(), tag.version.to_string());
+        // The data section's order is the serialiser's: taken from a file of one element
+        // per tensor, so the layout is the one write_tensor_file gives.
+        let one: Vec<Vec<u8>> = tensors
+            .iter()
+            .map(|(_, _, d)| vec![0u8; byte_size(*d)])
+            .collect();
+        let views: Vec<(String, TensorView<'_>)> = tensors
+            .iter()
+            .zip(&one)
+            .map(|((n, _, d), b)| {
+                (
+                    n.to_string(),
+                    TensorView::new(*d, vec![1], b).expect("one element"),
+                )
+            })
+            .collect();
+        let sample = safetensors::serialize(views, None)
+            .map_err(|e| Error::invalid(path, format!("safetensors: {e}")))?;
+        let order = SafeTensors::deserialize(&sample).expect("the serialiser's own output");
+        let mut names: Vec<(usize, &str)> = order
+            .tensors()
+            .into_iter()
+            .map(|(n, v)| {
+                (
+                    v.data().as_ptr() as usize,
+                    tensors.iter().find(|t| t.0 == n).expect("ours").0,
+                )
+            })
+            .collect();
+        names.sort();
+        let mut header = serde_json::Map::new();
+        let mut placed = HashMap::new();
+        let mut offset = 0usize;
+        for (_, name) in names {
+            let (_, shape, dtype) = tensors.iter().find(|t| t.0 == name).expect("ours");
+            let len = shape.iter().product::<usize>() * byte_size(*dtype);
+            header.insert(
+                name.to_string(),
+                serde_json::json!({"dtype": dtype, "shape": shape, "data_offsets": [offset, offset + len]}),
+            );
+            placed.insert(name.to_string(), (*dtype, offset as u64, len, 0));
+            offset += len;
+        }
+        header.insert(
+            "__metadata__".into(),
+            serde_json::to_value(&metadata).expect("strings"),
+        );
+        let json = serde_json::to_vec(&serde_json::Value::Object(header)).expect("JSON serialises");
+        let mut framed = (json.len() as u64).to_le_bytes().to_vec();
+        framed.extend(json);
+        let (head, _) = canonical_parts(&framed).expect("a header we made");
+        let mut file = AtomicFile::create(path)?;
+        file.write_all(&head).map_err(|e| Error::io(path, e))?;
+        for (_, start, _, _) in placed.values_mut() {
+            *start += head.len() as u64;
+        }
+        Ok(TensorStream {
+            file,
+            tensors: placed,
+        })
+    }
+
+    /// Writes `data` into tensor `name` from element `at` on.
+    pub fn write_at(&mut self, name: &str, at: usize, data: TensorData<'_>) -> Result<()> {
+        use std::io::{Seek, SeekFrom};
+        let path = self.file.target().to_path_buf();
+        let (dtype, start, len, written) =
+            self.tensors.get_mut(name).expect("a tensor of the file");
+        let (d, bytes) = data.bytes();
+        assert_eq!(d, *dtype, "tensor {name}: dtype");
+        let from = at * byte_size(*dtype);
+        assert!(
+            from + bytes.len() <= *len,
+            "tensor {name}: data past its end"
+        );
+        *written += bytes.len();
+        let w = self.file.writer();
+        w.seek(SeekFrom::Start(*start + from as u64))
+            .and_then(|_| w.write_all(&bytes))
+            .map_err(|e| Error::io(&path, e))
+    }
+
+    /// Renames the file into place; every byte of every tensor must have been written.
+    pub fn commit(self) -> Result<()> {
+        for (name, (_, _, len, written)) in &self.tensors {
+            if written != len {
+                return Err(Error::invalid(
+                    self.file.target(),
+                    format!("tensor {name}: {written} of {len} bytes written; nothing kept"),
+                ));
+            }
+        }
+        self.file.commit()
+    }
+}
+
 /// The same safetensors bytes with the JSON header's keys sorted: the serialiser writes
 /// its metadata map in a per-process random order, and liploc's outputs are byte for byte
 /// the same for the same inputs. Tensor offsets are relative to the data section, so the

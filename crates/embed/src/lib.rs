@@ -33,16 +33,15 @@ pub fn frames_to_embed(reader: &FramesReader, shard: Option<(u32, u32)>) -> usiz
     }
 }
 
-/// Embed the frames of `frames_path`; `progress` is called with frames done.
-pub fn embed<B: Backend>(
+/// The embeddings of `frames_path` without their rows (what the file's header says),
+/// after checking that the frames fit the checkpoint.
+fn header<B: Backend>(
     ck: &Checkpoint<B>,
     frames_path: &Path,
+    reader: &FramesReader,
     opts: &EmbedOptions,
-    device: &B::Device,
-    mut progress: impl FnMut(usize),
 ) -> Result<Embeddings> {
-    let reader = FramesReader::open(frames_path)?;
-    let meta = reader.meta().clone();
+    let meta = reader.meta();
     let mismatch = differing_key(&ck.config.preprocessing, &meta.preprocessing);
     if meta.preprocessing != ck.config.preprocessing && !opts.allow_mismatch {
         return Err(Error::Usage(format!(
@@ -52,46 +51,67 @@ pub fn embed<B: Backend>(
             mismatch.unwrap_or_else(|| "?".into())
         )));
     }
+    if frames_to_embed(reader, opts.shard) == 0 {
+        return Err(Error::Usage(format!(
+            "{}: no frames to embed",
+            frames_path.display()
+        )));
+    }
     let m = &ck.config.train.model;
-    let (size, dim) = match opts.modality {
-        Modality::Camera => (m.camera_input, m.projection_dim),
-        Modality::Lidar => (m.lidar_input, m.projection_dim),
+    let size = match opts.modality {
+        Modality::Camera => m.camera_input,
+        Modality::Lidar => m.lidar_input,
     };
-    let mut out = Embeddings {
+    let frames_hash = hash_file(frames_path)?;
+    let mut provenance = Provenance::new(
+        "liploc-embed",
+        env!("CARGO_PKG_VERSION"),
+        serde_json::json!({
+            "modality": opts.modality.name(),
+            "shard": opts.shard,
+            "allow_mismatch": opts.allow_mismatch && mismatch.is_some(),
+            "preprocessing_mismatch": mismatch,
+            "input_size": size,
+        }),
+    );
+    provenance.inputs.push(liploc_core::provenance::InputHash {
+        path: frames_path.display().to_string(),
+        blake3: frames_hash.clone(),
+    });
+    Ok(Embeddings {
         modality: opts.modality,
         dataset: meta.dataset.clone(),
         sequence: meta.sequence.clone(),
-        dim,
+        dim: m.projection_dim,
         vectors: Vec::new(),
         frames: Vec::new(),
         positions: Vec::new(),
         normalized: m.normalize,
         ground_axes: meta.ground_axes,
         checkpoint_hash: ck.weights_hash.clone(),
-        frames_hashes: vec![hash_file(frames_path)?],
-        provenance: Provenance::new(
-            "liploc-embed",
-            env!("CARGO_PKG_VERSION"),
-            serde_json::json!({
-                "modality": opts.modality.name(),
-                "shard": opts.shard,
-                "allow_mismatch": opts.allow_mismatch && mismatch.is_some(),
-                "preprocessing_mismatch": mismatch,
-                "input_size": size,
-            }),
-        ),
-    };
-    out.provenance
-        .inputs
-        .push(liploc_core::provenance::InputHash {
-            path: frames_path.display().to_string(),
-            blake3: out.frames_hashes[0].clone(),
-        });
-    let mut pending: Vec<Frame> = Vec::new();
-    let flush = |pending: &mut Vec<Frame>, out: &mut Embeddings| {
-        if pending.is_empty() {
-            return;
-        }
+        frames_hashes: vec![frames_hash],
+        provenance,
+    })
+}
+
+/// One batch of embedded frames.
+struct Rows {
+    vectors: Vec<f32>,
+    frames: Vec<i64>,
+    positions: Vec<[f64; 3]>,
+}
+
+/// Every frame of `reader` to embed (in file order), encoded `opts.batch` at a time;
+/// `sink` takes each batch, `progress` is called with frames done.
+fn embed_batches<B: Backend>(
+    ck: &Checkpoint<B>,
+    reader: &FramesReader,
+    opts: &EmbedOptions,
+    device: &B::Device,
+    mut progress: impl FnMut(usize),
+    mut sink: impl FnMut(Rows) -> Result<()>,
+) -> Result<()> {
+    let encode = |pending: &mut Vec<Frame>| -> Rows {
         let vectors = match opts.modality {
             Modality::Camera => ck.encode_cameras(
                 &pending.iter().map(|f| &f.camera).collect::<Vec<_>>(),
@@ -102,13 +122,18 @@ pub fn embed<B: Backend>(
                 device,
             ),
         };
-        out.vectors.extend(vectors);
-        for f in pending.drain(..) {
-            out.frames.push(f.index as i64);
-            out.positions
-                .push(f.pose.map(|p| p.translation()).unwrap_or([f64::NAN; 3]));
+        let frames = pending.iter().map(|f| f.index as i64).collect();
+        let positions = pending
+            .drain(..)
+            .map(|f| f.pose.map(|p| p.translation()).unwrap_or([f64::NAN; 3]))
+            .collect();
+        Rows {
+            vectors,
+            frames,
+            positions,
         }
     };
+    let mut pending: Vec<Frame> = Vec::new();
     let mut done = 0;
     for frame in reader.iter() {
         let frame = frame?;
@@ -120,20 +145,70 @@ pub fn embed<B: Backend>(
         pending.push(frame);
         if pending.len() == opts.batch.max(1) {
             done += pending.len();
-            flush(&mut pending, &mut out);
+            sink(encode(&mut pending))?;
             progress(done);
         }
     }
-    done += pending.len();
-    flush(&mut pending, &mut out);
-    progress(done);
-    if out.is_empty() {
-        return Err(Error::Usage(format!(
-            "{}: no frames to embed",
-            frames_path.display()
-        )));
+    if !pending.is_empty() {
+        done += pending.len();
+        sink(encode(&mut pending))?;
     }
+    progress(done);
+    Ok(())
+}
+
+/// Embed the frames of `frames_path`; `progress` is called with frames done.
+pub fn embed<B: Backend>(
+    ck: &Checkpoint<B>,
+    frames_path: &Path,
+    opts: &EmbedOptions,
+    device: &B::Device,
+    progress: impl FnMut(usize),
+) -> Result<Embeddings> {
+    let reader = FramesReader::open(frames_path)?;
+    let mut out = header(ck, frames_path, &reader, opts)?;
+    embed_batches(ck, &reader, opts, device, progress, |rows| {
+        out.vectors.extend(rows.vectors);
+        out.frames.extend(rows.frames);
+        out.positions.extend(rows.positions);
+        Ok(())
+    })?;
     Ok(out)
+}
+
+/// What [`embed_to_file`] wrote.
+pub struct Written {
+    /// The file's header (its rows are in the file, not here).
+    pub header: Embeddings,
+    pub rows: usize,
+    pub without_pose: usize,
+}
+
+/// [`embed`] written to `out` as the frames are embedded, so that memory stays that of
+/// one batch whatever the drive's length; the file is the one [`Embeddings::write`] gives.
+pub fn embed_to_file<B: Backend>(
+    ck: &Checkpoint<B>,
+    frames_path: &Path,
+    opts: &EmbedOptions,
+    device: &B::Device,
+    progress: impl FnMut(usize),
+    out: &Path,
+) -> Result<Written> {
+    let reader = FramesReader::open(frames_path)?;
+    let header = header(ck, frames_path, &reader, opts)?;
+    let rows = frames_to_embed(&reader, opts.shard);
+    let mut file = header.stream_to(out, rows)?;
+    let mut without_pose = 0;
+    embed_batches(ck, &reader, opts, device, progress, |batch| {
+        without_pose += batch.positions.iter().filter(|p| p[0].is_nan()).count();
+        file.push(&batch.vectors, &batch.frames, &batch.positions)
+    })?;
+    file.commit()?;
+    Ok(Written {
+        header,
+        rows,
+        without_pose,
+    })
 }
 
 /// A LiDAR map (`liploc.map/1`) of the mapping drives `frames_paths`: their LiDAR

@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use liploc_checkpoint::{BEST_WEIGHTS, LAST_WEIGHTS};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, Shard, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, Modality};
-use liploc_embed::{embed, load_checkpoint, EmbedOptions};
+use liploc_embed::{embed_to_file, load_checkpoint, EmbedOptions, Written};
 use liploc_model::device::check_cuda;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -155,26 +155,24 @@ fn run_embed(a: &EmbedArgs, r: &Request) -> anyhow::Result<()> {
         "{bar:40} {pos}/{len} frames {per_sec}",
     );
     let progress = |d: usize| bar.set_position(d as u64);
-    let e = match a.device {
+    let w = match a.device {
         Device::Cpu => embed_on::<liploc_model::CpuBackend>(a, r, &Default::default(), progress)?,
         Device::Cuda(index) => embed_cuda(a, r, index, progress)?,
     };
     bar.finish_and_clear();
-    e.write(&r.out)
-        .with_context(|| format!("writing {}", r.out.display()))?;
     let secs = started.elapsed().as_secs_f64();
     if !a.quiet.quiet {
         eprintln!(
             "wrote {}: {} {} embeddings ({}-d) of {} {}, {} without pose, {:.1} s ({:.1} frames/s)",
             r.out.display(),
-            e.len(),
+            w.rows,
             r.modality.name(),
-            e.dim,
-            e.dataset,
-            e.sequence,
-            e.positions.iter().filter(|p| p[0].is_nan()).count(),
+            w.header.dim,
+            w.header.dataset,
+            w.header.sequence,
+            w.without_pose,
             secs,
-            e.len() as f64 / secs
+            w.rows as f64 / secs
         );
     }
     Ok(())
@@ -185,7 +183,7 @@ fn embed_on<B: burn::tensor::backend::Backend>(
     r: &Request,
     device: &B::Device,
     progress: impl FnMut(usize),
-) -> anyhow::Result<Embeddings> {
+) -> anyhow::Result<Written> {
     let ck = load_checkpoint::<B>(&r.checkpoint, &a.weights, device)?;
     let opts = EmbedOptions {
         modality: r.modality,
@@ -193,7 +191,10 @@ fn embed_on<B: burn::tensor::backend::Backend>(
         shard: a.shard.map(Shard::pair),
         allow_mismatch: a.allow_mismatch,
     };
-    Ok(embed(&ck, &r.frames, &opts, device, progress)?)
+    // Errors name their file (the frames, the checkpoint or the output).
+    Ok(embed_to_file(
+        &ck, &r.frames, &opts, device, progress, &r.out,
+    )?)
 }
 
 #[cfg(feature = "cuda")]
@@ -202,7 +203,7 @@ fn embed_cuda(
     r: &Request,
     index: usize,
     progress: impl FnMut(usize),
-) -> anyhow::Result<Embeddings> {
+) -> anyhow::Result<Written> {
     let device = burn::backend::cuda::CudaDevice::new(index);
     embed_on::<burn::backend::Cuda>(a, r, &device, progress)
 }
@@ -213,7 +214,7 @@ fn embed_cuda(
     _: &Request,
     _: usize,
     _: impl FnMut(usize),
-) -> anyhow::Result<Embeddings> {
+) -> anyhow::Result<Written> {
     unreachable!("check_cuda refuses CUDA in a build without it")
 }
 
