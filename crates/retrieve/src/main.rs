@@ -73,7 +73,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
     a.threads.apply()?;
     let started = Instant::now();
     let q = Embeddings::read(&a.query)?;
-    let d = Embeddings::read(&a.database)?;
+    let mut d = Embeddings::read(&a.database)?;
     if q.dim != d.dim {
         bail!(
             "{} has {}-d embeddings but {} has {}-d",
@@ -130,16 +130,10 @@ fn run(a: &Args) -> anyhow::Result<String> {
             d.frames.iter().enumerate().map(|(i, &f)| (f, i)).collect();
         q.frames.iter().map(|f| row_of.get(f).copied()).collect()
     });
-    let (qr, dr) = (
-        Rows {
-            data: &q.vectors,
-            dim: q.dim,
-        },
-        Rows {
-            data: &d.vectors,
-            dim: d.dim,
-        },
-    );
+    let qr = Rows {
+        data: &q.vectors,
+        dim: q.dim,
+    };
     let length = a.sequence.sequence_length as usize;
     let speeds = &a.sequence.sequence_speeds;
     if length > 1 {
@@ -155,23 +149,31 @@ fn run(a: &Args) -> anyhow::Result<String> {
             }
         }
     }
-    let result =
-        match (a.index, a.similarity) {
-            (Index::Exact, sim) => {
-                let params = SearchParams {
-                    k: a.k,
-                    sequence_length: length,
-                    sequence_speeds: speeds.clone(),
-                };
-                ExactIndex::new(dr, sim, Some(allowed)).search(qr, &params, exclude.as_deref())
-            }
-            (Index::Hnsw, Similarity::Cosine) => {
-                HnswIndex::new(dr, Some(allowed), a.k, a.ef).search(qr, exclude.as_deref())
-            }
-            (Index::Hnsw, Similarity::Dot) => return Err(usage(
+    let result = match (a.index, a.similarity) {
+        (Index::Exact, sim) => {
+            let params = SearchParams {
+                k: a.k,
+                sequence_length: length,
+                sequence_speeds: speeds.clone(),
+            };
+            // The index takes the database's vectors over: held once.
+            let index =
+                ExactIndex::from_vectors(std::mem::take(&mut d.vectors), d.dim, sim, Some(allowed));
+            index.search(qr, &params, exclude.as_deref())
+        }
+        (Index::Hnsw, Similarity::Cosine) => {
+            let dr = Rows {
+                data: &d.vectors,
+                dim: d.dim,
+            };
+            HnswIndex::new(dr, Some(allowed), a.k, a.ef).search(qr, exclude.as_deref())
+        }
+        (Index::Hnsw, Similarity::Dot) => {
+            return Err(usage(
                 "--index hnsw searches by cosine only; use --similarity cosine or --index exact",
-            )),
-        };
+            ))
+        }
+    };
     let mut provenance = Provenance::new(
         "liploc-retrieve",
         env!("CARGO_PKG_VERSION"),

@@ -48,14 +48,28 @@ pub struct ExactIndex {
 impl ExactIndex {
     /// `allowed`: the rows that may be returned (None: all).
     pub fn new(database: Rows, similarity: Similarity, allowed: Option<Vec<bool>>) -> Self {
-        let vectors = match similarity {
-            Similarity::Cosine => l2_normalized(database.data, database.dim),
-            Similarity::Dot => database.data.to_vec(),
-        };
+        Self::from_vectors(database.data.to_vec(), database.dim, similarity, allowed)
+    }
+
+    /// [`Self::new`] taking the database's vectors [n x dim] over (normalised in place for
+    /// cosine): a large database is held once, not twice.
+    pub fn from_vectors(
+        mut vectors: Vec<f32>,
+        dim: usize,
+        similarity: Similarity,
+        allowed: Option<Vec<bool>>,
+    ) -> Self {
+        assert!(
+            dim > 0 && vectors.len().is_multiple_of(dim),
+            "rows of {dim}"
+        );
+        if similarity == Similarity::Cosine {
+            crate::l2_normalize(&mut vectors, dim);
+        }
         ExactIndex {
-            dim: database.dim,
+            dim,
             similarity,
-            allowed: rows_allowed(allowed, database.len()),
+            allowed: rows_allowed(allowed, vectors.len() / dim),
             vectors,
             drive_start: None,
         }

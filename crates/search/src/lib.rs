@@ -57,13 +57,18 @@ impl Rows<'_> {
 
 pub fn l2_normalized(data: &[f32], dim: usize) -> Vec<f32> {
     let mut out = data.to_vec();
-    for row in out.chunks_exact_mut(dim) {
+    l2_normalize(&mut out, dim);
+    out
+}
+
+/// Each row of `data` scaled to unit length in place (zero rows stay zero).
+pub fn l2_normalize(data: &mut [f32], dim: usize) {
+    for row in data.chunks_exact_mut(dim) {
         let n = row.iter().map(|v| v * v).sum::<f32>().sqrt();
         if n > 0.0 {
             row.iter_mut().for_each(|v| *v /= n);
         }
     }
-    out
 }
 
 /// Best-first list of (score, row) of bounded length.
