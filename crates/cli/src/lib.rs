@@ -101,6 +101,16 @@ pub enum Device {
     Cuda(usize),
 }
 
+impl Device {
+    /// The CUDA device's number, `None` for the CPU.
+    pub fn cuda_index(self) -> Option<usize> {
+        match self {
+            Device::Cpu => None,
+            Device::Cuda(index) => Some(index),
+        }
+    }
+}
+
 impl FromStr for Device {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

@@ -6,7 +6,7 @@ use liploc_checkpoint::{BEST_WEIGHTS, LAST_WEIGHTS};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, Shard, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, Modality};
 use liploc_embed::{embed_to_file, load_checkpoint, EmbedOptions, Written};
-use liploc_model::device::check_cuda;
+use liploc_model::device::{check_cuda, on_backend, BackendTask};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -155,10 +155,7 @@ fn run_embed(a: &EmbedArgs, r: &Request) -> anyhow::Result<()> {
         "{bar:40} {pos}/{len} frames {per_sec}",
     );
     let progress = |d: usize| bar.set_position(d as u64);
-    let w = match a.device {
-        Device::Cpu => embed_on::<liploc_model::CpuBackend>(a, r, &Default::default(), progress)?,
-        Device::Cuda(index) => embed_cuda(a, r, index, progress)?,
-    };
+    let w = on_backend(a.device.cuda_index(), Embed { a, r, progress })?;
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
     if !a.quiet.quiet {
@@ -197,25 +194,17 @@ fn embed_on<B: burn::tensor::backend::Backend>(
     )?)
 }
 
-#[cfg(feature = "cuda")]
-fn embed_cuda(
-    a: &EmbedArgs,
-    r: &Request,
-    index: usize,
-    progress: impl FnMut(usize),
-) -> anyhow::Result<Written> {
-    let device = burn::backend::cuda::CudaDevice::new(index);
-    embed_on::<burn::backend::Cuda>(a, r, &device, progress)
+struct Embed<'a, P> {
+    a: &'a EmbedArgs,
+    r: &'a Request,
+    progress: P,
 }
 
-#[cfg(not(feature = "cuda"))]
-fn embed_cuda(
-    _: &EmbedArgs,
-    _: &Request,
-    _: usize,
-    _: impl FnMut(usize),
-) -> anyhow::Result<Written> {
-    unreachable!("check_cuda refuses CUDA in a build without it")
+impl<P: FnMut(usize)> BackendTask for Embed<'_, P> {
+    type Output = anyhow::Result<Written>;
+    fn run<B: burn::tensor::backend::Backend>(self, device: &B::Device) -> Self::Output {
+        embed_on::<B>(self.a, self.r, device, self.progress)
+    }
 }
 
 fn make_map(a: MapArgs) -> anyhow::Result<()> {

@@ -12,7 +12,7 @@ use liploc_localize::{
     camera_input, check_map, embed_frames, embed_images, image_files, CameraPrep, MapIndex,
     Queries, SearchParams,
 };
-use liploc_model::device::check_cuda;
+use liploc_model::device::{check_cuda, on_backend, BackendTask};
 use liploc_search::Similarity;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -95,20 +95,16 @@ fn run(a: Args) -> anyhow::Result<()> {
     if let Device::Cuda(index) = a.device {
         check_cuda(index, "liploc-localize").map_err(anyhow::Error::msg)?;
     }
-    match a.device {
-        Device::Cpu => run_on::<liploc_model::CpuBackend>(&a, &Default::default()),
-        Device::Cuda(index) => run_cuda(&a, index),
+    on_backend(a.device.cuda_index(), Localize(&a))
+}
+
+struct Localize<'a>(&'a Args);
+
+impl BackendTask for Localize<'_> {
+    type Output = anyhow::Result<()>;
+    fn run<B: burn::tensor::backend::Backend>(self, device: &B::Device) -> Self::Output {
+        run_on::<B>(self.0, device)
     }
-}
-
-#[cfg(feature = "cuda")]
-fn run_cuda(a: &Args, index: usize) -> anyhow::Result<()> {
-    run_on::<burn::backend::Cuda>(a, &burn::backend::cuda::CudaDevice::new(index))
-}
-
-#[cfg(not(feature = "cuda"))]
-fn run_cuda(_: &Args, _: usize) -> anyhow::Result<()> {
-    unreachable!("check_cuda refuses CUDA in a build without it")
 }
 
 fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> anyhow::Result<()> {

@@ -32,3 +32,23 @@ pub fn check_cuda(index: usize, binary: &str) -> Result<(), String> {
         ))
     }
 }
+
+/// Work written once for every burn backend: each binary's stage, run by [`on_backend`].
+pub trait BackendTask {
+    type Output;
+    fn run<B: burn::tensor::backend::Backend>(self, device: &B::Device) -> Self::Output;
+}
+
+/// Runs `task` on the CPU backend (`cuda: None`) or on CUDA device N (`Some(N)`, after
+/// [`check_cuda`] accepted it): the one place where a binary picks its backend.
+pub fn on_backend<T: BackendTask>(cuda: Option<usize>, task: T) -> T::Output {
+    match cuda {
+        None => task.run::<crate::CpuBackend>(&Default::default()),
+        #[cfg(feature = "cuda")]
+        Some(index) => {
+            task.run::<burn::backend::Cuda>(&burn::backend::cuda::CudaDevice::new(index))
+        }
+        #[cfg(not(feature = "cuda"))]
+        Some(_) => unreachable!("check_cuda refuses CUDA in a build without it"),
+    }
+}

@@ -4,7 +4,7 @@ mod args;
 
 use args::{request, Args, Request};
 use liploc_cli::{progress_bar, Device, ProgressBar};
-use liploc_model::device::check_cuda;
+use liploc_model::device::{check_cuda, on_backend, BackendTask};
 use liploc_train::{train, EpochMetrics, InitWeights, Observer, Start, TrainConfig, TrainData};
 
 struct Progress {
@@ -76,18 +76,17 @@ fn run(a: Args) -> anyhow::Result<()> {
     // SIGTERM / SIGINT: finish the current step, keep the last complete epoch, exit 75.
     liploc_cli::stop::stop_between_steps();
     let started = std::time::Instant::now();
-    let history = match a.device {
-        Device::Cpu => train::<liploc_model::CpuTrainBackend>(
-            &cfg,
-            &data,
-            &out,
-            &init,
+    let history = on_backend(
+        a.device.cuda_index(),
+        Train {
+            cfg: &cfg,
+            data: &data,
+            out: &out,
+            init: &init,
             start,
-            &Default::default(),
-            &mut progress,
-        )?,
-        Device::Cuda(index) => run_cuda(index, &cfg, &data, &out, &init, start, &mut progress)?,
-    };
+            obs: &mut progress,
+        },
+    )?;
     progress.bar.finish_and_clear();
     if !quiet {
         let last = history.last();
@@ -105,33 +104,22 @@ fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-#[cfg(feature = "cuda")]
-fn run_cuda(
-    index: usize,
-    cfg: &TrainConfig,
-    data: &TrainData,
-    out: &std::path::Path,
-    init: &InitWeights,
+struct Train<'a> {
+    cfg: &'a TrainConfig,
+    data: &'a TrainData,
+    out: &'a std::path::Path,
+    init: &'a InitWeights,
     start: Start,
-    obs: &mut dyn Observer,
-) -> anyhow::Result<Vec<EpochMetrics>> {
-    let device = burn::backend::cuda::CudaDevice::new(index);
-    Ok(train::<burn::backend::Autodiff<burn::backend::Cuda>>(
-        cfg, data, out, init, start, &device, obs,
-    )?)
+    obs: &'a mut dyn Observer,
 }
 
-#[cfg(not(feature = "cuda"))]
-fn run_cuda(
-    _: usize,
-    _: &TrainConfig,
-    _: &TrainData,
-    _: &std::path::Path,
-    _: &InitWeights,
-    _: Start,
-    _: &mut dyn Observer,
-) -> anyhow::Result<Vec<EpochMetrics>> {
-    unreachable!("check_cuda refuses CUDA in a build without it")
+impl BackendTask for Train<'_> {
+    type Output = liploc_core::Result<Vec<EpochMetrics>>;
+    fn run<B: burn::tensor::backend::Backend>(self, device: &B::Device) -> Self::Output {
+        train::<burn::backend::Autodiff<B>>(
+            self.cfg, self.data, self.out, self.init, self.start, device, self.obs,
+        )
+    }
 }
 
 liploc_cli::stage_main!("liploc-train", Args, run);
