@@ -161,7 +161,8 @@ def mk(path, work, bin_dir):
                         ("lr_head", "--lr-head"), ("max_steps", "--max-steps"), ("seed", "--seed"), ("lidar_augment", "--lidar-augment"),
                         ("augment", "--augment"), ("val_fraction", "--val-fraction"), ("pooling", "--pooling"),
                         ("gem_p", "--gem-p"), ("vlad_clusters", "--vlad-clusters"), ("positive_radius_m", "--positive-radius"),
-                        ("batch_drives", "--batch-drives")]:
+                        ("batch_drives", "--batch-drives"), ("average_from", "--average-from"),
+                        ("range_prediction", "--range-prediction"), ("mirror", "--mirror")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
         if t.get("init_camera_var"):
