@@ -100,6 +100,17 @@ pub enum LossKind {
     Triplet,
 }
 
+impl LossKind {
+    /// The name `--loss` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            LossKind::Infonce => "infonce",
+            LossKind::SoftClip => "soft-clip",
+            LossKind::Triplet => "triplet",
+        }
+    }
+}
+
 impl std::str::FromStr for LossKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -224,6 +235,40 @@ impl ModelConfig {
         })
     }
 
+    /// The model's settings in words, as a user would give them on the command line.
+    pub fn summary(&self) -> String {
+        let mut s = format!("{}, loss {}", self.arch, self.loss.name());
+        if self.loss == LossKind::Triplet {
+            s += &format!(" (margin {})", self.triplet_margin);
+        }
+        s += if self.normalize {
+            ", normalised embeddings"
+        } else {
+            ", raw embeddings"
+        };
+        s += &match self.temperature {
+            Temperature::Fixed { t } => format!(", fixed temperature {t}"),
+            Temperature::Learnable { init, max } => {
+                format!(
+                    ", learnable temperature {:.2} (max scale {max})",
+                    1.0 / init
+                )
+            }
+        };
+        s += &match self.pooling {
+            Pooling::Average => String::new(),
+            Pooling::Gem { p } => format!(", GeM pooling p = {p}"),
+            Pooling::Netvlad { clusters } => format!(", NetVLAD pooling, {clusters} clusters"),
+        };
+        if let Some(r) = self.range_prediction {
+            s += &format!(
+                ", range prediction weight {} ({} px cells)",
+                r.weight, r.cell
+            );
+        }
+        s
+    }
+
     /// Width of one encoder's pooled feature (the CLS token's for a ViT).
     pub fn pooled_dim(&self) -> usize {
         match self.pooling {
@@ -322,7 +367,35 @@ impl ModelConfig {
 
 #[cfg(test)]
 mod names {
-    use super::Backbone;
+    use super::{Backbone, ModelConfig, Pooling, RangePrediction, Temperature};
+
+    #[test]
+    fn summaries_are_words_not_debug_output() {
+        let mut m = ModelConfig::new("resnet_nano").unwrap();
+        assert_eq!(
+            m.summary(),
+            "resnet_nano, loss infonce, normalised embeddings, learnable temperature 0.07 (max scale 100)"
+        );
+        m.pooling = Pooling::Gem { p: 3.0 };
+        m.range_prediction = Some(RangePrediction {
+            weight: 1.0,
+            cell: 8,
+        });
+        m.temperature = Temperature::Fixed { t: 0.1 };
+        let release = ModelConfig::release("vit_small_patch16_224").unwrap();
+        for s in [m.summary(), release.summary()] {
+            assert!(
+                !s.contains('{') && !s.contains("Some(") && !s.contains("::"),
+                "{s}"
+            );
+        }
+        assert!(m.summary().ends_with(
+            "fixed temperature 0.1, GeM pooling p = 3, range prediction weight 1 (8 px cells)"
+        ));
+        assert!(release
+            .summary()
+            .contains("loss soft-clip, raw embeddings, fixed temperature 1"));
+    }
 
     #[test]
     fn names_and_by_name_agree() {

@@ -14,6 +14,16 @@ pub enum Layout {
     Kitti360,
 }
 
+impl Layout {
+    /// The name `--layout` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Kitti => "kitti",
+            Layout::Kitti360 => "kitti360",
+        }
+    }
+}
+
 impl std::str::FromStr for Layout {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {

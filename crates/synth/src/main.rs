@@ -155,9 +155,9 @@ fn run(a: Args) -> anyhow::Result<()> {
     let secs = started.elapsed().as_secs_f64();
     if !a.quiet.quiet {
         eprintln!(
-            "wrote {} ({:?} layout): {} sequences, {} frames, {} LiDAR points, {} objects, {:.1} s ({:.2} frames/s)",
+            "wrote {} ({} layout): {} sequences, {} frames, {} LiDAR points, {} objects, {:.1} s ({:.2} frames/s)",
             a.out.display(),
-            config.layout,
+            config.layout.name(),
             config.sequences.len(),
             s.frames,
             s.points,

@@ -68,9 +68,10 @@ fn run(a: Args) -> anyhow::Result<()> {
         let m = &cfg.model;
         let size = |hw: [usize; 2]| format!("{}x{}", hw[1], hw[0]);
         eprintln!(
-            "liploc-train: {} ({:?} loss, normalised {}, {:?}), camera {} lidar {} (WxH), batch {}, {} epochs, lr {:.0e}/{:.0e}/{:.0e}",
-            m.arch, m.loss, m.normalize, m.temperature, size(m.camera_input), size(m.lidar_input),
-            cfg.batch_size, cfg.epochs, cfg.lr_camera, cfg.lr_lidar, cfg.lr_head
+            "liploc-train: {}; camera {} lidar {} (WxH), batch {}, {} epochs, lr {:.0e}/{:.0e}/{:.0e}{}",
+            m.summary(), size(m.camera_input), size(m.lidar_input), cfg.batch_size, cfg.epochs,
+            cfg.lr_camera, cfg.lr_lidar, cfg.lr_head,
+            cfg.average_from.map(|n| format!(", weights averaged from epoch {n}")).unwrap_or_default()
         );
     }
     // SIGTERM / SIGINT: finish the current step, keep the last complete epoch, exit 75.
