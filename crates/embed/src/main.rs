@@ -147,7 +147,7 @@ fn run_embed(a: &EmbedArgs, r: &Request) -> anyhow::Result<()> {
     }
     let started = Instant::now();
     // With a shard, only its frames are embedded: the bar counts those.
-    let reader = liploc_core::frames::FramesReader::open(&r.frames)?;
+    let reader = liploc_core::frames::FramesReader::open(&r.frames).context("--frames")?;
     let total = liploc_embed::frames_to_embed(&reader, a.shard.map(Shard::pair)) as u64;
     let bar = progress_bar(
         Some(total),
@@ -181,7 +181,7 @@ fn embed_on<B: burn::tensor::backend::Backend>(
     device: &B::Device,
     progress: impl FnMut(usize),
 ) -> anyhow::Result<Written> {
-    let ck = load_checkpoint::<B>(&r.checkpoint, &a.weights, device)?;
+    let ck = load_checkpoint::<B>(&r.checkpoint, &a.weights, device).context("--checkpoint")?;
     let opts = EmbedOptions {
         modality: r.modality,
         batch: a.batch as usize,

@@ -133,3 +133,28 @@ fn a_map_of_two_drives_keeps_their_poses_and_drives() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("other.mcap"));
     assert!(!bad.exists());
 }
+
+/// A missing input: one line naming the flag, then the file with its cause, once.
+#[test]
+fn a_missing_input_names_its_flag_and_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-embed"))
+        .arg("--checkpoint")
+        .arg(missing.join("run"))
+        .arg("--frames")
+        .arg(missing.join("f.mcap"))
+        .args(["--modality", "camera", "--out"])
+        .arg(dir.path().join("e.safetensors"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        err.lines().next().unwrap_or(""),
+        format!(
+            "liploc-embed: error: --frames: {}: No such file or directory (os error 2)",
+            missing.join("f.mcap").display()
+        )
+    );
+}

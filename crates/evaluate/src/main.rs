@@ -258,9 +258,10 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
 fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
     check_replaceable(&p.out)?;
     let _writer = liploc_cli::lock_output(&p.out, "liploc-evaluate")?;
-    let topk = TopK::read(&p.topk)?;
-    let q = Embeddings::read(&p.query)?;
-    let d = Embeddings::read(&p.database)?;
+    // Each input's errors name the flag that gave it (the error itself names the file).
+    let topk = TopK::read(&p.topk).context("--topk")?;
+    let q = Embeddings::read(&p.query).context("--query")?;
+    let d = Embeddings::read(&p.database).context("--database")?;
     let (qh, dh) = (hash_file(&p.query)?, hash_file(&p.database)?);
     if topk.query_hash != qh || topk.database_hash != dh {
         bail!(

@@ -285,3 +285,30 @@ fn checkpoint_to_report() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--similarity dot"));
 }
+
+/// A missing input: one line naming the flag, then the file with its cause, once.
+#[test]
+fn a_missing_input_names_its_flag_and_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-evaluate"))
+        .arg("--topk")
+        .arg(missing.join("t.safetensors"))
+        .arg("--query")
+        .arg(missing.join("q.safetensors"))
+        .arg("--database")
+        .arg(missing.join("d.safetensors"))
+        .arg("--out")
+        .arg(dir.path().join("report"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        err.lines().next().unwrap_or(""),
+        format!(
+            "liploc-evaluate: error: --topk: {}: No such file or directory (os error 2)",
+            missing.join("t.safetensors").display()
+        )
+    );
+}

@@ -1,5 +1,6 @@
 //! `liploc-localize`: place camera images in a saved LiDAR map.
 
+use anyhow::Context;
 use clap::Parser;
 use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, SequenceArgs, ThreadsArg};
@@ -109,8 +110,10 @@ impl BackendTask for Localize<'_> {
 
 fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> anyhow::Result<()> {
     let started = Instant::now();
-    let map = Map::read(&a.map)?;
-    let ck: Checkpoint<B> = load_checkpoint(&a.checkpoint, &a.weights, device)?;
+    // Each input's errors name the flag that gave it (the error itself names the file).
+    let map = Map::read(&a.map).context("--map")?;
+    let ck: Checkpoint<B> =
+        load_checkpoint(&a.checkpoint, &a.weights, device).context("--checkpoint")?;
     check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
     let prep = CameraPrep::from_preprocessing(
         &ck.config.preprocessing,

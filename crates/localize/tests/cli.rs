@@ -261,3 +261,30 @@ fn write_empty_map(path: &Path) {
     )
     .unwrap();
 }
+
+/// A missing input: one line naming the flag, then the file with its cause, once.
+#[test]
+fn a_missing_input_names_its_flag_and_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-localize"))
+        .arg("--checkpoint")
+        .arg(missing.join("run"))
+        .arg("--map")
+        .arg(missing.join("map.safetensors"))
+        .arg("--images")
+        .arg(dir.path())
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        err.lines().next().unwrap_or(""),
+        format!(
+            "liploc-localize: error: --map: {}: No such file or directory (os error 2)",
+            missing.join("map.safetensors").display()
+        )
+    );
+}

@@ -72,8 +72,9 @@ impl Index {
 fn run(a: &Args) -> anyhow::Result<String> {
     a.threads.apply()?;
     let started = Instant::now();
-    let q = Embeddings::read(&a.query)?;
-    let mut d = Embeddings::read(&a.database)?;
+    // Each input's errors name the flag that gave it (the error itself names the file).
+    let q = Embeddings::read(&a.query).context("--query")?;
+    let mut d = Embeddings::read(&a.database).context("--database")?;
     if q.dim != d.dim {
         bail!(
             "{} has {}-d embeddings but {} has {}-d",

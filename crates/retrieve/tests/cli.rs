@@ -118,3 +118,28 @@ fn sequence_fusion_through_the_binary() {
     assert_eq!(o.status.code(), Some(2));
     assert!(!p("h.topk").exists());
 }
+
+/// A missing input: one line naming the flag, then the file with its cause, once.
+#[test]
+fn a_missing_input_names_its_flag_and_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-retrieve"))
+        .arg("--query")
+        .arg(missing.join("q.safetensors"))
+        .arg("--database")
+        .arg(missing.join("d.safetensors"))
+        .arg("--out")
+        .arg(dir.path().join("topk.safetensors"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        err.lines().next().unwrap_or(""),
+        format!(
+            "liploc-retrieve: error: --query: {}: No such file or directory (os error 2)",
+            missing.join("q.safetensors").display()
+        )
+    );
+}
