@@ -255,6 +255,19 @@ pub fn exit_code(e: &anyhow::Error) -> i32 {
     }
 }
 
+/// How a stage reports an error on stderr: `<name>: error: <message>`.
+pub fn error_line(name: &str, message: &str) -> String {
+    format!("{name}: error: {message}")
+}
+
+/// For the stages' tests: `output` is a runtime error (exit 1) whose first stderr line is
+/// `message` as [`error_line`] prints it.
+pub fn assert_error(output: &std::process::Output, name: &str, message: &str) {
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(1), "{err}");
+    assert_eq!(err.lines().next().unwrap_or(""), error_line(name, message));
+}
+
 /// Parse the arguments, run, and exit: 0, 1 (runtime error) or 2 (usage error), with the
 /// error printed as `<name>: error: ...`.
 pub fn run_main<A: clap::Parser>(name: &str, run: impl FnOnce(A) -> anyhow::Result<()>) -> ! {
@@ -262,7 +275,7 @@ pub fn run_main<A: clap::Parser>(name: &str, run: impl FnOnce(A) -> anyhow::Resu
     match run(args) {
         Ok(()) => std::process::exit(0),
         Err(e) => {
-            eprintln!("{name}: error: {e:#}");
+            eprintln!("{}", error_line(name, &format!("{e:#}")));
             std::process::exit(exit_code(&e))
         }
     }

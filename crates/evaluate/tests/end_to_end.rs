@@ -302,13 +302,12 @@ fn a_missing_input_names_its_flag_and_file_once() {
         .arg(dir.path().join("report"))
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(
-        err.lines().next().unwrap_or(""),
-        format!(
-            "liploc-evaluate: error: --topk: {}: No such file or directory (os error 2)",
+    liploc_cli::assert_error(
+        &o,
+        "liploc-evaluate",
+        &format!(
+            "--topk: {}: No such file or directory (os error 2)",
             missing.join("t.safetensors").display()
-        )
+        ),
     );
 }

@@ -278,13 +278,12 @@ fn a_missing_input_names_its_flag_and_file_once() {
         .arg(dir.path().join("out"))
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(
-        err.lines().next().unwrap_or(""),
-        format!(
-            "liploc-localize: error: --map: {}: No such file or directory (os error 2)",
+    liploc_cli::assert_error(
+        &o,
+        "liploc-localize",
+        &format!(
+            "--map: {}: No such file or directory (os error 2)",
             missing.join("map.safetensors").display()
-        )
+        ),
     );
 }

@@ -210,18 +210,7 @@ impl HnswIndex {
 mod tests {
     use super::*;
     use crate::search;
-
-    fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n * dim)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-            })
-            .collect()
-    }
+    use crate::tests::random;
 
     #[test]
     fn an_index_searches_as_the_functions_do() {

@@ -321,7 +321,7 @@ pub fn search_hnsw(
 mod tests {
     use super::*;
 
-    fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
+    pub(crate) fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
         let mut s = seed;
         (0..n * dim)
             .map(|_| {

@@ -30,17 +30,16 @@ fn group_deltas(a: &Named, after: &LipLoc<B>) -> Vec<(String, f32)> {
         .collect()
 }
 
-#[test]
-fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
-    let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+/// The first 8 frames of a test-made frames file of 16 (seed `seed`) as a batch for `cfg`'s
+/// input sizes, without augmentation.
+fn first_batch(cfg: &TrainConfig, seed: u64) -> liploc_train::data::Batch {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("f.mcap");
-    frames_file(&path, 16, 1, true);
-    let cfg = tiny_config();
+    frames_file(&path, 16, seed, true);
     let set = FrameSet::open(&[path], 64).unwrap();
     let spec = BatchSpec {
-        camera_size: [16, 32],
-        lidar_size: [8, 40],
+        camera_size: cfg.model.camera_input,
+        lidar_size: cfg.model.lidar_input,
         input: cfg.input,
         augment: false,
         negatives: false,
@@ -48,7 +47,14 @@ fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
         seed: 0,
         epoch: 0,
     };
-    let batch = make_batch(&set, &(0..8).collect::<Vec<_>>(), &spec, 0).unwrap();
+    make_batch(&set, &(0..8).collect::<Vec<_>>(), &spec, 0).unwrap()
+}
+
+#[test]
+fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
+    let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let cfg = tiny_config();
+    let batch = first_batch(&cfg, 1);
     let device = Default::default();
     let model = LipLoc::<B>::new(&cfg.model, &device);
     // Reading the parameters also materialises burn's lazily initialised ones.
@@ -469,27 +475,13 @@ fn range_prediction_adds_its_weighted_error_and_training_lowers_it() {
     use liploc_model::{CpuBackend, RangePrediction};
     use liploc_train::step::batch_loss;
     let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("f.mcap");
-    frames_file(&path, 16, 3, true);
     let mut cfg = tiny_config();
     cfg.model.range_prediction = Some(RangePrediction {
         weight: 0.5,
         cell: 4,
     });
     cfg.model.validate().unwrap();
-    let set = FrameSet::open(&[path], 64).unwrap();
-    let spec = BatchSpec {
-        camera_size: cfg.model.camera_input,
-        lidar_size: cfg.model.lidar_input,
-        input: cfg.input,
-        augment: false,
-        negatives: false,
-        positive_radius_m: None,
-        seed: 0,
-        epoch: 0,
-    };
-    let batch = make_batch(&set, &(0..8).collect::<Vec<_>>(), &spec, 0).unwrap();
+    let batch = first_batch(&cfg, 3);
     let target = cell_means(&batch.lidar, batch.n, cfg.model.lidar_input, 4);
     assert_eq!(target.len(), 8 * 2 * 10);
     // The range error of a model's prediction on this batch, by hand from its output.
