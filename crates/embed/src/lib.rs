@@ -33,14 +33,14 @@ pub fn frames_to_embed(reader: &FramesReader, shard: Option<(u32, u32)>) -> usiz
     }
 }
 
-/// The embeddings of `frames_path` without their rows (what the file's header says),
-/// after checking that the frames fit the checkpoint.
+/// The embeddings of `frames_path` without their rows (what the file's header says) and
+/// how many rows there will be, after checking that the frames fit the checkpoint.
 fn header<B: Backend>(
     ck: &Checkpoint<B>,
     frames_path: &Path,
     reader: &FramesReader,
     opts: &EmbedOptions,
-) -> Result<Embeddings> {
+) -> Result<(Embeddings, usize)> {
     let meta = reader.meta();
     let mismatch = differing_key(&ck.config.preprocessing, &meta.preprocessing);
     if meta.preprocessing != ck.config.preprocessing && !opts.allow_mismatch {
@@ -51,7 +51,8 @@ fn header<B: Backend>(
             mismatch.unwrap_or_else(|| "?".into())
         )));
     }
-    if frames_to_embed(reader, opts.shard) == 0 {
+    let rows = frames_to_embed(reader, opts.shard);
+    if rows == 0 {
         return Err(Error::Usage(format!(
             "{}: no frames to embed",
             frames_path.display()
@@ -78,7 +79,7 @@ fn header<B: Backend>(
         path: frames_path.display().to_string(),
         blake3: frames_hash.clone(),
     });
-    Ok(Embeddings {
+    let header = Embeddings {
         modality: opts.modality,
         dataset: meta.dataset.clone(),
         sequence: meta.sequence.clone(),
@@ -91,11 +92,12 @@ fn header<B: Backend>(
         checkpoint_hash: ck.weights_hash.clone(),
         frames_hashes: vec![frames_hash],
         provenance,
-    })
+    };
+    Ok((header, rows))
 }
 
 /// One batch of embedded frames.
-struct Rows {
+struct EmbeddedBatch {
     vectors: Vec<f32>,
     frames: Vec<i64>,
     positions: Vec<[f64; 3]>,
@@ -109,9 +111,9 @@ fn embed_batches<B: Backend>(
     opts: &EmbedOptions,
     device: &B::Device,
     mut progress: impl FnMut(usize),
-    mut sink: impl FnMut(Rows) -> Result<()>,
+    mut sink: impl FnMut(EmbeddedBatch) -> Result<()>,
 ) -> Result<()> {
-    let encode = |pending: &mut Vec<Frame>| -> Rows {
+    let encode = |pending: &mut Vec<Frame>| -> EmbeddedBatch {
         let vectors = match opts.modality {
             Modality::Camera => ck.encode_cameras(
                 &pending.iter().map(|f| &f.camera).collect::<Vec<_>>(),
@@ -127,7 +129,7 @@ fn embed_batches<B: Backend>(
             .drain(..)
             .map(|f| f.pose.map(|p| p.translation()).unwrap_or([f64::NAN; 3]))
             .collect();
-        Rows {
+        EmbeddedBatch {
             vectors,
             frames,
             positions,
@@ -166,7 +168,8 @@ pub fn embed<B: Backend>(
     progress: impl FnMut(usize),
 ) -> Result<Embeddings> {
     let reader = FramesReader::open(frames_path)?;
-    let mut out = header(ck, frames_path, &reader, opts)?;
+    let (mut out, rows) = header(ck, frames_path, &reader, opts)?;
+    out.vectors.reserve(rows * out.dim);
     embed_batches(ck, &reader, opts, device, progress, |rows| {
         out.vectors.extend(rows.vectors);
         out.frames.extend(rows.frames);
@@ -195,8 +198,7 @@ pub fn embed_to_file<B: Backend>(
     out: &Path,
 ) -> Result<Written> {
     let reader = FramesReader::open(frames_path)?;
-    let header = header(ck, frames_path, &reader, opts)?;
-    let rows = frames_to_embed(&reader, opts.shard);
+    let (header, rows) = header(ck, frames_path, &reader, opts)?;
     let mut file = header.stream_to(out, rows)?;
     let mut without_pose = 0;
     embed_batches(ck, &reader, opts, device, progress, |batch| {
