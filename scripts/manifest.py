@@ -70,6 +70,20 @@ def load(path):
     return m
 
 
+def shared_worlds(m, path):
+    """The training drives whose poses share one world frame, for cross-drive pairs:
+    train.shared_worlds as given, or on the synthetic world the drives of each town."""
+    worlds = m["train"].get("shared_worlds")
+    if worlds is None and m["dataset"]["kind"] == "synthetic":
+        towns = {}
+        for s in m["train_sequences"]:
+            towns.setdefault(m["synth"]["drives"][s]["town"], []).append(s)
+        worlds = [w for w in towns.values() if len(w) > 1]
+    if not worlds:
+        fail(path, "train.cross_drive needs drives that share a world: train.shared_worlds [[seq, seq], ...]")
+    return worlds
+
+
 def mk(path, work, bin_dir):
     m = load(path)
     name = m["name"]
@@ -162,9 +176,14 @@ def mk(path, work, bin_dir):
                         ("augment", "--augment"), ("val_fraction", "--val-fraction"), ("pooling", "--pooling"),
                         ("gem_p", "--gem-p"), ("vlad_clusters", "--vlad-clusters"), ("positive_radius_m", "--positive-radius"),
                         ("batch_drives", "--batch-drives"), ("average_from", "--average-from"),
-                        ("range_prediction", "--range-prediction"), ("mirror", "--mirror")]:
+                        ("range_prediction", "--range-prediction"), ("mirror", "--mirror"),
+                        ("weight_decay", "--weight-decay"), ("cross_drive", "--cross-drive"),
+                        ("camera_shadows", "--camera-shadows"), ("lr_schedule", "--lr-schedule")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
+        if t.get("cross_drive") is not None:
+            for world in shared_worlds(m, path):
+                train_flags += " --shared-world " + ",".join(world)
         if t.get("init_camera_var"):
             train_flags += f" --init-camera \"$({t['init_camera_var']})\" --init-lidar \"$({t['init_camera_var']})\""
         train_seqs = m["train_sequences"] + (m.get("extra_train") or {}).get("sequences", [])

@@ -22,8 +22,16 @@ pub struct TrainConfig {
     pub lr_lidar: f64,
     pub lr_head: f64,
     pub weight_decay_head: f64,
+    /// AdamW's decoupled weight decay of the two encoders (the release: none; absent in
+    /// configs from before the setting: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub weight_decay_encoders: f64,
     pub plateau_patience: usize,
     pub plateau_factor: f64,
+    /// How the learning rates move over the epochs (absent in configs from before the
+    /// setting: the release's plateau schedule).
+    #[serde(default, skip_serializing_if = "LrSchedule::is_plateau")]
+    pub lr_schedule: LrSchedule,
     /// Validation: this fraction of the training frames (release: 0.2, seed 42) unless
     /// `val_frames` names held-out files.
     pub val_fraction: f64,
@@ -47,6 +55,50 @@ pub struct TrainConfig {
     /// are the mean of the weights after each epoch since (absent: the best epoch's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub average_from: Option<usize>,
+    /// Cross-drive pairs: some training pairs take their LiDAR scan from another drive of
+    /// the same place (absent in configs from before the setting: every pair its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cross_drive: Option<CrossDrive>,
+}
+
+/// The learning-rate schedule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// The release's: PyTorch's ReduceLROnPlateau on the validation loss.
+    #[default]
+    Plateau,
+    /// Half a cosine from the base rates at the first epoch towards 0 after the last,
+    /// set per epoch: `0.5 (1 + cos(pi e / E))` for epoch e of E.
+    Cosine,
+}
+
+impl LrSchedule {
+    fn is_plateau(&self) -> bool {
+        *self == LrSchedule::Plateau
+    }
+}
+
+/// Pairs across drives: a camera image with the scan of another drive at the same place
+/// (other lane, other parked cars), as a map made on another day meets it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CrossDrive {
+    /// The share of training pairs (0 to 1) that take another drive's scan, when one lies
+    /// near.
+    pub share: f32,
+    /// Groups of sequences whose poses are in one world frame (the drives of one town).
+    pub worlds: Vec<Vec<String>>,
+    /// A partner scan lies within this distance (m, ground plane) ...
+    pub radius_m: f64,
+    /// ... and its drive heads within this angle (degrees) of the camera's.
+    pub max_heading_deg: f64,
+}
+
+impl CrossDrive {
+    /// Partners within 3 m (a lane and a half to the side, a few frames along) heading
+    /// within 30 degrees: the same view of the same street.
+    pub const DEFAULT_RADIUS_M: f64 = 3.0;
+    pub const DEFAULT_MAX_HEADING_DEG: f64 = 30.0;
 }
 
 impl TrainConfig {
@@ -60,6 +112,8 @@ impl TrainConfig {
             lr_lidar: 1e-4,
             lr_head: 1e-3,
             weight_decay_head: 1e-3,
+            weight_decay_encoders: 0.0,
+            lr_schedule: LrSchedule::Plateau,
             plateau_patience: 1,
             plateau_factor: 0.8,
             val_fraction: 0.2,
@@ -72,6 +126,7 @@ impl TrainConfig {
             positive_radius_m: None,
             batch_drives: None,
             average_from: None,
+            cross_drive: None,
         }
     }
 }
@@ -97,6 +152,7 @@ impl TrainConfig {
             ("lr_lidar", self.lr_lidar),
             ("lr_head", self.lr_head),
             ("weight_decay_head", self.weight_decay_head),
+            ("weight_decay_encoders", self.weight_decay_encoders),
         ] {
             if !(lr >= 0.0 && lr.is_finite()) {
                 return Err(format!("{name} {lr} must be a finite number >= 0"));
@@ -132,6 +188,9 @@ impl TrainConfig {
                 ));
             }
         }
+        if let Some(c) = &self.cross_drive {
+            c.check()?;
+        }
         if let Some(r) = self.positive_radius_m {
             if !(r >= 0.0 && r.is_finite()) {
                 return Err(format!(
@@ -147,6 +206,50 @@ impl TrainConfig {
         }
         Ok(())
     }
+}
+
+impl CrossDrive {
+    fn check(&self) -> std::result::Result<(), String> {
+        if !(0.0..=1.0).contains(&self.share) {
+            return Err(format!(
+                "cross-drive share {} must be in [0, 1]",
+                self.share
+            ));
+        }
+        if !(self.radius_m > 0.0 && self.radius_m.is_finite()) {
+            return Err(format!(
+                "cross-drive radius {} m must be a finite number > 0",
+                self.radius_m
+            ));
+        }
+        if !(0.0..=180.0).contains(&self.max_heading_deg) {
+            return Err(format!(
+                "cross-drive heading {} must be 0 to 180 degrees",
+                self.max_heading_deg
+            ));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for world in &self.worlds {
+            if world.len() < 2 {
+                return Err(format!(
+                    "a shared world needs two drives or more, not {world:?}"
+                ));
+            }
+            for s in world {
+                if !seen.insert(s) {
+                    return Err(format!("sequence {s} is named in two shared worlds"));
+                }
+            }
+        }
+        if self.worlds.is_empty() {
+            return Err("cross-drive pairs need a shared world (--shared-world)".into());
+        }
+        Ok(())
+    }
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// A setting that a resumed run would change, refused by [`TrainConfig::resume_change`].
@@ -315,6 +418,66 @@ mod tests {
             let mut c = ok.clone();
             c.batch_drives = Some(k);
             assert_eq!(c.check().is_ok(), fits, "batch_drives {k}");
+        }
+        // Cross-drive pairs: a share, and worlds of two drives or more, each drive in one.
+        let world = |s: &[&str]| s.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let cross = CrossDrive {
+            share: 0.5,
+            worlds: vec![world(&["10", "20"]), world(&["11", "21", "31"])],
+            radius_m: 3.0,
+            max_heading_deg: 30.0,
+        };
+        let with = |c: CrossDrive| TrainConfig {
+            cross_drive: Some(c),
+            ..ok.clone()
+        };
+        assert_eq!(with(cross.clone()).check(), Ok(()));
+        for (bad, says) in [
+            (
+                CrossDrive {
+                    share: 1.5,
+                    ..cross.clone()
+                },
+                "share 1.5",
+            ),
+            (
+                CrossDrive {
+                    radius_m: 0.0,
+                    ..cross.clone()
+                },
+                "radius 0",
+            ),
+            (
+                CrossDrive {
+                    max_heading_deg: 200.0,
+                    ..cross.clone()
+                },
+                "heading 200",
+            ),
+            (
+                CrossDrive {
+                    worlds: vec![],
+                    ..cross.clone()
+                },
+                "--shared-world",
+            ),
+            (
+                CrossDrive {
+                    worlds: vec![world(&["10"])],
+                    ..cross.clone()
+                },
+                "two drives",
+            ),
+            (
+                CrossDrive {
+                    worlds: vec![world(&["10", "20"]), world(&["20", "30"])],
+                    ..cross.clone()
+                },
+                "20 is named in two",
+            ),
+        ] {
+            let err = with(bad).check().unwrap_err();
+            assert!(err.contains(says), "{err}");
         }
     }
 

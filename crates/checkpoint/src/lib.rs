@@ -21,6 +21,9 @@ mod encode;
 mod state;
 mod weights;
 
-pub use config::{CheckpointConfig, EpochMetrics, ResumeChange, TrainConfig, CHECKPOINT_FORMAT};
+pub use config::{
+    CheckpointConfig, CrossDrive, EpochMetrics, LrSchedule, ResumeChange, TrainConfig,
+    CHECKPOINT_FORMAT,
+};
 pub use state::StateDir;
 pub use weights::{load_checkpoint, model_bytes, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};

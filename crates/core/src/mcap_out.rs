@@ -50,6 +50,18 @@ impl<W: Write + Seek> McapOut<W> {
             .map_err(|e| mcap_error(&self.path, e))
     }
 
+    /// A JSON channel on `topic`, its messages described by the JSON Schema `schema`
+    /// (named `name`): for small records a plot panel reads by field.
+    pub fn json_channel(&mut self, topic: &str, name: &str, schema: &str) -> Result<u16> {
+        let id = self
+            .mcap
+            .add_schema(name, "jsonschema", schema.as_bytes())
+            .map_err(|e| mcap_error(&self.path, e))?;
+        self.mcap
+            .add_channel(id, topic, "json", &BTreeMap::new())
+            .map_err(|e| mcap_error(&self.path, e))
+    }
+
     /// One message on `channel`, logged and published at `ts` (ns).
     pub fn put(&mut self, channel: u16, sequence: u32, ts: u64, bytes: &[u8]) -> Result<()> {
         self.mcap

@@ -5,6 +5,8 @@ use serde::{Deserialize, Serialize};
 
 pub use liploc_core::recall::{recall_at_k, Distance, Recall};
 
+pub mod strip;
+
 pub const REPORT_FORMAT: &str = "liploc.report/1";
 pub const MAX_K: usize = 25;
 

@@ -10,7 +10,7 @@ use liploc_core::frames::FramesReader;
 use liploc_core::plot::{line_plot_svg, Series};
 use liploc_core::provenance::{hash_file, InputHash};
 use liploc_evaluate::{
-    combined_table, recall_at_k, DirectionReport, Distance, Report, MAX_K, REPORT_FORMAT,
+    combined_table, recall_at_k, strip, DirectionReport, Distance, Report, MAX_K, REPORT_FORMAT,
 };
 use std::path::{Path, PathBuf};
 
@@ -125,7 +125,9 @@ fn tile_range(r: &liploc_core::frames::RangeImage, out_w: u32, out_h: u32) -> im
 }
 
 /// Rows of: query | top-1 retrieval (green border if within the threshold, red if not) |
-/// the nearest database frame by position (ground truth).
+/// the nearest database frame by position (ground truth), each labelled under it with its
+/// frame number and, for the two database frames, the distance from the query
+/// ([`liploc_evaluate::strip::StripRow::labels`]).
 fn strip(
     a: &Args,
     q: &Embeddings,
@@ -146,9 +148,12 @@ fn strip(
         return Ok(());
     }
     let (cw, ch, rw, rh, pad) = (120u32, 120u32, 300u32, 64u32, 6u32);
+    let (scale, gap) = (2, 4);
+    let label_h = gap + strip::text_height(scale);
     let tile_w = |m: Modality| if m == Modality::Camera { cw } else { rw };
     let width = tile_w(q.modality) + 2 * tile_w(d.modality) + 4 * pad;
-    let height = rows as u32 * (ch.max(rh) + pad) + pad;
+    let row_h = ch.max(rh) + label_h + pad;
+    let height = rows as u32 * row_h + pad;
     let mut canvas = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
     let axes = q.ground_axes;
     for r in 0..rows {
@@ -167,11 +172,19 @@ fn strip(
                     .total_cmp(&report.distance.between(&qpos, &d.positions[y], axes))
             })
             .unwrap_or(0);
-        let correct = report
+        let top1_m = report
             .distance
-            .between(&qpos, &d.positions[top as usize], axes)
-            <= report.threshold_m;
-        let y = pad + r as u32 * (ch.max(rh) + pad);
+            .between(&qpos, &d.positions[top as usize], axes);
+        let correct = top1_m <= report.threshold_m;
+        let labels = strip::StripRow {
+            query_frame: q.frames[qi],
+            top1_frame: d.frames[top as usize],
+            top1_m,
+            nearest_frame: d.frames[gt],
+            nearest_m: report.distance.between(&qpos, &d.positions[gt], axes),
+        }
+        .labels();
+        let y = pad + r as u32 * row_h;
         let mut x = pad;
         let render =
             |reader: &FramesReader, m: Modality, frame: i64| -> anyhow::Result<image::RgbImage> {
@@ -191,7 +204,7 @@ fn strip(
             ),
             (render(&dr, d.modality, d.frames[gt])?, None),
         ];
-        for (t, mark) in tiles {
+        for ((t, mark), label) in tiles.into_iter().zip(labels) {
             if let Some(ok) = mark {
                 let c = if ok {
                     image::Rgb([0, 180, 0])
@@ -205,6 +218,7 @@ fn strip(
                 }
             }
             image::imageops::overlay(&mut canvas, &t, x as i64, y as i64);
+            strip::draw_text(&mut canvas, x, y + t.height() + gap, &label, scale);
             x += t.width() + pad;
         }
     }
@@ -403,17 +417,18 @@ fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
                 .map(|(i, r)| ((i + 1) as f64, *r))
                 .collect::<Vec<_>>()
         };
+        let retrieved = format!("{dir_name}, within {} m", a.threshold);
         let svg = line_plot_svg(
             &format!("{} recall@K at {} m", report.name, a.threshold),
-            "K",
-            "recall",
+            "K (top retrievals considered)",
+            "recall (share of queries)",
             &[
                 Series {
-                    name: &dir_name,
+                    name: &retrieved,
                     points: curve(&recall.recall),
                 },
                 Series {
-                    name: "chance",
+                    name: "chance (random order)",
                     points: curve(&recall.chance),
                 },
             ],

@@ -128,6 +128,19 @@ fn checkpoint_to_report() {
     for f in ["report.md", "recall.svg", "strip.png"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+    // The plot says what it shows: both axes, the threshold and the chance curve.
+    let svg = std::fs::read_to_string(out.join("recall.svg")).unwrap();
+    for text in [
+        "K (top retrievals considered)",
+        "recall (share of queries)",
+        "2D-&gt;3D, within 15 m",
+        "chance (random order)",
+    ] {
+        assert!(svg.contains(text), "recall.svg lacks {text:?}");
+    }
+    // The strip: 5 rows, each tile with its label under it.
+    let strip = image::open(out.join("strip.png")).unwrap().to_rgb8();
+    assert_eq!(strip.height(), 5 * (120 + 4 + 10 + 6) + 6);
     // --out pointing at a folder that is not a report is refused and left as it was; a
     // previous report is replaced whole.
     let evaluate_into = |out: &std::path::Path| {

@@ -7,7 +7,9 @@
 //! - `localization.mcap`: per query at its time, the image on `/camera/image`
 //!   (`foxglove.RawImage`, `rgb8`), the estimate on `/localization/pose` and the ground
 //!   truth on `/ground_truth/pose` (`foxglove.PoseInFrame`, frame `world`); once at the
-//!   first query's time, the map's poses on `/map/poses` (`foxglove.PosesInFrame`); a
+//!   first query's time, the map's poses on `/map/poses` (`foxglove.PosesInFrame`); where
+//!   a query has a ground truth, its placement error on `/localization/error` (JSON,
+//!   [`ERROR_SCHEMA`]: `error_m`, `within_20m`, `query`, for a plot panel); a
 //!   metadata record `liploc.localization` with the run record (less its timings);
 //! - `localization.json`: the run record: format, parameters, inputs with hashes,
 //!   summary.
@@ -35,6 +37,10 @@ pub const TOPIC_IMAGE: &str = "/camera/image";
 pub const TOPIC_ESTIMATE: &str = "/localization/pose";
 pub const TOPIC_GROUND_TRUTH: &str = "/ground_truth/pose";
 pub const TOPIC_MAP: &str = "/map/poses";
+pub const TOPIC_ERROR: &str = "/localization/error";
+
+/// The JSON Schema of a `/localization/error` message.
+pub const ERROR_SCHEMA: &str = r#"{"title": "liploc.LocalizationError", "type": "object", "properties": {"query": {"type": "integer", "description": "query number"}, "error_m": {"type": "number", "description": "ground-plane distance from the estimate to the ground truth (m)"}, "within_20m": {"type": "boolean", "description": "error_m <= 20"}}}"#;
 
 /// Distance at which a placement counts as right (the paper's 20 m).
 pub const SUCCESS_M: f64 = 20.0;
@@ -178,6 +184,11 @@ fn write_mcap(
         None
     };
     let map_ch = w.channel(TOPIC_MAP, Schema::PosesInFrame)?;
+    let error_ch = if has_truth {
+        Some(w.json_channel(TOPIC_ERROR, "liploc.LocalizationError", ERROR_SCHEMA)?)
+    } else {
+        None
+    };
     let t0 = queries.list.first().map_or(0, |q| q.timestamp_ns);
     let map_poses = PosesInFrame {
         timestamp: Some(Timestamp::from_nanos(t0)),
@@ -195,13 +206,20 @@ fn write_mcap(
         let (ts, seq) = (q.timestamp_ns, i as u32);
         let image = foxglove::rgb_image(&img, ts, "camera");
         w.put(image_ch, seq, ts, &image.encode_to_vec())?;
-        if let Some(e) = estimate(map, &results[i]) {
+        let est = estimate(map, &results[i]);
+        if let Some(e) = est {
             let pose = foxglove::pose_in_frame(&e, ts, "world");
             w.put(estimate_ch, seq, ts, &pose.encode_to_vec())?;
         }
         if let (Some(ch), Some(g)) = (truth_ch, q.ground_truth) {
             let pose = foxglove::pose_in_frame(&g, ts, "world");
             w.put(ch, seq, ts, &pose.encode_to_vec())?;
+        }
+        if let (Some(ch), Some(e), Some(g)) = (error_ch, est, q.ground_truth) {
+            let error =
+                Distance::Ground.between(&e.translation(), &g.translation(), map.ground_axes);
+            let message = json!({"query": i, "error_m": error, "within_20m": error <= SUCCESS_M});
+            w.put(ch, seq, ts, message.to_string().as_bytes())?;
         }
         Ok(())
     })?;

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::check_mcap;
+use common::{check_mcap, json_messages, layout_topics, topics};
 use liploc_core::frames::FramesReader;
 use liploc_testkit::{frames_file_at, tiny_config, untrained_run};
 use std::path::{Path, PathBuf};
@@ -124,6 +124,34 @@ fn a_frames_file_is_localized_with_ground_truth_in_both_outputs() {
     assert_eq!(record["summary"]["within_20m"], within);
     assert_eq!(record["checkpoint_hash"].as_str().unwrap().len(), 64);
     check_mcap(&out.join("localization.mcap"), 20, true);
+    // The error topic carries each query's error of poses.jsonl, for a plot panel.
+    let errors = json_messages(&out.join("localization.mcap"), "/localization/error");
+    for (m, l) in errors.iter().zip(&lines) {
+        assert_eq!(m["query"], l["query"]);
+        assert_eq!(m["error_m"], l["error_m"]);
+        assert_eq!(m["within_20m"], l["error_m"].as_f64().unwrap() <= 20.0);
+    }
+    // The Foxglove layouts of docs/foxglove read topics (and fields) these files hold.
+    let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/foxglove");
+    for (layout, file) in [
+        ("frames.json", s.frames.clone()),
+        ("localization.json", out.join("localization.mcap")),
+    ] {
+        let text = std::fs::read_to_string(docs.join(layout)).unwrap();
+        let read = layout_topics(&serde_json::from_str(&text).unwrap());
+        assert!(read.len() >= 3, "{layout}: {read:?}");
+        let held = topics(&file);
+        for (topic, field) in read {
+            assert!(
+                held.contains(&topic),
+                "{layout} reads {topic}; the file holds {held:?}"
+            );
+            if let Some(field) = field {
+                let messages = json_messages(&file, &topic);
+                assert!(!messages.is_empty() && messages.iter().all(|m| m[&field].is_number()));
+            }
+        }
+    }
 
     // A previous output is replaced whole; a folder of anything else is refused.
     std::fs::write(out.join("stale.txt"), "old").unwrap();

@@ -114,6 +114,14 @@ pub struct InputConfig {
     /// image together (see [`mirror_rows`]); 0 in checkpoints from before this setting.
     #[serde(default)]
     pub mirror: f32,
+    /// Probability that a training camera image has a cast shadow darkening part of it
+    /// (see [`Shadow`]); absent in checkpoints from before this setting: none.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub camera_shadows: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 /// Resizing of the range image to the LiDAR encoder's input.
@@ -137,6 +145,7 @@ impl InputConfig {
             lidar_augment: LidarAugment::NONE,
             lidar_resize: LidarResize::ReleaseU8,
             mirror: 0.0,
+            camera_shadows: 0.0,
         }
     }
     /// liploc's default: the release's pipeline plus the strong camera set, resizing the
@@ -331,6 +340,13 @@ pub fn camera_input(
         if a.jitter > 0.0 || a.hue > 0.0 || a.gamma > 1.0 || a.greyscale_p > 0.0 {
             camera_photometric(&mut x, h * w, a, rng);
         }
+        // A stream of its own, so that runs without shadows draw what they drew before.
+        if cfg.camera_shadows > 0.0 {
+            let mut shadow_rng = Rng::new(rng.next_u64() ^ 0x5ad0);
+            if shadow_rng.chance(cfg.camera_shadows as f64) {
+                Shadow::draw(&mut shadow_rng).apply(&mut x, h, w);
+            }
+        }
         if a.scale > 0.0 || a.shift > 0.0 {
             x = affine(&x, h, w, a, rng);
         }
@@ -338,6 +354,55 @@ pub fn camera_input(
     }
     normalize_imagenet(&mut x, h * w);
     x
+}
+
+/// A cast shadow, as a building or a tree throws one across a street under a low sun: the
+/// pixels of a vertical band (columns `left..right` of the width, as fractions) that lie
+/// below a slanted edge (from `edge_left` at the left border to `edge_right` at the right,
+/// as fractions of the height) are scaled by `darkness`. Lighting that the colour
+/// jitter cannot make: part of an image dark, the rest not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shadow {
+    pub left: f32,
+    pub right: f32,
+    pub edge_left: f32,
+    pub edge_right: f32,
+    pub darkness: f32,
+}
+
+impl Shadow {
+    /// A band 20-70 % of the width, its edge in the lower 70 % of the image, darkened to
+    /// 35-75 % of its light.
+    pub fn draw(rng: &mut Rng) -> Shadow {
+        let width = rng.range(0.2, 0.7) as f32;
+        let left = rng.range(0.0, 1.0 - width as f64) as f32;
+        Shadow {
+            left,
+            right: left + width,
+            edge_left: rng.range(0.3, 1.0) as f32,
+            edge_right: rng.range(0.3, 1.0) as f32,
+            darkness: rng.range(0.35, 0.75) as f32,
+        }
+    }
+
+    /// Whether pixel (`row`, `col`) of an `h` x `w` image is in the shadow (pixel centres).
+    pub fn covers(&self, row: usize, col: usize, h: usize, w: usize) -> bool {
+        let x = (col as f32 + 0.5) / w as f32;
+        let y = (row as f32 + 0.5) / h as f32;
+        let edge = self.edge_left + (self.edge_right - self.edge_left) * x;
+        (self.left..self.right).contains(&x) && y >= edge
+    }
+
+    /// Darken planar [c, h, w] values in [0, 1] (before normalisation), in place.
+    pub fn apply(&self, x: &mut [f32], h: usize, w: usize) {
+        for plane in x.chunks_exact_mut(h * w) {
+            for (i, v) in plane.iter_mut().enumerate() {
+                if self.covers(i / w, i % w, h, w) {
+                    *v *= self.darkness;
+                }
+            }
+        }
+    }
 }
 
 /// Mirror a planar [c, h, w] image left to right, in place (`x` holds rows of `w`).
@@ -416,6 +481,78 @@ pub fn lidar_input(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shadow_darkens_the_band_below_its_edge_only() {
+        // 4 rows x 5 columns; band x in [0.2, 0.8) holds the centres of columns 1, 2, 3
+        // (0.3, 0.5, 0.7); the edge falls from y 0.25 on the left to 0.75 on the right, so
+        // at column 1 it is 0.25 + 0.5 * 0.3 = 0.4, at 2 0.5, at 3 0.6; row centres 0.125,
+        // 0.375, 0.625, 0.875.
+        let s = Shadow {
+            left: 0.2,
+            right: 0.8,
+            edge_left: 0.25,
+            edge_right: 0.75,
+            darkness: 0.5,
+        };
+        #[rustfmt::skip]
+        let want = [
+            [false, false, false, false, false],
+            [false, false, false, false, false],
+            [false, true,  true,  true,  false],
+            [false, true,  true,  true,  false],
+        ];
+        for (r, row) in want.iter().enumerate() {
+            for (c, &covered) in row.iter().enumerate() {
+                assert_eq!(s.covers(r, c, 4, 5), covered, "row {r} col {c}");
+            }
+        }
+        // Edge at 0.52 on column 2 instead: its row 2 (0.625) stays covered, column 1
+        // (edge 0.46) too, row 1 nowhere.
+        let steeper = Shadow {
+            edge_left: 0.37,
+            edge_right: 0.67,
+            ..s
+        };
+        assert!(steeper.covers(2, 2, 4, 5) && !steeper.covers(1, 2, 4, 5));
+        // Every channel darkened by the factor where covered, untouched elsewhere.
+        let mut x: Vec<f32> = (0..2 * 20).map(|i| i as f32 / 40.0).collect();
+        let before = x.clone();
+        s.apply(&mut x, 4, 5);
+        for (i, (&a, &b)) in x.iter().zip(&before).enumerate() {
+            let p = i % 20;
+            let want = if want[p / 5][p % 5] { b * 0.5 } else { b };
+            assert_eq!(a, want, "value {i}");
+        }
+    }
+
+    #[test]
+    fn shadows_are_drawn_within_their_ranges_and_only_when_asked() {
+        let mut rng = Rng::new(3);
+        for _ in 0..200 {
+            let s = Shadow::draw(&mut rng);
+            let width = s.right - s.left;
+            assert!((0.2..=0.7).contains(&width) && s.left >= 0.0 && s.right <= 1.0 + 1e-6);
+            assert!((0.3..=1.0).contains(&s.edge_left) && (0.3..=1.0).contains(&s.edge_right));
+            assert!((0.35..=0.75).contains(&s.darkness));
+        }
+        // Without shadows the augmented input is what it was; with p = 1 it is darker.
+        let img = RgbImage {
+            width: 20,
+            height: 8,
+            data: vec![200; 20 * 8 * 3],
+        };
+        let mut cfg = InputConfig::liploc();
+        cfg.camera_augment = CameraAugment::NONE;
+        cfg.coarse_dropout = CoarseDropout::NONE;
+        let plain = camera_input(&img, [8, 20], &cfg, Some(&mut Rng::new(9)));
+        cfg.camera_shadows = 1.0;
+        let shaded = camera_input(&img, [8, 20], &cfg, Some(&mut Rng::new(9)));
+        let darker = plain.iter().zip(&shaded).filter(|(a, b)| b < a).count();
+        assert!(darker > 0 && plain.iter().zip(&shaded).all(|(a, b)| b <= a));
+        let unaugmented = camera_input(&img, [8, 20], &cfg, None);
+        assert_eq!(unaugmented, plain);
+    }
 
     #[test]
     fn mirror_reverses_each_row_of_each_channel() {

@@ -20,6 +20,11 @@ pub fn frames_file(path: &Path, n: usize, seed: u64, crop: bool) {
 
 /// As [`frames_file`], with frame `i` at `positions[i]` (KITTI camera frame: ground x, z).
 pub fn frames_file_at(path: &Path, positions: &[[f64; 3]], seed: u64, crop: bool) {
+    frames_file_of(path, "00", positions, seed, crop);
+}
+
+/// As [`frames_file_at`], for sequence `sequence` (drives of one world told apart).
+pub fn frames_file_of(path: &Path, sequence: &str, positions: &[[f64; 3]], seed: u64, crop: bool) {
     let mut w = FramesWriter::create(path).unwrap();
     for (i, &position) in positions.iter().enumerate() {
         let mut rng = Rng::from_parts(&[seed, i as u64]);
@@ -57,7 +62,7 @@ pub fn frames_file_at(path: &Path, positions: &[[f64; 3]], seed: u64, crop: bool
     w.finish(FramesMeta {
         format: String::new(),
         dataset: "kitti".into(),
-        sequence: "00".into(),
+        sequence: sequence.into(),
         source_root: "test".into(),
         frame_count: 0,
         frames_without_pose: 0,

@@ -106,6 +106,7 @@ fn loader(path: &str) {
             augment: true,
             negatives: false,
             positive_radius_m: None,
+            cross_drive_share: 0.0,
             seed: 0,
             epoch: 0,
         };

@@ -5,7 +5,7 @@
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 
-use liploc_checkpoint::CheckpointConfig;
+use liploc_checkpoint::{CheckpointConfig, CrossDrive, LrSchedule};
 use liploc_cli::{one_of, usage, Device, ImageSize, QuietArg};
 use liploc_model::transforms::{CameraAugment, CoarseDropout, InputConfig, LidarAugment};
 use liploc_model::{Backbone, LossKind, ModelConfig, Pooling, RangePrediction, Temperature};
@@ -84,6 +84,14 @@ pub struct Args {
     /// Learning rate of the projection heads (release: 1e-3).
     #[arg(long)]
     lr_head: Option<f64>,
+    /// Learning-rate schedule: plateau (the release's ReduceLROnPlateau on the validation
+    /// loss) or cosine (half a cosine from the rates given to 0 over --epochs, per epoch).
+    #[arg(long, value_enum)]
+    lr_schedule: Option<ScheduleArg>,
+    /// AdamW weight decay of the two encoders, e.g. 0.05 (release: none; the heads keep
+    /// the release's 1e-3).
+    #[arg(long, value_name = "W")]
+    weight_decay: Option<f64>,
     /// Fixed temperature (> 0) instead of a learnable one.
     #[arg(long, value_parser = positive)]
     temperature: Option<f32>,
@@ -102,6 +110,10 @@ pub struct Args {
     /// together (a mirrored place; the range crop is centred on the camera's axis).
     #[arg(long, value_name = "P", value_parser = probability)]
     mirror: Option<f32>,
+    /// Give this fraction of training camera images a cast shadow: a band of the image
+    /// below a slanted edge darkened to 35-75 % (low sun, buildings, trees).
+    #[arg(long, value_name = "P", value_parser = probability)]
+    camera_shadows: Option<f32>,
     /// Pooling of ResNet features: average (timm, the release), gem (generalised mean,
     /// exponent --gem-p) or netvlad (--vlad-clusters learned clusters; a head the
     /// release's class cannot load) [default: average].
@@ -130,6 +142,16 @@ pub struct Args {
     /// negatives from other places of one drive) [default: a random draw over all files].
     #[arg(long, value_name = "K")]
     batch_drives: Option<usize>,
+    /// Cross-drive pairs: this share of training pairs takes its LiDAR scan from another
+    /// drive of the same place (another lane, other parked cars: a map made on another
+    /// day), a frame within 3 m heading the same way; needs --shared-world.
+    #[arg(long, value_name = "P", value_parser = probability, requires = "shared_world")]
+    cross_drive: Option<f32>,
+    /// Sequences whose poses share one world frame, the drives of one town, named as
+    /// liploc-preprocess --sequence takes them (10 or 2013_05_28_drive_0010_sync), e.g.
+    /// --shared-world 10,20 --shared-world 11,21; repeat per town.
+    #[arg(long, value_name = "SEQ,SEQ,...", requires = "cross_drive")]
+    shared_world: Vec<String>,
     /// Initial weights of the camera encoder (timm checkpoint, .safetensors or .pth).
     #[arg(long, value_name = "FILE")]
     init_camera: Option<PathBuf>,
@@ -167,6 +189,14 @@ enum Recipe {
     Liploc,
     /// The authors' soft targets, temperature 1, unnormalised, coarse dropout only.
     Release,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ScheduleArg {
+    /// ReduceLROnPlateau on the validation loss (the release).
+    Plateau,
+    /// Half a cosine to 0 over the epochs.
+    Cosine,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -412,6 +442,14 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     set!(cfg.lr_camera, a.lr_camera);
     set!(cfg.lr_lidar, a.lr_lidar);
     set!(cfg.lr_head, a.lr_head);
+    set!(cfg.weight_decay_encoders, a.weight_decay);
+    set!(
+        cfg.lr_schedule,
+        a.lr_schedule.map(|s| match s {
+            ScheduleArg::Plateau => LrSchedule::Plateau,
+            ScheduleArg::Cosine => LrSchedule::Cosine,
+        })
+    );
     set!(cfg.seed, a.seed);
     set!(cfg.val_fraction, a.val_fraction);
     set!(cfg.workers, a.workers);
@@ -444,6 +482,18 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     if a.positive_radius.is_some() {
         cfg.positive_radius_m = a.positive_radius;
     }
+    if let Some(share) = a.cross_drive {
+        cfg.cross_drive = Some(CrossDrive {
+            share,
+            worlds: a
+                .shared_world
+                .iter()
+                .map(|w| w.split(',').map(|s| s.trim().to_string()).collect())
+                .collect(),
+            radius_m: CrossDrive::DEFAULT_RADIUS_M,
+            max_heading_deg: CrossDrive::DEFAULT_MAX_HEADING_DEG,
+        });
+    }
     if let Some(s) = &a.lidar_augment {
         cfg.input.lidar_augment = parse_lidar_augment(s).ok_or_else(|| {
             usage(format!(
@@ -453,6 +503,9 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     }
     if let Some(p) = a.mirror {
         cfg.input.mirror = p;
+    }
+    if let Some(p) = a.camera_shadows {
+        cfg.input.camera_shadows = p;
     }
     let (camera, dropout) = match a.augment {
         None => (cfg.input.camera_augment, cfg.input.coarse_dropout),

@@ -68,7 +68,7 @@ pub fn train<B: AutodiffBackend>(
         config::check_resumable(out, cfg)?;
     }
     let (preprocessing, axes) = config::common_preprocessing(&data.all_files())?;
-    let (train_set, val_set) = open_sets(cfg, data)?;
+    let (train_set, val_set) = open_sets(cfg, data, obs)?;
     let inputs = data
         .all_files()
         .iter()
@@ -87,7 +87,7 @@ pub fn train<B: AutodiffBackend>(
             return Err(stopped(out, epoch));
         }
         let started = Instant::now();
-        let lrs = state.plateau.learning_rates(cfg);
+        let lrs = schedule::learning_rates(&state.plateau, cfg, epoch);
         let Some((m, train_loss, pairs)) =
             train_epoch(model, &mut opt, cfg, &train_set, epoch, lrs, device, obs)?
         else {
@@ -197,7 +197,11 @@ fn stopped(out: &Path, epoch: usize) -> Error {
 
 /// The training and validation frame sets: held-out files, or the release's random split
 /// of the training frames.
-fn open_sets(cfg: &TrainConfig, data: &TrainData) -> Result<(Arc<FrameSet>, Arc<FrameSet>)> {
+fn open_sets(
+    cfg: &TrainConfig,
+    data: &TrainData,
+    obs: &mut dyn Observer,
+) -> Result<(Arc<FrameSet>, Arc<FrameSet>)> {
     let set = FrameSet::open(&data.train_files, cfg.cache_mb)?;
     for f in &set.readers {
         if f.len() < 2 {
@@ -207,13 +211,30 @@ fn open_sets(cfg: &TrainConfig, data: &TrainData) -> Result<(Arc<FrameSet>, Arc<
             ));
         }
     }
-    let (train_set, val_set) = if data.val_files.is_empty() {
+    let (mut train_set, val_set) = if data.val_files.is_empty() {
         // One decode of the files, the cached frames divided between the two sets.
         let (tr, va) = release_split(set.len(), cfg.val_fraction, cfg.val_seed);
         set.split(&tr, &va)?
     } else {
         (set, FrameSet::open(&data.val_files, cfg.cache_mb)?)
     };
+    if let Some(cross) = &cfg.cross_drive {
+        let paired = train_set.pair_across_drives(cross)?;
+        if paired == 0 {
+            return Err(Error::Usage(format!(
+                "cross-drive pairs: no training frame lies within {} m of a frame of another drive \
+                 of its shared world heading the same way; are the drives' poses in one world frame?",
+                cross.radius_m
+            )));
+        }
+        obs.info(&format!(
+            "cross-drive pairs: {paired} of {} training frames have a scan of another drive \
+             within {} m; {:.0} % of their pairs take one",
+            train_set.len(),
+            cross.radius_m,
+            cross.share * 100.0
+        ));
+    }
     if cfg.batch_size < 2 || cfg.batch_size > train_set.len() {
         return Err(Error::Usage(format!(
             "batch size {} does not fit the training set of {} frames (need 2 <= batch <= frames)",
@@ -295,6 +316,7 @@ fn train_epoch<B: AutodiffBackend>(
         augment: true,
         negatives: cfg.model.loss == LossKind::Triplet,
         positive_radius_m: cfg.positive_radius_m,
+        cross_drive_share: cfg.cross_drive.as_ref().map_or(0.0, |c| c.share),
         seed: cfg.seed,
         epoch,
     };

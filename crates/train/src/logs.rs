@@ -13,6 +13,8 @@ pub trait Observer {
     fn step(&mut self, _loss: f64, _pairs_per_s: f64) {}
     fn epoch_end(&mut self, _m: &EpochMetrics) {}
     fn warn(&mut self, _message: &str) {}
+    /// What the run found in its data before the first epoch (cross-drive pairs, ...).
+    fn info(&mut self, _message: &str) {}
     /// Whether to stop after the current step (a scheduler's SIGTERM): the run keeps its
     /// last complete epoch on disk and [`crate::train`] returns `Error::Stopped`.
     fn should_stop(&mut self) -> bool {
@@ -36,7 +38,7 @@ pub fn write_logs(out: &Path, history: &[EpochMetrics]) -> Result<()> {
     let loss = line_plot_svg(
         "loss",
         "epoch",
-        "loss",
+        "loss per pair (nats)",
         &[
             Series {
                 name: "train",
@@ -53,7 +55,7 @@ pub fn write_logs(out: &Path, history: &[EpochMetrics]) -> Result<()> {
     let lr = line_plot_svg(
         "learning rate",
         "epoch",
-        "lr",
+        "learning rate (per step)",
         &[
             Series {
                 name: "camera encoder",

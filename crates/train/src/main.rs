@@ -41,6 +41,11 @@ impl Observer for Progress {
     fn warn(&mut self, message: &str) {
         self.bar.suspend(|| eprintln!("warning: {message}"));
     }
+    fn info(&mut self, message: &str) {
+        if !self.quiet {
+            self.bar.suspend(|| eprintln!("{message}"));
+        }
+    }
     fn should_stop(&mut self) -> bool {
         liploc_cli::stop::requested()
     }
@@ -67,11 +72,30 @@ fn run(a: Args) -> anyhow::Result<()> {
     if !quiet {
         let m = &cfg.model;
         let size = |hw: [usize; 2]| format!("{}x{}", hw[1], hw[0]);
+        let mut extras = String::new();
+        if let Some(n) = cfg.average_from {
+            extras += &format!(", weights averaged from epoch {n}");
+        }
+        if cfg.weight_decay_encoders > 0.0 {
+            extras += &format!(", encoder weight decay {}", cfg.weight_decay_encoders);
+        }
+        if cfg.input.camera_shadows > 0.0 {
+            extras += &format!(
+                ", cast shadows on {} of camera images",
+                cfg.input.camera_shadows
+            );
+        }
+        if let Some(c) = &cfg.cross_drive {
+            extras += &format!(
+                ", cross-drive pairs {} ({} shared worlds)",
+                c.share,
+                c.worlds.len()
+            );
+        }
         eprintln!(
-            "liploc-train: {}; camera {} lidar {} (WxH), batch {}, {} epochs, lr {:.0e}/{:.0e}/{:.0e}{}",
+            "liploc-train: {}; camera {} lidar {} (WxH), batch {}, {} epoch{}, lr {:.0e}/{:.0e}/{:.0e}{extras}",
             m.summary(), size(m.camera_input), size(m.lidar_input), cfg.batch_size, cfg.epochs,
-            cfg.lr_camera, cfg.lr_lidar, cfg.lr_head,
-            cfg.average_from.map(|n| format!(", weights averaged from epoch {n}")).unwrap_or_default()
+            if cfg.epochs == 1 { "" } else { "s" }, cfg.lr_camera, cfg.lr_lidar, cfg.lr_head,
         );
     }
     // SIGTERM / SIGINT: finish the current step, keep the last complete epoch, exit 75.
@@ -92,9 +116,10 @@ fn run(a: Args) -> anyhow::Result<()> {
     if !quiet {
         let last = history.last();
         eprintln!(
-            "wrote {}: {} epochs, last val loss {:.4}{}, {:.1} s",
+            "wrote {}: {} epoch{}, last val loss {:.4}{}, {:.1} s",
             out.display(),
             history.len(),
+            if history.len() == 1 { "" } else { "s" },
             last.map(|m| m.val_loss).unwrap_or(f64::NAN),
             last.and_then(|m| m.val_recall1_2d3d)
                 .map(|r| format!(", val R@1 {r:.3}"))

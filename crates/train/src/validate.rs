@@ -139,6 +139,7 @@ pub fn validate<B: Backend>(
         augment: false,
         negatives: m.loss == LossKind::Triplet,
         positive_radius_m: cfg.positive_radius_m,
+        cross_drive_share: 0.0,
         seed: cfg.val_seed,
         epoch: 0,
     };

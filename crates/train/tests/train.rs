@@ -3,7 +3,7 @@
 
 use liploc_model::weights::named_tensors;
 use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
-use liploc_testkit::{frames_file, frames_file_at, tiny_config};
+use liploc_testkit::{frames_file, frames_file_at, frames_file_of, tiny_config};
 use liploc_train::data::{make_batch, BatchSpec, FrameSet};
 use liploc_train::{optimizers, step, train, InitWeights, Silent, Start, TrainConfig, TrainData};
 use std::path::{Path, PathBuf};
@@ -44,6 +44,7 @@ fn first_batch(cfg: &TrainConfig, seed: u64) -> liploc_train::data::Batch {
         augment: false,
         negatives: false,
         positive_radius_m: None,
+        cross_drive_share: 0.0,
         seed: 0,
         epoch: 0,
     };
@@ -419,6 +420,7 @@ fn mirroring_flips_both_inputs_of_a_pair_together() {
         augment,
         negatives: false,
         positive_radius_m: None,
+        cross_drive_share: 0.0,
         seed: 5,
         epoch: 1,
     };
@@ -600,4 +602,95 @@ fn weight_average_is_the_mean_of_its_epochs_and_resumes() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("average_from"), "{err}");
+}
+
+#[test]
+fn cross_drive_pairs_take_the_other_drives_scan_of_the_same_place() {
+    use liploc_checkpoint::CrossDrive;
+    use liploc_model::transforms::{CameraAugment, CoarseDropout, LidarAugment};
+    let dir = tempfile::tempdir().unwrap();
+    // Two drives of one street, 1.5 m apart side to side, frames 10 m apart along it,
+    // and a third drive of another world at the same coordinates.
+    let along = |x: f64| {
+        (0..8)
+            .map(|i| [x, 0.0, 10.0 * i as f64])
+            .collect::<Vec<_>>()
+    };
+    let files: Vec<PathBuf> = ["10", "20", "30"]
+        .iter()
+        .map(|s| dir.path().join(format!("{s}.mcap")))
+        .collect();
+    frames_file_of(&files[0], "10", &along(0.0), 1, true);
+    frames_file_of(&files[1], "20", &along(1.5), 2, true);
+    frames_file_of(&files[2], "30", &along(0.0), 3, true);
+    let mut set = FrameSet::open(&files, 64).unwrap();
+    let cross = CrossDrive {
+        share: 1.0,
+        worlds: vec![vec!["10".into(), "20".into()]],
+        radius_m: 3.0,
+        max_heading_deg: 30.0,
+    };
+    assert_eq!(set.pair_across_drives(&cross).unwrap(), 16);
+    for i in 0..8 {
+        assert_eq!(set.partners[i], vec![i + 8]);
+        assert_eq!(set.partners[i + 8], vec![i]);
+        assert!(set.partners[i + 16].is_empty());
+    }
+    let mut input = tiny_config().input;
+    input.camera_augment = CameraAugment::NONE;
+    input.coarse_dropout = CoarseDropout::NONE;
+    input.lidar_augment = LidarAugment::NONE;
+    let (cs, ls) = ([16, 32], [8, 40]);
+    let spec = |augment, share| BatchSpec {
+        camera_size: cs,
+        lidar_size: ls,
+        input,
+        augment,
+        negatives: false,
+        positive_radius_m: None,
+        cross_drive_share: share,
+        seed: 5,
+        epoch: 1,
+    };
+    let members: Vec<usize> = (0..24).collect();
+    let plain = make_batch(&set, &members, &spec(false, 0.0), 0).unwrap();
+    let (cn, ln) = (3 * cs[0] * cs[1], 3 * ls[0] * ls[1]);
+    let slot = |x: &[f32], k: usize, n: usize| x[k * n..(k + 1) * n].to_vec();
+    // Every pair with a partner takes the partner's scan, with its own camera image.
+    let all = make_batch(&set, &members, &spec(true, 1.0), 0).unwrap();
+    for k in 0..24 {
+        let scan_of = if k < 16 { (k + 8) % 16 } else { k };
+        assert_eq!(
+            slot(&all.camera, k, cn),
+            slot(&plain.camera, k, cn),
+            "slot {k}"
+        );
+        assert_eq!(
+            slot(&all.lidar, k, ln),
+            slot(&plain.lidar, scan_of, ln),
+            "slot {k}"
+        );
+        assert_ne!(
+            slot(&plain.lidar, k, ln),
+            slot(&plain.lidar, (k + 8) % 16, ln)
+        );
+    }
+    // At a share of one half, some of each; without augmentation (validation), none.
+    let half = make_batch(&set, &members, &spec(true, 0.5), 0).unwrap();
+    let crossed = (0..16)
+        .filter(|&k| slot(&half.lidar, k, ln) == slot(&plain.lidar, (k + 8) % 16, ln))
+        .count();
+    assert!(
+        (3..=13).contains(&crossed),
+        "{crossed} of 16 crossed at 0.5"
+    );
+    let validation = make_batch(&set, &members, &spec(false, 1.0), 0).unwrap();
+    assert_eq!(validation.lidar, plain.lidar);
+    // A sequence that no file holds is named.
+    let unknown = CrossDrive {
+        worlds: vec![vec!["10".into(), "99".into()]],
+        ..cross
+    };
+    let err = set.pair_across_drives(&unknown).unwrap_err().to_string();
+    assert!(err.contains("sequence 99"), "{err}");
 }
