@@ -20,6 +20,16 @@ pub enum Signal {
     Term,
 }
 
+impl Signal {
+    /// The signal's name, as `kill -s` takes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Signal::Kill => "SIGKILL",
+            Signal::Term => "SIGTERM",
+        }
+    }
+}
+
 /// The exit code of a stage stopped by SIGTERM: 128 + 15, the trainer 75 (resumable).
 const TERM_EXIT: i32 = 143;
 

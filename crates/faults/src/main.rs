@@ -40,8 +40,9 @@ fn main() -> Result<()> {
     for signal in [kills::Signal::Kill, kills::Signal::Term] {
         for s in p.stages() {
             eprintln!(
-                "liploc-faults: {} {signal:?} of {} ({})",
+                "liploc-faults: {} {} of {} ({})",
                 a.kills,
+                signal.name(),
                 s.stage,
                 s.output.display()
             );
