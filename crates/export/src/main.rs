@@ -48,7 +48,8 @@ fn run(a: Args) -> anyhow::Result<()> {
             a.out.display()
         )));
     }
-    let ckpt = load_checkpoint::<CpuBackend>(&a.run, &a.weights, &Default::default())?;
+    let ckpt = load_checkpoint::<CpuBackend>(&a.run, &a.weights, &Default::default())
+        .context("RUN_DIR")?;
     // A setting the release's class lacks is said, and recorded.
     let model = &ckpt.config.train.model;
     let differences = model.release_differences();

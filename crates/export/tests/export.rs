@@ -234,3 +234,25 @@ fn a_netvlad_run_by_drive_resumes_embeds_and_exports_with_a_note() {
     let e: Vec<f32> = fresh.embed_camera(x, true).into_data().to_vec().unwrap();
     assert_eq!(e, reference);
 }
+
+/// A missing run directory: one line naming the argument, then the file and its cause.
+#[test]
+fn a_missing_run_names_its_argument_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, out) = (dir.path().join("run"), dir.path().join("x.pth"));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_liploc-export"))
+        .arg(&run)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    liploc_cli::assert_error(
+        &o,
+        "liploc-export",
+        &format!(
+            "RUN_DIR: {}: No such file or directory (os error 2)",
+            run.join("config.json").display()
+        ),
+    );
+    assert!(!out.exists());
+}

@@ -142,10 +142,11 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
     }
     let started = Instant::now();
     let seq = if camera.is_fisheye() {
-        open_fisheye(&args.root, &args.sequence, args.missing_fisheye)?
+        open_fisheye(&args.root, &args.sequence, args.missing_fisheye)
     } else {
-        open_sequence(args.dataset, &args.root, &args.sequence)?
-    };
+        open_sequence(args.dataset, &args.root, &args.sequence)
+    }
+    .context("--root")?;
     if args.strict {
         if let Some(e) = seq.unpaired.strict_error() {
             return Err(e.into());

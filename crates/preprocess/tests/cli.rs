@@ -377,3 +377,29 @@ fn usage_errors_exit_2() {
         "{err}"
     );
 }
+
+/// A missing dataset root: one line naming the flag, then the folder and what it lacks.
+#[test]
+fn a_missing_root_names_its_flag_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out) = (dir.path().join("kitti"), dir.path().join("f.mcap"));
+    let o = preprocess(&[
+        "--dataset",
+        "kitti",
+        "--root",
+        root.to_str().unwrap(),
+        "--sequence",
+        "00",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    liploc_cli::assert_error(
+        &o,
+        "liploc-preprocess",
+        &format!(
+            "--root: {}: not a kitti layout: missing the directory itself",
+            root.display()
+        ),
+    );
+    assert!(!out.exists());
+}

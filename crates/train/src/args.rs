@@ -319,6 +319,14 @@ pub fn request(a: &Args) -> anyhow::Result<Request> {
             .out
             .clone()
             .ok_or_else(|| usage("--out RUN_DIR is required (or --resume RUN_DIR)"))?;
+        // A missing file is named with its flag before anything starts.
+        for (flag, files) in [("--frames", &frames), ("--val-frames", &a.val_frames)] {
+            for f in files {
+                std::fs::metadata(f)
+                    .map_err(|e| liploc_core::Error::io(f, e))
+                    .context(flag)?;
+            }
+        }
         let data = TrainData {
             train_files: frames,
             val_files: a.val_frames.clone(),
@@ -398,7 +406,7 @@ fn resume_config(a: &Args, run: &std::path::Path) -> anyhow::Result<(TrainConfig
             run.join("config.json").display()
         )));
     }
-    let previous = CheckpointConfig::read(run)?;
+    let previous = CheckpointConfig::read(run).context("--resume")?;
     let mut cfg = previous.train.clone();
     apply_flags(&mut cfg, a)?;
     if let Some(change) = cfg.resume_change(&previous.train) {

@@ -694,3 +694,42 @@ fn cross_drive_pairs_take_the_other_drives_scan_of_the_same_place() {
     let err = set.pair_across_drives(&unknown).unwrap_err().to_string();
     assert!(err.contains("sequence 99"), "{err}");
 }
+
+/// A missing input: one line naming the flag, then the file with its cause, once; nothing
+/// is written.
+#[test]
+fn a_missing_input_names_its_flag_and_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (missing, run) = (dir.path().join("missing.mcap"), dir.path().join("run"));
+    let train = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_liploc-train"))
+            .args(args)
+            .arg("-q")
+            .output()
+            .unwrap()
+    };
+    let o = train(&[
+        "--frames".as_ref(),
+        missing.as_os_str(),
+        "--out".as_ref(),
+        run.as_os_str(),
+    ]);
+    liploc_cli::assert_error(
+        &o,
+        "liploc-train",
+        &format!(
+            "--frames: {}: No such file or directory (os error 2)",
+            missing.display()
+        ),
+    );
+    let o = train(&["--resume".as_ref(), run.as_os_str()]);
+    liploc_cli::assert_error(
+        &o,
+        "liploc-train",
+        &format!(
+            "--resume: {}: No such file or directory (os error 2)",
+            run.join("config.json").display()
+        ),
+    );
+    assert!(!run.exists());
+}
