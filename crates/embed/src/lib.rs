@@ -1,6 +1,7 @@
 //! liploc-embed as a library: a checkpoint's encoder for one modality applied to every
 //! frame of a frames file (eval mode, the checkpoint's own input transforms, no
-//! augmentation), written as `liploc.embeddings/1`.
+//! augmentation), written as `liploc.embeddings/1`; or an ensemble of checkpoints, each
+//! frame's normalised embeddings of every checkpoint side by side (see [`Ensemble`]).
 
 use burn::tensor::backend::Backend;
 use liploc_core::embeddings::{Embeddings, Modality};
@@ -8,7 +9,7 @@ use liploc_core::frames::{Frame, FramesReader};
 use liploc_core::json::differing_key;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::{Error, Result};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub use liploc_checkpoint::{load_checkpoint, Checkpoint};
 
@@ -33,14 +34,114 @@ pub fn frames_to_embed(reader: &FramesReader, shard: Option<(u32, u32)>) -> usiz
     }
 }
 
+/// Several checkpoints embedding as one: a frame's embedding is each checkpoint's
+/// normalised embedding in turn, scaled by 1/sqrt(K), so that it has unit length and its
+/// cosine with another is the mean of the K checkpoints' cosines. One checkpoint is the
+/// plain case (its embedding as it is).
+pub struct Ensemble<'a, B: Backend> {
+    members: Vec<&'a Checkpoint<B>>,
+    /// The members' run directories, for messages and provenance.
+    runs: Vec<PathBuf>,
+}
+
+impl<'a, B: Backend> Ensemble<'a, B> {
+    /// One checkpoint, embedding as itself.
+    pub fn one(ck: &'a Checkpoint<B>, run: &Path) -> Self {
+        Ensemble {
+            members: vec![ck],
+            runs: vec![run.to_path_buf()],
+        }
+    }
+
+    /// The checkpoints of `runs` (in order) as one. Refuses members whose embeddings are
+    /// not normalised (their lengths would weigh them), or that were trained on
+    /// differently preprocessed frames.
+    pub fn new(members: Vec<(PathBuf, &'a Checkpoint<B>)>) -> Result<Self> {
+        assert!(!members.is_empty(), "an ensemble of no checkpoint");
+        let (runs, members): (Vec<PathBuf>, Vec<&Checkpoint<B>>) = members.into_iter().unzip();
+        if members.len() > 1 {
+            for (run, ck) in runs.iter().zip(&members) {
+                if !ck.config.train.model.normalize {
+                    return Err(Error::Usage(format!(
+                        "{}: an ensemble needs normalised embeddings; this run's are not",
+                        run.display()
+                    )));
+                }
+                let first = &members[0].config.preprocessing;
+                if ck.config.preprocessing != *first {
+                    return Err(Error::Usage(format!(
+                        "{} and {} were trained on differently preprocessed frames ({} differs); \
+                         an ensemble embeds one frames file for all",
+                        runs[0].display(),
+                        run.display(),
+                        differing_key(first, &ck.config.preprocessing)
+                            .unwrap_or_else(|| "?".into())
+                    )));
+                }
+            }
+        }
+        Ok(Ensemble { members, runs })
+    }
+
+    fn first(&self) -> &Checkpoint<B> {
+        self.members[0]
+    }
+
+    /// The embedding width: the members' widths added.
+    pub fn dim(&self) -> usize {
+        self.members
+            .iter()
+            .map(|ck| ck.config.train.model.projection_dim)
+            .sum()
+    }
+
+    /// What names the weights: the checkpoint's blake3, or for an ensemble the blake3 of
+    /// its members' in order (`ensemble:` before it), so that embeddings of one ensemble
+    /// match each other and no single checkpoint's.
+    pub fn weights_hash(&self) -> String {
+        match self.members.as_slice() {
+            [one] => one.weights_hash.clone(),
+            many => {
+                let joined: Vec<&str> = many.iter().map(|ck| ck.weights_hash.as_str()).collect();
+                format!(
+                    "ensemble:{}",
+                    liploc_core::provenance::hash_bytes(joined.join(",").as_bytes())
+                )
+            }
+        }
+    }
+
+    /// Each member's encoder applied to the same inputs, rows joined as described above.
+    fn encode(&self, encode: impl Fn(&Checkpoint<B>) -> Vec<f32>) -> Vec<f32> {
+        if let [one] = self.members.as_slice() {
+            return encode(one);
+        }
+        let scale = 1.0 / (self.members.len() as f32).sqrt();
+        let parts: Vec<(usize, Vec<f32>)> = self
+            .members
+            .iter()
+            .map(|ck| (ck.config.train.model.projection_dim, encode(ck)))
+            .collect();
+        let rows = parts[0].1.len() / parts[0].0;
+        let mut out = Vec::with_capacity(rows * self.dim());
+        for r in 0..rows {
+            for (dim, v) in &parts {
+                out.extend(v[r * dim..(r + 1) * dim].iter().map(|x| x * scale));
+            }
+        }
+        out
+    }
+}
+
 /// The embeddings of `frames_path` without their rows (what the file's header says) and
 /// how many rows there will be, after checking that the frames fit the checkpoint.
 fn header<B: Backend>(
-    ck: &Checkpoint<B>,
+    models: &Ensemble<B>,
     frames_path: &Path,
     reader: &FramesReader,
     opts: &EmbedOptions,
 ) -> Result<(Embeddings, usize)> {
+    let ck = models.first();
     let meta = reader.meta();
     let mismatch = differing_key(&ck.config.preprocessing, &meta.preprocessing);
     if meta.preprocessing != ck.config.preprocessing && !opts.allow_mismatch {
@@ -73,6 +174,12 @@ fn header<B: Backend>(
             "allow_mismatch": opts.allow_mismatch && mismatch.is_some(),
             "preprocessing_mismatch": mismatch,
             "input_size": size,
+            "ensemble": (models.members.len() > 1).then(|| models
+                .runs
+                .iter()
+                .zip(&models.members)
+                .map(|(run, ck)| serde_json::json!({"run": run.display().to_string(), "weights_blake3": ck.weights_hash}))
+                .collect::<Vec<_>>()),
         }),
     );
     provenance.inputs.push(liploc_core::provenance::InputHash {
@@ -83,13 +190,13 @@ fn header<B: Backend>(
         modality: opts.modality,
         dataset: meta.dataset.clone(),
         sequence: meta.sequence.clone(),
-        dim: m.projection_dim,
+        dim: models.dim(),
         vectors: Vec::new(),
         frames: Vec::new(),
         positions: Vec::new(),
         normalized: m.normalize,
         ground_axes: meta.ground_axes,
-        checkpoint_hash: ck.weights_hash.clone(),
+        checkpoint_hash: models.weights_hash(),
         frames_hashes: vec![frames_hash],
         provenance,
     };
@@ -106,7 +213,7 @@ struct EmbeddedBatch {
 /// Every frame of `reader` to embed (in file order), encoded `opts.batch` at a time;
 /// `sink` takes each batch, `progress` is called with frames done.
 fn embed_batches<B: Backend>(
-    ck: &Checkpoint<B>,
+    models: &Ensemble<B>,
     reader: &FramesReader,
     opts: &EmbedOptions,
     device: &B::Device,
@@ -114,7 +221,7 @@ fn embed_batches<B: Backend>(
     mut sink: impl FnMut(EmbeddedBatch) -> Result<()>,
 ) -> Result<()> {
     let encode = |pending: &mut Vec<Frame>| -> EmbeddedBatch {
-        let vectors = match opts.modality {
+        let vectors = models.encode(|ck| match opts.modality {
             Modality::Camera => ck.encode_cameras(
                 &pending.iter().map(|f| &f.camera).collect::<Vec<_>>(),
                 device,
@@ -123,7 +230,7 @@ fn embed_batches<B: Backend>(
                 &pending.iter().map(|f| &f.range).collect::<Vec<_>>(),
                 device,
             ),
-        };
+        });
         let frames = pending.iter().map(|f| f.index as i64).collect();
         let positions = pending
             .drain(..)
@@ -168,9 +275,10 @@ pub fn embed<B: Backend>(
     progress: impl FnMut(usize),
 ) -> Result<Embeddings> {
     let reader = FramesReader::open(frames_path)?;
-    let (mut out, rows) = header(ck, frames_path, &reader, opts)?;
+    let models = Ensemble::one(ck, Path::new(""));
+    let (mut out, rows) = header(&models, frames_path, &reader, opts)?;
     out.vectors.reserve(rows * out.dim);
-    embed_batches(ck, &reader, opts, device, progress, |rows| {
+    embed_batches(&models, &reader, opts, device, progress, |rows| {
         out.vectors.extend(rows.vectors);
         out.frames.extend(rows.frames);
         out.positions.extend(rows.positions);
@@ -187,10 +295,11 @@ pub struct Written {
     pub without_pose: usize,
 }
 
-/// [`embed`] written to `out` as the frames are embedded, so that memory stays that of
-/// one batch whatever the drive's length; the file is the one [`Embeddings::write`] gives.
+/// [`embed`] (by one checkpoint, or an ensemble) written to `out` as the frames are
+/// embedded, so that memory stays that of one batch whatever the drive's length; the file
+/// is the one [`Embeddings::write`] gives.
 pub fn embed_to_file<B: Backend>(
-    ck: &Checkpoint<B>,
+    models: &Ensemble<B>,
     frames_path: &Path,
     opts: &EmbedOptions,
     device: &B::Device,
@@ -198,10 +307,10 @@ pub fn embed_to_file<B: Backend>(
     out: &Path,
 ) -> Result<Written> {
     let reader = FramesReader::open(frames_path)?;
-    let (header, rows) = header(ck, frames_path, &reader, opts)?;
+    let (header, rows) = header(models, frames_path, &reader, opts)?;
     let mut file = header.stream_to(out, rows)?;
     let mut without_pose = 0;
-    embed_batches(ck, &reader, opts, device, progress, |batch| {
+    embed_batches(models, &reader, opts, device, progress, |batch| {
         without_pose += batch.positions.iter().filter(|p| p[0].is_nan()).count();
         file.push(&batch.vectors, &batch.frames, &batch.positions)
     })?;

@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use liploc_checkpoint::{BEST_WEIGHTS, LAST_WEIGHTS};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, Shard, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, Modality};
-use liploc_embed::{embed_to_file, load_checkpoint, EmbedOptions, Written};
+use liploc_embed::{embed_to_file, load_checkpoint, EmbedOptions, Ensemble, Written};
 use liploc_model::device::{check_cuda, on_backend, BackendTask};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -62,9 +62,11 @@ struct MapArgs {
 
 #[derive(clap::Args, Debug)]
 struct EmbedArgs {
-    /// Run directory written by liploc-train.
-    #[arg(long, required = true, value_name = "RUN_DIR")]
-    checkpoint: Option<PathBuf>,
+    /// Run directory written by liploc-train; given more than once, an ensemble: each
+    /// frame's normalised embeddings of every run side by side, scaled by 1/sqrt(K), so
+    /// that similarities are the mean of the runs' (embed queries and database alike).
+    #[arg(long, required = true, value_name = "RUN_DIR", num_args = 1)]
+    checkpoint: Vec<PathBuf>,
     /// Frames file to embed (liploc.frames MCAP).
     #[arg(long, required = true, value_name = "FILE")]
     frames: Option<PathBuf>,
@@ -110,7 +112,7 @@ struct MergeArgs {
 /// The required arguments of the embedding mode (clap enforces them when no subcommand
 /// is given).
 struct Request {
-    checkpoint: PathBuf,
+    checkpoints: Vec<PathBuf>,
     frames: PathBuf,
     modality: Modality,
     out: PathBuf,
@@ -122,9 +124,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Map(m)) => make_map(m),
         None => {
             let a = cli.embed;
-            let r = match (&a.checkpoint, &a.frames, a.modality, &a.out) {
-                (Some(c), Some(f), Some(m), Some(o)) => Request {
-                    checkpoint: c.clone(),
+            let r = match (a.checkpoint.is_empty(), &a.frames, a.modality, &a.out) {
+                (false, Some(f), Some(m), Some(o)) => Request {
+                    checkpoints: a.checkpoint.clone(),
                     frames: f.clone(),
                     modality: m,
                     out: o.clone(),
@@ -181,7 +183,12 @@ fn embed_on<B: burn::tensor::backend::Backend>(
     device: &B::Device,
     progress: impl FnMut(usize),
 ) -> anyhow::Result<Written> {
-    let ck = load_checkpoint::<B>(&r.checkpoint, &a.weights, device).context("--checkpoint")?;
+    let cks = r
+        .checkpoints
+        .iter()
+        .map(|run| load_checkpoint::<B>(run, &a.weights, device).context("--checkpoint"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let models = Ensemble::new(r.checkpoints.iter().cloned().zip(&cks).collect())?;
     let opts = EmbedOptions {
         modality: r.modality,
         batch: a.batch as usize,
@@ -190,7 +197,7 @@ fn embed_on<B: burn::tensor::backend::Backend>(
     };
     // Errors name their file (the frames, the checkpoint or the output).
     Ok(embed_to_file(
-        &ck, &r.frames, &opts, device, progress, &r.out,
+        &models, &r.frames, &opts, device, progress, &r.out,
     )?)
 }
 

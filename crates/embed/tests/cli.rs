@@ -157,3 +157,71 @@ fn a_missing_input_names_its_flag_and_file_once() {
         ),
     );
 }
+
+/// An ensemble of two runs: each frame's embeddings of both, side by side, each scaled by
+/// 1/sqrt(2); named by an ensemble hash of its own; runs without normalised embeddings
+/// refused.
+#[test]
+fn an_ensemble_is_its_members_side_by_side() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("f.mcap");
+    frames_file(&frames, 6, 5, true);
+    let run = |name: &str, seed: u64, normalize: bool| {
+        let mut cfg = tiny_config();
+        (cfg.batch_size, cfg.epochs, cfg.seed) = (4, 1, seed);
+        cfg.model.normalize = normalize;
+        let run = dir.path().join(name);
+        untrained_run(&cfg, std::slice::from_ref(&frames), &run);
+        run
+    };
+    let (a, b, raw) = (run("a", 1, true), run("b", 2, true), run("raw", 3, false));
+    let embed = |runs: &[&std::path::Path], out: &str| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_liploc-embed"));
+        c.args(["--modality", "camera", "-q", "--frames"])
+            .arg(&frames);
+        for r in runs {
+            c.arg("--checkpoint").arg(r);
+        }
+        let out = dir.path().join(out);
+        let o = c.arg("--out").arg(&out).output().unwrap();
+        (o, out)
+    };
+    let read = |runs: &[&std::path::Path], out: &str| {
+        let (o, path) = embed(runs, out);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        liploc_core::embeddings::Embeddings::read(&path).unwrap()
+    };
+    let (ea, eb, eab) = (
+        read(&[&a], "a.emb"),
+        read(&[&b], "b.emb"),
+        read(&[&a, &b], "ab.emb"),
+    );
+    let d = ea.dim;
+    assert_eq!(eab.dim, 2 * d);
+    let scale = 1.0 / 2f32.sqrt();
+    for r in 0..6 {
+        let row = &eab.vectors[r * 2 * d..(r + 1) * 2 * d];
+        let want: Vec<f32> = ea.vectors[r * d..(r + 1) * d]
+            .iter()
+            .chain(&eb.vectors[r * d..(r + 1) * d])
+            .map(|x| x * scale)
+            .collect();
+        assert_eq!(row, want.as_slice(), "row {r}");
+        let norm: f32 = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "row {r}: norm {norm}");
+    }
+    assert_ne!(ea.vectors[..d], eb.vectors[..d], "the two runs must differ");
+    assert!(eab.checkpoint_hash.starts_with("ensemble:"));
+    let eba = read(&[&b, &a], "ba.emb");
+    assert_ne!(eab.checkpoint_hash, eba.checkpoint_hash);
+    assert_ne!(eab.checkpoint_hash, ea.checkpoint_hash);
+    // A member whose embeddings are not normalised would weigh the others by its lengths.
+    let (o, out) = embed(&[&a, &raw], "bad.emb");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("an ensemble needs normalised embeddings"),
+        "{err}"
+    );
+    assert!(!out.exists());
+}
