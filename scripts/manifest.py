@@ -178,7 +178,8 @@ def mk(path, work, bin_dir):
                         ("batch_drives", "--batch-drives"), ("average_from", "--average-from"),
                         ("range_prediction", "--range-prediction"), ("mirror", "--mirror"),
                         ("weight_decay", "--weight-decay"), ("cross_drive", "--cross-drive"),
-                        ("camera_shadows", "--camera-shadows"), ("lr_schedule", "--lr-schedule")]:
+                        ("camera_shadows", "--camera-shadows"), ("lr_schedule", "--lr-schedule"),
+                        ("head_dropout", "--head-dropout")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
         if t.get("cross_drive") is not None:

@@ -92,6 +92,9 @@ pub struct Args {
     /// the release's 1e-3).
     #[arg(long, value_name = "W")]
     weight_decay: Option<f64>,
+    /// Dropout in the projection heads' second layer (the release: 0.1).
+    #[arg(long, value_name = "P", value_parser = probability)]
+    head_dropout: Option<f32>,
     /// Fixed temperature (> 0) instead of a learnable one.
     #[arg(long, value_parser = positive)]
     temperature: Option<f32>,
@@ -451,6 +454,7 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     set!(cfg.lr_lidar, a.lr_lidar);
     set!(cfg.lr_head, a.lr_head);
     set!(cfg.weight_decay_encoders, a.weight_decay);
+    set!(cfg.model.dropout, a.head_dropout);
     set!(
         cfg.lr_schedule,
         a.lr_schedule.map(|s| match s {
