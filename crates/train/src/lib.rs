@@ -18,6 +18,7 @@ pub mod average;
 pub mod config;
 pub mod data;
 pub mod logs;
+pub mod partners;
 pub mod schedule;
 pub mod state;
 pub mod step;
