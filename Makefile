@@ -66,8 +66,8 @@ check-manifests:
 # and our exports back into PyTorch with strict loading; one full training step against
 # PyTorch's (loss and every updated parameter).
 torch-parity:
-	$(CARGO) build --release -p liploc-model --example torch_parity
-	$(CARGO) build --release -p liploc-train --example step_parity
+	$(CARGO) build --release -p liploc-model --example torch_parity --features torch-parity
+	$(CARGO) build --release -p liploc-train --example step_parity --features torch-parity
 	$(PYTHON) scripts/torch-parity/check.py target/release/examples/torch_parity $(WORK)/torch-parity \
 	  target/release/examples/step_parity
 

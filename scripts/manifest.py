@@ -179,7 +179,8 @@ def mk(path, work, bin_dir):
                         ("range_prediction", "--range-prediction"), ("mirror", "--mirror"),
                         ("weight_decay", "--weight-decay"), ("cross_drive", "--cross-drive"),
                         ("camera_shadows", "--camera-shadows"), ("lr_schedule", "--lr-schedule"),
-                        ("head_dropout", "--head-dropout"), ("camera_augment", "--camera-augment")]:
+                        ("head_dropout", "--head-dropout"), ("camera_augment", "--camera-augment"),
+                        ("camera_normalise", "--camera-normalise")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
         if t.get("cross_drive") is not None:

@@ -163,7 +163,7 @@ with torch.no_grad():
 report("our .pth export -> torch.load (strict), camera", tc, load_out(export / "camera.out.bin", 2))
 report("our .pth export -> torch.load (strict), lidar", tl, load_out(export / "lidar.out.bin", 2))
 
-# 4. parameter counts of the release's pairs, as crates/model/tests/model.rs asserts them
+# 4. parameter counts of the release's pairs, as crates/model/tests/model/model.rs asserts them
 def pair_params(name, fc):
     backbone = sum(p.numel() for p in timm.create_model(name, num_classes=0).parameters())
     head = sum(p.numel() for p in Head().parameters())

@@ -73,6 +73,23 @@ pub enum LrSchedule {
     Cosine,
 }
 
+impl liploc_core::names::Named for LrSchedule {
+    const WHAT: &'static str = "learning-rate schedule";
+    const ALL: &'static [Self] = &[LrSchedule::Plateau, LrSchedule::Cosine];
+    fn name(self) -> &'static str {
+        match self {
+            LrSchedule::Plateau => "plateau",
+            LrSchedule::Cosine => "cosine",
+        }
+    }
+    fn help(self) -> &'static str {
+        match self {
+            LrSchedule::Plateau => "ReduceLROnPlateau on the validation loss (the release)",
+            LrSchedule::Cosine => "half a cosine to 0 over the epochs",
+        }
+    }
+}
+
 impl LrSchedule {
     fn is_plateau(&self) -> bool {
         *self == LrSchedule::Plateau
@@ -383,6 +400,11 @@ impl EpochMetrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn schedules_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<LrSchedule>();
+    }
 
     #[test]
     fn check_names_the_bad_setting() {

@@ -26,4 +26,6 @@ pub use config::{
     CHECKPOINT_FORMAT,
 };
 pub use state::StateDir;
-pub use weights::{load_checkpoint, model_bytes, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};
+pub use weights::{
+    load_checkpoint, model_bytes, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS, WEIGHT_FILES,
+};

@@ -14,6 +14,8 @@ use crate::CheckpointConfig;
 pub const BEST_WEIGHTS: &str = "model.safetensors";
 /// The weights after the last completed epoch.
 pub const LAST_WEIGHTS: &str = "last.safetensors";
+/// The weights files of a run, as `--weights` takes them.
+pub const WEIGHT_FILES: [&str; 2] = [BEST_WEIGHTS, LAST_WEIGHTS];
 
 /// A loaded checkpoint: its config, model and the hash of its weights.
 pub struct Checkpoint<B: Backend> {

@@ -3,7 +3,7 @@
 //! - argument types with one spelling each: [`ImageSize`] (`WxH`), [`Shard`] (`I/N`),
 //!   [`Device`] (`cpu`, `cuda`, `cuda:N`), and the flag groups [`ThreadsArg`] and
 //!   [`QuietArg`] to flatten into a binary's arguments;
-//! - [`one_of`]: a value parser for a closed set of names, so `--help` lists them;
+//! - [`one_of`]: the value parser of a closed set ([`Named`]), so `--help` lists it;
 //! - [`progress_bar`]: the progress bar (drawn only on a terminal, never with `--quiet`);
 //! - [`run_main`]: exit 0 on success, 1 for a runtime error (it names the file and frame),
 //!   2 for a usage error ([`usage`] or [`liploc_core::Error::Usage`]; clap's own parse
@@ -14,9 +14,10 @@
 
 pub mod stop;
 
-use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 pub use indicatif::ProgressBar;
 use indicatif::{ProgressDrawTarget, ProgressStyle};
+use liploc_core::names::{parse_named, Named};
 use std::fmt;
 use std::io::IsTerminal;
 use std::str::FromStr;
@@ -175,14 +176,13 @@ pub struct QuietArg {
     pub quiet: bool,
 }
 
-/// A value parser for a closed set of names that `T` parses: `--help` lists the names
-/// and clap refuses any other.
-pub fn one_of<T>(names: &'static [&'static str]) -> impl TypedValueParser<Value = T>
-where
-    T: FromStr + Clone + Send + Sync + 'static,
-    T::Err: fmt::Display,
-{
-    PossibleValuesParser::new(names).try_map(|s| s.parse::<T>().map_err(|e| e.to_string()))
+/// The value parser of a closed set ([`Named`]): `--help` lists its names (each with its
+/// line of help), clap refuses any other name.
+pub fn one_of<T: Named>() -> impl TypedValueParser<Value = T> {
+    let values = T::ALL
+        .iter()
+        .map(|v| PossibleValue::new(v.name()).help(v.help()));
+    PossibleValuesParser::new(values).map(|s| parse_named::<T>(&s).expect("a listed name"))
 }
 
 /// A progress bar over `total` items (`None`: set later), with `template` after the
@@ -418,8 +418,31 @@ mod tests {
         #[arg(long)]
         bare: bool,
         /// Has help.
-        #[arg(long, value_parser = one_of::<Device>(&["cpu", "cuda"]))]
-        device: Option<Device>,
+        #[arg(long, value_parser = one_of::<Light>())]
+        light: Option<Light>,
+    }
+
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    enum Light {
+        Morning,
+        Evening,
+    }
+
+    impl Named for Light {
+        const WHAT: &'static str = "light";
+        const ALL: &'static [Self] = &[Light::Morning, Light::Evening];
+        fn name(self) -> &'static str {
+            match self {
+                Light::Morning => "morning",
+                Light::Evening => "evening",
+            }
+        }
+        fn help(self) -> &'static str {
+            match self {
+                Light::Morning => "sun in the east",
+                Light::Evening => "sun in the west",
+            }
+        }
     }
 
     #[test]
@@ -429,7 +452,7 @@ mod tests {
         let r = std::panic::catch_unwind(|| assert_documented(Undocumented::command()));
         let message = *r.unwrap_err().downcast::<String>().unwrap();
         assert!(
-            message.contains("bare") && !message.contains("device"),
+            message.contains("bare") && !message.contains("light"),
             "{message}"
         );
     }
@@ -438,9 +461,12 @@ mod tests {
     fn one_of_lists_and_refuses() {
         use clap::CommandFactory;
         let help = Undocumented::command().render_long_help().to_string();
-        assert!(help.contains("cpu") && help.contains("cuda"), "{help}");
-        assert!(Undocumented::try_parse_from(["x", "--device", "tpu"]).is_err());
-        let ok = Undocumented::try_parse_from(["x", "--device", "cuda"]).unwrap();
-        assert_eq!(ok.device, Some(Device::Cuda(0)));
+        assert!(
+            help.contains("morning: sun in the east") && help.contains("evening"),
+            "{help}"
+        );
+        assert!(Undocumented::try_parse_from(["x", "--light", "noon"]).is_err());
+        let ok = Undocumented::try_parse_from(["x", "--light", "evening"]).unwrap();
+        assert_eq!(ok.light, Some(Light::Evening));
     }
 }

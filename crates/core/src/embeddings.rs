@@ -5,6 +5,7 @@
 
 use crate::error::{Error, Result};
 use crate::format::FormatTag;
+use crate::names::{parse_named, Named};
 use crate::provenance::Provenance;
 use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
 use safetensors::tensor::Dtype;
@@ -19,8 +20,10 @@ pub enum Modality {
     Lidar,
 }
 
-impl Modality {
-    pub fn name(self) -> &'static str {
+impl Named for Modality {
+    const WHAT: &'static str = "modality";
+    const ALL: &'static [Self] = &[Modality::Camera, Modality::Lidar];
+    fn name(self) -> &'static str {
         match self {
             Modality::Camera => "camera",
             Modality::Lidar => "lidar",
@@ -31,11 +34,7 @@ impl Modality {
 impl std::str::FromStr for Modality {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "camera" => Ok(Modality::Camera),
-            "lidar" => Ok(Modality::Lidar),
-            _ => Err(format!("unknown modality '{s}' (camera, lidar)")),
-        }
+        parse_named(s)
     }
 }
 
@@ -408,6 +407,11 @@ impl TopK {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn modalities_are_named_once() {
+        crate::names::assert_names_round_trip::<Modality>();
+    }
 
     fn sample(frames: Vec<i64>) -> Embeddings {
         let n = frames.len();

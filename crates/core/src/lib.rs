@@ -14,6 +14,7 @@
 //! - [`recall`]: recall@K at a distance threshold (evaluation and training validation).
 //! - [`json`]: which key two JSON configurations differ in.
 //! - [`map`]: the LiDAR map new camera images are placed in (`liploc.map/1`).
+//! - [`names`]: closed sets of named values (choices on the command line and in files).
 //!
 //! This crate never prints or exits; binaries own the terminal.
 //!
@@ -37,6 +38,7 @@ pub mod json;
 pub mod lock;
 pub mod map;
 pub mod mcap_out;
+pub mod names;
 pub mod plot;
 pub mod pose;
 pub mod provenance;

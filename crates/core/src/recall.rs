@@ -5,6 +5,7 @@
 //! the query's position. Queries without a pose (NaN position) are skipped and counted;
 //! database frames without a pose are never hits.
 
+use crate::names::{parse_named, Named};
 use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -18,15 +19,22 @@ pub enum Distance {
     ThreeD,
 }
 
+impl Named for Distance {
+    const WHAT: &'static str = "distance";
+    const ALL: &'static [Self] = &[Distance::Ground, Distance::Release, Distance::ThreeD];
+    fn name(self) -> &'static str {
+        match self {
+            Distance::Ground => "ground",
+            Distance::Release => "release",
+            Distance::ThreeD => "3d",
+        }
+    }
+}
+
 impl std::str::FromStr for Distance {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "ground" => Ok(Distance::Ground),
-            "release" => Ok(Distance::Release),
-            "3d" => Ok(Distance::ThreeD),
-            _ => Err(format!("unknown distance '{s}' (ground, release, 3d)")),
-        }
+        parse_named(s)
     }
 }
 
@@ -142,6 +150,11 @@ pub fn recall_at_k(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn distances_are_named_once() {
+        crate::names::assert_names_round_trip::<Distance>();
+    }
 
     #[test]
     fn recall_by_hand_in_each_distance_mode() {

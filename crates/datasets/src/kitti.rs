@@ -3,6 +3,7 @@
 
 use crate::files::{list_dirs, numbered_files, pair, require_dir};
 use crate::{poses, timestamps, CalibrationFile, DatasetKind, FrameSource, Sequence};
+use liploc_core::names::Named;
 use liploc_core::{Error, Result};
 use std::path::Path;
 

@@ -28,6 +28,7 @@ pub mod timestamps;
 pub use kitti360::{open_fisheye, FISHEYE_CAMERAS};
 pub use scan::{decode_image, parse_scan, read_image, read_image_size, read_scan, Scan};
 
+use liploc_core::names::{parse_named, Named};
 use liploc_core::{Error, Pose, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -43,8 +44,15 @@ pub enum DatasetKind {
     KittiRaw,
 }
 
-impl DatasetKind {
-    pub fn name(self) -> &'static str {
+impl Named for DatasetKind {
+    const WHAT: &'static str = "dataset";
+    const ALL: &'static [Self] = &[
+        DatasetKind::Kitti,
+        DatasetKind::SemanticKitti,
+        DatasetKind::Kitti360,
+        DatasetKind::KittiRaw,
+    ];
+    fn name(self) -> &'static str {
         match self {
             DatasetKind::Kitti => "kitti",
             DatasetKind::SemanticKitti => "semantickitti",
@@ -57,15 +65,7 @@ impl DatasetKind {
 impl std::str::FromStr for DatasetKind {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "kitti" => Ok(DatasetKind::Kitti),
-            "semantickitti" => Ok(DatasetKind::SemanticKitti),
-            "kitti360" => Ok(DatasetKind::Kitti360),
-            "kitti-raw" => Ok(DatasetKind::KittiRaw),
-            other => Err(format!(
-                "unknown dataset '{other}' (expected kitti, semantickitti, kitti360 or kitti-raw)"
-            )),
-        }
+        parse_named(s)
     }
 }
 
@@ -165,6 +165,50 @@ pub struct Sequence {
     pub fisheye_gaps: Option<FisheyeGaps>,
 }
 
+/// Which camera a frame's camera image comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraInput {
+    /// The dataset's perspective camera (KITTI `image_2`, KITTI-360 `image_00`).
+    #[default]
+    Perspective,
+    /// KITTI-360's fisheye pair mapped as the authors' release maps it (ideal
+    /// equidistant lens, no calibration), left camera first.
+    FisheyeRelease,
+    /// KITTI-360's fisheye pair through each camera's MEI calibration
+    /// (`calibration/image_02.yaml`, `image_03.yaml`), left camera first.
+    FisheyeCalibrated,
+}
+
+impl Named for CameraInput {
+    const WHAT: &'static str = "camera";
+    const ALL: &'static [Self] = &[
+        CameraInput::Perspective,
+        CameraInput::FisheyeRelease,
+        CameraInput::FisheyeCalibrated,
+    ];
+    fn name(self) -> &'static str {
+        match self {
+            CameraInput::Perspective => "perspective",
+            CameraInput::FisheyeRelease => "fisheye-release",
+            CameraInput::FisheyeCalibrated => "fisheye-calibrated",
+        }
+    }
+}
+
+impl std::str::FromStr for CameraInput {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        parse_named(s)
+    }
+}
+
+impl CameraInput {
+    pub fn is_fisheye(self) -> bool {
+        self != CameraInput::Perspective
+    }
+}
+
 /// What to do with a scan whose fisheye image (left or right) is missing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -176,14 +220,21 @@ pub enum MissingFisheye {
     Previous,
 }
 
+impl Named for MissingFisheye {
+    const WHAT: &'static str = "choice for a missing fisheye image";
+    const ALL: &'static [Self] = &[MissingFisheye::Drop, MissingFisheye::Previous];
+    fn name(self) -> &'static str {
+        match self {
+            MissingFisheye::Drop => "drop",
+            MissingFisheye::Previous => "previous",
+        }
+    }
+}
+
 impl std::str::FromStr for MissingFisheye {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "drop" => Ok(MissingFisheye::Drop),
-            "previous" => Ok(MissingFisheye::Previous),
-            other => Err(format!("unknown choice '{other}' (drop, previous)")),
-        }
+        parse_named(s)
     }
 }
 
@@ -272,6 +323,13 @@ pub fn open_sequence(kind: DatasetKind, root: &Path, sequence: &str) -> Result<S
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn closed_sets_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<DatasetKind>();
+        liploc_core::names::assert_names_round_trip::<MissingFisheye>();
+        liploc_core::names::assert_names_round_trip::<CameraInput>();
+    }
 
     #[test]
     fn fisheye_gaps_summary_names_what_there_is() {

@@ -7,6 +7,7 @@ use burn::tensor::backend::Backend;
 use liploc_core::embeddings::{Embeddings, Modality};
 use liploc_core::frames::{Frame, FramesReader};
 use liploc_core::json::differing_key;
+use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::{Error, Result};
 use std::path::{Path, PathBuf};

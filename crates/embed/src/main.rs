@@ -1,10 +1,12 @@
 //! `liploc-embed`: embeddings of a frames file, or `liploc-embed merge` of shards.
 
 use anyhow::Context;
+use clap::builder::PossibleValuesParser;
 use clap::{Parser, Subcommand};
-use liploc_checkpoint::{BEST_WEIGHTS, LAST_WEIGHTS};
+use liploc_checkpoint::{BEST_WEIGHTS, WEIGHT_FILES};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, Shard, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, Modality};
+use liploc_core::names::Named;
 use liploc_embed::{embed_to_file, load_checkpoint, EmbedOptions, Ensemble, Written};
 use liploc_model::device::{check_cuda, on_backend, BackendTask};
 use std::path::PathBuf;
@@ -49,7 +51,7 @@ struct MapArgs {
     #[arg(long, value_name = "FILE")]
     out: PathBuf,
     /// Which weights of the run: model.safetensors (best) or last.safetensors.
-    #[arg(long, default_value = BEST_WEIGHTS, value_parser = one_of::<String>(&[BEST_WEIGHTS, LAST_WEIGHTS]))]
+    #[arg(long, default_value = BEST_WEIGHTS, value_parser = PossibleValuesParser::new(WEIGHT_FILES))]
     weights: String,
     /// Frames per forward pass.
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..))]
@@ -71,7 +73,7 @@ struct EmbedArgs {
     #[arg(long, required = true, value_name = "FILE")]
     frames: Option<PathBuf>,
     /// Which encoder: the camera images or the LiDAR range images.
-    #[arg(long, required = true, value_parser = one_of::<Modality>(&["camera", "lidar"]))]
+    #[arg(long, required = true, value_parser = one_of::<Modality>())]
     modality: Option<Modality>,
     /// Output embeddings file (liploc.embeddings/1 safetensors); written atomically.
     #[arg(long, required = true, value_name = "FILE")]
@@ -80,7 +82,7 @@ struct EmbedArgs {
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..))]
     batch: u32,
     /// Which weights of the run: model.safetensors (best) or last.safetensors.
-    #[arg(long, default_value = BEST_WEIGHTS, value_parser = one_of::<String>(&[BEST_WEIGHTS, LAST_WEIGHTS]))]
+    #[arg(long, default_value = BEST_WEIGHTS, value_parser = PossibleValuesParser::new(WEIGHT_FILES))]
     weights: String,
     /// Shard I of N (frame number mod N == I); merge the shards afterwards.
     #[arg(long, value_name = "I/N")]

@@ -7,6 +7,7 @@ use liploc_cli::{one_of, usage, QuietArg};
 use liploc_core::atomic::write_atomic;
 use liploc_core::embeddings::{Embeddings, Modality, TopK};
 use liploc_core::frames::FramesReader;
+use liploc_core::names::Named;
 use liploc_core::plot::{line_plot_svg, Series};
 use liploc_core::provenance::{hash_file, InputHash};
 use liploc_evaluate::{
@@ -56,7 +57,7 @@ struct Args {
     #[arg(long, default_value_t = 20.0, value_name = "M")]
     threshold: f64,
     /// How the distance between two frames is measured.
-    #[arg(long, default_value = "ground", value_parser = one_of::<Distance>(&["ground", "release", "3d"]))]
+    #[arg(long, default_value = "ground", value_parser = one_of::<Distance>())]
     distance: Distance,
     /// Report directory (written whole: a temporary directory renamed into place).
     #[arg(long, required = true, value_name = "DIR")]

@@ -2,6 +2,7 @@
 //! (the binary); the report's numbers equal a recount from the top-K file.
 
 use liploc_core::embeddings::{Modality, TopK};
+use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_embed::{embed, load_checkpoint, EmbedOptions};
 use liploc_search::{search, Rows, Similarity};

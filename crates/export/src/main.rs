@@ -7,17 +7,18 @@
 //! archive record `<stem>/liploc.json` of a `.pth`.
 
 use anyhow::Context;
+use clap::builder::PossibleValuesParser;
 use clap::Parser;
-use liploc_checkpoint::{load_checkpoint, BEST_WEIGHTS};
-use liploc_cli::{one_of, usage};
+use liploc_checkpoint::{load_checkpoint, BEST_WEIGHTS, WEIGHT_FILES};
+use liploc_cli::usage;
 use liploc_core::atomic::write_atomic;
+use liploc_model::transforms::CameraNormalise;
 use liploc_model::weights::{to_pth, to_safetensors, NOT_IN_RELEASE};
 use liploc_model::CpuBackend;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 const FORMAT: &str = "liploc.release-weights/1";
-const WEIGHTS: [&str; 2] = [BEST_WEIGHTS, liploc_checkpoint::LAST_WEIGHTS];
 
 #[derive(Parser, Debug)]
 #[command(
@@ -36,7 +37,7 @@ struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Which weights of the run: model.safetensors (best) or last.safetensors.
-    #[arg(long, default_value = BEST_WEIGHTS, value_parser = one_of::<String>(&WEIGHTS))]
+    #[arg(long, default_value = BEST_WEIGHTS, value_parser = PossibleValuesParser::new(WEIGHT_FILES))]
     weights: String,
 }
 
@@ -52,7 +53,14 @@ fn run(a: Args) -> anyhow::Result<()> {
         .context("RUN_DIR")?;
     // A setting the release's class lacks is said, and recorded.
     let model = &ckpt.config.train.model;
-    let differences = model.release_differences();
+    let mut differences = model.release_differences();
+    if ckpt.config.train.input.camera_normalise == CameraNormalise::PerImage {
+        differences.push(
+            "camera images standardised per image: the release normalises them by ImageNet's \
+             mean and std, so its embeddings of these weights differ"
+                .into(),
+        );
+    }
     let loads = if model.release_has_keys() {
         "loads these weights, but"
     } else {

@@ -134,9 +134,10 @@ fn export_writes_the_release_key_set_and_reads_back_as_init() {
     assert!(!bad.exists());
 }
 
-/// A run with liploc's own heads (NetVLAD pooling, batches by drive, multi-positive loss)
-/// resumes as an uninterrupted run, embeds, and exports with a note that the release's
-/// class cannot load it strict.
+/// A run with liploc's own heads and inputs (NetVLAD pooling, batches by drive,
+/// multi-positive loss, camera images standardised per image) resumes as an uninterrupted
+/// run, embeds, and exports with notes that the release's class cannot load it strict and
+/// normalises its camera input otherwise.
 #[test]
 fn a_netvlad_run_by_drive_resumes_embeds_and_exports_with_a_note() {
     let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
@@ -156,6 +157,7 @@ fn a_netvlad_run_by_drive_resumes_embeds_and_exports_with_a_note() {
     model.pooling = Pooling::Netvlad { clusters: 4 };
     cfg.model = model;
     (cfg.batch_drives, cfg.positive_radius_m) = (Some(2), Some(5.0));
+    cfg.input.camera_normalise = liploc_model::transforms::CameraNormalise::PerImage;
     let (whole, resumed) = (dir.path().join("whole"), dir.path().join("resumed"));
     let data = TrainData {
         train_files: drives.clone(),
@@ -223,6 +225,7 @@ fn a_netvlad_run_by_drive_resumes_embeds_and_exports_with_a_note() {
         err.contains("cannot load") && err.contains("NetVLAD"),
         "{err}"
     );
+    assert!(err.contains("standardised per image"), "{err}");
     let exported = TensorSource::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
     assert!(exported
         .keys()

@@ -1,10 +1,12 @@
 //! `liploc-localize`: place camera images in a saved LiDAR map.
 
 use anyhow::Context;
+use clap::builder::PossibleValuesParser;
 use clap::Parser;
-use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS};
+use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, WEIGHT_FILES};
 use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, SequenceArgs, ThreadsArg};
 use liploc_core::map::Map;
+use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, InputHash, Provenance};
 use liploc_localize::output::{
     write_outputs, LocalizationRecord, Timing, LOCALIZATION_FORMAT, RECORD_FILE,
@@ -54,12 +56,12 @@ struct Args {
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
     k: u32,
     /// cosine (normalise, then dot) or dot (raw dot product, the release's).
-    #[arg(long, default_value = "cosine", value_parser = one_of::<Similarity>(&["cosine", "dot"]))]
+    #[arg(long, default_value = "cosine", value_parser = one_of::<Similarity>())]
     similarity: Similarity,
     #[command(flatten)]
     sequence: SequenceArgs,
     /// Which weights of the run: model.safetensors (best) or last.safetensors.
-    #[arg(long, default_value = BEST_WEIGHTS, value_parser = one_of::<String>(&[BEST_WEIGHTS, LAST_WEIGHTS]))]
+    #[arg(long, default_value = BEST_WEIGHTS, value_parser = PossibleValuesParser::new(WEIGHT_FILES))]
     weights: String,
     /// Images per forward pass.
     #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
@@ -115,16 +117,16 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     let ck: Checkpoint<B> =
         load_checkpoint(&a.checkpoint, &a.weights, device).context("--checkpoint")?;
     check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
-    let prep = CameraPrep::from_preprocessing(
-        &ck.config.preprocessing,
-        &a.checkpoint.join("config.json"),
-    )?;
-    let camera = camera_input(&ck.config.preprocessing).to_string();
-    if a.frames.is_none() && camera != "perspective" {
+    let config = a.checkpoint.join("config.json");
+    let prep = CameraPrep::from_preprocessing(&ck.config.preprocessing, &config)?;
+    let camera = camera_input(&ck.config.preprocessing, &config)?;
+    if a.frames.is_none() && camera.is_fisheye() {
         return Err(usage(format!(
-            "{} was trained on KITTI-360's {camera} fisheye pair; --images takes single \
-             perspective images: give --frames made by liploc-preprocess --camera {camera}",
-            a.checkpoint.display()
+            "{} was trained on KITTI-360's {} fisheye pair; --images takes single \
+             perspective images: give --frames made by liploc-preprocess --camera {}",
+            a.checkpoint.display(),
+            camera.name(),
+            camera.name()
         )));
     }
     let files = match &a.frames {
@@ -144,7 +146,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     let batch = a.batch as usize;
     let embed_started = Instant::now();
     let queries: Queries = match &a.frames {
-        Some(f) => embed_frames(&ck, f, &camera, prep, batch, device, progress)?,
+        Some(f) => embed_frames(&ck, f, camera, prep, batch, device, progress)?,
         None => embed_images(&ck, &files, prep, batch, device, progress)?,
     };
     let embed_s = embed_started.elapsed().as_secs_f64();

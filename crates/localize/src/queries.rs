@@ -5,11 +5,14 @@ use burn::tensor::backend::Backend;
 use liploc_checkpoint::Checkpoint;
 use liploc_core::error::read_file;
 use liploc_core::frames::{FramesReader, RgbImage};
+use liploc_core::names::Named;
 use liploc_core::pose::Pose;
 use liploc_core::provenance::{hash_bytes, hash_file, InputHash};
 use liploc_core::{Error, Result};
+use liploc_datasets::CameraInput;
 use liploc_resize::{resize_rgb8, CameraResize};
 use rayon::prelude::*;
+use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
 /// Timestamps of image files, which carry none: 10 Hz in file order (KITTI's rate).
@@ -27,8 +30,22 @@ pub struct CameraPrep {
 
 /// Which camera input a `preprocessing` record was made from (`perspective` when it
 /// predates the field).
-pub fn camera_input(p: &serde_json::Value) -> &str {
-    p["camera"].as_str().unwrap_or("perspective")
+pub fn camera_input(p: &serde_json::Value, source: &Path) -> Result<CameraInput> {
+    match p.get("camera") {
+        None => Ok(CameraInput::Perspective),
+        Some(v) => CameraInput::deserialize(v).map_err(|_| {
+            Error::invalid(
+                source,
+                format!(
+                    "preprocessing.camera is {v} (expected a camera input: {})",
+                    {
+                        let names: Vec<_> = CameraInput::ALL.iter().map(|c| c.name()).collect();
+                        names.join(", ")
+                    }
+                ),
+            )
+        }),
+    }
 }
 
 impl CameraPrep {
@@ -263,7 +280,7 @@ pub fn embed_images<B: Backend>(
 pub fn embed_frames<B: Backend>(
     ck: &Checkpoint<B>,
     path: &Path,
-    camera: &str,
+    camera: CameraInput,
     prep: CameraPrep,
     batch: usize,
     device: &B::Device,
@@ -271,25 +288,28 @@ pub fn embed_frames<B: Backend>(
 ) -> Result<Queries> {
     let reader = FramesReader::open(path)?;
     let made = CameraPrep::from_preprocessing(&reader.meta().preprocessing, path)?;
-    let made_from = camera_input(&reader.meta().preprocessing);
+    let made_from = camera_input(&reader.meta().preprocessing, path)?;
     if made_from != camera {
         return Err(Error::Usage(format!(
-            "{}: camera frames are from the {made_from} camera, the checkpoint was trained on {camera}; \
-             preprocess the drive with liploc-preprocess --camera {camera}",
-            path.display()
+            "{}: camera frames are from the {} camera, the checkpoint was trained on {}; \
+             preprocess the drive with liploc-preprocess --camera {}",
+            path.display(),
+            made_from.name(),
+            camera.name(),
+            camera.name()
         )));
     }
     if made != prep {
         return Err(Error::Usage(format!(
-            "{}: camera frames are {}x{} ({:?} resize), the checkpoint's {}x{} ({:?}); \
+            "{}: camera frames are {}x{} ({} resize), the checkpoint's {}x{} ({}); \
              preprocess the drive as the training frames, or pass its images with --images",
             path.display(),
             made.width,
             made.height,
-            made.rule,
+            made.rule.name(),
             prep.width,
             prep.height,
-            prep.rule
+            prep.rule.name()
         )));
     }
     if reader.meta().frame_indices.windows(2).any(|w| w[0] >= w[1]) {

@@ -1,6 +1,7 @@
 //! Model configuration: architecture by name, input sizes, projection head, loss and
 //! temperature. Defaults are liploc's recipe; [`ModelConfig::release`] is the authors'.
 
+use liploc_core::names::{parse_named, Named};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -100,9 +101,11 @@ pub enum LossKind {
     Triplet,
 }
 
-impl LossKind {
+impl Named for LossKind {
+    const WHAT: &'static str = "loss";
+    const ALL: &'static [Self] = &[LossKind::Infonce, LossKind::SoftClip, LossKind::Triplet];
     /// The name `--loss` takes.
-    pub fn name(self) -> &'static str {
+    fn name(self) -> &'static str {
         match self {
             LossKind::Infonce => "infonce",
             LossKind::SoftClip => "soft-clip",
@@ -114,12 +117,7 @@ impl LossKind {
 impl std::str::FromStr for LossKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "infonce" => Ok(LossKind::Infonce),
-            "soft-clip" => Ok(LossKind::SoftClip),
-            "triplet" => Ok(LossKind::Triplet),
-            _ => Err(format!("unknown loss '{s}' (infonce, soft-clip, triplet)")),
-        }
+        parse_named(s)
     }
 }
 

@@ -118,10 +118,51 @@ pub struct InputConfig {
     /// (see [`Shadow`]); absent in checkpoints from before this setting: none.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub camera_shadows: f32,
+    /// How camera values are normalised for the encoder (after any augmentation); absent
+    /// in checkpoints from before this setting: ImageNet's.
+    #[serde(default, skip_serializing_if = "CameraNormalise::is_imagenet")]
+    pub camera_normalise: CameraNormalise,
 }
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
+}
+
+/// How a camera image's values in [0, 1] become the encoder's input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraNormalise {
+    /// ImageNet's per-channel mean and standard deviation (timm's, the release's).
+    #[default]
+    Imagenet,
+    /// Each image's own per-channel mean and standard deviation: a change of exposure or
+    /// of the light's colour, which scales and shifts each channel of the whole image, leaves
+    /// the input unchanged (the light of another day or hour; what it cannot undo is where
+    /// the sun's shading and shadows fall).
+    PerImage,
+}
+
+impl CameraNormalise {
+    fn is_imagenet(&self) -> bool {
+        *self == CameraNormalise::Imagenet
+    }
+}
+
+impl liploc_core::names::Named for CameraNormalise {
+    const WHAT: &'static str = "camera normalisation";
+    const ALL: &'static [Self] = &[CameraNormalise::Imagenet, CameraNormalise::PerImage];
+    fn name(self) -> &'static str {
+        match self {
+            CameraNormalise::Imagenet => "imagenet",
+            CameraNormalise::PerImage => "per-image",
+        }
+    }
+    fn help(self) -> &'static str {
+        match self {
+            CameraNormalise::Imagenet => "ImageNet's per-channel mean and standard deviation",
+            CameraNormalise::PerImage => "each image's own per-channel mean and standard deviation",
+        }
+    }
 }
 
 /// Resizing of the range image to the LiDAR encoder's input.
@@ -146,6 +187,7 @@ impl InputConfig {
             lidar_resize: LidarResize::ReleaseU8,
             mirror: 0.0,
             camera_shadows: 0.0,
+            camera_normalise: CameraNormalise::Imagenet,
         }
     }
     /// liploc's default: the release's pipeline plus the strong camera set, resizing the
@@ -212,6 +254,24 @@ fn normalize_imagenet(x: &mut [f32], n: usize) {
     for c in 0..3 {
         for v in &mut x[c * n..(c + 1) * n] {
             *v = (*v - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        }
+    }
+}
+
+/// Each of the `x.len() / n` planes of `n` values to mean 0 and standard deviation 1 (the
+/// population's, summed in f64). A flat plane has no contrast to keep: its values become 0
+/// (the standard deviation floored at 1/255, one level of an 8-bit image).
+pub fn standardize_planes(x: &mut [f32], n: usize) {
+    for plane in x.chunks_mut(n) {
+        let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let var = plane
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n as f64;
+        let std = var.sqrt().max(1.0 / 255.0);
+        for v in plane.iter_mut() {
+            *v = ((*v as f64 - mean) / std) as f32;
         }
     }
 }
@@ -352,7 +412,10 @@ pub fn camera_input(
         }
         coarse_dropout(&mut x, h, w, &cfg.coarse_dropout, rng);
     }
-    normalize_imagenet(&mut x, h * w);
+    match cfg.camera_normalise {
+        CameraNormalise::Imagenet => normalize_imagenet(&mut x, h * w),
+        CameraNormalise::PerImage => standardize_planes(&mut x, h * w),
+    }
     x
 }
 
@@ -474,13 +537,75 @@ pub fn lidar_input(
     if let Some(rng) = rng {
         coarse_dropout(&mut x, h, w, &cfg.coarse_dropout, rng);
     }
-    normalize_imagenet(&mut x, h * w);
+    match cfg.camera_normalise {
+        CameraNormalise::Imagenet => normalize_imagenet(&mut x, h * w),
+        CameraNormalise::PerImage => standardize_planes(&mut x, h * w),
+    }
     x
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn per_image_standardisation_by_hand_and_under_a_change_of_light() {
+        // One plane of four values 0.2, 0.4, 0.6, 0.8: mean 0.5, population variance
+        // (0.09 + 0.01 + 0.01 + 0.09) / 4 = 0.05, so (v - 0.5) / sqrt(0.05).
+        let mut x = vec![0.2f32, 0.4, 0.6, 0.8];
+        standardize_planes(&mut x, 4);
+        let s = 0.05f32.sqrt();
+        for (got, want) in x.iter().zip([-0.3 / s, -0.1 / s, 0.1 / s, 0.3 / s]) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        // A flat plane becomes zeros, not NaN.
+        let mut flat = vec![0.7f32; 6];
+        standardize_planes(&mut flat, 6);
+        assert_eq!(flat, vec![0.0; 6]);
+        // An image under another light (each channel scaled and shifted, as a dimmer,
+        // warmer sun does) gives the same input; ImageNet's normalisation does not.
+        let (h, w) = (4usize, 6usize);
+        let img = |gain: [f32; 3], offset: [f32; 3]| RgbImage {
+            width: w as u32,
+            height: h as u32,
+            data: (0..h * w * 3)
+                .map(|i| {
+                    let (p, c) = (i / 3, i % 3);
+                    let v = ((p * 7 + c * 3) % 11) as f32 / 10.0 * 0.5 + 0.2;
+                    ((v * gain[c] + offset[c]) * 255.0).round() as u8
+                })
+                .collect(),
+        };
+        let noon = img([1.0, 1.0, 1.0], [0.0; 3]);
+        let evening = img([0.6, 0.5, 0.4], [0.1, 0.05, 0.0]);
+        let per_image = InputConfig {
+            camera_normalise: CameraNormalise::PerImage,
+            ..InputConfig::liploc()
+        };
+        let (a, b) = (
+            camera_input(&noon, [h, w], &per_image, None),
+            camera_input(&evening, [h, w], &per_image, None),
+        );
+        // Equal up to the 8-bit rounding of both images (half a level against the
+        // darkest channel's standard deviation, about 0.16 * 0.4: 0.03, plus noon's 0.01).
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 0.06, "per-image inputs differ by {worst}");
+        let imagenet = InputConfig::liploc();
+        let (a, b) = (
+            camera_input(&noon, [h, w], &imagenet, None),
+            camera_input(&evening, [h, w], &imagenet, None),
+        );
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f32::max);
+        assert!(worst > 0.5, "ImageNet inputs differ by only {worst}");
+    }
 
     #[test]
     fn a_shadow_darkens_the_band_below_its_edge_only() {

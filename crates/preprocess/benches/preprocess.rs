@@ -4,6 +4,7 @@
 //! both fisheye mappings, against the perspective rate of the same run.
 //! Run with `cargo bench -p liploc-preprocess`.
 
+use liploc_core::names::Named;
 use liploc_datasets::{open_sequence, read_scan, DatasetKind};
 use liploc_lidar::project;
 use liploc_preprocess::{process_frame, CameraSetup, PreprocessParams};

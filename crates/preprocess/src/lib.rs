@@ -7,75 +7,33 @@
 //! images as one side-by-side equirectangular pair ([`CameraInput`], liploc-fisheye).
 
 use liploc_core::frames::{Frame, FramesMeta, FramesWriter, RgbImage};
+use liploc_core::names::Named;
 use liploc_core::provenance::{hash_bytes, hash_file, CombinedHash, Provenance};
 use liploc_core::{error::read_file, Error, Result};
+pub use liploc_datasets::CameraInput;
 use liploc_datasets::{decode_image, parse_scan, FrameSource, Sequence};
 use liploc_fisheye::{MeiCalibration, PairMapper, RELEASE_SIZE};
 use liploc_lidar::{project, ProjectionParams};
 use liploc_resize::resize_rgb8;
 pub use liploc_resize::CameraResize;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 
 pub const TOOL: &str = "liploc-preprocess";
 
-/// Which camera a frame's camera image comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum CameraInput {
-    /// The dataset's perspective camera (KITTI `image_2`, KITTI-360 `image_00`).
-    #[default]
-    Perspective,
-    /// KITTI-360's fisheye pair mapped as the authors' release maps it (ideal
-    /// equidistant lens, no calibration), left camera first.
-    FisheyeRelease,
-    /// KITTI-360's fisheye pair through each camera's MEI calibration
-    /// (`calibration/image_02.yaml`, `image_03.yaml`), left camera first.
-    FisheyeCalibrated,
-}
-
-impl std::str::FromStr for CameraInput {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        [
-            CameraInput::Perspective,
-            CameraInput::FisheyeRelease,
-            CameraInput::FisheyeCalibrated,
-        ]
-        .into_iter()
-        .find(|c| c.name() == s)
-        .ok_or_else(|| {
-            format!("unknown camera '{s}' (perspective, fisheye-release, fisheye-calibrated)")
-        })
-    }
-}
-
-impl CameraInput {
-    pub fn name(self) -> &'static str {
-        match self {
-            CameraInput::Perspective => "perspective",
-            CameraInput::FisheyeRelease => "fisheye-release",
-            CameraInput::FisheyeCalibrated => "fisheye-calibrated",
-        }
-    }
-
-    pub fn is_fisheye(self) -> bool {
-        self != CameraInput::Perspective
-    }
-
-    fn describe(self) -> String {
-        match self {
-            CameraInput::Perspective => "the dataset's perspective camera image".into(),
-            CameraInput::FisheyeRelease => format!(
-                "image_02 | image_03 side by side, each mapped to a {RELEASE_SIZE}x{RELEASE_SIZE} \
-                 equirectangular half-sphere by the release's ideal equidistant lens (no calibration)"
-            ),
-            CameraInput::FisheyeCalibrated => format!(
-                "image_02 | image_03 side by side, each mapped to a {RELEASE_SIZE}x{RELEASE_SIZE} \
-                 equirectangular half-sphere through its MEI calibration (image_02.yaml, image_03.yaml)"
-            ),
-        }
+/// How the frames' camera image is made from `camera`, in words (recorded with them).
+fn describe_camera(camera: CameraInput) -> String {
+    match camera {
+        CameraInput::Perspective => "the dataset's perspective camera image".into(),
+        CameraInput::FisheyeRelease => format!(
+            "image_02 | image_03 side by side, each mapped to a {RELEASE_SIZE}x{RELEASE_SIZE} \
+             equirectangular half-sphere by the release's ideal equidistant lens (no calibration)"
+        ),
+        CameraInput::FisheyeCalibrated => format!(
+            "image_02 | image_03 side by side, each mapped to a {RELEASE_SIZE}x{RELEASE_SIZE} \
+             equirectangular half-sphere through its MEI calibration (image_02.yaml, image_03.yaml)"
+        ),
     }
 }
 
@@ -107,7 +65,7 @@ impl PreprocessParams {
         // Recorded so a reader knows how the camera image was resized and what 0 means.
         v["camera_resize_rule"] = self.camera_resize.describe().into();
         v["range_encoding"] = "32FC1 metres, 0 = no return".into();
-        v["camera_rule"] = self.camera.describe().into();
+        v["camera_rule"] = describe_camera(self.camera).into();
         v
     }
 }

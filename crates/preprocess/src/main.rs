@@ -5,6 +5,7 @@ use clap::Parser;
 use liploc_cli::{one_of, progress_bar, usage, ImageSize, QuietArg, Shard, ThreadsArg};
 use liploc_core::atomic::write_atomic;
 use liploc_core::frames::FramesReader;
+use liploc_core::names::Named;
 use liploc_datasets::{open_fisheye, open_sequence, DatasetKind, MissingFisheye};
 use liploc_lidar::{render_u8, EmptyPixel, ProjectionParams};
 use liploc_preprocess::{run, CameraInput, CameraResize, PreprocessParams, Selection};
@@ -25,7 +26,7 @@ kitti-raw = <date>/<date>_drive_NNNN_sync/{velodyne_points,image_02,oxts}."
 )]
 struct Args {
     /// Dataset layout of --root.
-    #[arg(long, value_parser = one_of::<DatasetKind>(&["kitti", "semantickitti", "kitti360", "kitti-raw"]))]
+    #[arg(long, value_parser = one_of::<DatasetKind>())]
     dataset: DatasetKind,
     /// Dataset root folder.
     #[arg(long, value_name = "DIR")]
@@ -48,18 +49,18 @@ struct Args {
     /// How the camera image is resized: release (OpenCV's INTER_LINEAR, byte for byte as
     /// the authors' code; to use or compare with their weights) or antialias (a triangle
     /// filter as wide as the scale).
-    #[arg(long, value_enum, default_value_t = CameraResizeArg::Release)]
-    camera_resize: CameraResizeArg,
+    #[arg(long, default_value = "release", value_parser = one_of::<CameraResize>())]
+    camera_resize: CameraResize,
     /// Which camera (kitti360 only for the fisheye ones): perspective (image_00, or KITTI's
     /// image_2), fisheye-release (image_02 | image_03 side by side, mapped as the authors'
     /// release: ideal equidistant lens, 1400 x 1400 each, no calibration) or
     /// fisheye-calibrated (the same pair through calibration/image_02.yaml and image_03.yaml).
-    #[arg(long, default_value = "perspective", value_parser = one_of::<CameraInput>(&["perspective", "fisheye-release", "fisheye-calibrated"]))]
+    #[arg(long, default_value = "perspective", value_parser = one_of::<CameraInput>())]
     camera: CameraInput,
     /// Fisheye input: a scan whose image_02 or image_03 image is missing is dropped
     /// (drop), or takes that camera's image of the frame before (previous, as the release
     /// does); either is counted on stderr and in the frames file.
-    #[arg(long, default_value = "drop", value_parser = one_of::<MissingFisheye>(&["drop", "previous"]))]
+    #[arg(long, default_value = "drop", value_parser = one_of::<MissingFisheye>())]
     missing_fisheye: MissingFisheye,
     /// Half-open range of frame numbers, e.g. 0..1000 (old spelling: --frames).
     #[arg(long, alias = "frames", value_name = "A..B", value_parser = parse_range)]
@@ -88,14 +89,6 @@ fn parse_range(s: &str) -> Result<(u64, u64), String> {
         return Err(format!("empty range {s}"));
     }
     Ok((a, b))
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum CameraResizeArg {
-    /// OpenCV's INTER_LINEAR on the 8-bit image, as the release.
-    Release,
-    /// Antialiased triangle filter.
-    Antialias,
 }
 
 /// Range PNG (release 8-bit rendering, empty = black) and camera PNG of one frame.
@@ -190,10 +183,7 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
         projection,
         camera_width: args.camera_size.width as u32,
         camera_height: args.camera_size.height as u32,
-        camera_resize: match args.camera_resize {
-            CameraResizeArg::Release => CameraResize::Release,
-            CameraResizeArg::Antialias => CameraResize::Antialias,
-        },
+        camera_resize: args.camera_resize,
         camera,
     };
     let selection = Selection {

@@ -1,9 +1,10 @@
 //! `liploc-retrieve`: top-K database rows for every query embedding.
 
 use anyhow::{bail, Context};
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use liploc_cli::{one_of, usage, QuietArg, SequenceArgs, ThreadsArg};
 use liploc_core::embeddings::{Embeddings, TopK};
+use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_search::{ExactIndex, HnswIndex, Rows, SearchParams, Similarity};
 use std::path::PathBuf;
@@ -33,10 +34,10 @@ struct Args {
     #[arg(long, value_name = "FILE")]
     out: PathBuf,
     /// cosine (normalise, then dot) or dot (raw dot product, the release's).
-    #[arg(long, default_value = "cosine", value_parser = one_of::<Similarity>(&["cosine", "dot"]))]
+    #[arg(long, default_value = "cosine", value_parser = one_of::<Similarity>())]
     similarity: Similarity,
     /// Search method.
-    #[arg(long, value_enum, default_value_t = Index::Exact)]
+    #[arg(long, default_value = "exact", value_parser = one_of::<Index>())]
     index: Index,
     /// HNSW search breadth (with --index hnsw).
     #[arg(long, default_value_t = 128)]
@@ -52,19 +53,25 @@ struct Args {
     quiet: QuietArg,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Index {
-    /// Blocked exact matrix product.
     Exact,
-    /// Approximate (HNSW graph), cosine only, for very large maps.
     Hnsw,
 }
 
-impl Index {
+impl Named for Index {
+    const WHAT: &'static str = "index";
+    const ALL: &'static [Self] = &[Index::Exact, Index::Hnsw];
     fn name(self) -> &'static str {
         match self {
             Index::Exact => "exact",
             Index::Hnsw => "hnsw",
+        }
+    }
+    fn help(self) -> &'static str {
+        match self {
+            Index::Exact => "blocked exact matrix product",
+            Index::Hnsw => "approximate (HNSW graph), cosine only, for very large maps",
         }
     }
 }
@@ -218,6 +225,11 @@ liploc_cli::stage_main!("liploc-retrieve", Args, |a: Args| {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn indexes_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<Index>();
+    }
 
     #[test]
     fn closed_sets_are_refused_by_the_parser() {

@@ -4,6 +4,7 @@
 //! broken by the lower database row, so results do not depend on blocking or thread
 //! count.
 
+use liploc_core::names::{parse_named, Named};
 use rayon::prelude::*;
 
 mod index;
@@ -19,23 +20,21 @@ pub enum Similarity {
     Dot,
 }
 
-impl std::str::FromStr for Similarity {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "cosine" => Ok(Similarity::Cosine),
-            "dot" => Ok(Similarity::Dot),
-            _ => Err(format!("unknown similarity '{s}' (cosine, dot)")),
-        }
-    }
-}
-
-impl Similarity {
-    pub fn name(self) -> &'static str {
+impl Named for Similarity {
+    const WHAT: &'static str = "similarity";
+    const ALL: &'static [Self] = &[Similarity::Cosine, Similarity::Dot];
+    fn name(self) -> &'static str {
         match self {
             Similarity::Cosine => "cosine",
             Similarity::Dot => "dot",
         }
+    }
+}
+
+impl std::str::FromStr for Similarity {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        parse_named(s)
     }
 }
 
@@ -320,6 +319,11 @@ pub fn search_hnsw(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn similarities_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<Similarity>();
+    }
 
     pub(crate) fn random(n: usize, dim: usize, seed: u64) -> Vec<f32> {
         let mut s = seed;

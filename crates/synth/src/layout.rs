@@ -2,6 +2,7 @@
 
 use crate::sensors::{t_cam0_from_velo, FisheyeCamera, Intrinsics, CAM2_OFFSET_M};
 use liploc_core::atomic::write_atomic;
+use liploc_core::names::{parse_named, Named};
 use liploc_core::Result;
 use nalgebra::{Matrix3x4, Matrix4};
 use serde::{Deserialize, Serialize};
@@ -14,9 +15,11 @@ pub enum Layout {
     Kitti360,
 }
 
-impl Layout {
+impl Named for Layout {
+    const WHAT: &'static str = "layout";
+    const ALL: &'static [Self] = &[Layout::Kitti, Layout::Kitti360];
     /// The name `--layout` takes.
-    pub fn name(self) -> &'static str {
+    fn name(self) -> &'static str {
         match self {
             Layout::Kitti => "kitti",
             Layout::Kitti360 => "kitti360",
@@ -27,11 +30,7 @@ impl Layout {
 impl std::str::FromStr for Layout {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "kitti" => Ok(Layout::Kitti),
-            "kitti360" => Ok(Layout::Kitti360),
-            _ => Err(format!("unknown layout '{s}' (kitti, kitti360)")),
-        }
+        parse_named(s)
     }
 }
 
@@ -253,6 +252,13 @@ pub fn write_sequence_files(f: &SequenceFiles) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn layouts_styles_and_palettes_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<Layout>();
+        liploc_core::names::assert_names_round_trip::<crate::town::Style>();
+        liploc_core::names::assert_names_round_trip::<crate::town::Palette>();
+    }
 
     #[test]
     fn c_style_exponent() {

@@ -2,6 +2,7 @@
 
 use clap::Parser;
 use liploc_cli::{one_of, progress_bar, QuietArg, ThreadsArg};
+use liploc_core::names::Named;
 use liploc_synth::drive::DriveParams;
 use liploc_synth::layout::Layout;
 use liploc_synth::sensors::{LidarParams, Lighting};
@@ -28,7 +29,7 @@ struct Args {
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
     /// kitti (sequences/XX + poses/XX.txt) or kitti360 (data_3d_raw, data_2d_raw, data_poses).
-    #[arg(long, default_value = "kitti", value_parser = one_of::<Layout>(&["kitti", "kitti360"]))]
+    #[arg(long, default_value = "kitti", value_parser = one_of::<Layout>())]
     layout: Layout,
     /// Comma-separated sequence names.
     #[arg(long, value_delimiter = ',', default_value = "00")]
@@ -37,10 +38,10 @@ struct Args {
     #[arg(long, alias = "frames", default_value_t = 200)]
     frame_count: usize,
     /// Kind of town.
-    #[arg(long, default_value = "downtown", value_parser = one_of::<Style>(&["downtown", "suburb", "highway"]))]
+    #[arg(long, default_value = "downtown", value_parser = one_of::<Style>())]
     style: Style,
     /// Facade colours.
-    #[arg(long, default_value = "mixed", value_parser = one_of::<Palette>(&["warm", "cool", "mixed"]))]
+    #[arg(long, default_value = "mixed", value_parser = one_of::<Palette>())]
     palette: Palette,
     /// Building density multiplier.
     #[arg(long, default_value_t = 1.0)]

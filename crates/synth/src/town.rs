@@ -12,6 +12,7 @@
 use crate::geometry::{Shape, V3};
 use crate::rng::{hash, unit, Rng};
 use crate::world::{Ground, Kind, Material, Object, Surface, World};
+use liploc_core::names::{parse_named, Named};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -22,15 +23,22 @@ pub enum Style {
     Highway,
 }
 
+impl Named for Style {
+    const WHAT: &'static str = "style";
+    const ALL: &'static [Self] = &[Style::Downtown, Style::Suburb, Style::Highway];
+    fn name(self) -> &'static str {
+        match self {
+            Style::Downtown => "downtown",
+            Style::Suburb => "suburb",
+            Style::Highway => "highway",
+        }
+    }
+}
+
 impl std::str::FromStr for Style {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "downtown" => Ok(Style::Downtown),
-            "suburb" => Ok(Style::Suburb),
-            "highway" => Ok(Style::Highway),
-            _ => Err(format!("unknown style '{s}' (downtown, suburb, highway)")),
-        }
+        parse_named(s)
     }
 }
 
@@ -42,15 +50,22 @@ pub enum Palette {
     Mixed,
 }
 
+impl Named for Palette {
+    const WHAT: &'static str = "palette";
+    const ALL: &'static [Self] = &[Palette::Warm, Palette::Cool, Palette::Mixed];
+    fn name(self) -> &'static str {
+        match self {
+            Palette::Warm => "warm",
+            Palette::Cool => "cool",
+            Palette::Mixed => "mixed",
+        }
+    }
+}
+
 impl std::str::FromStr for Palette {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "warm" => Ok(Palette::Warm),
-            "cool" => Ok(Palette::Cool),
-            "mixed" => Ok(Palette::Mixed),
-            _ => Err(format!("unknown palette '{s}' (warm, cool, mixed)")),
-        }
+        parse_named(s)
     }
 }
 

@@ -3,11 +3,15 @@
 //! change).
 
 use anyhow::Context;
-use clap::{Parser, ValueEnum};
+use clap::builder::PossibleValuesParser;
+use clap::Parser;
 
 use liploc_checkpoint::{CheckpointConfig, CrossDrive, LrSchedule};
 use liploc_cli::{one_of, usage, Device, ImageSize, QuietArg};
-use liploc_model::transforms::{CameraAugment, CoarseDropout, InputConfig, LidarAugment};
+use liploc_core::names::Named;
+use liploc_model::transforms::{
+    CameraAugment, CameraNormalise, CoarseDropout, InputConfig, LidarAugment,
+};
 use liploc_model::{Backbone, LossKind, ModelConfig, Pooling, RangePrediction, Temperature};
 use liploc_train::{InitWeights, Start, TrainConfig, TrainData};
 use std::path::PathBuf;
@@ -49,13 +53,13 @@ pub struct Args {
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Encoder architecture of both modalities [default: vit_small_patch16_224].
-    #[arg(long, value_parser = one_of::<String>(&Backbone::NAMES))]
+    #[arg(long, value_parser = PossibleValuesParser::new(Backbone::NAMES))]
     model: Option<String>,
     /// Loss, normalisation, temperature and augmentation defaults [default: liploc].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = one_of::<Recipe>())]
     recipe: Option<Recipe>,
     /// Loss (overrides the recipe's).
-    #[arg(long, value_parser = one_of::<LossKind>(&["infonce", "soft-clip", "triplet"]))]
+    #[arg(long, value_parser = one_of::<LossKind>())]
     loss: Option<LossKind>,
     /// Epochs to train (with --resume: the new total).
     #[arg(long)]
@@ -86,8 +90,8 @@ pub struct Args {
     lr_head: Option<f64>,
     /// Learning-rate schedule: plateau (the release's ReduceLROnPlateau on the validation
     /// loss) or cosine (half a cosine from the rates given to 0 over --epochs, per epoch).
-    #[arg(long, value_enum)]
-    lr_schedule: Option<ScheduleArg>,
+    #[arg(long, value_parser = one_of::<LrSchedule>())]
+    lr_schedule: Option<LrSchedule>,
     /// AdamW weight decay of the two encoders, e.g. 0.05 (release: none; the heads keep
     /// the release's 1e-3).
     #[arg(long, value_name = "W")]
@@ -99,7 +103,7 @@ pub struct Args {
     #[arg(long, value_parser = positive)]
     temperature: Option<f32>,
     /// Augmentation set (overrides the recipe's).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = one_of::<Augment>())]
     augment: Option<Augment>,
     /// Camera augmentation: brightness/contrast/saturation jitter, hue shift (turns, up to
     /// 0.5), gamma (>= 1), greyscale probability, affine scale and shift; replaces the
@@ -117,10 +121,15 @@ pub struct Args {
     /// below a slanted edge darkened to 35-75 % (low sun, buildings, trees).
     #[arg(long, value_name = "P", value_parser = probability)]
     camera_shadows: Option<f32>,
+    /// Normalisation of camera values for the encoder: imagenet (ImageNet's mean and
+    /// std, the release's) or per-image (each image's own per channel: the same input
+    /// under a brighter or dimmer, warmer or colder light) [default: imagenet].
+    #[arg(long, value_parser = one_of::<CameraNormalise>())]
+    camera_normalise: Option<CameraNormalise>,
     /// Pooling of ResNet features: average (timm, the release), gem (generalised mean,
     /// exponent --gem-p) or netvlad (--vlad-clusters learned clusters; a head the
     /// release's class cannot load) [default: average].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = one_of::<PoolingArg>())]
     pooling: Option<PoolingArg>,
     /// Weight averaging: from the end of epoch N (1-based) on, model.safetensors is the
     /// mean of the weights after each epoch since, e.g. --epochs 20 --average-from 15.
@@ -186,42 +195,92 @@ pub struct Args {
     pub quiet: QuietArg,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Recipe {
-    /// InfoNCE, L2-normalised embeddings, learnable temperature, strong camera augmentation.
     Liploc,
-    /// The authors' soft targets, temperature 1, unnormalised, coarse dropout only.
     Release,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum ScheduleArg {
-    /// ReduceLROnPlateau on the validation loss (the release).
-    Plateau,
-    /// Half a cosine to 0 over the epochs.
-    Cosine,
+impl Named for Recipe {
+    const WHAT: &'static str = "recipe";
+    const ALL: &'static [Self] = &[Recipe::Liploc, Recipe::Release];
+    fn name(self) -> &'static str {
+        match self {
+            Recipe::Liploc => "liploc",
+            Recipe::Release => "release",
+        }
+    }
+    fn help(self) -> &'static str {
+        match self {
+            Recipe::Liploc => {
+                "InfoNCE, L2-normalised embeddings, learnable temperature, strong camera augmentation"
+            }
+            Recipe::Release => {
+                "the authors' soft targets, temperature 1, unnormalised, coarse dropout only"
+            }
+        }
+    }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+/// `--pooling`: the kinds of [`Pooling`], whose parameters come from their own flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum PoolingArg {
-    /// Global average pool.
     Average,
-    /// Generalised mean (GeM) with exponent --gem-p.
     Gem,
-    /// NetVLAD with --vlad-clusters clusters.
     Netvlad,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+impl Named for PoolingArg {
+    const WHAT: &'static str = "pooling";
+    const ALL: &'static [Self] = &[PoolingArg::Average, PoolingArg::Gem, PoolingArg::Netvlad];
+    fn name(self) -> &'static str {
+        match self {
+            PoolingArg::Average => "average",
+            PoolingArg::Gem => "gem",
+            PoolingArg::Netvlad => "netvlad",
+        }
+    }
+    fn help(self) -> &'static str {
+        match self {
+            PoolingArg::Average => "global average pool",
+            PoolingArg::Gem => "generalised mean (GeM) with exponent --gem-p",
+            PoolingArg::Netvlad => "NetVLAD with --vlad-clusters clusters",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Augment {
-    /// No augmentation.
     None,
-    /// The release's coarse dropout on both modalities.
     Dropout,
-    /// Coarse dropout and the strong camera set.
     Strong,
-    /// The strong camera set only.
     Camera,
+}
+
+impl Named for Augment {
+    const WHAT: &'static str = "augmentation set";
+    const ALL: &'static [Self] = &[
+        Augment::None,
+        Augment::Dropout,
+        Augment::Strong,
+        Augment::Camera,
+    ];
+    fn name(self) -> &'static str {
+        match self {
+            Augment::None => "none",
+            Augment::Dropout => "dropout",
+            Augment::Strong => "strong",
+            Augment::Camera => "camera",
+        }
+    }
+    fn help(self) -> &'static str {
+        match self {
+            Augment::None => "no augmentation",
+            Augment::Dropout => "the release's coarse dropout on both modalities",
+            Augment::Strong => "coarse dropout and the strong camera set",
+            Augment::Camera => "the strong camera set only",
+        }
+    }
 }
 
 fn parse_camera_augment(s: &str) -> Option<CameraAugment> {
@@ -455,13 +514,7 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     set!(cfg.lr_head, a.lr_head);
     set!(cfg.weight_decay_encoders, a.weight_decay);
     set!(cfg.model.dropout, a.head_dropout);
-    set!(
-        cfg.lr_schedule,
-        a.lr_schedule.map(|s| match s {
-            ScheduleArg::Plateau => LrSchedule::Plateau,
-            ScheduleArg::Cosine => LrSchedule::Cosine,
-        })
-    );
+    set!(cfg.lr_schedule, a.lr_schedule);
     set!(cfg.seed, a.seed);
     set!(cfg.val_fraction, a.val_fraction);
     set!(cfg.workers, a.workers);
@@ -519,6 +572,9 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     if let Some(p) = a.camera_shadows {
         cfg.input.camera_shadows = p;
     }
+    if let Some(n) = a.camera_normalise {
+        cfg.input.camera_normalise = n;
+    }
     let (camera, dropout) = match a.augment {
         None => (cfg.input.camera_augment, cfg.input.coarse_dropout),
         Some(Augment::None) => (CameraAugment::NONE, CoarseDropout::NONE),
@@ -542,6 +598,15 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn choices_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<Recipe>();
+        liploc_core::names::assert_names_round_trip::<PoolingArg>();
+        liploc_core::names::assert_names_round_trip::<Augment>();
+        liploc_core::names::assert_names_round_trip::<LossKind>();
+        liploc_core::names::assert_names_round_trip::<CameraNormalise>();
+    }
 
     #[test]
     fn old_height_first_sizes_still_mean_the_same() {

@@ -5,6 +5,7 @@ mod args;
 use args::{request, Args, Request};
 use liploc_cli::{progress_bar, Device, ProgressBar};
 use liploc_model::device::{check_cuda, on_backend, BackendTask};
+use liploc_model::transforms::CameraNormalise;
 use liploc_train::{train, EpochMetrics, InitWeights, Observer, Start, TrainConfig, TrainData};
 
 struct Progress {
@@ -84,6 +85,9 @@ fn run(a: Args) -> anyhow::Result<()> {
                 ", cast shadows on {} of camera images",
                 cfg.input.camera_shadows
             );
+        }
+        if cfg.input.camera_normalise == CameraNormalise::PerImage {
+            extras += ", camera images standardised per image";
         }
         if let Some(c) = &cfg.cross_drive {
             extras += &format!(

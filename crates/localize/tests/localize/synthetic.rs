@@ -10,9 +10,8 @@ use liploc_datasets::{open_sequence, DatasetKind};
 use liploc_synth::layout::Layout;
 use liploc_synth::town::{Style, TownParams};
 use liploc_synth::{generate, SynthConfig};
-mod common;
 
-use common::check_mcap;
+use crate::common::check_mcap;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;

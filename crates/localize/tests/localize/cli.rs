@@ -2,9 +2,7 @@
 //! outputs read back independently, and each bad input refused with the file named and
 //! nothing written.
 
-mod common;
-
-use common::{check_mcap, json_messages, layout_topics, topics};
+use crate::common::{check_mcap, json_messages, layout_topics, topics};
 use liploc_core::frames::FramesReader;
 use liploc_testkit::{frames_file_at, tiny_config, untrained_run};
 use std::path::{Path, PathBuf};

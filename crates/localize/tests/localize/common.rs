@@ -1,6 +1,4 @@
 //! Shared by the localize tests: an independent read of the output MCAP.
-// Each test binary uses a part of this module.
-#![allow(dead_code)]
 
 use std::collections::BTreeMap;
 use std::path::Path;
