@@ -73,22 +73,12 @@ pub enum LrSchedule {
     Cosine,
 }
 
-impl liploc_core::names::Named for LrSchedule {
-    const WHAT: &'static str = "learning-rate schedule";
-    const ALL: &'static [Self] = &[LrSchedule::Plateau, LrSchedule::Cosine];
-    fn name(self) -> &'static str {
-        match self {
-            LrSchedule::Plateau => "plateau",
-            LrSchedule::Cosine => "cosine",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            LrSchedule::Plateau => "ReduceLROnPlateau on the validation loss (the release)",
-            LrSchedule::Cosine => "half a cosine to 0 over the epochs",
-        }
-    }
-}
+liploc_core::named!(
+    LrSchedule,
+    "learning-rate schedule",
+    Plateau => "plateau": "ReduceLROnPlateau on the validation loss (the release)",
+    Cosine => "cosine": "half a cosine to 0 over the epochs",
+);
 
 impl LrSchedule {
     fn is_plateau(&self) -> bool {

@@ -5,7 +5,7 @@
 
 use crate::error::{Error, Result};
 use crate::format::FormatTag;
-use crate::names::{parse_named, Named};
+use crate::names::Named;
 use crate::provenance::Provenance;
 use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
 use safetensors::tensor::Dtype;
@@ -20,23 +20,12 @@ pub enum Modality {
     Lidar,
 }
 
-impl Named for Modality {
-    const WHAT: &'static str = "modality";
-    const ALL: &'static [Self] = &[Modality::Camera, Modality::Lidar];
-    fn name(self) -> &'static str {
-        match self {
-            Modality::Camera => "camera",
-            Modality::Lidar => "lidar",
-        }
-    }
-}
-
-impl std::str::FromStr for Modality {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        parse_named(s)
-    }
-}
+crate::named!(
+    Modality,
+    "modality",
+    Camera => "camera",
+    Lidar => "lidar",
+);
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Embeddings {

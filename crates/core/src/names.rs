@@ -17,6 +17,44 @@ pub trait Named: Sized + Copy + PartialEq + Send + Sync + 'static {
     }
 }
 
+/// [`Named`] (and `FromStr` through [`parse_named`]) for an enum of unit variants, each
+/// with its name and, optionally, its line of help:
+///
+/// ```
+/// #[derive(Debug, Clone, Copy, PartialEq)]
+/// enum Light { Morning, Evening }
+/// liploc_core::named!(Light, "light", Morning => "morning": "sun in the east", Evening => "evening");
+/// assert_eq!("evening".parse::<Light>(), Ok(Light::Evening));
+/// ```
+///
+/// A variant left out is a compile error (the matches are exhaustive), so `ALL` is complete.
+#[macro_export]
+macro_rules! named {
+    ($ty:ident, $what:literal, $($variant:ident => $name:literal $(: $help:literal)?),+ $(,)?) => {
+        impl $crate::names::Named for $ty {
+            const WHAT: &'static str = $what;
+            const ALL: &'static [Self] = &[$($ty::$variant),+];
+            fn name(self) -> &'static str {
+                match self {
+                    $($ty::$variant => $name),+
+                }
+            }
+            fn help(self) -> &'static str {
+                match self {
+                    $($ty::$variant => concat!("" $(, $help)?)),+
+                }
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> Result<Self, String> {
+                $crate::names::parse_named(s)
+            }
+        }
+    };
+}
+
 /// The value named `s`, or an error that lists the names.
 pub fn parse_named<T: Named>(s: &str) -> Result<T, String> {
     T::ALL
@@ -54,16 +92,7 @@ mod tests {
         Pear,
     }
 
-    impl Named for Fruit {
-        const WHAT: &'static str = "fruit";
-        const ALL: &'static [Self] = &[Fruit::Apple, Fruit::Pear];
-        fn name(self) -> &'static str {
-            match self {
-                Fruit::Apple => "apple",
-                Fruit::Pear => "pear",
-            }
-        }
-    }
+    crate::named!(Fruit, "fruit", Apple => "apple", Pear => "pear": "a pear");
 
     #[test]
     fn names_parse_and_unknown_names_are_listed() {
@@ -73,6 +102,7 @@ mod tests {
             Err("unknown fruit 'plum' (apple, pear)".to_string())
         );
         assert_names_round_trip::<Fruit>();
+        assert_eq!((Fruit::Apple.help(), Fruit::Pear.help()), ("", "a pear"));
     }
 
     #[derive(Debug, Clone, Copy, PartialEq)]

@@ -5,7 +5,6 @@
 //! the query's position. Queries without a pose (NaN position) are skipped and counted;
 //! database frames without a pose are never hits.
 
-use crate::names::{parse_named, Named};
 use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -19,24 +18,13 @@ pub enum Distance {
     ThreeD,
 }
 
-impl Named for Distance {
-    const WHAT: &'static str = "distance";
-    const ALL: &'static [Self] = &[Distance::Ground, Distance::Release, Distance::ThreeD];
-    fn name(self) -> &'static str {
-        match self {
-            Distance::Ground => "ground",
-            Distance::Release => "release",
-            Distance::ThreeD => "3d",
-        }
-    }
-}
-
-impl std::str::FromStr for Distance {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        parse_named(s)
-    }
-}
+crate::named!(
+    Distance,
+    "distance",
+    Ground => "ground",
+    Release => "release",
+    ThreeD => "3d",
+);
 
 impl Distance {
     pub fn between(self, a: &[f64; 3], b: &[f64; 3], ground_axes: [usize; 2]) -> f64 {

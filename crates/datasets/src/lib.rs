@@ -28,7 +28,7 @@ pub mod timestamps;
 pub use kitti360::{open_fisheye, FISHEYE_CAMERAS};
 pub use scan::{decode_image, parse_scan, read_image, read_image_size, read_scan, Scan};
 
-use liploc_core::names::{parse_named, Named};
+use liploc_core::names::Named;
 use liploc_core::{Error, Pose, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -44,30 +44,14 @@ pub enum DatasetKind {
     KittiRaw,
 }
 
-impl Named for DatasetKind {
-    const WHAT: &'static str = "dataset";
-    const ALL: &'static [Self] = &[
-        DatasetKind::Kitti,
-        DatasetKind::SemanticKitti,
-        DatasetKind::Kitti360,
-        DatasetKind::KittiRaw,
-    ];
-    fn name(self) -> &'static str {
-        match self {
-            DatasetKind::Kitti => "kitti",
-            DatasetKind::SemanticKitti => "semantickitti",
-            DatasetKind::Kitti360 => "kitti360",
-            DatasetKind::KittiRaw => "kitti-raw",
-        }
-    }
-}
-
-impl std::str::FromStr for DatasetKind {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    DatasetKind,
+    "dataset",
+    Kitti => "kitti",
+    SemanticKitti => "semantickitti",
+    Kitti360 => "kitti360",
+    KittiRaw => "kitti-raw",
+);
 
 /// One frame of a sequence on disk, before loading.
 #[derive(Debug, Clone, PartialEq)]
@@ -180,28 +164,13 @@ pub enum CameraInput {
     FisheyeCalibrated,
 }
 
-impl Named for CameraInput {
-    const WHAT: &'static str = "camera";
-    const ALL: &'static [Self] = &[
-        CameraInput::Perspective,
-        CameraInput::FisheyeRelease,
-        CameraInput::FisheyeCalibrated,
-    ];
-    fn name(self) -> &'static str {
-        match self {
-            CameraInput::Perspective => "perspective",
-            CameraInput::FisheyeRelease => "fisheye-release",
-            CameraInput::FisheyeCalibrated => "fisheye-calibrated",
-        }
-    }
-}
-
-impl std::str::FromStr for CameraInput {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    CameraInput,
+    "camera",
+    Perspective => "perspective",
+    FisheyeRelease => "fisheye-release",
+    FisheyeCalibrated => "fisheye-calibrated",
+);
 
 impl CameraInput {
     pub fn is_fisheye(self) -> bool {
@@ -220,23 +189,12 @@ pub enum MissingFisheye {
     Previous,
 }
 
-impl Named for MissingFisheye {
-    const WHAT: &'static str = "choice for a missing fisheye image";
-    const ALL: &'static [Self] = &[MissingFisheye::Drop, MissingFisheye::Previous];
-    fn name(self) -> &'static str {
-        match self {
-            MissingFisheye::Drop => "drop",
-            MissingFisheye::Previous => "previous",
-        }
-    }
-}
-
-impl std::str::FromStr for MissingFisheye {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    MissingFisheye,
+    "choice for a missing fisheye image",
+    Drop => "drop",
+    Previous => "previous",
+);
 
 /// Frames of a fisheye sequence that missed an image of one or both cameras.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]

@@ -1,7 +1,7 @@
 //! Model configuration: architecture by name, input sizes, projection head, loss and
 //! temperature. Defaults are liploc's recipe; [`ModelConfig::release`] is the authors'.
 
-use liploc_core::names::{parse_named, Named};
+use liploc_core::names::Named;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -101,25 +101,13 @@ pub enum LossKind {
     Triplet,
 }
 
-impl Named for LossKind {
-    const WHAT: &'static str = "loss";
-    const ALL: &'static [Self] = &[LossKind::Infonce, LossKind::SoftClip, LossKind::Triplet];
-    /// The name `--loss` takes.
-    fn name(self) -> &'static str {
-        match self {
-            LossKind::Infonce => "infonce",
-            LossKind::SoftClip => "soft-clip",
-            LossKind::Triplet => "triplet",
-        }
-    }
-}
-
-impl std::str::FromStr for LossKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    LossKind,
+    "loss",
+    Infonce => "infonce",
+    SoftClip => "soft-clip",
+    Triplet => "triplet",
+);
 
 /// How a ResNet's last feature map becomes one vector (see [`crate::pool`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]

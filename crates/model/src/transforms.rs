@@ -148,22 +148,12 @@ impl CameraNormalise {
     }
 }
 
-impl liploc_core::names::Named for CameraNormalise {
-    const WHAT: &'static str = "camera normalisation";
-    const ALL: &'static [Self] = &[CameraNormalise::Imagenet, CameraNormalise::PerImage];
-    fn name(self) -> &'static str {
-        match self {
-            CameraNormalise::Imagenet => "imagenet",
-            CameraNormalise::PerImage => "per-image",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            CameraNormalise::Imagenet => "ImageNet's per-channel mean and standard deviation",
-            CameraNormalise::PerImage => "each image's own per-channel mean and standard deviation",
-        }
-    }
-}
+liploc_core::named!(
+    CameraNormalise,
+    "camera normalisation",
+    Imagenet => "imagenet": "ImageNet's per-channel mean and standard deviation",
+    PerImage => "per-image": "each image's own per-channel mean and standard deviation",
+);
 
 /// Resizing of the range image to the LiDAR encoder's input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

@@ -23,22 +23,12 @@ pub enum CameraResize {
     Antialias,
 }
 
-impl liploc_core::names::Named for CameraResize {
-    const WHAT: &'static str = "camera resize";
-    const ALL: &'static [Self] = &[CameraResize::Release, CameraResize::Antialias];
-    fn name(self) -> &'static str {
-        match self {
-            CameraResize::Release => "release",
-            CameraResize::Antialias => "antialias",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            CameraResize::Release => "OpenCV's INTER_LINEAR on the 8-bit image, as the release",
-            CameraResize::Antialias => "antialiased triangle filter",
-        }
-    }
-}
+liploc_core::named!(
+    CameraResize,
+    "camera resize",
+    Release => "release": "OpenCV's INTER_LINEAR on the 8-bit image, as the release",
+    Antialias => "antialias": "antialiased triangle filter",
+);
 
 impl CameraResize {
     pub fn describe(self) -> &'static str {

@@ -59,22 +59,12 @@ enum Index {
     Hnsw,
 }
 
-impl Named for Index {
-    const WHAT: &'static str = "index";
-    const ALL: &'static [Self] = &[Index::Exact, Index::Hnsw];
-    fn name(self) -> &'static str {
-        match self {
-            Index::Exact => "exact",
-            Index::Hnsw => "hnsw",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            Index::Exact => "blocked exact matrix product",
-            Index::Hnsw => "approximate (HNSW graph), cosine only, for very large maps",
-        }
-    }
-}
+liploc_core::named!(
+    Index,
+    "index",
+    Exact => "exact": "blocked exact matrix product",
+    Hnsw => "hnsw": "approximate (HNSW graph), cosine only, for very large maps",
+);
 
 fn run(a: &Args) -> anyhow::Result<String> {
     a.threads.apply()?;

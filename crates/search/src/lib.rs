@@ -4,7 +4,6 @@
 //! broken by the lower database row, so results do not depend on blocking or thread
 //! count.
 
-use liploc_core::names::{parse_named, Named};
 use rayon::prelude::*;
 
 mod index;
@@ -20,23 +19,12 @@ pub enum Similarity {
     Dot,
 }
 
-impl Named for Similarity {
-    const WHAT: &'static str = "similarity";
-    const ALL: &'static [Self] = &[Similarity::Cosine, Similarity::Dot];
-    fn name(self) -> &'static str {
-        match self {
-            Similarity::Cosine => "cosine",
-            Similarity::Dot => "dot",
-        }
-    }
-}
-
-impl std::str::FromStr for Similarity {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    Similarity,
+    "similarity",
+    Cosine => "cosine",
+    Dot => "dot",
+);
 
 /// Row-major [n, dim] matrix of vectors.
 #[derive(Debug, Clone, Copy)]

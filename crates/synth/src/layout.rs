@@ -2,7 +2,6 @@
 
 use crate::sensors::{t_cam0_from_velo, FisheyeCamera, Intrinsics, CAM2_OFFSET_M};
 use liploc_core::atomic::write_atomic;
-use liploc_core::names::{parse_named, Named};
 use liploc_core::Result;
 use nalgebra::{Matrix3x4, Matrix4};
 use serde::{Deserialize, Serialize};
@@ -15,24 +14,12 @@ pub enum Layout {
     Kitti360,
 }
 
-impl Named for Layout {
-    const WHAT: &'static str = "layout";
-    const ALL: &'static [Self] = &[Layout::Kitti, Layout::Kitti360];
-    /// The name `--layout` takes.
-    fn name(self) -> &'static str {
-        match self {
-            Layout::Kitti => "kitti",
-            Layout::Kitti360 => "kitti360",
-        }
-    }
-}
-
-impl std::str::FromStr for Layout {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    Layout,
+    "layout",
+    Kitti => "kitti",
+    Kitti360 => "kitti360",
+);
 
 /// C's `%e` with 9 decimals (`1.234567890e+01`), as the KITTI files are written.
 pub fn c_exp(v: f64) -> String {

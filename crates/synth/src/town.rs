@@ -12,7 +12,6 @@
 use crate::geometry::{Shape, V3};
 use crate::rng::{hash, unit, Rng};
 use crate::world::{Ground, Kind, Material, Object, Surface, World};
-use liploc_core::names::{parse_named, Named};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -23,24 +22,13 @@ pub enum Style {
     Highway,
 }
 
-impl Named for Style {
-    const WHAT: &'static str = "style";
-    const ALL: &'static [Self] = &[Style::Downtown, Style::Suburb, Style::Highway];
-    fn name(self) -> &'static str {
-        match self {
-            Style::Downtown => "downtown",
-            Style::Suburb => "suburb",
-            Style::Highway => "highway",
-        }
-    }
-}
-
-impl std::str::FromStr for Style {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    Style,
+    "style",
+    Downtown => "downtown",
+    Suburb => "suburb",
+    Highway => "highway",
+);
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -50,24 +38,13 @@ pub enum Palette {
     Mixed,
 }
 
-impl Named for Palette {
-    const WHAT: &'static str = "palette";
-    const ALL: &'static [Self] = &[Palette::Warm, Palette::Cool, Palette::Mixed];
-    fn name(self) -> &'static str {
-        match self {
-            Palette::Warm => "warm",
-            Palette::Cool => "cool",
-            Palette::Mixed => "mixed",
-        }
-    }
-}
-
-impl std::str::FromStr for Palette {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        parse_named(s)
-    }
-}
+liploc_core::named!(
+    Palette,
+    "palette",
+    Warm => "warm",
+    Cool => "cool",
+    Mixed => "mixed",
+);
 
 /// Everything that fixes a town.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -8,7 +8,6 @@ use clap::Parser;
 
 use liploc_checkpoint::{CheckpointConfig, CrossDrive, LrSchedule};
 use liploc_cli::{one_of, usage, Device, ImageSize, QuietArg};
-use liploc_core::names::Named;
 use liploc_model::transforms::{
     CameraAugment, CameraNormalise, CoarseDropout, InputConfig, LidarAugment,
 };
@@ -201,26 +200,12 @@ enum Recipe {
     Release,
 }
 
-impl Named for Recipe {
-    const WHAT: &'static str = "recipe";
-    const ALL: &'static [Self] = &[Recipe::Liploc, Recipe::Release];
-    fn name(self) -> &'static str {
-        match self {
-            Recipe::Liploc => "liploc",
-            Recipe::Release => "release",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            Recipe::Liploc => {
-                "InfoNCE, L2-normalised embeddings, learnable temperature, strong camera augmentation"
-            }
-            Recipe::Release => {
-                "the authors' soft targets, temperature 1, unnormalised, coarse dropout only"
-            }
-        }
-    }
-}
+liploc_core::named!(
+    Recipe,
+    "recipe",
+    Liploc => "liploc": "InfoNCE, L2-normalised embeddings, learnable temperature, strong camera augmentation",
+    Release => "release": "the authors' soft targets, temperature 1, unnormalised, coarse dropout only",
+);
 
 /// `--pooling`: the kinds of [`Pooling`], whose parameters come from their own flags.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -230,24 +215,13 @@ enum PoolingArg {
     Netvlad,
 }
 
-impl Named for PoolingArg {
-    const WHAT: &'static str = "pooling";
-    const ALL: &'static [Self] = &[PoolingArg::Average, PoolingArg::Gem, PoolingArg::Netvlad];
-    fn name(self) -> &'static str {
-        match self {
-            PoolingArg::Average => "average",
-            PoolingArg::Gem => "gem",
-            PoolingArg::Netvlad => "netvlad",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            PoolingArg::Average => "global average pool",
-            PoolingArg::Gem => "generalised mean (GeM) with exponent --gem-p",
-            PoolingArg::Netvlad => "NetVLAD with --vlad-clusters clusters",
-        }
-    }
-}
+liploc_core::named!(
+    PoolingArg,
+    "pooling",
+    Average => "average": "global average pool",
+    Gem => "gem": "generalised mean (GeM) with exponent --gem-p",
+    Netvlad => "netvlad": "NetVLAD with --vlad-clusters clusters",
+);
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Augment {
@@ -257,31 +231,14 @@ enum Augment {
     Camera,
 }
 
-impl Named for Augment {
-    const WHAT: &'static str = "augmentation set";
-    const ALL: &'static [Self] = &[
-        Augment::None,
-        Augment::Dropout,
-        Augment::Strong,
-        Augment::Camera,
-    ];
-    fn name(self) -> &'static str {
-        match self {
-            Augment::None => "none",
-            Augment::Dropout => "dropout",
-            Augment::Strong => "strong",
-            Augment::Camera => "camera",
-        }
-    }
-    fn help(self) -> &'static str {
-        match self {
-            Augment::None => "no augmentation",
-            Augment::Dropout => "the release's coarse dropout on both modalities",
-            Augment::Strong => "coarse dropout and the strong camera set",
-            Augment::Camera => "the strong camera set only",
-        }
-    }
-}
+liploc_core::named!(
+    Augment,
+    "augmentation set",
+    None => "none": "no augmentation",
+    Dropout => "dropout": "the release's coarse dropout on both modalities",
+    Strong => "strong": "coarse dropout and the strong camera set",
+    Camera => "camera": "the strong camera set only",
+);
 
 fn parse_camera_augment(s: &str) -> Option<CameraAugment> {
     let v: Vec<f32> = s
