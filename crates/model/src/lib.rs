@@ -5,6 +5,7 @@
 //! Generic over the burn backend; [`CpuBackend`] (burn's `flex`) is the default, CUDA
 //! comes with the `cuda` feature.
 
+pub mod augment;
 pub mod config;
 pub mod device;
 pub mod fused;
