@@ -302,6 +302,7 @@ impl FramesReader {
             ready: VecDeque::new(),
             partial: None,
             failed: false,
+            released_from: 0,
         }
     }
 }
@@ -404,6 +405,8 @@ pub struct FrameIter<'a> {
     ready: VecDeque<Frame>,
     partial: Option<PartialFrame>,
     failed: bool,
+    /// Where the previous chunk began: its pages are released again with the next chunk's.
+    released_from: usize,
 }
 
 impl FrameIter<'_> {
@@ -430,16 +433,28 @@ impl FrameIter<'_> {
         }
         // Streaming reads each chunk once: its pages leave this process's resident set
         // (the page cache keeps them), so reading a file end to end holds a chunk, not the
-        // file. Best effort: a kernel that refuses only keeps them resident.
+        // file. The kernel maps the cached pages around a faulting one too (fault-around,
+        // 64 KiB by default): reading a chunk's first pages maps the previous chunk's last
+        // ones again, and its last pages map the message index records after it, which are
+        // never read. So each release runs from the previous chunk's start to the next
+        // chunk's (without it, about 2 KB a frame stayed resident).
+        // Best effort: a kernel that refuses only keeps them resident.
         let start = (chunk.chunk_start_offset as usize).min(reader.data.len());
-        let len = (chunk.chunk_length as usize).min(reader.data.len() - start);
+        let end = match reader.chunks.get(self.next_chunk) {
+            Some(next) => next.chunk_start_offset as usize,
+            None => reader.data.len(),
+        }
+        .clamp(start, reader.data.len());
+        let from = self.released_from.min(start);
+        self.released_from = start;
+        let len = end - from;
         // SAFETY: the mapping is a read-only view of a file nobody writes in place (see
         // `open`); dropped pages read back the same bytes when touched again, and no
         // borrow of this chunk's bytes outlives the loop above.
         let _ = unsafe {
             reader
                 .data
-                .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, len)
+                .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, from, len)
         };
         Ok(())
     }
