@@ -428,22 +428,12 @@ mod tests {
         Evening,
     }
 
-    impl Named for Light {
-        const WHAT: &'static str = "light";
-        const ALL: &'static [Self] = &[Light::Morning, Light::Evening];
-        fn name(self) -> &'static str {
-            match self {
-                Light::Morning => "morning",
-                Light::Evening => "evening",
-            }
-        }
-        fn help(self) -> &'static str {
-            match self {
-                Light::Morning => "sun in the east",
-                Light::Evening => "sun in the west",
-            }
-        }
-    }
+    liploc_core::named!(
+        Light,
+        "light",
+        Morning => "morning": "sun in the east",
+        Evening => "evening": "sun in the west",
+    );
 
     #[test]
     fn finds_options_without_help() {

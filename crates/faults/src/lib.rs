@@ -21,4 +21,4 @@ pub mod memory;
 pub mod pipeline;
 pub mod report;
 
-pub use pipeline::Pipeline;
+pub use pipeline::{Pipeline, STAGE_BINARIES};

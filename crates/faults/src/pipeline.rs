@@ -76,18 +76,21 @@ pub(crate) fn args(list: &[&dyn AsRef<std::ffi::OsStr>]) -> Vec<OsString> {
     list.iter().map(|a| a.as_ref().to_owned()).collect()
 }
 
+/// The stage binaries the pipeline runs (each the name of its workspace crate).
+pub const STAGE_BINARIES: [&str; 8] = [
+    "liploc-synth",
+    "liploc-preprocess",
+    "liploc-train",
+    "liploc-embed",
+    "liploc-retrieve",
+    "liploc-evaluate",
+    "liploc-export",
+    "liploc-localize",
+];
+
 impl Pipeline {
     pub fn new(bin: &Path, work: &Path) -> Result<Self> {
-        for b in [
-            "liploc-synth",
-            "liploc-preprocess",
-            "liploc-train",
-            "liploc-embed",
-            "liploc-retrieve",
-            "liploc-evaluate",
-            "liploc-export",
-            "liploc-localize",
-        ] {
+        for b in STAGE_BINARIES {
             if !bin.join(b).is_file() {
                 bail!(
                     "{} not found: build the binaries first",

@@ -5,14 +5,13 @@ use burn::tensor::backend::Backend;
 use liploc_checkpoint::Checkpoint;
 use liploc_core::error::read_file;
 use liploc_core::frames::{FramesReader, RgbImage};
-use liploc_core::names::Named;
+use liploc_core::names::{parse_named, Named};
 use liploc_core::pose::Pose;
 use liploc_core::provenance::{hash_bytes, hash_file, InputHash};
 use liploc_core::{Error, Result};
 use liploc_datasets::CameraInput;
 use liploc_resize::{resize_rgb8, CameraResize};
 use rayon::prelude::*;
-use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
 /// Timestamps of image files, which carry none: 10 Hz in file order (KITTI's rate).
@@ -33,18 +32,11 @@ pub struct CameraPrep {
 pub fn camera_input(p: &serde_json::Value, source: &Path) -> Result<CameraInput> {
     match p.get("camera") {
         None => Ok(CameraInput::Perspective),
-        Some(v) => CameraInput::deserialize(v).map_err(|_| {
-            Error::invalid(
-                source,
-                format!(
-                    "preprocessing.camera is {v} (expected a camera input: {})",
-                    {
-                        let names: Vec<_> = CameraInput::ALL.iter().map(|c| c.name()).collect();
-                        names.join(", ")
-                    }
-                ),
-            )
-        }),
+        Some(v) => v
+            .as_str()
+            .ok_or_else(|| format!("{v} is not a camera name"))
+            .and_then(parse_named::<CameraInput>)
+            .map_err(|e| Error::invalid(source, format!("preprocessing.camera: {e}"))),
     }
 }
 
@@ -354,6 +346,32 @@ pub fn embed_frames<B: Backend>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn camera_input_is_read_typed_and_a_bad_one_named() {
+        let p = Path::new("run/config.json");
+        let read = |v: serde_json::Value| camera_input(&v, p).map_err(|e| e.to_string());
+        assert_eq!(read(serde_json::json!({})), Ok(CameraInput::Perspective));
+        assert_eq!(
+            read(serde_json::json!({"camera": "fisheye-release"})),
+            Ok(CameraInput::FisheyeRelease)
+        );
+        for bad in [
+            serde_json::json!({"camera": "pinhole"}),
+            serde_json::json!({"camera": 3}),
+        ] {
+            let e = read(bad).unwrap_err();
+            assert!(
+                e.contains("run/config.json") && e.contains("preprocessing.camera"),
+                "{e}"
+            );
+        }
+        let e = read(serde_json::json!({"camera": "pinhole"})).unwrap_err();
+        assert!(
+            e.contains("perspective, fisheye-release, fisheye-calibrated"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn camera_prep_reads_the_preprocessing_record_and_names_what_is_missing() {

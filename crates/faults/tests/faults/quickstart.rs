@@ -37,16 +37,7 @@ fn the_parser_takes_sh_blocks_only() {
 
 #[test]
 fn the_kitti_quickstart_runs_on_a_synthetic_world_in_the_kitti_layout() {
-    let stages = [
-        "liploc-synth",
-        "liploc-preprocess",
-        "liploc-train",
-        "liploc-embed",
-        "liploc-retrieve",
-        "liploc-evaluate",
-        "liploc-localize",
-    ];
-    assert_fresh(&stages);
+    assert_fresh(&liploc_faults::STAGE_BINARIES);
     let doc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/quickstart-kitti.md");
     let blocks = sh_blocks(&std::fs::read_to_string(&doc).unwrap());
     assert!(blocks.len() >= 5, "{} sh blocks", blocks.len());

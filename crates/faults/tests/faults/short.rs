@@ -2,27 +2,14 @@
 //! bad-input catalogue, on the binaries `cargo test --workspace` builds beside this test.
 
 use crate::binaries::{assert_fresh, bin_dir};
-use liploc_faults::{bad_inputs, kills, report, Pipeline};
+use liploc_faults::{bad_inputs, kills, report, Pipeline, STAGE_BINARIES};
 
 #[test]
 fn every_stage_survives_kills_and_answers_bad_inputs_cleanly() {
     let work = tempfile::tempdir().unwrap();
     let p = Pipeline::new(&bin_dir(), work.path()).unwrap();
-    let mut binaries: Vec<String> = p
-        .stages()
-        .iter()
-        .map(|s| {
-            s.program
-                .file_name()
-                .unwrap()
-                .to_string_lossy()
-                .into_owned()
-        })
-        .collect();
-    binaries.sort();
-    binaries.dedup();
-    let binaries: Vec<&str> = binaries.iter().map(String::as_str).collect();
-    assert_fresh(&binaries);
+    // Pipeline::new found every stage binary; they must also be up to date.
+    assert_fresh(&STAGE_BINARIES);
     let mut outcomes = Vec::new();
     for signal in [kills::Signal::Kill, kills::Signal::Term] {
         for s in p.stages() {
