@@ -49,14 +49,17 @@ faults:
 	$(BIN)/liploc-faults --bin $(BIN) --work $(WORK)/faults --kills $(KILLS) \
 	  --machine "$$(nproc) cores, $$(free -g | awk '/Mem:/{print $$2}') GiB, $$(uname -m)" --report docs/results/reliability.md
 
-# Peak memory of the streaming stages on frames files of 1k, 10k and 50k frames (the
-# demo's frames repeated; run `make demo` first, or set MEMORY_FRAMES and MEMORY_RUN).
+# Peak memory of the streaming stages on inputs of 1k, 10k and 50k frames (the demo's
+# frames repeated, and a synthetic KITTI odometry drive of 100 frames repeated for
+# liploc-preprocess; run `make demo` first, or set MEMORY_FRAMES and MEMORY_RUN).
 MEMORY_FRAMES ?= $(WORK)/demo/frames-1.mcap
 MEMORY_RUN ?= $(WORK)/demo/run
+MEMORY_SIZES ?= 1000,10000,50000
 memory:
 	$(CARGO) build --release --workspace --bins
+	$(BIN)/liploc-synth --out $(WORK)/memory-kitti --layout kitti --sequences 00 --frames 100 -q
 	$(BIN)/liploc-memory --bin $(BIN) --frames $(MEMORY_FRAMES) --checkpoint $(MEMORY_RUN) \
-	  --sizes 1000,10000,50000 --work $(WORK)/memory
+	  --kitti-root $(WORK)/memory-kitti --kitti-sequence 00 --sizes $(MEMORY_SIZES) --work $(WORK)/memory
 
 check-manifests:
 	$(PYTHON) scripts/manifest.py check data-manifests/*.json

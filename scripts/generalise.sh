@@ -11,7 +11,8 @@
 #   e.g. scripts/generalise.sh gem 1 --pooling gem
 #
 # Settings (variables): BIN, FRAMES (the manifest's frames folder), OUT, MODEL, EPOCHS, LR,
-# BATCH, LIDAR_SIZE (WxH, default 160x32), TRAIN_SEQUENCES (default: all 16 training
+# BATCH, LIDAR_SIZE (WxH, default 160x32), AUGMENT (liploc-train --augment, default camera;
+# empty: the recipe's own, as with --recipe unseen), TRAIN_SEQUENCES (default: all 16 training
 # drives), SEQUENCE_LENGTH (default 1: single-frame retrieval; L > 1 scores
 # liploc-retrieve's sequence fusion over L query frames instead, reported as NAME+seqL; a
 # trained run is reused). Flags given after SEED are added to the training command (not
@@ -26,6 +27,7 @@ LR=${LR:-1e-3}
 BATCH=${BATCH:-32}
 LIDAR_SIZE=${LIDAR_SIZE:-160x32}
 SEQ=${SEQUENCE_LENGTH:-1}
+AUGMENT=${AUGMENT-camera}
 [ $# -ge 2 ] || { echo "usage: $0 NAME SEED [liploc-train flags]" >&2; exit 2; }
 name=$1 seed=$2
 shift 2
@@ -39,6 +41,7 @@ done
 [ "$TRAIN_SEQUENCES" = "10 11 12 13 14 15 16 17 20 21 22 23 24 25 26 27" ] || TRAIN_SEQUENCES_NOTE=" drives: $TRAIN_SEQUENCES"
 [ "$BATCH" = 32 ] || BATCH_NOTE=" BATCH=$BATCH"
 [ "$LIDAR_SIZE" = 160x32 ] || BATCH_NOTE="${BATCH_NOTE:-} LIDAR_SIZE=$LIDAR_SIZE"
+[ "$AUGMENT" = camera ] || BATCH_NOTE="${BATCH_NOTE:-} AUGMENT=$AUGMENT"
 mkdir -p "$run"
 # A run trained for fewer epochs is continued (--resume repeats an uninterrupted run
 # exactly), so one run gives the recall-against-training-time curve; the seconds add up.
@@ -50,7 +53,7 @@ if [ "$done_epochs" -lt "$EPOCHS" ]; then
   else
     "$BIN/liploc-train" --frames "${train[@]}" --out "$run/run" --force --model "$MODEL" --epochs "$EPOCHS" \
       --batch "$BATCH" --camera-input-size 160x64 --lidar-input-size "$LIDAR_SIZE" --lr-camera "$LR" --lr-lidar "$LR" \
-      --lr-head "$LR" --augment camera --val-fraction 0.1 --seed "$seed" -q "$@"
+      --lr-head "$LR" ${AUGMENT:+--augment "$AUGMENT"} --val-fraction 0.1 --seed "$seed" -q "$@"
     echo 0 > "$run/train-seconds"
   fi
   echo $(( $(cat "$run/train-seconds") + $(date +%s) - start )) > "$run/train-seconds"

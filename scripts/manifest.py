@@ -70,18 +70,19 @@ def load(path):
     return m
 
 
-def shared_worlds(m, path):
+def shared_worlds(m, path, required=True):
     """The training drives whose poses share one world frame, for cross-drive pairs:
-    train.shared_worlds as given, or on the synthetic world the drives of each town."""
+    train.shared_worlds as given, or on the synthetic world the drives of each town
+    (none is an error only where train.cross_drive asks for the pairs)."""
     worlds = m["train"].get("shared_worlds")
     if worlds is None and m["dataset"]["kind"] == "synthetic":
         towns = {}
         for s in m["train_sequences"]:
             towns.setdefault(m["synth"]["drives"][s]["town"], []).append(s)
         worlds = [w for w in towns.values() if len(w) > 1]
-    if not worlds:
+    if not worlds and required:
         fail(path, "train.cross_drive needs drives that share a world: train.shared_worlds [[seq, seq], ...]")
-    return worlds
+    return worlds or []
 
 
 def mk(path, work, bin_dir):
@@ -183,8 +184,9 @@ def mk(path, work, bin_dir):
                         ("camera_normalise", "--camera-normalise")]:
             if t.get(k) is not None:
                 train_flags += f" {flag} {t[k]}"
-        if t.get("cross_drive") is not None:
-            for world in shared_worlds(m, path):
+        # The unseen recipe pairs across drives wherever drives share a world.
+        if t.get("cross_drive") is not None or m.get("recipe") == "unseen":
+            for world in shared_worlds(m, path, required=t.get("cross_drive") is not None):
                 train_flags += " --shared-world " + ",".join(world)
         if t.get("init_camera_var"):
             train_flags += f" --init-camera \"$({t['init_camera_var']})\" --init-lidar \"$({t['init_camera_var']})\""

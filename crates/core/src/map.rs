@@ -17,7 +17,8 @@ use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::pose::Pose;
 use crate::provenance::Provenance;
-use crate::tensorfile::{write_tensor_file, TensorData, TensorFile};
+use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
+use safetensors::tensor::Dtype;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -58,33 +59,8 @@ impl Map {
         self.frames.is_empty()
     }
 
-    pub fn write(&self, path: &Path) -> Result<()> {
-        if self.is_empty() {
-            return Err(Error::Usage(format!(
-                "{}: a map needs at least one entry",
-                path.display()
-            )));
-        }
-        refuse_non_finite(
-            path,
-            &self.vectors,
-            self.dim,
-            &self.frames,
-            "embedding holds NaN or infinity; nothing written",
-        )?;
-        let n = self.len();
-        let poses: Vec<f64> = self
-            .poses
-            .iter()
-            .flat_map(|p| match p {
-                Some(p) => {
-                    let (t, q) = (p.translation(), p.quaternion_xyzw());
-                    [t[0], t[1], t[2], q[0], q[1], q[2], q[3]]
-                }
-                None => [f64::NAN; 7],
-            })
-            .collect();
-        let drive: Vec<i64> = self.drive_of.iter().map(|&d| d as i64).collect();
+    /// The header metadata: everything but the four tensors.
+    fn metadata(&self) -> HashMap<String, String> {
         let mut meta = HashMap::new();
         meta.insert(
             "drives".into(),
@@ -101,6 +77,26 @@ impl Map {
             "provenance".into(),
             serde_json::to_string(&self.provenance).expect("serialises"),
         );
+        meta
+    }
+
+    pub fn write(&self, path: &Path) -> Result<()> {
+        if self.is_empty() {
+            return Err(Error::Usage(format!(
+                "{}: a map needs at least one entry",
+                path.display()
+            )));
+        }
+        refuse_non_finite(
+            path,
+            &self.vectors,
+            self.dim,
+            &self.frames,
+            "embedding holds NaN or infinity; nothing written",
+        )?;
+        let n = self.len();
+        let poses: Vec<f64> = self.poses.iter().flat_map(pose_row).collect();
+        let drive: Vec<i64> = self.drive_of.iter().map(|&d| d as i64).collect();
         write_tensor_file(
             path,
             MAP_FORMAT,
@@ -114,8 +110,41 @@ impl Map {
                 ("drive", vec![n], TensorData::I64(&drive)),
                 ("pose", vec![n, 7], TensorData::F64(&poses)),
             ],
-            meta,
+            self.metadata(),
         )
+    }
+
+    /// A writer of this map's file (`self` gives the header: drives, model, provenance;
+    /// its entries are not read) for `rows` entries pushed as they are embedded, so that
+    /// memory stays that of one batch however long the drives. The file equals
+    /// [`Self::write`]'s of the same entries byte for byte.
+    pub fn stream_to(&self, path: &Path, rows: usize) -> Result<MapStream> {
+        if rows == 0 {
+            return Err(Error::Usage(format!(
+                "{}: a map needs at least one entry",
+                path.display()
+            )));
+        }
+        let stream = TensorStream::create(
+            path,
+            MAP_FORMAT,
+            &[
+                ("embeddings", vec![rows, self.dim], Dtype::F32),
+                ("frame", vec![rows], Dtype::I64),
+                ("drive", vec![rows], Dtype::I64),
+                ("pose", vec![rows, 7], Dtype::F64),
+            ],
+            self.metadata(),
+        )?;
+        Ok(MapStream {
+            stream,
+            path: path.to_path_buf(),
+            dim: self.dim,
+            drives: self.drives.len(),
+            rows,
+            pushed: 0,
+            without_pose: 0,
+        })
     }
 
     pub fn read(path: &Path) -> Result<Self> {
@@ -175,6 +204,94 @@ impl Map {
             ground_axes: f.ground_axes()?,
             provenance: f.provenance()?,
         })
+    }
+}
+
+/// A pose as the file stores it: translation and quaternion (x, y, z, w); NaN without.
+fn pose_row(p: &Option<Pose>) -> [f64; 7] {
+    match p {
+        Some(p) => {
+            let (t, q) = (p.translation(), p.quaternion_xyzw());
+            [t[0], t[1], t[2], q[0], q[1], q[2], q[3]]
+        }
+        None => [f64::NAN; 7],
+    }
+}
+
+/// A map file being written entry block by entry block ([`Map::stream_to`]); every tensor
+/// is written in place, so nothing grows with the map.
+pub struct MapStream {
+    stream: TensorStream,
+    path: std::path::PathBuf,
+    dim: usize,
+    drives: usize,
+    rows: usize,
+    pushed: usize,
+    without_pose: usize,
+}
+
+impl MapStream {
+    /// Appends entries of drive `drive` (an index into the header's drives): `vectors`
+    /// [n, dim] of the frames `frames` with their `poses`.
+    pub fn push(
+        &mut self,
+        drive: usize,
+        vectors: &[f32],
+        frames: &[i64],
+        poses: &[Option<Pose>],
+    ) -> Result<()> {
+        assert_eq!(
+            vectors.len(),
+            frames.len() * self.dim,
+            "one vector per frame"
+        );
+        assert_eq!(poses.len(), frames.len(), "one pose per frame");
+        assert!(drive < self.drives, "a drive of the header");
+        let n = frames.len();
+        if self.pushed + n > self.rows {
+            return Err(Error::invalid(
+                &self.path,
+                format!("more than the {} entries announced", self.rows),
+            ));
+        }
+        refuse_non_finite(
+            &self.path,
+            vectors,
+            self.dim,
+            frames,
+            "embedding holds NaN or infinity; nothing written",
+        )?;
+        let at = self.pushed;
+        let pose: Vec<f64> = poses.iter().flat_map(pose_row).collect();
+        self.stream
+            .write_at("embeddings", at * self.dim, TensorData::F32(vectors))?;
+        self.stream.write_at("frame", at, TensorData::I64(frames))?;
+        self.stream
+            .write_at("drive", at, TensorData::I64(&vec![drive as i64; n]))?;
+        self.stream
+            .write_at("pose", at * 7, TensorData::F64(&pose))?;
+        self.pushed += n;
+        self.without_pose += poses.iter().filter(|p| p.is_none()).count();
+        Ok(())
+    }
+
+    /// Entries pushed so far without a pose.
+    pub fn without_pose(&self) -> usize {
+        self.without_pose
+    }
+
+    /// Renames the file into place; every announced entry must have come.
+    pub fn commit(self) -> Result<()> {
+        if self.pushed != self.rows {
+            return Err(Error::invalid(
+                &self.path,
+                format!(
+                    "{} of the {} entries announced came; nothing written",
+                    self.pushed, self.rows
+                ),
+            ));
+        }
+        self.stream.commit()
     }
 }
 
@@ -248,5 +365,55 @@ mod tests {
         bad.drive_of[2] = 5;
         bad.write(&p).unwrap();
         assert!(Map::read(&p).unwrap_err().to_string().contains("drive"));
+    }
+
+    #[test]
+    fn a_streamed_map_is_the_written_one_byte_for_byte() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = sample();
+        let whole = dir.path().join("whole.map.safetensors");
+        m.write(&whole).unwrap();
+        // Drive 0's two entries in one push, drive 1's in another.
+        let streamed = dir.path().join("streamed.map.safetensors");
+        let mut s = m.stream_to(&streamed, 3).unwrap();
+        s.push(0, &m.vectors[..4], &m.frames[..2], &m.poses[..2])
+            .unwrap();
+        assert!(!streamed.exists(), "visible before its last entry");
+        s.push(1, &m.vectors[4..], &m.frames[2..], &m.poses[2..])
+            .unwrap();
+        assert_eq!(s.without_pose(), 1);
+        s.commit().unwrap();
+        assert_eq!(
+            std::fs::read(&streamed).unwrap(),
+            std::fs::read(&whole).unwrap()
+        );
+        // Fewer entries than announced, more, or a NaN: an error naming the file, nothing
+        // written.
+        let short = dir.path().join("short.map.safetensors");
+        let mut s = m.stream_to(&short, 3).unwrap();
+        s.push(0, &m.vectors[..2], &m.frames[..1], &m.poses[..1])
+            .unwrap();
+        let err = s.commit().unwrap_err().to_string();
+        assert!(
+            err.contains("short.map.safetensors") && err.contains("1 of the 3 entries"),
+            "{err}"
+        );
+        let mut s = m.stream_to(&short, 1).unwrap();
+        let err = s
+            .push(0, &m.vectors[..4], &m.frames[..2], &m.poses[..2])
+            .unwrap_err();
+        assert!(err.to_string().contains("more than the 1 entries"), "{err}");
+        let mut s = m.stream_to(&short, 1).unwrap();
+        let err = s
+            .push(0, &[f32::NAN, 0.0], &m.frames[..1], &m.poses[..1])
+            .unwrap_err();
+        assert!(err.to_string().contains("frame 10"), "{err}");
+        drop(s);
+        assert!(m.stream_to(&short, 0).is_err(), "an empty map");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 2, "{left:?}");
     }
 }

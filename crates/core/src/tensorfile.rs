@@ -2,7 +2,7 @@
 //! in, typed vectors out, shapes checked, format tag in the header metadata.
 
 use crate::atomic::AtomicFile;
-use crate::error::{read_file, Error, Result};
+use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::borrow::Cow;
@@ -252,17 +252,22 @@ fn canonical_parts(bytes: &[u8]) -> Option<(Vec<u8>, usize)> {
     Some((out, 8 + len))
 }
 
-/// A safetensors file read whole, its format checked.
+/// A safetensors file, its format checked, read through a memory map: each tensor is
+/// decoded straight from the file's pages, which are handed back once decoded, so reading
+/// costs the decoded vectors and nothing beside them.
 pub struct TensorFile {
     pub path: PathBuf,
-    bytes: Vec<u8>,
+    data: memmap2::Mmap,
     pub metadata: HashMap<String, String>,
 }
 
 impl TensorFile {
     pub fn open(path: &Path, tag: FormatTag) -> Result<Self> {
-        let bytes = read_file(path)?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| Error::Format {
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        // SAFETY: opened read-only; liploc never changes a tensor file in place (writers
+        // rename a new file over it), so the mapping stays valid while it is read.
+        let data = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
+        let (_, header) = SafeTensors::read_metadata(&data).map_err(|e| Error::Format {
             path: path.to_path_buf(),
             expected: format!("a safetensors file ({tag})"),
             found: format!("unreadable header: {e}"),
@@ -270,11 +275,11 @@ impl TensorFile {
         let metadata = header.metadata().clone().unwrap_or_default();
         let get = |k: &str| metadata.get(k).map(String::as_str).unwrap_or("none");
         tag.check(path, get("format"), get("version"))?;
-        SafeTensors::deserialize(&bytes)
+        SafeTensors::deserialize(&data)
             .map_err(|e| Error::invalid(path, format!("safetensors: {e}")))?;
         Ok(Self {
             path: path.to_path_buf(),
-            bytes,
+            data,
             metadata,
         })
     }
@@ -305,8 +310,14 @@ impl TensorFile {
             .map_err(|e| Error::invalid(&self.path, format!("bad provenance: {e}")))
     }
 
-    fn view(&self, name: &str, dtype: Dtype) -> Result<(Vec<usize>, Vec<u8>)> {
-        let st = SafeTensors::deserialize(&self.bytes).expect("checked at open");
+    /// Tensor `name`'s shape and its elements decoded by `decode` from N-byte words.
+    fn decoded<T, const N: usize>(
+        &self,
+        name: &str,
+        dtype: Dtype,
+        decode: fn([u8; N]) -> T,
+    ) -> Result<(Vec<usize>, Vec<T>)> {
+        let st = SafeTensors::deserialize(&self.data).expect("checked at open");
         let t = st
             .tensor(name)
             .map_err(|_| Error::invalid(&self.path, format!("no tensor '{name}'")))?;
@@ -316,35 +327,52 @@ impl TensorFile {
                 format!("tensor '{name}' is {:?}, expected {dtype:?}", t.dtype()),
             ));
         }
-        Ok((t.shape().to_vec(), t.data().to_vec()))
+        // Decoded a block at a time, each block's pages handed back to the page cache once
+        // decoded, so that the file's pages and the vectors are never resident together
+        // (best effort: a kernel that refuses only keeps them resident).
+        const BLOCK: usize = 1 << 20; // a multiple of every element size
+        let page = 4096;
+        let base = self.data.as_ptr() as usize;
+        let bytes = t.data();
+        let mut values = Vec::with_capacity(bytes.len() / N);
+        let mut released = (bytes.as_ptr() as usize - base) / page * page;
+        let mut release = |upto: usize| {
+            let upto = upto.min(self.data.len());
+            if upto > released {
+                // SAFETY: a read-only view of a file nobody writes in place (see `open`);
+                // dropped pages read back the same bytes if touched again, and `values`
+                // owns its copy of everything before `upto`.
+                let _ = unsafe {
+                    self.data.unchecked_advise_range(
+                        memmap2::UncheckedAdvice::DontNeed,
+                        released,
+                        upto - released,
+                    )
+                };
+                released = upto;
+            }
+        };
+        for block in bytes.chunks(BLOCK) {
+            values.extend(
+                block
+                    .chunks_exact(N)
+                    .map(|c| decode(c.try_into().expect("N bytes"))),
+            );
+            // Pages wholly before the block's end.
+            release((block.as_ptr() as usize - base + block.len()) / page * page);
+        }
+        release((bytes.as_ptr() as usize - base + bytes.len()).div_ceil(page) * page);
+        Ok((t.shape().to_vec(), values))
     }
 
     pub fn f32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
-        let (s, b) = self.view(name, Dtype::F32)?;
-        Ok((
-            s,
-            b.chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-                .collect(),
-        ))
+        self.decoded(name, Dtype::F32, f32::from_le_bytes)
     }
     pub fn f64(&self, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
-        let (s, b) = self.view(name, Dtype::F64)?;
-        Ok((
-            s,
-            b.chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
-                .collect(),
-        ))
+        self.decoded(name, Dtype::F64, f64::from_le_bytes)
     }
     pub fn i64(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>)> {
-        let (s, b) = self.view(name, Dtype::I64)?;
-        Ok((
-            s,
-            b.chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
-                .collect(),
-        ))
+        self.decoded(name, Dtype::I64, i64::from_le_bytes)
     }
 }
 
@@ -376,5 +404,41 @@ mod tests {
         assert_eq!(st.tensor("x").unwrap().data().len(), 8);
         let (_, meta) = safetensors::SafeTensors::read_metadata(&a).unwrap();
         assert_eq!(meta.metadata().as_ref().unwrap()["key7"], "v7");
+    }
+
+    #[test]
+    fn tensors_of_many_blocks_read_back_exactly_and_twice() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("big.safetensors");
+        let tag = FormatTag::new("t", 1);
+        // 300 001 floats (1.2 MB: two decoding blocks and a partial one, not page-sized),
+        // beside an odd number of f64 and i64 values.
+        let f: Vec<f32> = (0..300_001).map(|i| i as f32 * 0.5 - 7.0).collect();
+        let d: Vec<f64> = (0..1_001).map(|i| (i as f64).sqrt()).collect();
+        let n: Vec<i64> = (0..777).map(|i| i * i - 5_000).collect();
+        write_tensor_file(
+            &p,
+            tag,
+            vec![
+                ("f", vec![f.len()], TensorData::F32(&f)),
+                ("d", vec![7, 143], TensorData::F64(&d)),
+                ("n", vec![n.len()], TensorData::I64(&n)),
+            ],
+            HashMap::new(),
+        )
+        .unwrap();
+        let file = TensorFile::open(&p, tag).unwrap();
+        for _ in 0..2 {
+            // The second read finds the pages the first handed back.
+            assert_eq!(file.f32("f").unwrap(), (vec![300_001], f.clone()));
+            assert_eq!(file.f64("d").unwrap(), (vec![7, 143], d.clone()));
+            assert_eq!(file.i64("n").unwrap(), (vec![777], n.clone()));
+        }
+        let err = file.f64("f").unwrap_err().to_string();
+        assert!(
+            err.contains("big.safetensors") && err.contains("F32"),
+            "{err}"
+        );
+        assert!(file.f32("none").is_err());
     }
 }

@@ -8,6 +8,7 @@ use liploc_core::embeddings::{Embeddings, Modality};
 use liploc_core::frames::{Frame, FramesReader};
 use liploc_core::json::differing_key;
 use liploc_core::names::Named;
+use liploc_core::pose::Pose;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -208,7 +209,17 @@ fn header<B: Backend>(
 struct EmbeddedBatch {
     vectors: Vec<f32>,
     frames: Vec<i64>,
-    positions: Vec<[f64; 3]>,
+    poses: Vec<Option<Pose>>,
+}
+
+impl EmbeddedBatch {
+    /// The poses' positions, NaN without a pose.
+    fn positions(&self) -> Vec<[f64; 3]> {
+        self.poses
+            .iter()
+            .map(|p| p.map(|p| p.translation()).unwrap_or([f64::NAN; 3]))
+            .collect()
+    }
 }
 
 /// Every frame of `reader` to embed (in file order), encoded `opts.batch` at a time;
@@ -233,14 +244,11 @@ fn embed_batches<B: Backend>(
             ),
         });
         let frames = pending.iter().map(|f| f.index as i64).collect();
-        let positions = pending
-            .drain(..)
-            .map(|f| f.pose.map(|p| p.translation()).unwrap_or([f64::NAN; 3]))
-            .collect();
+        let poses = pending.drain(..).map(|f| f.pose).collect();
         EmbeddedBatch {
             vectors,
             frames,
-            positions,
+            poses,
         }
     };
     let mut pending: Vec<Frame> = Vec::new();
@@ -280,9 +288,9 @@ pub fn embed<B: Backend>(
     let (mut out, rows) = header(&models, frames_path, &reader, opts)?;
     out.vectors.reserve(rows * out.dim);
     embed_batches(&models, &reader, opts, device, progress, |rows| {
+        out.positions.extend(rows.positions());
         out.vectors.extend(rows.vectors);
         out.frames.extend(rows.frames);
-        out.positions.extend(rows.positions);
         Ok(())
     })?;
     Ok(out)
@@ -312,8 +320,8 @@ pub fn embed_to_file<B: Backend>(
     let mut file = header.stream_to(out, rows)?;
     let mut without_pose = 0;
     embed_batches(models, &reader, opts, device, progress, |batch| {
-        without_pose += batch.positions.iter().filter(|p| p[0].is_nan()).count();
-        file.push(&batch.vectors, &batch.frames, &batch.positions)
+        without_pose += batch.poses.iter().filter(|p| p.is_none()).count();
+        file.push(&batch.vectors, &batch.frames, &batch.positions())
     })?;
     file.commit()?;
     Ok(Written {
@@ -323,15 +331,26 @@ pub fn embed_to_file<B: Backend>(
     })
 }
 
-/// A LiDAR map (`liploc.map/1`) of the mapping drives `frames_paths`: their LiDAR
-/// embeddings under `ck`, with full poses, in drive order and frame order.
-pub fn build_map<B: Backend>(
+/// What [`map_to_file`] wrote.
+pub struct MapWritten {
+    pub entries: usize,
+    pub dim: usize,
+    pub drives: usize,
+    pub without_pose: usize,
+}
+
+/// A LiDAR map (`liploc.map/1`) of the mapping drives `frames_paths`, written to `out` as
+/// it is embedded: their LiDAR embeddings under `ck`, with full poses, in drive order and
+/// frame order. Every drive is checked (preprocessing, world frame) before the first
+/// frame is embedded, and memory stays that of one batch however long the drives.
+pub fn map_to_file<B: Backend>(
     ck: &Checkpoint<B>,
     frames_paths: &[std::path::PathBuf],
     batch: usize,
     device: &B::Device,
     mut progress: impl FnMut(usize),
-) -> Result<liploc_core::map::Map> {
+    out: &Path,
+) -> Result<MapWritten> {
     use liploc_core::map::{Map, MapDrive};
     let opts = EmbedOptions {
         modality: Modality::Lidar,
@@ -339,9 +358,10 @@ pub fn build_map<B: Backend>(
         shard: None,
         allow_mismatch: false,
     };
+    let models = Ensemble::one(ck, Path::new(""));
     let m = &ck.config.train.model;
     let mut map = Map {
-        dim: m.projection_dim,
+        dim: models.dim(),
         vectors: Vec::new(),
         frames: Vec::new(),
         drive_of: Vec::new(),
@@ -357,10 +377,11 @@ pub fn build_map<B: Backend>(
             serde_json::json!({ "modality": "lidar", "batch": batch }),
         ),
     };
-    let mut done = 0;
+    let mut readers = Vec::new();
+    let mut rows = 0;
     for (d, path) in frames_paths.iter().enumerate() {
-        let e = embed(ck, path, &opts, device, |n| progress(done + n))?;
-        done += e.len();
+        let reader = FramesReader::open(path)?;
+        let (e, n) = header(&models, path, &reader, &opts)?;
         if d == 0 {
             map.ground_axes = e.ground_axes;
         } else if e.ground_axes != map.ground_axes {
@@ -371,25 +392,37 @@ pub fn build_map<B: Backend>(
                 map.ground_axes
             )));
         }
-        // Full poses (not only positions), in the order embed read the frames.
-        let reader = FramesReader::open(path)?;
-        for frame in reader.iter() {
-            map.poses.push(frame?.pose);
-        }
-        map.vectors.extend(&e.vectors);
-        map.frames.extend(&e.frames);
-        map.drive_of.extend(std::iter::repeat_n(d, e.len()));
         map.drives.push(MapDrive {
-            dataset: e.dataset.clone(),
-            sequence: e.sequence.clone(),
+            dataset: e.dataset,
+            sequence: e.sequence,
             frames_blake3: e.frames_hashes[0].clone(),
         });
-        map.provenance.inputs.extend(e.provenance.inputs.clone());
+        map.provenance.inputs.extend(e.provenance.inputs);
+        rows += n;
+        readers.push(reader);
     }
-    if map.poses.len() != map.frames.len() {
-        return Err(Error::Usage(
-            "frames and poses disagree while building the map".into(),
-        ));
+    let mut file = map.stream_to(out, rows)?;
+    let mut done = 0;
+    for (d, reader) in readers.iter().enumerate() {
+        let before = done;
+        embed_batches(
+            &models,
+            reader,
+            &opts,
+            device,
+            |n| progress(before + n),
+            |batch| {
+                done += batch.frames.len();
+                file.push(d, &batch.vectors, &batch.frames, &batch.poses)
+            },
+        )?;
     }
-    Ok(map)
+    let without_pose = file.without_pose();
+    file.commit()?;
+    Ok(MapWritten {
+        entries: rows,
+        dim: map.dim,
+        drives: map.drives.len(),
+        without_pose,
+    })
 }

@@ -230,20 +230,24 @@ fn make_map(a: MapArgs) -> anyhow::Result<()> {
     );
     let device = Default::default();
     let ck = load_checkpoint::<liploc_model::CpuBackend>(&a.checkpoint, &a.weights, &device)?;
-    let map = liploc_embed::build_map(&ck, &a.frames, a.batch as usize, &device, |d| {
-        bar.set_position(d as u64)
-    })?;
+    let map = liploc_embed::map_to_file(
+        &ck,
+        &a.frames,
+        a.batch as usize,
+        &device,
+        |d| bar.set_position(d as u64),
+        &a.out,
+    )
+    .with_context(|| format!("writing {}", a.out.display()))?;
     bar.finish_and_clear();
-    map.write(&a.out)
-        .with_context(|| format!("writing {}", a.out.display()))?;
     if !a.quiet.quiet {
         eprintln!(
             "wrote {}: {} entries ({}-d) from {} drives, {} without pose, {:.1} s",
             a.out.display(),
-            map.len(),
+            map.entries,
             map.dim,
-            map.drives.len(),
-            map.poses.iter().filter(|p| p.is_none()).count(),
+            map.drives,
+            map.without_pose,
             started.elapsed().as_secs_f64()
         );
     }

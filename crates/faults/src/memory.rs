@@ -1,7 +1,8 @@
 //! Peak memory against input size: a frames file grown to N frames (its frames repeated
 //! under new frame numbers), then `liploc-embed` (both modalities), `liploc-embed map` and
-//! `liploc-retrieve` run on it, each child's peak resident set read from the kernel
-//! (`wait4`'s `ru_maxrss`). Streaming stages stay flat as N grows.
+//! `liploc-retrieve` run on it, and (given a KITTI odometry drive) the drive grown to N
+//! frames the same way and `liploc-preprocess` run on it; each child's peak resident set
+//! read from the kernel (`wait4`'s `ru_maxrss`). Streaming stages stay flat as N grows.
 
 use anyhow::{bail, Context, Result};
 use liploc_core::frames::{Frame, FramesReader, FramesWriter};
@@ -39,13 +40,95 @@ pub fn grow_frames(source: &Path, n: usize, out: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Run `command` to its end; its peak resident set (MiB) and wall seconds.
-pub fn peak_of(mut command: Command) -> Result<(f64, f64)> {
+/// Write KITTI odometry sequence `seq` under `out` with `n` frames: the scans and images
+/// of `source`'s sequence `seq` again and again (hard links where the file system allows,
+/// copies otherwise), numbered 0..n, 100 ms apart, each with its source frame's pose.
+pub fn grow_kitti(source: &Path, seq: &str, n: usize, out: &Path) -> Result<()> {
+    let (from, to) = (
+        source.join("sequences").join(seq),
+        out.join("sequences").join(seq),
+    );
+    let mut scans: Vec<PathBuf> = std::fs::read_dir(from.join("velodyne"))
+        .with_context(|| format!("{}: not a KITTI odometry sequence", from.display()))?
+        .map(|e| e.map(|e| e.path()))
+        .collect::<std::io::Result<_>>()?;
+    scans.sort();
+    if scans.is_empty() {
+        bail!("{} holds no scans", from.join("velodyne").display());
+    }
+    let poses: Vec<String> =
+        std::fs::read_to_string(source.join("poses").join(format!("{seq}.txt")))?
+            .lines()
+            .map(str::to_owned)
+            .collect();
+    let _ = std::fs::remove_dir_all(out);
+    for d in ["velodyne", "image_2"] {
+        std::fs::create_dir_all(to.join(d))?;
+    }
+    std::fs::create_dir_all(out.join("poses"))?;
+    std::fs::copy(from.join("calib.txt"), to.join("calib.txt"))?;
+    let (mut times, mut pose_lines) = (String::new(), String::new());
+    for i in 0..n {
+        let scan = &scans[i % scans.len()];
+        let stem = scan
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or_default();
+        let frame: usize = stem
+            .parse()
+            .with_context(|| format!("{}: not a frame number", scan.display()))?;
+        let image = from.join("image_2").join(format!("{stem}.png"));
+        for (src, dst) in [
+            (scan.clone(), to.join(format!("velodyne/{i:06}.bin"))),
+            (image, to.join(format!("image_2/{i:06}.png"))),
+        ] {
+            if std::fs::hard_link(&src, &dst).is_err() {
+                std::fs::copy(&src, &dst).with_context(|| format!("copying {}", src.display()))?;
+            }
+        }
+        times += &format!("{:.6e}\n", i as f64 * 0.1);
+        let pose = poses
+            .get(frame)
+            .with_context(|| format!("no pose for frame {frame} of sequence {seq}"))?;
+        pose_lines += pose;
+        pose_lines.push('\n');
+    }
+    std::fs::write(to.join("times.txt"), times)?;
+    std::fs::write(out.join("poses").join(format!("{seq}.txt")), pose_lines)?;
+    Ok(())
+}
+
+/// Run `command` to its end; its peak resident set (MiB) and wall seconds. The kernel
+/// counts in a child's peak the resident set of the process that started it (exec keeps
+/// the larger of the two), so the child is started by a fresh, small process: this
+/// program again, as [`launch`] (`--measure-child`), which reports the child's peak.
+pub fn peak_of(command: Command) -> Result<(f64, f64)> {
     let start = std::time::Instant::now();
-    let child = command
+    let out = Command::new(std::env::current_exe()?)
+        .arg("--measure-child")
+        .arg(command.get_program())
+        .args(command.get_args())
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .context("starting a stage")?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let kib: f64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("maxrss_kib "))
+        .and_then(|v| v.trim().parse().ok())
+        .with_context(|| format!("{command:?} failed ({})", out.status))?;
+    Ok((kib / 1024.0, start.elapsed().as_secs_f64()))
+}
+
+/// Run `argv` to its end and print its peak resident set (`maxrss_kib N`) on stdout; the
+/// stage's own output goes to the null device. Fails if the stage does.
+pub fn launch(argv: &[std::ffi::OsString]) -> Result<()> {
+    let (program, args) = argv.split_first().context("no command to measure")?;
+    let child = Command::new(program)
+        .args(args)
         .stdout(std::process::Stdio::null())
         .spawn()
-        .context("starting a stage")?;
+        .with_context(|| format!("starting {}", program.to_string_lossy()))?;
     let mut status = 0;
     // SAFETY: an all-zero rusage is a valid value; wait4 fills it for our own child.
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
@@ -54,20 +137,20 @@ pub fn peak_of(mut command: Command) -> Result<(f64, f64)> {
         bail!("wait4: {}", std::io::Error::last_os_error());
     }
     if !(libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0) {
-        bail!("{command:?} failed (status {status})");
+        bail!("{argv:?} failed (status {status})");
     }
     // Linux reports ru_maxrss in KiB.
-    Ok((
-        usage.ru_maxrss as f64 / 1024.0,
-        start.elapsed().as_secs_f64(),
-    ))
+    println!("maxrss_kib {}", usage.ru_maxrss);
+    Ok(())
 }
 
 /// Every stage at every size; `work` holds the grown files and outputs.
+/// `kitti`: a KITTI odometry root and sequence to grow for `liploc-preprocess`.
 pub fn measure(
     bin: &Path,
     source: &Path,
     checkpoint: &Path,
+    kitti: Option<(&Path, &str)>,
     sizes: &[usize],
     work: &Path,
 ) -> Result<Vec<Peak>> {
@@ -126,6 +209,18 @@ pub fn measure(
             .arg(out("topk.safetensors"));
         run(&format!("retrieve ({} queries)", sizes[0]), c)?;
         std::fs::remove_file(&frames)?;
+        if let Some((root, seq)) = kitti {
+            let grown = work.join(format!("kitti-{n}"));
+            grow_kitti(root, seq, n, &grown)?;
+            let mut c = Command::new(exe("liploc-preprocess"));
+            c.args(["--dataset", "kitti", "-q", "--sequence", seq, "--root"])
+                .arg(&grown)
+                .arg("--out")
+                .arg(out("preprocessed.mcap"));
+            run("preprocess", c)?;
+            std::fs::remove_dir_all(&grown)?;
+            std::fs::remove_file(out("preprocessed.mcap"))?;
+        }
     }
     Ok(peaks)
 }
@@ -188,6 +283,54 @@ mod tests {
             );
             assert_eq!((&f.camera, &f.range), (&sf[i % 3].camera, &sf[i % 3].range));
         }
+    }
+
+    #[test]
+    fn a_grown_drive_repeats_scans_images_and_poses_under_new_numbers() {
+        let dir = tempfile::tempdir().unwrap();
+        let src = dir.path().join("src");
+        let seq = src.join("sequences/05");
+        for d in ["velodyne", "image_2"] {
+            std::fs::create_dir_all(seq.join(d)).unwrap();
+        }
+        std::fs::create_dir_all(src.join("poses")).unwrap();
+        std::fs::write(seq.join("calib.txt"), "P0: 1\n").unwrap();
+        for i in 0..2 {
+            std::fs::write(seq.join(format!("velodyne/{i:06}.bin")), [i as u8; 16]).unwrap();
+            std::fs::write(seq.join(format!("image_2/{i:06}.png")), [10 + i as u8]).unwrap();
+        }
+        std::fs::write(src.join("poses/05.txt"), "pose zero\npose one\n").unwrap();
+        let out = dir.path().join("out");
+        grow_kitti(&src, "05", 5, &out).unwrap();
+        let to = out.join("sequences/05");
+        for i in 0..5 {
+            assert_eq!(
+                std::fs::read(to.join(format!("velodyne/{i:06}.bin"))).unwrap(),
+                [(i % 2) as u8; 16]
+            );
+            assert_eq!(
+                std::fs::read(to.join(format!("image_2/{i:06}.png"))).unwrap(),
+                [10 + (i % 2) as u8]
+            );
+        }
+        let poses = std::fs::read_to_string(out.join("poses/05.txt")).unwrap();
+        assert_eq!(
+            poses.lines().collect::<Vec<_>>(),
+            [
+                "pose zero",
+                "pose one",
+                "pose zero",
+                "pose one",
+                "pose zero"
+            ]
+        );
+        let times: Vec<f64> = std::fs::read_to_string(to.join("times.txt"))
+            .unwrap()
+            .lines()
+            .map(|l| l.parse().unwrap())
+            .collect();
+        assert_eq!(times, [0.0, 0.1, 0.2, 0.3, 0.4]);
+        assert!(to.join("calib.txt").is_file());
     }
 
     #[test]

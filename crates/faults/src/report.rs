@@ -18,7 +18,11 @@ pub fn markdown(
     command: &str,
     machine: &str,
 ) -> String {
-    let mut s = String::from("# Reliability: kills and bad inputs\n\n");
+    let mut s = String::from(
+        "# Reliability: kills and bad inputs\n\n\
+         Memory against input size (every stage at 1 000, 10 000 and 50 000 frames) is in \
+         [memory.md](memory.md) (`make memory`).\n\n",
+    );
     s += &format!(
         "Made by `{command}` on {machine}. Every stage binary is killed with SIGKILL at \
          seeded random moments of its run (the trainer half of the time at the moment its \

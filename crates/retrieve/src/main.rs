@@ -18,7 +18,10 @@ use std::time::Instant;
     after_help = "Example (2D->3D: camera queries in a LiDAR map):\n  \
 liploc-retrieve --query emb/08.camera.emb.safetensors --database emb/08.lidar.emb.safetensors \\\n      \
 --k 25 --out topk/08.2d3d.topk.safetensors\n\n\
-Database frames without a pose are never returned (they cannot be scored)."
+Database frames without a pose are never returned (they cannot be scored).\n\n\
+Memory: the query and database vectors once (4 bytes a dimension a frame, decoded from the files' \
+pages, which are handed back), and per thread one block of 64 queries x 2048 database frames of \
+scores (512 KiB) with each query's running top K."
 )]
 struct Args {
     /// Query embeddings (liploc.embeddings/1).

@@ -26,6 +26,8 @@ liploc-train --frames f.mcap --out runs/demo --model resnet_micro --camera-input
 liploc-train --resume runs/exp_large           # continue after the last completed epoch\n\n\
 --recipe liploc (default): InfoNCE, L2-normalised, learnable temperature, strong camera augmentation.\n\
 --recipe release: the authors' soft targets, temperature 1, unnormalised, coarse dropout only.\n\
+--recipe unseen: liploc's loss and model for places never trained on: no camera augmentation, weights\n  \
+averaged from epoch E - E/4 on, and with --shared-world a quarter of the pairs across drives of one place.\n\
 Image sizes are WxH on every flag of every liploc stage."
 )]
 pub struct Args {
@@ -161,7 +163,8 @@ pub struct Args {
     /// Sequences whose poses share one world frame, the drives of one town, named as
     /// liploc-preprocess --sequence takes them (10 or 2013_05_28_drive_0010_sync), e.g.
     /// --shared-world 10,20 --shared-world 11,21; repeat per town.
-    #[arg(long, value_name = "SEQ,SEQ,...", requires = "cross_drive")]
+    /// Needs --cross-drive or --recipe unseen.
+    #[arg(long, value_name = "SEQ,SEQ,...")]
     shared_world: Vec<String>,
     /// Initial weights of the camera encoder (timm checkpoint, .safetensors or .pth).
     #[arg(long, value_name = "FILE")]
@@ -198,6 +201,7 @@ pub struct Args {
 enum Recipe {
     Liploc,
     Release,
+    Unseen,
 }
 
 liploc_core::named!(
@@ -205,6 +209,7 @@ liploc_core::named!(
     "recipe",
     Liploc => "liploc": "InfoNCE, L2-normalised embeddings, learnable temperature, strong camera augmentation",
     Release => "release": "the authors' soft targets, temperature 1, unnormalised, coarse dropout only",
+    Unseen => "unseen": "liploc's for places never trained on: no camera augmentation, weights averaged over the last quarter of the epochs, a quarter of the pairs across drives of one place (with --shared-world)",
 );
 
 /// `--pooling`: the kinds of [`Pooling`], whose parameters come from their own flags.
@@ -390,6 +395,15 @@ fn base_config(a: &Args) -> anyhow::Result<TrainConfig> {
                 c.input.camera_augment = CameraAugment::NONE;
                 c
             }
+            Recipe::Unseen => {
+                let mut c = TrainConfig::new(
+                    ModelConfig::new(model_name(a)).ok_or_else(|| usage("unknown model"))?,
+                    InputConfig::liploc(),
+                );
+                (c.input.camera_augment, c.input.coarse_dropout) =
+                    (CameraAugment::NONE, CoarseDropout::NONE);
+                c
+            }
         },
     })
 }
@@ -401,7 +415,39 @@ fn model_name(a: &Args) -> &str {
 fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
     let mut cfg = base_config(a)?;
     apply_flags(&mut cfg, a)?;
+    let unseen = a.recipe == Some(Recipe::Unseen);
+    if !a.shared_world.is_empty() && a.cross_drive.is_none() && !unseen {
+        return Err(usage(
+            "--shared-world is for cross-drive pairs: give --cross-drive P (or --recipe unseen)",
+        ));
+    }
+    if unseen {
+        // What the recipe derives from the epochs and the worlds, unless a flag set it.
+        if a.average_from.is_none() {
+            cfg.average_from = Some((cfg.epochs - cfg.epochs / 4).max(1));
+        }
+        if a.cross_drive.is_none() && !a.shared_world.is_empty() {
+            cfg.cross_drive = Some(cross_drive(UNSEEN_CROSS_DRIVE, &a.shared_world));
+        }
+        cfg.check().map_err(usage)?;
+    }
     Ok(cfg)
+}
+
+/// The unseen recipe's share of cross-drive pairs.
+const UNSEEN_CROSS_DRIVE: f32 = 0.25;
+
+/// Cross-drive pairs: `share` of the pairs, partners within the drives of each world.
+fn cross_drive(share: f32, worlds: &[String]) -> CrossDrive {
+    CrossDrive {
+        share,
+        worlds: worlds
+            .iter()
+            .map(|w| w.split(',').map(|s| s.trim().to_string()).collect())
+            .collect(),
+        radius_m: CrossDrive::DEFAULT_RADIUS_M,
+        max_heading_deg: CrossDrive::DEFAULT_MAX_HEADING_DEG,
+    }
 }
 
 /// The run's own config with the flags applied; refused when anything but --epochs
@@ -415,6 +461,7 @@ fn resume_config(a: &Args, run: &std::path::Path) -> anyhow::Result<(TrainConfig
         (a.config.is_some(), "--config"),
         (a.model.is_some(), "--model"),
         (a.recipe.is_some(), "--recipe"),
+        (!a.shared_world.is_empty(), "--shared-world"),
         (a.init_camera.is_some(), "--init-camera"),
         (a.init_lidar.is_some(), "--init-lidar"),
         (a.init_release.is_some(), "--init-release"),
@@ -505,16 +552,7 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
         cfg.positive_radius_m = a.positive_radius;
     }
     if let Some(share) = a.cross_drive {
-        cfg.cross_drive = Some(CrossDrive {
-            share,
-            worlds: a
-                .shared_world
-                .iter()
-                .map(|w| w.split(',').map(|s| s.trim().to_string()).collect())
-                .collect(),
-            radius_m: CrossDrive::DEFAULT_RADIUS_M,
-            max_heading_deg: CrossDrive::DEFAULT_MAX_HEADING_DEG,
-        });
+        cfg.cross_drive = Some(cross_drive(share, &a.shared_world));
     }
     if let Some(s) = &a.lidar_augment {
         cfg.input.lidar_augment = parse_lidar_augment(s).ok_or_else(|| {
@@ -625,5 +663,57 @@ mod tests {
             shift: 0.0,
         };
         assert_eq!(a.input.camera_augment, want);
+    }
+
+    #[test]
+    fn the_unseen_recipe_derives_averaging_and_cross_drive_pairs() {
+        let cfg = |args: &[&str]| {
+            let argv = ["liploc-train", "--recipe", "unseen"];
+            let epochs = if args.contains(&"--epochs") {
+                &[][..]
+            } else {
+                &["--epochs", "20"][..]
+            };
+            build_config(&Args::try_parse_from(argv.iter().chain(epochs).chain(args)).unwrap())
+        };
+        let liploc = build_config(&Args::try_parse_from(["liploc-train"]).unwrap()).unwrap();
+        let plain = cfg(&[]).unwrap();
+        assert_eq!(plain.input.camera_augment, CameraAugment::NONE);
+        assert_ne!(liploc.input.camera_augment, CameraAugment::NONE);
+        assert_eq!(plain.input.coarse_dropout, CoarseDropout::NONE);
+        // liploc's loss and model otherwise.
+        assert_eq!(plain.model, liploc.model);
+        assert_eq!(
+            plain.average_from,
+            Some(15),
+            "the last quarter of 20 epochs"
+        );
+        assert_eq!(
+            plain.cross_drive, None,
+            "no worlds given: no cross-drive pairs"
+        );
+        assert_eq!(cfg(&["--epochs", "8"]).unwrap().average_from, Some(6));
+        assert_eq!(cfg(&["--epochs", "1"]).unwrap().average_from, Some(1));
+        let worlds = cfg(&["--shared-world", "10,20", "--shared-world", "11, 21"]).unwrap();
+        let cross = worlds.cross_drive.unwrap();
+        assert_eq!(cross.share, 0.25);
+        assert_eq!(cross.worlds, [["10", "20"], ["11", "21"]]);
+        // A flag wins over what the recipe derives.
+        let own = cfg(&[
+            "--average-from",
+            "3",
+            "--cross-drive",
+            "0.5",
+            "--shared-world",
+            "10,20",
+        ])
+        .unwrap();
+        assert_eq!(own.average_from, Some(3));
+        assert_eq!(own.cross_drive.unwrap().share, 0.5);
+        // Worlds without cross-drive pairs mean nothing to another recipe.
+        let a = Args::try_parse_from(["liploc-train", "--shared-world", "10,20"]).unwrap();
+        let e = build_config(&a).unwrap_err();
+        assert_eq!(liploc_cli::exit_code(&e), 2);
+        assert!(e.to_string().contains("--cross-drive"), "{e}");
     }
 }

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 #[command(
     name = "liploc-memory",
     version,
-    about = "Peak memory of liploc-embed, liploc-embed map and liploc-retrieve on frames files of growing size",
+    about = "Peak memory of liploc-embed, liploc-embed map, liploc-retrieve (and liploc-preprocess) on inputs of growing size",
     after_help = "Example:\n  liploc-memory --frames work/demo/frames-1.mcap --checkpoint work/demo/run --sizes 1000,10000,50000"
 )]
 struct Args {
@@ -25,15 +25,36 @@ struct Args {
     /// Frame counts, smallest first (the smallest is also the query set of retrieve).
     #[arg(long, value_delimiter = ',', default_value = "1000,10000,50000")]
     sizes: Vec<usize>,
+    /// A KITTI odometry root whose sequence --kitti-sequence is grown to each size for
+    /// liploc-preprocess (left out: preprocess is not measured).
+    #[arg(long, value_name = "DIR")]
+    kitti_root: Option<PathBuf>,
+    /// The sequence of --kitti-root to grow.
+    #[arg(long, default_value = "00")]
+    kitti_sequence: String,
     /// Scratch folder (grown frames files are removed after use).
     #[arg(long, value_name = "DIR")]
     work: Option<PathBuf>,
 }
 
 fn main() -> Result<()> {
+    // The small process that starts each measured stage (see memory::peak_of).
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if argv.get(1).is_some_and(|a| a == "--measure-child") {
+        return memory::launch(&argv[2..]);
+    }
     let a = Args::parse();
     let work = a.work.clone().unwrap_or_else(memory::default_work);
-    let peaks = memory::measure(&a.bin, &a.frames, &a.checkpoint, &a.sizes, &work)?;
+    let peaks = memory::measure(
+        &a.bin,
+        &a.frames,
+        &a.checkpoint,
+        a.kitti_root
+            .as_deref()
+            .map(|r| (r, a.kitti_sequence.as_str())),
+        &a.sizes,
+        &work,
+    )?;
     print!("{}", memory::markdown(&peaks, &a.sizes));
     Ok(())
 }

@@ -50,8 +50,7 @@ fn make_map(run: &Path, frames: &Path, out: &Path) {
         &device,
     )
     .unwrap();
-    let map = liploc_embed::build_map(&ck, &[frames.to_path_buf()], 8, &device, |_| {}).unwrap();
-    map.write(out).unwrap();
+    liploc_embed::map_to_file(&ck, &[frames.to_path_buf()], 8, &device, |_| {}, out).unwrap();
 }
 
 fn localize(s: &Setup, map: &Path, query: &[&str], out: &Path) -> Output {
