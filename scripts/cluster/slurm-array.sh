@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # liploc on a Slurm cluster: preprocess and embed as job arrays sharded with --shard,
-# training on one GPU node, then retrieve and evaluate. Submit the whole chain with
+# training on one GPU node, then retrieve and evaluate (and, with MAP_FRAMES set, a
+# localisation map built as an array with --shard and merged). Submit the whole chain with
 #   bash scripts/cluster/slurm-array.sh submit
 # Each stage runs the same script with a stage name; only the stage CLIs are called.
 #SBATCH --job-name=liploc
@@ -28,6 +29,11 @@ case "$stage" in
       --signal=B:TERM@120 --requeue --open-mode=append "$0" train)
     emb=$(sbatch --parsable --dependency=afterok:"$train" --array=0-$((SHARDS - 1)) --cpus-per-task=8 --time=01:00:00 "$0" embed)
     sbatch --dependency=afterok:"$emb" --cpus-per-task=8 --time=00:30:00 "$0" evaluate
+    if [ -n "${MAP_FRAMES:-}" ]; then
+      # A localisation map of the mapping drives, built in shards and merged.
+      maps=$(sbatch --parsable --dependency=afterok:"$train" --array=0-$((SHARDS - 1)) --cpus-per-task=8 --time=01:00:00 "$0" map)
+      sbatch --dependency=afterok:"$maps" --cpus-per-task=2 --time=00:30:00 "$0" merge-map
+    fi
     ;;
   preprocess)
     # Shard I of N of every sequence: frame number mod N == I.
@@ -74,6 +80,15 @@ case "$stage" in
         --modality "$m" --out "$WORK/emb/$SEQ.$m.shard$SHARD.safetensors" -q
     done
     ;;
+  map)
+    # MAP_FRAMES: whole-drive frames files of the mapping drives; shard I of N of each.
+    read -r -a map_frames <<< "${MAP_FRAMES:?set MAP_FRAMES to the frames files of the mapping drives}"
+    "$BIN/liploc-embed" map --checkpoint "$WORK/run" --frames "${map_frames[@]}" \
+      --shard "$SHARD/$SHARDS" --threads "${SLURM_CPUS_PER_TASK:-8}" -q --out "$WORK/maps/town.shard$SHARD.map.safetensors"
+    ;;
+  merge-map)
+    "$BIN/liploc-embed" merge --out "$WORK/maps/town.map.safetensors" "$WORK"/maps/town.shard*.map.safetensors
+    ;;
   evaluate)
     for m in camera lidar; do
       "$BIN/liploc-embed" merge --out "$WORK/emb/$SEQ.$m.safetensors" "$WORK"/emb/"$SEQ"."$m".shard*.safetensors
@@ -84,7 +99,7 @@ case "$stage" in
       --database "$WORK/emb/$SEQ.lidar.safetensors" --out "$WORK/reports/$SEQ.2d3d"
     ;;
   *)
-    echo "unknown stage $stage (submit, preprocess, merge-frames, train, embed, evaluate)" >&2
+    echo "unknown stage $stage (submit, preprocess, merge-frames, train, embed, evaluate, map, merge-map)" >&2
     exit 2
     ;;
 esac

@@ -114,6 +114,58 @@ impl Map {
         )
     }
 
+    /// Merge shards of one map (`liploc-embed map --shard I/N` runs over the same drives
+    /// with the same checkpoint): every entry once, in drive order, each drive in frame
+    /// order, as the unsharded map holds them. The provenance is the first shard's.
+    pub fn merge(parts: Vec<(std::path::PathBuf, Map)>) -> Result<Map> {
+        let mut iter = parts.into_iter();
+        let (first_path, mut out) = iter
+            .next()
+            .ok_or_else(|| Error::Usage("nothing to merge".into()))?;
+        for (path, m) in iter {
+            let differs = [
+                ("drives", m.drives != out.drives),
+                ("checkpoint", m.checkpoint_hash != out.checkpoint_hash),
+                ("dimension", m.dim != out.dim),
+                ("model", m.model != out.model),
+                ("normalisation", m.normalized != out.normalized),
+                ("ground axes", m.ground_axes != out.ground_axes),
+            ];
+            if let Some((what, _)) = differs.iter().find(|(_, d)| *d) {
+                return Err(Error::invalid(
+                    &path,
+                    format!(
+                        "cannot merge with {}: another map's {what} (shards of one map come from one checkpoint over the same drives)",
+                        first_path.display()
+                    ),
+                ));
+            }
+            out.vectors.extend_from_slice(&m.vectors);
+            out.frames.extend_from_slice(&m.frames);
+            out.drive_of.extend_from_slice(&m.drive_of);
+            out.poses.extend_from_slice(&m.poses);
+        }
+        let mut order: Vec<usize> = (0..out.len()).collect();
+        order.sort_by_key(|&i| (out.drive_of[i], out.frames[i]));
+        if let Some(w) = order.windows(2).find(|w| {
+            (out.drive_of[w[0]], out.frames[w[0]]) == (out.drive_of[w[1]], out.frames[w[1]])
+        }) {
+            return Err(Error::Usage(format!(
+                "shards overlap: frame {} of drive {} appears twice",
+                out.frames[w[0]], out.drives[out.drive_of[w[0]]].sequence
+            )));
+        }
+        let d = out.dim;
+        out.vectors = order
+            .iter()
+            .flat_map(|&i| out.vectors[i * d..(i + 1) * d].to_vec())
+            .collect();
+        out.frames = order.iter().map(|&i| out.frames[i]).collect();
+        out.drive_of = order.iter().map(|&i| out.drive_of[i]).collect();
+        out.poses = order.iter().map(|&i| out.poses[i]).collect();
+        Ok(out)
+    }
+
     /// A writer of this map's file (`self` gives the header: drives, model, provenance;
     /// its entries are not read) for `rows` entries pushed as they are embedded, so that
     /// memory stays that of one batch however long the drives. The file equals
@@ -415,5 +467,42 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(left.len(), 2, "{left:?}");
+    }
+
+    #[test]
+    fn shards_merge_back_into_the_map_in_drive_and_frame_order() {
+        let m = sample();
+        // Shard 0/2 and 1/2 by frame number: frames 10 (drive 0) and 5 (drive 1) go to
+        // one shard... and 11 (drive 0) to the other. Given in the other order.
+        let pick = |keep: &dyn Fn(i64) -> bool| {
+            let rows: Vec<usize> = (0..m.len()).filter(|&i| keep(m.frames[i])).collect();
+            let mut s = m.clone();
+            s.vectors = rows
+                .iter()
+                .flat_map(|&i| m.vectors[i * 2..i * 2 + 2].to_vec())
+                .collect();
+            s.frames = rows.iter().map(|&i| m.frames[i]).collect();
+            s.drive_of = rows.iter().map(|&i| m.drive_of[i]).collect();
+            s.poses = rows.iter().map(|&i| m.poses[i]).collect();
+            s
+        };
+        let (even, odd) = (pick(&|f| f % 2 == 0), pick(&|f| f % 2 == 1));
+        assert_eq!(
+            (even.frames.clone(), odd.frames.clone()),
+            (vec![10], vec![11, 5])
+        );
+        let merged = Map::merge(vec![("odd".into(), odd.clone()), ("even".into(), even)]).unwrap();
+        assert_eq!(merged, m);
+        // Overlapping shards, or a shard of another map, are refused.
+        let err = Map::merge(vec![("a".into(), odd.clone()), ("b".into(), odd.clone())])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("frame 11 of drive 0 appears twice"), "{err}");
+        let mut other = odd.clone();
+        other.checkpoint_hash = "another".into();
+        let err = Map::merge(vec![("a".into(), odd), ("b.map".into(), other)])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("b.map") && err.contains("checkpoint"), "{err}");
     }
 }

@@ -339,6 +339,15 @@ pub struct MapWritten {
     pub without_pose: usize,
 }
 
+/// How [`map_to_file`] embeds.
+#[derive(Debug, Clone, Copy)]
+pub struct MapOptions {
+    /// Frames per forward pass.
+    pub batch: usize,
+    /// Shard (i, n): only frames with number mod n == i (`Map::merge` joins the shards).
+    pub shard: Option<(u32, u32)>,
+}
+
 /// A LiDAR map (`liploc.map/1`) of the mapping drives `frames_paths`, written to `out` as
 /// it is embedded: their LiDAR embeddings under `ck`, with full poses, in drive order and
 /// frame order. Every drive is checked (preprocessing, world frame) before the first
@@ -346,16 +355,17 @@ pub struct MapWritten {
 pub fn map_to_file<B: Backend>(
     ck: &Checkpoint<B>,
     frames_paths: &[std::path::PathBuf],
-    batch: usize,
+    map_opts: MapOptions,
     device: &B::Device,
     mut progress: impl FnMut(usize),
     out: &Path,
 ) -> Result<MapWritten> {
     use liploc_core::map::{Map, MapDrive};
+    let MapOptions { batch, shard } = map_opts;
     let opts = EmbedOptions {
         modality: Modality::Lidar,
         batch,
-        shard: None,
+        shard,
         allow_mismatch: false,
     };
     let models = Ensemble::one(ck, Path::new(""));
@@ -374,7 +384,7 @@ pub fn map_to_file<B: Backend>(
         provenance: Provenance::new(
             "liploc-embed map",
             env!("CARGO_PKG_VERSION"),
-            serde_json::json!({ "modality": "lidar", "batch": batch }),
+            serde_json::json!({ "modality": "lidar", "batch": batch, "shard": shard }),
         ),
     };
     let mut readers = Vec::new();

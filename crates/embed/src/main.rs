@@ -20,7 +20,8 @@ use std::time::Instant;
     after_help = "Examples:\n  \
 liploc-embed --checkpoint runs/exp_large --frames frames/kitti-08.mcap --modality lidar --out emb/08.lidar.emb.safetensors\n  \
 liploc-embed merge --out emb/08.lidar.emb.safetensors emb/08.lidar.0.safetensors emb/08.lidar.1.safetensors\n  \
-liploc-embed map --checkpoint runs/demo --frames frames/0.mcap frames/2.mcap --out maps/town.map.safetensors",
+liploc-embed map --checkpoint runs/demo --frames frames/0.mcap frames/2.mcap --out maps/town.map.safetensors\n  \
+liploc-embed map --shard 0/4 ... --out maps/town.0.map.safetensors    (then liploc-embed merge --out maps/town.map.safetensors maps/town.*.map.safetensors)",
     args_conflicts_with_subcommands = true,
     subcommand_negates_reqs = true
 )]
@@ -33,7 +34,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Merge embedding shards of one sequence and modality (from --shard I/N runs).
+    /// Merge shards (from --shard I/N runs): embeddings of one sequence and modality, or
+    /// maps of the same drives (liploc-embed map --shard).
     Merge(MergeArgs),
     /// A LiDAR map (liploc.map/1) of mapping drives, with full poses, for liploc-localize.
     Map(MapArgs),
@@ -56,6 +58,10 @@ struct MapArgs {
     /// Frames per forward pass.
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..))]
     batch: u32,
+    /// Shard I of N of every drive (frame number mod N == I); `liploc-embed merge` joins
+    /// the shards' maps into the map.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<Shard>,
     #[command(flatten)]
     threads: ThreadsArg,
     #[command(flatten)]
@@ -221,7 +227,8 @@ fn make_map(a: MapArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let mut total = 0u64;
     for f in &a.frames {
-        total += liploc_core::frames::FramesReader::open(f)?.len() as u64;
+        let reader = liploc_core::frames::FramesReader::open(f)?;
+        total += liploc_embed::frames_to_embed(&reader, a.shard.map(Shard::pair)) as u64;
     }
     let bar = progress_bar(
         Some(total),
@@ -230,10 +237,14 @@ fn make_map(a: MapArgs) -> anyhow::Result<()> {
     );
     let device = Default::default();
     let ck = load_checkpoint::<liploc_model::CpuBackend>(&a.checkpoint, &a.weights, &device)?;
+    let opts = liploc_embed::MapOptions {
+        batch: a.batch as usize,
+        shard: a.shard.map(Shard::pair),
+    };
     let map = liploc_embed::map_to_file(
         &ck,
         &a.frames,
-        a.batch as usize,
+        opts,
         &device,
         |d| bar.set_position(d as u64),
         &a.out,
@@ -255,18 +266,37 @@ fn make_map(a: MapArgs) -> anyhow::Result<()> {
 }
 
 fn merge(a: MergeArgs) -> anyhow::Result<()> {
-    let parts = a
-        .shards
-        .iter()
-        .map(|p| Ok((p.clone(), Embeddings::read(p)?)))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let merged = Embeddings::merge(parts)?;
-    merged.write(&a.out)?;
+    // Shards of a map or of embeddings, told apart by the first shard's format.
+    let first = a.shards.first().expect("clap requires one");
+    let is_map = match liploc_core::map::Map::read(first) {
+        Ok(_) => true,
+        // Not a map (another format, or no safetensors at all): embeddings say why.
+        Err(liploc_core::Error::Format { .. }) => false,
+        Err(e) => return Err(e.into()),
+    };
+    let (count, what) = if is_map {
+        let parts = a
+            .shards
+            .iter()
+            .map(|p| Ok((p.clone(), liploc_core::map::Map::read(p)?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let merged = liploc_core::map::Map::merge(parts)?;
+        merged.write(&a.out)?;
+        (merged.len(), "map entries")
+    } else {
+        let parts = a
+            .shards
+            .iter()
+            .map(|p| Ok((p.clone(), Embeddings::read(p)?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let merged = Embeddings::merge(parts)?;
+        merged.write(&a.out)?;
+        (merged.len(), "embeddings")
+    };
     if !a.quiet.quiet {
         eprintln!(
-            "wrote {}: {} embeddings from {} shards",
+            "wrote {}: {count} {what} from {} shards",
             a.out.display(),
-            merged.len(),
             a.shards.len()
         );
     }

@@ -134,6 +134,80 @@ fn a_map_of_two_drives_keeps_their_poses_and_drives() {
     assert!(!bad.exists());
 }
 
+/// A map built in shards (as a job array does) and merged holds the entries of the map
+/// built at once, and says which shards made it.
+#[test]
+fn a_map_built_in_shards_merges_into_the_whole_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    frames_file(&a, 7, 1, true);
+    frames_file(&b, 5, 2, true);
+    let mut cfg = tiny_config();
+    (cfg.batch_size, cfg.epochs) = (4, 1);
+    let run = dir.path().join("run");
+    untrained_run(&cfg, std::slice::from_ref(&a), &run);
+    let map = |out: &std::path::Path, shard: Option<&str>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_liploc-embed"));
+        c.args(["map", "-q", "--batch", "3", "--checkpoint"])
+            .arg(&run)
+            .arg("--frames")
+            .arg(&a)
+            .arg(&b)
+            .arg("--out")
+            .arg(out);
+        if let Some(s) = shard {
+            c.args(["--shard", s]);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        liploc_core::map::Map::read(out).unwrap()
+    };
+    let whole = map(&dir.path().join("whole.map"), None);
+    let shards: Vec<_> = (0..3)
+        .map(|i| dir.path().join(format!("town.{i}.map")))
+        .collect();
+    for (i, p) in shards.iter().enumerate() {
+        let part = map(p, Some(&format!("{i}/3")));
+        assert!(
+            part.frames.iter().all(|f| f % 3 == i as i64),
+            "{:?}",
+            part.frames
+        );
+    }
+    let merged = dir.path().join("merged.map");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-embed"))
+        .arg("merge")
+        .arg("--out")
+        .arg(&merged)
+        .args(shards.iter().rev())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("12 map entries from 3 shards"));
+    let merged = liploc_core::map::Map::read(&merged).unwrap();
+    assert_eq!(
+        (&merged.frames, &merged.drive_of, &merged.drives),
+        (&whole.frames, &whole.drive_of, &whole.drives)
+    );
+    assert_eq!(merged.poses, whole.poses);
+    // Batches of 3 over other frames: the same vectors to rounding.
+    for (x, y) in merged.vectors.iter().zip(&whole.vectors) {
+        assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+    }
+    // A shard given twice overlaps: refused, nothing written.
+    let again = dir.path().join("again.map");
+    let o = Command::new(env!("CARGO_BIN_EXE_liploc-embed"))
+        .arg("merge")
+        .arg("--out")
+        .arg(&again)
+        .args([&shards[0], &shards[0]])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("appears twice"));
+    assert!(!again.exists());
+}
+
 /// A missing input: one line naming the flag, then the file with its cause, once.
 #[test]
 fn a_missing_input_names_its_flag_and_file_once() {

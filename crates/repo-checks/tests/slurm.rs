@@ -138,6 +138,25 @@ fn submit_chains_the_stages_and_makes_training_preemptible() {
     // Every stage the chain submits is one the script runs.
     let o = c.run("no-such-stage", &[]);
     assert_eq!(o.status.code(), Some(2));
+
+    // With mapping drives, a map array after training and its merge after the array.
+    let o = c.run("submit", &[("MAP_FRAMES", "a.mcap b.mcap")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let calls = c.take_log();
+    assert_eq!(calls.len(), 7, "{calls:#?}");
+    assert!(
+        calls[5].ends_with(&format!("{script} map"))
+            && calls[5].contains("--dependency=afterok:103")
+            && calls[5].contains("--array=0-7"),
+        "{}",
+        calls[5]
+    );
+    assert!(
+        calls[6].ends_with(&format!("{script} merge-map"))
+            && calls[6].contains("--dependency=afterok:106"),
+        "{}",
+        calls[6]
+    );
 }
 
 #[test]
@@ -186,6 +205,33 @@ fn the_array_stages_call_the_stage_programs_with_their_shard() {
         ]
     );
     assert!(calls[0].starts_with("liploc-embed merge"), "{}", calls[0]);
+
+    // The map array: shard I of N of every mapping drive, then the shards merged.
+    let map_env = [env[0], env[1], ("MAP_FRAMES", "f/a.mcap f/b.mcap")];
+    let o = c.run("map", &map_env);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let calls = c.take_log();
+    assert_eq!(calls.len(), 1, "{calls:#?}");
+    for part in [
+        "liploc-embed map --checkpoint".to_string(),
+        "--frames f/a.mcap f/b.mcap --shard 3/8 --threads 4".into(),
+        format!("--out {}/maps/town.shard3.map.safetensors", work.display()),
+    ] {
+        assert!(calls[0].contains(&part), "{part} missing: {}", calls[0]);
+    }
+    let o = c.run("map", &env);
+    assert_ne!(o.status.code(), Some(0), "no mapping drives given");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("MAP_FRAMES"));
+    assert!(c.take_log().is_empty());
+    let o = c.run("merge-map", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        c.take_log(),
+        [format!(
+            "liploc-embed merge --out {0}/maps/town.map.safetensors {0}/maps/town.shard*.map.safetensors",
+            work.display()
+        )]
+    );
 }
 
 /// Waits for `path` to exist (the stub trainer's sign that it runs).

@@ -50,7 +50,18 @@ fn make_map(run: &Path, frames: &Path, out: &Path) {
         &device,
     )
     .unwrap();
-    liploc_embed::map_to_file(&ck, &[frames.to_path_buf()], 8, &device, |_| {}, out).unwrap();
+    liploc_embed::map_to_file(
+        &ck,
+        &[frames.to_path_buf()],
+        liploc_embed::MapOptions {
+            batch: 8,
+            shard: None,
+        },
+        &device,
+        |_| {},
+        out,
+    )
+    .unwrap();
 }
 
 fn localize(s: &Setup, map: &Path, query: &[&str], out: &Path) -> Output {

@@ -86,7 +86,18 @@ fn png_images_of_another_drive_are_placed_in_the_map_within_20_m() {
     )
     .unwrap();
     let map_path = dir.path().join("town.map.safetensors");
-    liploc_embed::map_to_file(&ck, &map_frames, 32, &device, |_| {}, &map_path).unwrap();
+    liploc_embed::map_to_file(
+        &ck,
+        &map_frames,
+        liploc_embed::MapOptions {
+            batch: 32,
+            shard: None,
+        },
+        &device,
+        |_| {},
+        &map_path,
+    )
+    .unwrap();
     let map = liploc_core::map::Map::read(&map_path).unwrap();
 
     // The query drive's camera images exactly as the dataset holds them (PNG files).
