@@ -216,18 +216,22 @@ impl Embeddings {
         {
             return Err(Error::Usage("shards overlap: a frame appears twice".into()));
         }
-        let d = out.dim;
-        out.vectors = order
-            .iter()
-            .flat_map(|&i| out.vectors[i * d..(i + 1) * d].to_vec())
-            .collect();
-        out.frames = order.iter().map(|&i| out.frames[i]).collect();
-        out.positions = order.iter().map(|&i| out.positions[i]).collect();
+        out.vectors = gather_rows(&out.vectors, out.dim, &order);
+        out.frames = gather_rows(&out.frames, 1, &order);
+        out.positions = gather_rows(&out.positions, 1, &order);
         Ok(out)
     }
 }
 
-/// Refuse `dim`-wide `vectors` with a non-finite value, naming the frame of its row.
+/// The `width`-wide rows of `rows` in the order `order` (merged shards put in order).
+pub(crate) fn gather_rows<T: Copy>(rows: &[T], width: usize, order: &[usize]) -> Vec<T> {
+    order
+        .iter()
+        .flat_map(|&i| &rows[i * width..(i + 1) * width])
+        .copied()
+        .collect()
+}
+
 /// An embeddings file being written row block by row block ([`Embeddings::stream_to`]).
 pub struct EmbeddingsStream {
     stream: TensorStream,
@@ -289,6 +293,7 @@ impl EmbeddingsStream {
     }
 }
 
+/// Refuse `dim`-wide `vectors` with a non-finite value, naming the frame of its row.
 pub(crate) fn refuse_non_finite(
     path: &Path,
     vectors: &[f32],

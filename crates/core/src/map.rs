@@ -12,7 +12,7 @@
 //! frames_blake3}`), `checkpoint_hash` (blake3 of the weights that made it), `model`
 //! (the run's model config, JSON), `normalized`, `ground_axes`, `provenance`.
 
-use crate::embeddings::refuse_non_finite;
+use crate::embeddings::{gather_rows, refuse_non_finite};
 use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::pose::Pose;
@@ -155,14 +155,10 @@ impl Map {
                 out.frames[w[0]], out.drives[out.drive_of[w[0]]].sequence
             )));
         }
-        let d = out.dim;
-        out.vectors = order
-            .iter()
-            .flat_map(|&i| out.vectors[i * d..(i + 1) * d].to_vec())
-            .collect();
-        out.frames = order.iter().map(|&i| out.frames[i]).collect();
-        out.drive_of = order.iter().map(|&i| out.drive_of[i]).collect();
-        out.poses = order.iter().map(|&i| out.poses[i]).collect();
+        out.vectors = gather_rows(&out.vectors, out.dim, &order);
+        out.frames = gather_rows(&out.frames, 1, &order);
+        out.drive_of = gather_rows(&out.drive_of, 1, &order);
+        out.poses = gather_rows(&out.poses, 1, &order);
         Ok(out)
     }
 
