@@ -47,7 +47,8 @@ faults:
 	$(CARGO) build --release --workspace --bins
 	rm -rf $(WORK)/faults
 	$(BIN)/liploc-faults --bin $(BIN) --work $(WORK)/faults --kills $(KILLS) \
-	  --machine "$$(nproc) cores, $$(free -g | awk '/Mem:/{print $$2}') GiB, $$(uname -m)" --report docs/results/reliability.md
+	  --machine "$$(nproc) cores, $$(free -g | awk '/Mem:/{print $$2}') GiB, $$(uname -m), $$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs) (family $$(grep -m1 'cpu family' /proc/cpuinfo | cut -d: -f2 | xargs)), commit $$(git rev-parse --short HEAD 2>/dev/null || echo unknown)" \
+	  --report docs/results/reliability.md
 
 # Peak memory of the streaming stages on inputs of 1k, 10k and 50k frames (the demo's
 # frames repeated, and a synthetic KITTI odometry drive of 100 frames repeated for
