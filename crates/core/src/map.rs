@@ -116,8 +116,10 @@ impl Map {
 
     /// Merge shards of one map (`liploc-embed map --shard I/N` runs over the same drives
     /// with the same checkpoint): every entry once, in drive order, each drive in frame
-    /// order, as the unsharded map holds them. The provenance is the first shard's.
+    /// order, as the unsharded map holds them. The provenance is the first shard's, its
+    /// shard replaced by the number of shards merged.
     pub fn merge(parts: Vec<(std::path::PathBuf, Map)>) -> Result<Map> {
+        let shards = parts.len();
         let mut iter = parts.into_iter();
         let (first_path, mut out) = iter
             .next()
@@ -154,6 +156,10 @@ impl Map {
                 "shards overlap: frame {} of drive {} appears twice",
                 out.frames[w[0]], out.drives[out.drive_of[w[0]]].sequence
             )));
+        }
+        if let Some(p) = out.provenance.parameters.as_object_mut() {
+            p.insert("shard".into(), serde_json::Value::Null);
+            p.insert("merged_shards".into(), shards.into());
         }
         out.vectors = gather_rows(&out.vectors, out.dim, &order);
         out.frames = gather_rows(&out.frames, 1, &order);
@@ -487,7 +493,10 @@ mod tests {
             (even.frames.clone(), odd.frames.clone()),
             (vec![10], vec![11, 5])
         );
-        let merged = Map::merge(vec![("odd".into(), odd.clone()), ("even".into(), even)]).unwrap();
+        let mut merged =
+            Map::merge(vec![("odd".into(), odd.clone()), ("even".into(), even)]).unwrap();
+        assert_eq!(merged.provenance.parameters["merged_shards"], 2);
+        merged.provenance = m.provenance.clone();
         assert_eq!(merged, m);
         // Overlapping shards, or a shard of another map, are refused.
         let err = Map::merge(vec![("a".into(), odd.clone()), ("b".into(), odd.clone())])
