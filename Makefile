@@ -19,7 +19,7 @@ PYTHON ?= python3
 BINARIES := $(addprefix $(BIN)/,liploc-synth liploc-preprocess liploc-train liploc-export liploc-embed liploc-retrieve liploc-evaluate liploc-localize liploc-faults)
 SYNTHETIC := $(basename $(notdir $(wildcard data-manifests/synth_*.json)))
 
-.PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults memory
+.PHONY: test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults memory bench-scale
 
 # Cargo knows which sources changed, so every target that needs the binaries asks it
 # (phony: make's own timestamps would miss a source change and run stale binaries).
@@ -43,6 +43,25 @@ clippy:
 
 # Fault injection with the release binaries (the short variant runs in `make test`).
 KILLS ?= 20
+# Search at city scale (PYTHON: a Python with faiss-cpu and numpy, a check-time reference
+# only): for each of SCALE_SIZES, a generated map (docs/results/scale.md says how) and
+# 10 000 queries; liploc's exact search and IVF index beside faiss's IndexFlatIP,
+# IndexHNSWFlat and IndexIVFFlat, in one run; the table goes to $(WORK)/scale/table.md.
+SCALE_SIZES ?= 100000 1000000
+SCALE := $(WORK)/scale
+bench-scale:
+	$(CARGO) build --release -p liploc-search --examples
+	mkdir -p $(SCALE)
+	@echo "# $$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), family $$(grep -m1 'cpu family' /proc/cpuinfo | cut -d: -f2 | xargs), $$(nproc) threads; commit $$(git rev-parse --short HEAD)" > $(SCALE)/results.jsonl
+	for n in $(SCALE_SIZES); do \
+	  target/release/examples/scale_world $$n 10000 1 $(SCALE)/$$n && \
+	  target/release/examples/scale_bench $(SCALE)/$$n >> $(SCALE)/results.jsonl && \
+	  $(PYTHON) scripts/scale/faiss_side.py $(SCALE)/$$n $$(python3 -c "print(round(4 * $$n ** 0.5))") >> $(SCALE)/results.jsonl || exit 1; \
+	  rm -f $(SCALE)/$$n/database.npy; \
+	done
+	(head -1 $(SCALE)/results.jsonl; echo; python3 scripts/scale/table.py $(SCALE)/results.jsonl) > $(SCALE)/table.md
+	cat $(SCALE)/table.md
+
 faults:
 	$(CARGO) build --release --workspace --bins
 	rm -rf $(WORK)/faults

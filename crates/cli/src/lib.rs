@@ -20,6 +20,7 @@ use indicatif::{ProgressDrawTarget, ProgressStyle};
 use liploc_core::names::{parse_named, Named};
 use std::fmt;
 use std::io::IsTerminal;
+use std::path::PathBuf;
 use std::str::FromStr;
 
 /// An image size, always written `WxH` (width first, as image tools write it): `224x224`,
@@ -165,6 +166,48 @@ fn positive_speed(s: &str) -> Result<f32, String> {
     match s.trim().parse::<f32>() {
         Ok(v) if v.is_finite() && v > 0.0 && v <= 16.0 => Ok(v),
         _ => Err(format!("'{s}' is not a speed ratio in (0, 16]")),
+    }
+}
+
+/// `--index`: how liploc-retrieve and liploc-localize search.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Index {
+    Exact,
+    Ivf,
+}
+
+liploc_core::named!(
+    Index,
+    "index",
+    Exact => "exact": "blocked exact matrix product",
+    Ivf => "ivf": "approximate (inverted file of k-means cells), cosine only, for very large maps",
+);
+
+/// The approximate index's flags (liploc-retrieve, liploc-localize).
+#[derive(clap::Args, Debug, Clone)]
+pub struct IvfArgs {
+    /// Cells of the IVF index (0: about 4 sqrt(N)).
+    #[arg(long, default_value_t = 0)]
+    pub nlist: usize,
+    /// Cells scanned per query (with --index ivf): more is slower and closer to exact.
+    #[arg(long, default_value_t = liploc_search::DEFAULT_NPROBE, value_parser = clap::value_parser!(u32).range(1..).map(|v| v as usize))]
+    pub nprobe: usize,
+    /// Store the IVF index's vectors as half floats (half the memory).
+    #[arg(long)]
+    pub half: bool,
+    /// Save the IVF index here, or read it back (memory-mapped) when it indexes this
+    /// database with these parameters.
+    #[arg(long, value_name = "FILE")]
+    pub index_file: Option<PathBuf>,
+}
+
+impl IvfArgs {
+    pub fn params(&self) -> liploc_search::IvfParams {
+        liploc_search::IvfParams {
+            nlist: self.nlist,
+            half: self.half,
+            ..liploc_search::IvfParams::default()
+        }
     }
 }
 
@@ -358,6 +401,11 @@ fn collect_undocumented(cmd: &clap::Command, path: &str, missing: &mut Vec<Strin
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn indexes_are_named_once() {
+        liploc_core::names::assert_names_round_trip::<Index>();
+    }
 
     #[test]
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

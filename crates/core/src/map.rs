@@ -33,7 +33,8 @@ pub struct MapDrive {
     pub frames_blake3: String,
 }
 
-/// A map: entries in drive order, each drive in frame order.
+/// A map: entries in drive order, each drive in frame order. `vectors` is empty when
+/// read by [`Map::read_entries`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Map {
     pub dim: usize,
@@ -202,8 +203,23 @@ impl Map {
     }
 
     pub fn read(path: &Path) -> Result<Self> {
+        Self::read_with(path, true).map(|(map, _)| map)
+    }
+
+    /// The map without its vectors (`vectors` left empty, `dim` set), and the file's
+    /// [`TensorFile::identity`]: for a search through a saved index of the vectors, so
+    /// that a large map opens without decoding them.
+    pub fn read_entries(path: &Path) -> Result<(Self, String)> {
+        Self::read_with(path, false)
+    }
+
+    fn read_with(path: &Path, with_vectors: bool) -> Result<(Self, String)> {
         let f = TensorFile::open(path, MAP_FORMAT)?;
-        let (shape, vectors) = f.f32("embeddings")?;
+        let (shape, vectors) = if with_vectors {
+            f.f32("embeddings")?
+        } else {
+            (f.span("embeddings", Dtype::F32)?.0, Vec::new())
+        };
         let (fshape, frames) = f.i64("frame")?;
         let (dshape, drive) = f.i64("drive")?;
         let (pshape, pose) = f.f64("pose")?;
@@ -217,13 +233,15 @@ impl Map {
         if shape[0] == 0 {
             return Err(Error::invalid(path, "the map is empty"));
         }
-        refuse_non_finite(
-            path,
-            &vectors,
-            shape[1],
-            &frames,
-            "embedding holds NaN or infinity",
-        )?;
+        if with_vectors {
+            refuse_non_finite(
+                path,
+                &vectors,
+                shape[1],
+                &frames,
+                "embedding holds NaN or infinity",
+            )?;
+        }
         let bad = |what: &str, e: &dyn std::fmt::Display| {
             Error::invalid(path, format!("bad {what}: {e}"))
         };
@@ -235,7 +253,7 @@ impl Map {
                 "an entry names a drive the map does not list",
             ));
         }
-        Ok(Map {
+        let map = Map {
             dim: shape[1],
             vectors,
             frames,
@@ -257,7 +275,8 @@ impl Map {
             normalized: f.meta("normalized")? == "true",
             ground_axes: f.ground_axes()?,
             provenance: f.provenance()?,
-        })
+        };
+        Ok((map, f.identity()))
     }
 }
 
@@ -401,6 +420,18 @@ mod tests {
             assert!((x - y).abs() < 1e-12, "{:?} vs {:?}", a.rows, b.rows);
         }
         assert!((b.rows[0] - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-12);
+        // Read without its vectors: the same map but for them, and the file's identity.
+        let (entries, identity) = Map::read_entries(&p).unwrap();
+        assert_eq!(
+            entries,
+            Map {
+                vectors: Vec::new(),
+                ..back
+            }
+        );
+        assert_eq!(entries.dim, m.dim);
+        let f = TensorFile::open(&p, MAP_FORMAT).unwrap();
+        assert_eq!(identity, f.identity());
     }
 
     #[test]

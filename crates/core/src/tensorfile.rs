@@ -15,6 +15,8 @@ pub enum TensorData<'a> {
     F32(&'a [f32]),
     F64(&'a [f64]),
     I64(&'a [i64]),
+    /// IEEE half floats as their bits.
+    F16(&'a [u16]),
 }
 
 impl TensorData<'_> {
@@ -36,6 +38,7 @@ impl TensorData<'_> {
             TensorData::F32(v) => (Dtype::F32, le(v, f32::to_le_bytes)),
             TensorData::F64(v) => (Dtype::F64, le(v, f64::to_le_bytes)),
             TensorData::I64(v) => (Dtype::I64, le(v, i64::to_le_bytes)),
+            TensorData::F16(v) => (Dtype::F16, le(v, u16::to_le_bytes)),
         }
     }
     fn len(&self) -> usize {
@@ -43,6 +46,7 @@ impl TensorData<'_> {
             TensorData::F32(v) => v.len(),
             TensorData::F64(v) => v.len(),
             TensorData::I64(v) => v.len(),
+            TensorData::F16(v) => v.len(),
         }
     }
 }
@@ -284,6 +288,27 @@ impl TensorFile {
         })
     }
 
+    /// What names this file's content without reading all of its data: its length and
+    /// the blake3 of its header (format, shapes, provenance with the input hashes) and of
+    /// a sample of its data (4 KiB at every MiB, and the last 4 KiB). A derived artifact
+    /// (a saved search index) records it to tell whether it still belongs to the file;
+    /// reading it costs a few milliseconds where hashing a large map would take seconds.
+    pub fn identity(&self) -> String {
+        const SAMPLE: usize = 4096;
+        const STRIDE: usize = 1 << 20;
+        let len = u64::from_le_bytes(self.data[..8].try_into().expect("checked at open"));
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(&self.data[..8 + len as usize]);
+        let n = self.data.len();
+        for at in (0..n).step_by(STRIDE).chain([n.saturating_sub(SAMPLE)]) {
+            hasher.update(&self.data[at..(at + SAMPLE).min(n)]);
+        }
+        format!(
+            "{n} bytes, blake3 of header and sampled data {}",
+            hasher.finalize().to_hex()
+        )
+    }
+
     pub fn meta(&self, key: &str) -> Result<&str> {
         self.metadata
             .get(key)
@@ -374,6 +399,48 @@ impl TensorFile {
     pub fn i64(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>)> {
         self.decoded(name, Dtype::I64, i64::from_le_bytes)
     }
+
+    /// Tensor `name`'s shape and where its bytes lie in the file, checked to be `dtype`
+    /// and aligned for it (the header is padded to 8 bytes and the serialiser orders
+    /// tensors by alignment, so liploc's own files always are).
+    pub fn span(&self, name: &str, dtype: Dtype) -> Result<(Vec<usize>, std::ops::Range<usize>)> {
+        let st = SafeTensors::deserialize(&self.data).expect("checked at open");
+        let t = st
+            .tensor(name)
+            .map_err(|_| Error::invalid(&self.path, format!("no tensor '{name}'")))?;
+        if t.dtype() != dtype {
+            return Err(Error::invalid(
+                &self.path,
+                format!("tensor '{name}' is {:?}, expected {dtype:?}", t.dtype()),
+            ));
+        }
+        let start = t.data().as_ptr() as usize - self.data.as_ptr() as usize;
+        if !start.is_multiple_of(byte_size(dtype)) || cfg!(not(target_endian = "little")) {
+            return Err(Error::invalid(
+                &self.path,
+                format!("tensor '{name}' cannot be read in place (misaligned)"),
+            ));
+        }
+        Ok((t.shape().to_vec(), start..start + t.data().len()))
+    }
+
+    /// The file's bytes in `span` as f32 values, read in place: only the pages touched
+    /// become resident.
+    pub fn f32_at(&self, span: &std::ops::Range<usize>) -> &[f32] {
+        // SAFETY: `span` came from `span` (aligned, whole f32 words, little-endian
+        // machine); the mapping is read-only and lives as long as `self`.
+        let (pre, v, post) = unsafe { self.data[span.clone()].align_to::<f32>() };
+        assert!(pre.is_empty() && post.is_empty(), "checked by span");
+        v
+    }
+
+    /// As [`Self::f32_at`], for 16-bit words (half floats as bits).
+    pub fn u16_at(&self, span: &std::ops::Range<usize>) -> &[u16] {
+        // SAFETY: as f32_at.
+        let (pre, v, post) = unsafe { self.data[span.clone()].align_to::<u16>() };
+        assert!(pre.is_empty() && post.is_empty(), "checked by span");
+        v
+    }
 }
 
 #[cfg(test)]
@@ -404,6 +471,40 @@ mod tests {
         assert_eq!(st.tensor("x").unwrap().data().len(), 8);
         let (_, meta) = safetensors::SafeTensors::read_metadata(&a).unwrap();
         assert_eq!(meta.metadata().as_ref().unwrap()["key7"], "v7");
+    }
+
+    #[test]
+    fn the_identity_follows_the_header_and_the_sampled_data() {
+        let dir = tempfile::tempdir().unwrap();
+        let tag = FormatTag::new("t", 1);
+        let write = |name: &str, meta: &str, values: &[f32]| {
+            let p = dir.path().join(name);
+            let m = HashMap::from([("k".to_string(), meta.to_string())]);
+            write_tensor_file(
+                &p,
+                tag,
+                vec![("x", vec![values.len()], TensorData::F32(values))],
+                m,
+            )
+            .unwrap();
+            TensorFile::open(&p, tag).unwrap().identity()
+        };
+        // 600 000 floats (2.4 MB): samples at 0, 1 and 2 MiB and the last 4 KiB.
+        let v: Vec<f32> = (0..600_000).map(|i| i as f32).collect();
+        let base = write("a", "one", &v);
+        assert_eq!(base, write("b", "one", &v), "same bytes, same identity");
+        assert!(base.starts_with(&format!(
+            "{} bytes",
+            std::fs::metadata(dir.path().join("a")).unwrap().len()
+        )));
+        assert_ne!(base, write("c", "two", &v), "header differs");
+        let mut last = v.clone();
+        *last.last_mut().unwrap() = -1.0;
+        assert_ne!(base, write("d", "one", &last), "the last page differs");
+        // A float at byte ~1 MiB + 100 of the data (inside the sample at 1 MiB).
+        let mut mid = v.clone();
+        mid[(1 << 18) + 25] = -1.0;
+        assert_ne!(base, write("e", "one", &mid), "a sampled page differs");
     }
 
     #[test]

@@ -20,7 +20,7 @@ use liploc_core::map::Map;
 use liploc_core::pose::Pose;
 use liploc_core::{Error, Result};
 pub use liploc_search::SearchParams;
-use liploc_search::{ExactIndex, Rows, Similarity};
+use liploc_search::{ExactIndex, IvfIndex, Rows, Similarity};
 use std::path::Path;
 
 /// Refuse a map that was not made by this checkpoint's weights, or whose embeddings do
@@ -71,10 +71,16 @@ pub struct Candidate {
 }
 
 /// A map made ready for many searches: an exact index over its vectors (normalised once
-/// for cosine), returning only entries with a pose, fusing along each mapping drive.
+/// for cosine), or a saved IVF index of them, returning only entries with a pose (exact:
+/// fusing along each mapping drive).
 pub struct MapIndex<'a> {
     pub map: &'a Map,
-    index: ExactIndex,
+    search: Search,
+}
+
+enum Search {
+    Exact(ExactIndex),
+    Ivf { index: IvfIndex, nprobe: usize },
 }
 
 impl<'a> MapIndex<'a> {
@@ -84,10 +90,27 @@ impl<'a> MapIndex<'a> {
             dim: map.dim,
         };
         let allowed = map.poses.iter().map(Option::is_some).collect();
+        let index = ExactIndex::new(rows, similarity, Some(allowed)).with_drives(&map.drive_of);
         MapIndex {
             map,
-            index: ExactIndex::new(rows, similarity, Some(allowed)).with_drives(&map.drive_of),
+            search: Search::Exact(index),
         }
+    }
+
+    /// Search through `index` (built by [`ivf_of_map`] from this map), scanning `nprobe`
+    /// cells a query; single frames only, by cosine.
+    pub fn with_ivf(map: &'a Map, index: IvfIndex, nprobe: usize) -> Result<Self> {
+        if index.dim() != map.dim {
+            return Err(Error::Usage(format!(
+                "the index holds {}-d vectors, the map {}-d",
+                index.dim(),
+                map.dim
+            )));
+        }
+        Ok(MapIndex {
+            map,
+            search: Search::Ivf { index, nprobe },
+        })
     }
 
     /// The top-`k` map entries of each query (queries in order, one drive; fusion
@@ -98,7 +121,13 @@ impl<'a> MapIndex<'a> {
             data: queries,
             dim: self.map.dim,
         };
-        let n = self.index.search(queries, params, None);
+        let n = match &self.search {
+            Search::Exact(index) => index.search(queries, params, None),
+            Search::Ivf { index, nprobe } => {
+                assert_eq!(params.sequence_length, 1, "an IVF index fuses no sequences");
+                index.search(queries, params.k, *nprobe, None)
+            }
+        };
         let k = n.k.max(1);
         n.index
             .chunks(k)
@@ -115,6 +144,16 @@ impl<'a> MapIndex<'a> {
             })
             .collect()
     }
+}
+
+/// An IVF index of a map's entries with a pose (the map read with its vectors).
+pub fn ivf_of_map(map: &Map, params: &liploc_search::IvfParams) -> IvfIndex {
+    let allowed: Vec<bool> = map.poses.iter().map(Option::is_some).collect();
+    let rows = Rows {
+        data: &map.vectors,
+        dim: map.dim,
+    };
+    IvfIndex::build(rows, Some(&allowed), params)
 }
 
 /// The estimated pose of a query: its best candidate's (every candidate has one).

@@ -4,7 +4,9 @@ use anyhow::Context;
 use clap::builder::PossibleValuesParser;
 use clap::Parser;
 use liploc_checkpoint::{load_checkpoint, Checkpoint, BEST_WEIGHTS, WEIGHT_FILES};
-use liploc_cli::{one_of, progress_bar, usage, Device, QuietArg, SequenceArgs, ThreadsArg};
+use liploc_cli::{
+    one_of, progress_bar, usage, Device, Index, IvfArgs, QuietArg, SequenceArgs, ThreadsArg,
+};
 use liploc_core::map::Map;
 use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, InputHash, Provenance};
@@ -12,11 +14,11 @@ use liploc_localize::output::{
     write_outputs, LocalizationRecord, Timing, LOCALIZATION_FORMAT, RECORD_FILE,
 };
 use liploc_localize::{
-    camera_input, check_map, embed_frames, embed_images, image_files, CameraPrep, MapIndex,
-    Queries, SearchParams,
+    camera_input, check_map, embed_frames, embed_images, image_files, ivf_of_map, CameraPrep,
+    MapIndex, Queries, SearchParams,
 };
 use liploc_model::device::{check_cuda, on_backend, BackendTask};
-use liploc_search::Similarity;
+use liploc_search::{IvfIndex, Similarity};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -34,7 +36,10 @@ stretched to the checkpoint's frames camera size by the rule its frames were mad
 (preprocessing.camera_resize; nothing is cropped), then embedded with the checkpoint's own input \
 transforms. The estimate of a query is the pose of its best map entry.\n\n\
 Writes OUT/poses.jsonl (one object per query), OUT/localization.mcap (/camera/image, \
-/localization/pose, /ground_truth/pose, /map/poses for Foxglove) and OUT/localization.json."
+/localization/pose, /ground_truth/pose, /map/poses for Foxglove) and OUT/localization.json.\n\n\
+Large maps: --index ivf searches an approximate index of the map saved beside it (MAP.ivf, or \
+--index-file), built on the first run and memory-mapped on the next, so the map's vectors are \
+never decoded and a million-entry map opens in well under a second (docs/results/scale.md)."
 )]
 struct Args {
     /// Run directory written by liploc-train (the one the map was built with).
@@ -60,6 +65,11 @@ struct Args {
     similarity: Similarity,
     #[command(flatten)]
     sequence: SequenceArgs,
+    /// Search method.
+    #[arg(long, default_value = "exact", value_parser = one_of::<Index>())]
+    index: Index,
+    #[command(flatten)]
+    ivf: IvfArgs,
     /// Which weights of the run: model.safetensors (best) or last.safetensors.
     #[arg(long, default_value = BEST_WEIGHTS, value_parser = PossibleValuesParser::new(WEIGHT_FILES))]
     weights: String,
@@ -113,10 +123,44 @@ impl BackendTask for Localize<'_> {
 fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> anyhow::Result<()> {
     let started = Instant::now();
     // Each input's errors name the flag that gave it (the error itself names the file).
-    let map = Map::read(&a.map).context("--map")?;
+    if a.index == Index::Ivf && a.similarity != Similarity::Cosine {
+        return Err(usage("--index ivf searches by cosine only"));
+    }
+    if a.index == Index::Ivf && a.sequence.sequence_length > 1 {
+        return Err(usage("--sequence-length above 1 needs --index exact"));
+    }
+    let read_started = Instant::now();
+    let (map, identity) = match a.index {
+        Index::Exact => (Map::read(&a.map).context("--map")?, String::new()),
+        // The vectors are searched through the saved index: not decoded.
+        Index::Ivf => Map::read_entries(&a.map).context("--map")?,
+    };
+    let map_read_s = read_started.elapsed().as_secs_f64();
     let ck: Checkpoint<B> =
         load_checkpoint(&a.checkpoint, &a.weights, device).context("--checkpoint")?;
     check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
+    let open_started = Instant::now();
+    let index = match a.index {
+        Index::Exact => MapIndex::new(&map, a.similarity),
+        Index::Ivf => {
+            let path = a.ivf.index_file.clone().unwrap_or_else(|| {
+                let mut name = a.map.clone().into_os_string();
+                name.push(".ivf");
+                PathBuf::from(name)
+            });
+            let params = a.ivf.params();
+            let build = || Ok(ivf_of_map(&Map::read(&a.map)?, &params));
+            let log = |line: &str| {
+                if !a.quiet.quiet {
+                    eprintln!("{line}");
+                }
+            };
+            let ivf = IvfIndex::open_or_build(&path, &identity, &params, build, log)
+                .context("--index-file")?;
+            MapIndex::with_ivf(&map, ivf, a.ivf.nprobe)?
+        }
+    };
+    let open_s = open_started.elapsed().as_secs_f64() + map_read_s;
     let config = a.checkpoint.join("config.json");
     let prep = CameraPrep::from_preprocessing(&ck.config.preprocessing, &config)?;
     let camera = camera_input(&ck.config.preprocessing, &config)?;
@@ -157,7 +201,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         sequence_speeds: a.sequence.sequence_speeds.clone(),
     };
     let search_started = Instant::now();
-    let results = MapIndex::new(&map, a.similarity).search(&queries.vectors, &params);
+    let results = index.search(&queries.vectors, &params);
     let search_s = search_started.elapsed().as_secs_f64();
 
     let mut provenance = Provenance::new(
@@ -171,6 +215,10 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
             "weights": a.weights,
             "batch": batch,
             "camera_prep": prep,
+            "index": a.index.name(),
+            "nlist": a.ivf.nlist,
+            "nprobe": a.ivf.nprobe,
+            "half": a.ivf.half,
         }),
     );
     provenance.inputs.push(InputHash {
@@ -198,6 +246,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         query_count: queries.len(),
         ground_axes: map.ground_axes,
         timing_s: Timing {
+            open: open_s,
             embed: embed_s,
             search: search_s,
         },
@@ -218,11 +267,12 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
             None => String::new(),
         };
         eprintln!(
-            "wrote {}: {} queries in a map of {} entries ({} drives){truth}; embedding {:.2} s, search {:.3} s, {:.1} s in all",
+            "wrote {}: {} queries in a map of {} entries ({} drives){truth}; map opened in {:.2} s, embedding {:.2} s, search {:.3} s, {:.1} s in all",
             a.out.display(),
             queries.len(),
             map.len(),
             map.drives.len(),
+            open_s,
             embed_s,
             search_s,
             started.elapsed().as_secs_f64()

@@ -109,9 +109,13 @@ pub struct LocalizationRecord {
     pub summary: Option<Summary>,
 }
 
-/// Wall time of the two phases (s).
+/// Wall time of the phases (s): the map read and its index made ready, the queries
+/// embedded, the search.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Timing {
+    /// Absent from records written before it was measured.
+    #[serde(default)]
+    pub open: f64,
     pub embed: f64,
     pub search: f64,
 }

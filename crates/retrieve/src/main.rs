@@ -2,11 +2,13 @@
 
 use anyhow::{bail, Context};
 use clap::Parser;
-use liploc_cli::{one_of, usage, QuietArg, SequenceArgs, ThreadsArg};
+use liploc_cli::{one_of, usage, Index, IvfArgs, QuietArg, SequenceArgs, ThreadsArg};
+use liploc_core::embeddings::EMBEDDINGS_FORMAT;
 use liploc_core::embeddings::{Embeddings, TopK};
 use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, Provenance};
-use liploc_search::{ExactIndex, HnswIndex, Rows, SearchParams, Similarity};
+use liploc_core::tensorfile::TensorFile;
+use liploc_search::{ExactIndex, IvfIndex, Rows, SearchParams, Similarity};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -21,7 +23,9 @@ liploc-retrieve --query emb/08.camera.emb.safetensors --database emb/08.lidar.em
 Database frames without a pose are never returned (they cannot be scored).\n\n\
 Memory: the query and database vectors once (4 bytes a dimension a frame, decoded from the files' \
 pages, which are handed back), and per thread one block of 64 queries x 2048 database frames of \
-scores (512 KiB) with each query's running top K."
+scores (512 KiB) with each query's running top K. --index ivf: the database vectors once more, in cell order (2 bytes a dimension with --half), or memory-mapped from --index-file.
+
+Approximate search (--index ivf) cuts the database into --nlist cells by k-means and scans the --nprobe cells nearest each query; more probes: slower, closer to exact (docs/results/scale.md measures the trade on a million entries). With --index-file the index is saved there and read back, not rebuilt, while the database and the parameters are the same."
 )]
 struct Args {
     /// Query embeddings (liploc.embeddings/1).
@@ -42,9 +46,8 @@ struct Args {
     /// Search method.
     #[arg(long, default_value = "exact", value_parser = one_of::<Index>())]
     index: Index,
-    /// HNSW search breadth (with --index hnsw).
-    #[arg(long, default_value_t = 128)]
-    ef: usize,
+    #[command(flatten)]
+    ivf: IvfArgs,
     #[command(flatten)]
     sequence: SequenceArgs,
     /// Skip the database row with the query's own frame number (same-modality search).
@@ -55,19 +58,6 @@ struct Args {
     #[command(flatten)]
     quiet: QuietArg,
 }
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Index {
-    Exact,
-    Hnsw,
-}
-
-liploc_core::named!(
-    Index,
-    "index",
-    Exact => "exact": "blocked exact matrix product",
-    Hnsw => "hnsw": "approximate (HNSW graph), cosine only, for very large maps",
-);
 
 fn run(a: &Args) -> anyhow::Result<String> {
     a.threads.apply()?;
@@ -138,7 +128,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
     let length = a.sequence.sequence_length as usize;
     let speeds = &a.sequence.sequence_speeds;
     if length > 1 {
-        if a.index == Index::Hnsw {
+        if a.index == Index::Ivf {
             return Err(usage("--sequence-length above 1 needs --index exact"));
         }
         for (e, path) in [(&q, &a.query), (&d, &a.database)] {
@@ -162,23 +152,39 @@ fn run(a: &Args) -> anyhow::Result<String> {
                 ExactIndex::from_vectors(std::mem::take(&mut d.vectors), d.dim, sim, Some(allowed));
             index.search(qr, &params, exclude.as_deref())
         }
-        (Index::Hnsw, Similarity::Cosine) => {
+        (Index::Ivf, Similarity::Cosine) => {
             let dr = Rows {
                 data: &d.vectors,
                 dim: d.dim,
             };
-            HnswIndex::new(dr, Some(allowed), a.k, a.ef).search(qr, exclude.as_deref())
+            let params = a.ivf.params();
+            let build = || IvfIndex::build(dr, Some(&allowed), &params);
+            let build_saved = || Ok(build());
+            let index = match &a.ivf.index_file {
+                Some(path) => {
+                    let identity = TensorFile::open(&a.database, EMBEDDINGS_FORMAT)?.identity();
+                    let log = |line: &str| {
+                        if !a.quiet.quiet {
+                            eprintln!("{line}");
+                        }
+                    };
+                    IvfIndex::open_or_build(path, &identity, &params, build_saved, log)
+                        .context("--index-file")?
+                }
+                None => build(),
+            };
+            index.search(qr, a.k, a.ivf.nprobe, exclude.as_deref())
         }
-        (Index::Hnsw, Similarity::Dot) => {
+        (Index::Ivf, Similarity::Dot) => {
             return Err(usage(
-                "--index hnsw searches by cosine only; use --similarity cosine or --index exact",
+                "--index ivf searches by cosine only; use --similarity cosine or --index exact",
             ))
         }
     };
     let mut provenance = Provenance::new(
         "liploc-retrieve",
         env!("CARGO_PKG_VERSION"),
-        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": a.index.name(), "ef": a.ef, "sequence_length": length, "sequence_speeds": speeds}),
+        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": a.index.name(), "nlist": a.ivf.nlist, "nprobe": a.ivf.nprobe, "half": a.ivf.half, "sequence_length": length, "sequence_speeds": speeds}),
     );
     provenance.add_input_file(&a.query)?;
     provenance.add_input_file(&a.database)?;
@@ -191,7 +197,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
         database_hash: hash_file(&a.database)?,
         similarity: a.similarity.name().into(),
         method: match (a.index, length) {
-            (Index::Hnsw, _) => format!("hnsw (ef {})", a.ef),
+            (Index::Ivf, _) => format!("ivf (nprobe {})", a.ivf.nprobe),
             (Index::Exact, 1) => "exact".into(),
             (Index::Exact, l) => format!("exact, sequence of {l}"),
         },
@@ -220,11 +226,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn indexes_are_named_once() {
-        liploc_core::names::assert_names_round_trip::<Index>();
-    }
-
-    #[test]
     fn closed_sets_are_refused_by_the_parser() {
         let base = [
             "liploc-retrieve",
@@ -239,7 +240,7 @@ mod tests {
             let e = Args::try_parse_from(base.iter().chain(&bad)).unwrap_err();
             assert_eq!(e.exit_code(), 2, "{bad:?}");
         }
-        let ok = Args::try_parse_from(base.iter().chain(&["--index", "hnsw"])).unwrap();
-        assert_eq!(ok.index, Index::Hnsw);
+        let ok = Args::try_parse_from(base.iter().chain(&["--index", "ivf"])).unwrap();
+        assert_eq!(ok.index, Index::Ivf);
     }
 }

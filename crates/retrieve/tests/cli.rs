@@ -114,7 +114,7 @@ fn sequence_fusion_through_the_binary() {
         std::fs::read(p("one.topk")).unwrap(),
         std::fs::read(p("plain.topk")).unwrap()
     );
-    let o = run(&["--sequence-length", "4", "--index", "hnsw"], "h.topk");
+    let o = run(&["--sequence-length", "4", "--index", "ivf"], "h.topk");
     assert_eq!(o.status.code(), Some(2));
     assert!(!p("h.topk").exists());
 }
@@ -140,5 +140,87 @@ fn a_missing_input_names_its_flag_and_file_once() {
             "--query: {}: No such file or directory (os error 2)",
             missing.join("q.safetensors").display()
         ),
+    );
+}
+
+/// `--index ivf`: with every cell probed, the exact search's rows; its index saved with
+/// `--index-file` and read back (not rebuilt) by the next run, rebuilt for another
+/// database.
+#[test]
+fn the_ivf_index_is_saved_and_reused() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    // Distinct vectors (the helper's repeat every 17 values): a sine pattern per frame.
+    let write = |path: &Path, n: usize, seed: f32, modality| {
+        let dim = 8;
+        let mut e = Embeddings::read(&{
+            emb(path, n, dim, "ck1", true, modality);
+            path.to_path_buf()
+        })
+        .unwrap();
+        e.vectors = (0..n * dim)
+            .map(|i| ((i as f32) * 0.37 + seed).sin())
+            .collect();
+        e.write(path).unwrap();
+    };
+    write(&p("q"), 20, 0.5, Modality::Camera);
+    write(&p("d"), 200, 1.5, Modality::Lidar);
+    write(&p("d2"), 200, 2.5, Modality::Lidar);
+    let run = |extra: &[&str], db: &str, out: &str| {
+        Command::new(env!("CARGO_BIN_EXE_liploc-retrieve"))
+            .args(["--query", p("q").to_str().unwrap(), "--k", "5"])
+            .arg("--database")
+            .arg(p(db))
+            .arg("--out")
+            .arg(p(out))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    assert!(run(&[], "d", "exact.topk").status.success());
+    let ivf = [
+        "--index",
+        "ivf",
+        "--nlist",
+        "8",
+        "--nprobe",
+        "8",
+        "--index-file",
+    ];
+    let with_file = |file: &str| -> Vec<String> {
+        ivf.iter()
+            .map(|s| s.to_string())
+            .chain([p(file).display().to_string()])
+            .collect()
+    };
+    let args = with_file("d.ivf");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let first = run(&args, "d", "ivf.topk");
+    let log = String::from_utf8_lossy(&first.stderr).to_string();
+    assert!(
+        first.status.success() && log.contains("built an index of 8 cells"),
+        "{log}"
+    );
+    let (exact, approx) = (
+        TopK::read(&p("exact.topk")).unwrap(),
+        TopK::read(&p("ivf.topk")).unwrap(),
+    );
+    assert_eq!(exact.index, approx.index);
+    assert_eq!(approx.method, "ivf (nprobe 8)");
+    let again = run(&args, "d", "ivf2.topk");
+    let log = String::from_utf8_lossy(&again.stderr).to_string();
+    assert!(log.contains("read the saved index"), "{log}");
+    assert_eq!(
+        std::fs::read(p("ivf.topk")).unwrap(),
+        std::fs::read(p("ivf2.topk")).unwrap()
+    );
+    // Another database through the same file: rebuilt, and its own rows.
+    let other = run(&args, "d2", "other.topk");
+    let log = String::from_utf8_lossy(&other.stderr).to_string();
+    assert!(log.contains("rebuilding"), "{log}");
+    assert!(run(&[], "d2", "exact2.topk").status.success());
+    assert_eq!(
+        TopK::read(&p("other.topk")).unwrap().index,
+        TopK::read(&p("exact2.topk")).unwrap().index
     );
 }

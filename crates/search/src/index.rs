@@ -1,10 +1,10 @@
 //! The search as an index, the way faiss and hnswlib shape it: built once from the
 //! database (vectors normalised once for cosine, the rows that may be returned, where each
 //! mapping drive starts), then searched with [`SearchParams`] as often as needed.
-//! liploc-retrieve builds one per run, liploc-localize one per map.
+//! liploc-retrieve builds one per run, liploc-localize one per map. The approximate index
+//! is [`crate::IvfIndex`].
 
 use crate::{l2_normalized, search_sequence, Neighbours, Rows, SequenceRule, Similarity};
-use rayon::prelude::*;
 
 /// How an index is searched: `k` results per query; with `sequence_length` above 1,
 /// sequence fusion over that many query frames at each of `sequence_speeds` (see
@@ -132,80 +132,6 @@ impl ExactIndex {
     }
 }
 
-/// A database vector for the approximate index: L2-normalised, distance 1 - cosine.
-#[derive(Clone)]
-struct Unit(Vec<f32>);
-
-impl instant_distance::Point for Unit {
-    fn distance(&self, other: &Self) -> f32 {
-        1.0 - self.0.iter().zip(&other.0).map(|(a, b)| a * b).sum::<f32>()
-    }
-}
-
-/// Approximate cosine search through an HNSW graph (see [`crate::search_hnsw`]), single
-/// frames only; the graph is built once, for `k` results at breadth `ef`.
-pub struct HnswIndex {
-    dim: usize,
-    k: usize,
-    graph: instant_distance::HnswMap<Unit, usize>,
-}
-
-impl HnswIndex {
-    /// `allowed`: the rows that may be returned (None: all).
-    pub fn new(database: Rows, allowed: Option<Vec<bool>>, k: usize, ef: usize) -> Self {
-        let dim = database.dim;
-        let allowed = rows_allowed(allowed, database.len());
-        let d = l2_normalized(database.data, dim);
-        let rows: Vec<usize> = (0..database.len())
-            .filter(|&r| allowed.as_ref().is_none_or(|a| a[r]))
-            .collect();
-        let points: Vec<Unit> = rows
-            .iter()
-            .map(|&r| Unit(d[r * dim..(r + 1) * dim].to_vec()))
-            .collect();
-        let graph = instant_distance::Builder::default()
-            .seed(42)
-            .ef_construction(ef.max(k + 1) * 2)
-            .ef_search(ef.max(k + 1))
-            .build(points, rows);
-        HnswIndex { dim, k, graph }
-    }
-
-    /// The top `k` rows of each query; `exclude` as [`ExactIndex::search`].
-    pub fn search(&self, queries: Rows, exclude: Option<&[Option<usize>]>) -> Neighbours {
-        assert_eq!(queries.dim, self.dim, "dimensions differ");
-        let k = self.k;
-        let q = l2_normalized(queries.data, self.dim);
-        let per_query: Vec<Vec<(f32, i64)>> = q
-            .par_chunks_exact(self.dim)
-            .enumerate()
-            .map(|(qi, v)| {
-                let mut s = instant_distance::Search::default();
-                let skip = exclude.and_then(|e| e[qi]);
-                let mut found: Vec<(f32, i64)> = self
-                    .graph
-                    .search(&Unit(v.to_vec()), &mut s)
-                    .filter(|item| Some(*item.value) != skip)
-                    .map(|item| (1.0 - item.distance, *item.value as i64))
-                    .collect();
-                found.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-                found.truncate(k);
-                found
-            })
-            .collect();
-        let mut index = Vec::with_capacity(queries.len() * k);
-        let mut score = Vec::with_capacity(queries.len() * k);
-        for found in per_query {
-            for j in 0..k {
-                let (s, r) = found.get(j).copied().unwrap_or((f32::NEG_INFINITY, -1));
-                index.push(r);
-                score.push(s);
-            }
-        }
-        Neighbours { k, index, score }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -241,11 +167,5 @@ mod tests {
             let want = search_sequence(qr, dr, 5, sim, rule, Some(&allowed), None);
             assert_eq!(index.search(qr, &params, None), want, "{sim:?} fused");
         }
-        let hnsw = HnswIndex::new(dr, Some(allowed.clone()), 10, 32);
-        let want = crate::search_hnsw(qr, dr, 10, Some(&allowed), Some(&exclude), 32);
-        assert_eq!(hnsw.search(qr, Some(&exclude)), want);
-        // A masked row never comes back.
-        let got = hnsw.search(qr, None);
-        assert!(got.index.iter().all(|&r| r < 0 || allowed[r as usize]));
     }
 }

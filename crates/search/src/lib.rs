@@ -7,8 +7,11 @@
 use rayon::prelude::*;
 
 mod index;
+mod ivf;
+mod kernel;
 mod sequence;
-pub use index::{ExactIndex, HnswIndex, SearchParams};
+pub use index::{ExactIndex, SearchParams};
+pub use ivf::{IvfIndex, IvfParams, DEFAULT_NPROBE, IVF_FORMAT};
 pub use sequence::{drive_starts, search_sequence, SequenceRule};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -71,6 +74,11 @@ fn better(a: (f32, u32), b: (f32, u32)) -> bool {
     a.0 > b.0 || (a.0 == b.0 && a.1 < b.1)
 }
 
+/// [`better`] as an ordering: best first.
+fn rank_order(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
+    b.0.total_cmp(&a.0).then(a.1.cmp(&b.1))
+}
+
 impl RunningTopK {
     fn new(k: usize) -> Self {
         Self {
@@ -78,6 +86,40 @@ impl RunningTopK {
             items: Vec::with_capacity(k + 1),
         }
     }
+    /// The score a candidate must reach to be kept (ties decided by row in `push`).
+    #[inline]
+    fn bar(&self) -> f32 {
+        if self.items.len() < self.k || self.k == 0 {
+            if self.k == 0 {
+                f32::INFINITY
+            } else {
+                f32::NEG_INFINITY
+            }
+        } else {
+            self.items[self.k - 1].0
+        }
+    }
+    /// Push many candidates at once (those at or above `floor` only): the block's own
+    /// best `k` are selected first, so that rows in rising order (a drive approaching
+    /// the query's place) do not shift the list once each. `buffer` is scratch.
+    fn push_all(
+        &mut self,
+        candidates: impl Iterator<Item = (f32, u32)>,
+        floor: f32,
+        buffer: &mut Vec<(f32, u32)>,
+    ) {
+        let bar = self.bar().max(floor);
+        buffer.clear();
+        buffer.extend(candidates.filter(|c| c.0 >= bar));
+        if buffer.len() > self.k && self.k > 0 {
+            buffer.select_nth_unstable_by(self.k - 1, rank_order);
+            buffer.truncate(self.k);
+        }
+        for &(s, r) in buffer.iter() {
+            self.push(s, r);
+        }
+    }
+
     #[inline]
     fn push(&mut self, score: f32, row: u32) {
         if self.k == 0 {
@@ -207,19 +249,20 @@ pub fn search(
             let qb = QUERY_BLOCK.min(nq - q0);
             let mut tops = vec![RunningTopK::new(k); qb];
             let mut scores = vec![0f32; qb * DB_BLOCK];
+            let mut buffer = Vec::new();
             let end = nd.min((span + 1) * span_len);
             for d0 in (span * span_len..end).step_by(DB_BLOCK) {
                 let db = DB_BLOCK.min(end - d0);
                 block_scores(&q[q0 * dim..], &d[d0 * dim..], dim, qb, db, &mut scores);
                 for (i, top) in tops.iter_mut().enumerate() {
                     let skip = exclude.and_then(|e| e[q0 + i]);
-                    for (j, &s) in scores[i * db..(i + 1) * db].iter().enumerate() {
-                        let row = d0 + j;
-                        if Some(row) == skip || allowed.is_some_and(|a| !a[row]) {
-                            continue;
-                        }
-                        top.push(s, row as u32);
-                    }
+                    let row_scores = scores[i * db..(i + 1) * db].iter().enumerate();
+                    let kept = row_scores
+                        .map(|(j, &s)| (s, (d0 + j) as u32))
+                        .filter(|&(_, r)| {
+                            Some(r as usize) != skip && allowed.is_none_or(|a| a[r as usize])
+                        });
+                    top.push_all(kept, f32::NEG_INFINITY, &mut buffer);
                 }
             }
             tops
@@ -286,22 +329,6 @@ pub fn search_naive(queries: Rows, database: Rows, k: usize, similarity: Similar
         }
     }
     Neighbours { k, index, score }
-}
-
-/// Approximate cosine search through an HNSW graph (instant-distance: pure Rust, no
-/// native build, seedable), for maps far larger than KITTI where exact search is too
-/// slow. `ef` is the search breadth (larger: slower, closer to exact). Masks as
-/// [`search`]; missing candidates are padded with -1 / -inf. One call builds the graph
-/// and searches it: [`HnswIndex`] keeps the graph for many searches.
-pub fn search_hnsw(
-    queries: Rows,
-    database: Rows,
-    k: usize,
-    allowed: Option<&[bool]>,
-    exclude: Option<&[Option<usize>]>,
-    ef: usize,
-) -> Neighbours {
-    HnswIndex::new(database, allowed.map(<[bool]>::to_vec), k, ef).search(queries, exclude)
 }
 
 #[cfg(test)]
@@ -372,55 +399,6 @@ mod tests {
             dot(&[1.0; 13], &(0..13).map(|v| v as f32).collect::<Vec<_>>()),
             78.0
         );
-    }
-
-    #[test]
-    fn hnsw_recall_against_exact_search() {
-        // Clustered data (places seen several times), as embeddings of a map are.
-        let (dim, nd, nq, k) = (32, 4000, 300, 10);
-        let centres = random(400, dim, 7);
-        let noise = random(nd + nq, dim, 8);
-        let make = |i: usize| -> Vec<f32> {
-            let c = &centres[(i % 400) * dim..(i % 400 + 1) * dim];
-            c.iter()
-                .zip(&noise[i * dim..(i + 1) * dim])
-                .map(|(a, b)| a + 0.3 * b)
-                .collect()
-        };
-        let d: Vec<f32> = (0..nd).flat_map(make).collect();
-        let q: Vec<f32> = (nd..nd + nq).flat_map(make).collect();
-        let exact = search(
-            Rows { data: &q, dim },
-            Rows { data: &d, dim },
-            k,
-            Similarity::Cosine,
-            None,
-            None,
-        );
-        let approx = search_hnsw(
-            Rows { data: &q, dim },
-            Rows { data: &d, dim },
-            k,
-            None,
-            None,
-            64,
-        );
-        let mut hits = 0;
-        for i in 0..nq {
-            let truth: std::collections::HashSet<i64> =
-                exact.index[i * k..(i + 1) * k].iter().copied().collect();
-            hits += approx.index[i * k..(i + 1) * k]
-                .iter()
-                .filter(|r| truth.contains(r))
-                .count();
-        }
-        let recall = hits as f64 / (nq * k) as f64;
-        eprintln!("HNSW recall@{k} against exact search: {recall:.3}");
-        assert!(recall > 0.9, "HNSW recall {recall}");
-        // Scores are cosines, best first.
-        for row in approx.score.chunks_exact(k) {
-            assert!(row.windows(2).all(|w| w[0] >= w[1]) && row[0] <= 1.0 + 1e-5);
-        }
     }
 
     #[test]

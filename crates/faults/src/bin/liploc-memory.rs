@@ -10,7 +10,11 @@ use std::path::PathBuf;
     name = "liploc-memory",
     version,
     about = "Peak memory of liploc-embed, liploc-embed map, liploc-retrieve (and liploc-preprocess) on inputs of growing size",
-    after_help = "Example:\n  liploc-memory --frames work/demo/frames-1.mcap --checkpoint work/demo/run --sizes 1000,10000,50000"
+    after_help = "Examples:\n  liploc-memory --frames work/demo/frames-1.mcap --checkpoint work/demo/run --sizes 1000,10000,50000\n  \
+liploc-memory --frames work/demo/frames-1.mcap --checkpoint work/demo/run --large-map 1000000\n\n\
+--large-map N: liploc-localize on a synthetic map of N entries stamped with the run's weights (its \
+frames' camera images as queries): start-up, per-image latency and peak memory, exact and with the \
+saved IVF index (f32 and f16), first run and next."
 )]
 struct Args {
     /// Folder with the stage binaries.
@@ -29,6 +33,9 @@ struct Args {
     /// liploc-preprocess (left out: preprocess is not measured).
     #[arg(long, value_name = "DIR")]
     kitti_root: Option<PathBuf>,
+    /// Measure liploc-localize on a map of this many entries instead (see below).
+    #[arg(long, value_name = "N")]
+    large_map: Option<usize>,
     /// The sequence of --kitti-root to grow.
     #[arg(long, default_value = "00")]
     kitti_sequence: String,
@@ -45,6 +52,11 @@ fn main() -> Result<()> {
     }
     let a = Args::parse();
     let work = a.work.clone().unwrap_or_else(memory::default_work);
+    if let Some(n) = a.large_map {
+        let runs = liploc_faults::large_map::measure(&a.bin, &a.frames, &a.checkpoint, n, &work)?;
+        print!("{}", liploc_faults::large_map::markdown(n, &runs));
+        return Ok(());
+    }
     let peaks = memory::measure(
         &a.bin,
         &a.frames,

@@ -323,3 +323,79 @@ fn a_missing_input_names_its_flag_and_file_once() {
         ),
     );
 }
+
+/// `--index ivf` with every cell probed places each query as the exact search does; its
+/// index is saved beside the map on the first run and read back on the next.
+#[test]
+fn the_ivf_index_places_as_exact_search_and_is_saved_beside_the_map() {
+    let s = setup();
+    let frames = s.frames.to_str().unwrap();
+    let exact = s.root.join("exact");
+    let o = localize(&s, &s.map, &["--frames", frames, "--k", "3"], &exact);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ivf_args = [
+        "--frames", frames, "--k", "3", "--index", "ivf", "--nlist", "4", "--nprobe", "4",
+    ];
+    let saved = s.root.join("map.safetensors.ivf");
+    let approx = s.root.join("approx");
+    let o = localize(&s, &s.map, &ivf_args, &approx);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(saved.exists(), "the index is saved beside the map");
+    let built = std::fs::metadata(&saved).unwrap().modified().unwrap();
+    let frames_of = |dir: &Path| -> Vec<Vec<(u64, f64)>> {
+        std::fs::read_to_string(dir.join("poses.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v["candidates"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|c| (c["frame"].as_u64().unwrap(), c["score"].as_f64().unwrap()))
+                    .collect()
+            })
+            .collect()
+    };
+    let (want, got) = (frames_of(&exact), frames_of(&approx));
+    assert_eq!(want.len(), 20);
+    for (w, g) in want.iter().zip(&got) {
+        assert_eq!(
+            w.iter().map(|c| c.0).collect::<Vec<_>>(),
+            g.iter().map(|c| c.0).collect::<Vec<_>>()
+        );
+        for (a, b) in w.iter().zip(g) {
+            assert!((a.1 - b.1).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(approx.join("localization.json")).unwrap())
+            .unwrap();
+    assert_eq!(record["provenance"]["parameters"]["index"], "ivf");
+    assert!(record["timing_s"]["open"].as_f64().unwrap() > 0.0);
+    // The second run reads it (the file is not rewritten).
+    let again = s.root.join("again");
+    let o = localize(&s, &s.map, &ivf_args, &again);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::metadata(&saved).unwrap().modified().unwrap(),
+        built
+    );
+    assert_eq!(frames_of(&again), got);
+    // Sequences need the exact index.
+    let o = localize(
+        &s,
+        &s.map,
+        &[
+            "--frames",
+            frames,
+            "--index",
+            "ivf",
+            "--sequence-length",
+            "3",
+        ],
+        &s.root.join("seq"),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--index exact"));
+}

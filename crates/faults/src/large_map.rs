@@ -1,0 +1,188 @@
+//! `liploc-memory --large-map N`: liploc-localize on a map of N entries (a city's, where a
+//! KITTI drive is a few thousand): its start-up (the map read and its index made ready),
+//! the per-image embedding and search, the whole process's wall time and peak resident
+//! memory, with the exact search and with the saved IVF index (f32 and f16), the first
+//! run (which builds the index) and the next (which reads it).
+//!
+//! The map's vectors are drives of 1 000 entries, each a random walk on the unit sphere
+//! (each step a small random turn), so that an index sees neighbour structure; the map is
+//! stamped with the run's weights so liploc-localize accepts it. The queries are the
+//! camera images of a frames file, embedded by the run.
+
+use crate::memory::peak_of;
+use anyhow::{Context, Result};
+use liploc_core::map::{Map, MapDrive};
+use liploc_core::pose::Pose;
+use liploc_core::provenance::{hash_file, Provenance};
+use liploc_core::rng::Rng;
+use std::path::Path;
+use std::process::Command;
+
+const DRIVE: usize = 1000;
+
+/// One measured run of liploc-localize.
+pub struct LocalizeRun {
+    pub label: String,
+    pub process_s: f64,
+    pub open_s: f64,
+    pub embed_ms_per_image: f64,
+    pub search_ms_per_image: f64,
+    pub peak_mib: f64,
+}
+
+fn normal(rng: &mut Rng) -> f32 {
+    let (u, v) = (rng.f().max(1e-300), rng.f());
+    ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+}
+
+fn unit(v: &mut [f32]) {
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    v.iter_mut().for_each(|x| *x /= n);
+}
+
+/// A map of `n` entries of `dim` made by the weights `checkpoint_hash`.
+pub fn synthetic_map(n: usize, dim: usize, checkpoint_hash: &str) -> Map {
+    let mut rng = Rng::new(11);
+    let mut vectors = Vec::with_capacity(n * dim);
+    let mut v = vec![0f32; dim];
+    for i in 0..n {
+        if i % DRIVE == 0 {
+            v.iter_mut().for_each(|x| *x = normal(&mut rng));
+        } else {
+            v.iter_mut()
+                .for_each(|x| *x += 0.08 * normal(&mut rng) / (dim as f32).sqrt() * 4.0);
+        }
+        unit(&mut v);
+        vectors.extend_from_slice(&v);
+    }
+    let drives = n.div_ceil(DRIVE);
+    Map {
+        dim,
+        vectors,
+        frames: (0..n).map(|i| (i % DRIVE) as i64).collect(),
+        drive_of: (0..n).map(|i| i / DRIVE).collect(),
+        poses: (0..n)
+            .map(|i| {
+                let (d, f) = ((i / DRIVE) as f64, (i % DRIVE) as f64);
+                Some(Pose::from_translation_quaternion(
+                    [f, 0.0, 20.0 * d],
+                    [0.0, 0.0, 0.0, 1.0],
+                ))
+            })
+            .collect(),
+        drives: (0..drives)
+            .map(|d| MapDrive {
+                dataset: "synthetic".into(),
+                sequence: format!("{d:04}"),
+                frames_blake3: String::new(),
+            })
+            .collect(),
+        checkpoint_hash: checkpoint_hash.into(),
+        model: serde_json::Value::Null,
+        normalized: true,
+        ground_axes: [0, 2],
+        provenance: Provenance::new(
+            "liploc-memory",
+            env!("CARGO_PKG_VERSION"),
+            serde_json::json!({ "large_map": n, "walk": "random turn per entry" }),
+        ),
+    }
+}
+
+/// The measured runs on a map of `n` entries in `work`.
+pub fn measure(
+    bin: &Path,
+    frames: &Path,
+    checkpoint: &Path,
+    n: usize,
+    work: &Path,
+) -> Result<Vec<LocalizeRun>> {
+    std::fs::create_dir_all(work)?;
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(checkpoint.join("config.json"))?)
+            .context("the run's config.json")?;
+    let dim = config["train"]["model"]["projection_dim"]
+        .as_u64()
+        .context("config.json names no train.model.projection_dim")? as usize;
+    let map_path = work.join(format!("large-{n}.map.safetensors"));
+    let weights = hash_file(&checkpoint.join("model.safetensors"))?;
+    synthetic_map(n, dim, &weights).write(&map_path)?;
+    for stale in ["ivf", "f16.ivf"] {
+        let _ = std::fs::remove_file(map_path.with_extension(format!("safetensors.{stale}")));
+    }
+    let half_index = map_path.with_extension("safetensors.f16.ivf");
+    let runs: [(&str, Vec<String>); 5] = [
+        ("exact", vec![]),
+        (
+            "ivf, first run (builds the index)",
+            vec!["--index".into(), "ivf".into()],
+        ),
+        ("ivf, saved index", vec!["--index".into(), "ivf".into()]),
+        (
+            "ivf f16, first run",
+            vec![
+                "--index".into(),
+                "ivf".into(),
+                "--half".into(),
+                "--index-file".into(),
+                half_index.display().to_string(),
+            ],
+        ),
+        (
+            "ivf f16, saved index",
+            vec![
+                "--index".into(),
+                "ivf".into(),
+                "--half".into(),
+                "--index-file".into(),
+                half_index.display().to_string(),
+            ],
+        ),
+    ];
+    let mut out = Vec::new();
+    for (label, extra) in runs {
+        let dest = work.join("localization");
+        let mut c = Command::new(bin.join("liploc-localize"));
+        c.arg("--checkpoint")
+            .arg(checkpoint)
+            .arg("--map")
+            .arg(&map_path)
+            .arg("--frames")
+            .arg(frames)
+            .arg("--out")
+            .arg(&dest)
+            .arg("-q")
+            .args(&extra);
+        let (peak_mib, process_s) =
+            peak_of(c).with_context(|| format!("liploc-localize, {label}"))?;
+        let record: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dest.join("localization.json"))?)?;
+        let t = &record["timing_s"];
+        let queries = record["query_count"].as_f64().unwrap_or(1.0).max(1.0);
+        let get = |k: &str| t[k].as_f64().unwrap_or(f64::NAN);
+        out.push(LocalizeRun {
+            label: label.into(),
+            process_s,
+            open_s: get("open"),
+            embed_ms_per_image: 1e3 * get("embed") / queries,
+            search_ms_per_image: 1e3 * get("search") / queries,
+            peak_mib,
+        });
+    }
+    std::fs::remove_file(&map_path)?;
+    Ok(out)
+}
+
+/// The runs as a markdown table.
+pub fn markdown(n: usize, runs: &[LocalizeRun]) -> String {
+    let mut s = format!(
+        "liploc-localize on a {n}-entry map\n\n| run | process s | start-up s (map read, index ready) | embedding ms/image | search ms/image | peak MiB |\n| --- | ---: | ---: | ---: | ---: | ---: |\n"
+    );
+    for r in runs {
+        s += &format!(
+            "| {} | {:.2} | {:.3} | {:.2} | {:.3} | {:.0} |\n",
+            r.label, r.process_s, r.open_s, r.embed_ms_per_image, r.search_ms_per_image, r.peak_mib
+        );
+    }
+    s
+}

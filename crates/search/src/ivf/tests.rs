@@ -1,0 +1,247 @@
+use super::*;
+use crate::tests::random;
+use crate::{search, Similarity};
+
+/// `n` unit-ish vectors around `clusters` centres (places seen several times).
+fn clustered(n: usize, dim: usize, clusters: usize, spread: f32, seed: u64) -> Vec<f32> {
+    let centres = random(clusters, dim, seed);
+    let noise = random(n, dim, seed + 1);
+    (0..n)
+        .flat_map(|i| {
+            let c = &centres[(i % clusters) * dim..(i % clusters + 1) * dim];
+            c.iter()
+                .zip(&noise[i * dim..(i + 1) * dim])
+                .map(|(a, b)| a + spread * b)
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+fn top1_agreement(a: &Neighbours, b: &Neighbours) -> f64 {
+    let same = a
+        .index
+        .chunks(a.k)
+        .zip(b.index.chunks(b.k))
+        .filter(|(x, y)| x[0] == y[0])
+        .count();
+    same as f64 / (a.index.len() / a.k) as f64
+}
+
+#[test]
+fn probing_every_cell_is_the_exact_search() {
+    let (dim, nq, nd, k) = (24, 130, 3000, 10);
+    let (q, d) = (random(nq, dim, 1), random(nd, dim, 2));
+    let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
+    let allowed: Vec<bool> = (0..nd).map(|r| r % 5 != 1).collect();
+    let exclude: Vec<Option<usize>> = (0..nq).map(|i| Some(i * 7)).collect();
+    let params = IvfParams {
+        nlist: 20,
+        ..IvfParams::default()
+    };
+    let index = IvfIndex::build(dr, Some(&allowed), &params);
+    assert_eq!(
+        (index.nlist(), index.len()),
+        (20, allowed.iter().filter(|&&a| a).count())
+    );
+    let got = index.search(qr, k, 20, Some(&exclude));
+    let want = search(
+        qr,
+        dr,
+        k,
+        Similarity::Cosine,
+        Some(&allowed),
+        Some(&exclude),
+    );
+    assert_eq!(got.index, want.index);
+    for (a, b) in got.score.iter().zip(&want.score) {
+        assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+    }
+}
+
+#[test]
+fn kmeans_finds_well_separated_clusters() {
+    // Eight clusters far apart: eight cells, each holding exactly one cluster.
+    let (dim, n) = (16, 800);
+    let d = clustered(n, dim, 8, 0.02, 5);
+    let index = IvfIndex::build(
+        Rows { data: &d, dim },
+        None,
+        &IvfParams {
+            nlist: 8,
+            ..IvfParams::default()
+        },
+    );
+    for c in 0..8 {
+        let rows = &index.rows[index.offsets[c]..index.offsets[c + 1]];
+        assert_eq!(rows.len(), 100, "cell {c}");
+        assert!(
+            rows.iter().all(|&r| r % 8 == rows[0] % 8),
+            "cell {c} mixes clusters"
+        );
+    }
+}
+
+#[test]
+fn more_probes_agree_more_with_exact_search() {
+    let (dim, nd, nq) = (32, 6000, 400);
+    let d = clustered(nd, dim, 600, 0.35, 7);
+    let q = clustered(nq, dim, 600, 0.35, 9);
+    let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
+    let exact = search(qr, dr, 5, Similarity::Cosine, None, None);
+    let index = IvfIndex::build(dr, None, &IvfParams::default());
+    let agreement: Vec<f64> = [1, 4, 16, 64]
+        .iter()
+        .map(|&p| top1_agreement(&index.search(qr, 5, p, None), &exact))
+        .collect();
+    let shown: Vec<String> = agreement.iter().map(|a| format!("{a:.3}")).collect();
+    eprintln!(
+        "IVF top-1 agreement at nprobe 1, 4, 16, 64: {}",
+        shown.join(", ")
+    );
+    assert!(agreement.windows(2).all(|w| w[1] >= w[0]), "{agreement:?}");
+    assert!(agreement[0] < 0.99 && agreement[3] > 0.97, "{agreement:?}");
+}
+
+#[test]
+fn a_written_index_reads_back_mapped_and_searches_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dim, nd, nq) = (20, 2500, 90);
+    let d = clustered(nd, dim, 100, 0.3, 11);
+    let q = clustered(nq, dim, 100, 0.3, 12);
+    let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
+    let exact = search(qr, dr, 3, Similarity::Cosine, None, None);
+    for half in [false, true] {
+        let index = IvfIndex::build(
+            dr,
+            None,
+            &IvfParams {
+                half,
+                ..IvfParams::default()
+            },
+        );
+        let p = dir.path().join(format!("m{half}.ivf"));
+        let meta = HashMap::from([("map".to_string(), "abc".to_string())]);
+        index.write(&p, meta).unwrap();
+        let back = IvfIndex::open(&p).unwrap();
+        assert_eq!(back.metadata["map"], "abc");
+        assert_eq!(back.is_half(), half);
+        assert_eq!(back.bytes(), index.bytes());
+        let (a, b) = (index.search(qr, 3, 8, None), back.search(qr, 3, 8, None));
+        assert_eq!(a, b, "half {half}");
+        // Every cell probed: the exact rows, and scores within half-float rounding.
+        let all = back.search(qr, 3, back.nlist(), None);
+        let tol = if half { 2e-3 } else { 1e-5 };
+        assert!(top1_agreement(&all, &exact) > 0.98);
+        for (qi, row) in all.index.chunks(3).enumerate() {
+            let r = row[0] as usize;
+            let cos = crate::l2_normalized(&q[qi * dim..(qi + 1) * dim], dim)
+                .iter()
+                .zip(crate::l2_normalized(&d[r * dim..(r + 1) * dim], dim))
+                .map(|(a, b)| a * b)
+                .sum::<f32>();
+            assert!((all.score[qi * 3] - cos).abs() < tol, "half {half}");
+        }
+        // Rewritten from the mapped copy: the same bytes.
+        let again = dir.path().join("again.ivf");
+        back.write(
+            &again,
+            HashMap::from([("map".to_string(), "abc".to_string())]),
+        )
+        .unwrap();
+        assert_eq!(std::fs::read(&again).unwrap(), std::fs::read(&p).unwrap());
+    }
+}
+
+#[test]
+fn a_damaged_index_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dim, nd) = (8, 300);
+    let d = random(nd, dim, 3);
+    let index = IvfIndex::build(Rows { data: &d, dim }, None, &IvfParams::default());
+    let p = dir.path().join("m.ivf");
+    index
+        .write(&p, HashMap::from([("map".to_string(), "abc".to_string())]))
+        .unwrap();
+    // Offsets that do not add up.
+    let mut meta = HashMap::new();
+    meta.insert("database_rows".to_string(), "4".to_string());
+    meta.insert("vector_type".to_string(), "f32".to_string());
+    let bad = dir.path().join("bad.ivf");
+    write_tensor_file(
+        &bad,
+        IVF_FORMAT,
+        vec![
+            ("centroids", vec![1, 2], TensorData::F32(&[1.0, 0.0])),
+            ("offsets", vec![2], TensorData::I64(&[0, 5])),
+            ("rows", vec![2], TensorData::I64(&[0, 1])),
+            (
+                "vectors",
+                vec![2, 2],
+                TensorData::F32(&[1.0, 0.0, 0.0, 1.0]),
+            ),
+        ],
+        meta,
+    )
+    .unwrap();
+    let err = IvfIndex::open(&bad).err().unwrap().to_string();
+    assert!(
+        err.contains("bad.ivf") && err.contains("inconsistent"),
+        "{err}"
+    );
+    std::fs::write(&bad, b"not a tensor file").unwrap();
+    assert!(IvfIndex::open(&bad).is_err());
+}
+
+#[test]
+fn a_saved_index_is_reused_only_for_its_database_and_parameters() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("m.ivf");
+    let (dim, nd) = (8, 400);
+    let d = random(nd, dim, 3);
+    let builds = std::cell::Cell::new(0);
+    let open = |identity: &str, params: &IvfParams| {
+        let log = std::cell::RefCell::new(String::new());
+        let index = IvfIndex::open_or_build(
+            &p,
+            identity,
+            params,
+            || {
+                builds.set(builds.get() + 1);
+                Ok(IvfIndex::build(Rows { data: &d, dim }, None, params))
+            },
+            |line| log.borrow_mut().push_str(line),
+        )
+        .unwrap();
+        (index, log.into_inner())
+    };
+    let params = IvfParams::default();
+    let (first, log) = open("map A", &params);
+    assert!(
+        log.contains("built an index") && log.contains("m.ivf"),
+        "{log}"
+    );
+    let (again, log) = open("map A", &params);
+    assert!(log.contains("read the saved index"), "{log}");
+    assert_eq!(builds.get(), 1);
+    let q = random(20, dim, 9);
+    let qr = Rows { data: &q, dim };
+    assert_eq!(first.search(qr, 3, 4, None), again.search(qr, 3, 4, None));
+    // Another map, or other parameters: rebuilt (and saved over the old one).
+    let (_, log) = open("map B", &params);
+    assert!(log.contains("rebuilding"), "{log}");
+    let half = IvfParams {
+        half: true,
+        ..params
+    };
+    let (h, _) = open("map B", &half);
+    assert!(h.is_half());
+    assert_eq!(builds.get(), 3);
+    assert!(open("map B", &half).1.contains("read the saved index"));
+    // A damaged file is an error naming it, not silently replaced.
+    std::fs::write(&p, b"garbage").unwrap();
+    let err = IvfIndex::open_or_build(&p, "map B", &half, || unreachable!(), |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("m.ivf") && err.contains("delete it"), "{err}");
+}
