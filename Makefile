@@ -46,7 +46,9 @@ KILLS ?= 20
 # Search at city scale (PYTHON: a Python with faiss-cpu and numpy, a check-time reference
 # only): for each of SCALE_SIZES, a generated map (docs/results/scale.md says how) and
 # 10 000 queries; liploc's exact search and IVF index beside faiss's IndexFlatIP,
-# IndexHNSWFlat and IndexIVFFlat, in one run; the table goes to $(WORK)/scale/table.md.
+# IndexHNSWFlat and IndexIVFFlat, in one run; then liploc-localize on a map of the largest
+# size (start-up, latency, memory: the demo's run, as `make memory`); the tables go to
+# $(WORK)/scale/table.md.
 SCALE_SIZES ?= 100000 1000000
 SCALE := $(WORK)/scale
 bench-scale:
@@ -60,6 +62,9 @@ bench-scale:
 	  rm -f $(SCALE)/$$n/database.npy; \
 	done
 	(head -1 $(SCALE)/results.jsonl; echo; python3 scripts/scale/table.py $(SCALE)/results.jsonl) > $(SCALE)/table.md
+	$(CARGO) build --release -p liploc-faults -p liploc-localize --bins
+	(echo; $(BIN)/liploc-memory --bin $(BIN) --frames $(MEMORY_FRAMES) --checkpoint $(MEMORY_RUN) \
+	  --large-map $(lastword $(SCALE_SIZES)) --work $(SCALE)/localize) >> $(SCALE)/table.md
 	cat $(SCALE)/table.md
 
 faults:

@@ -192,6 +192,10 @@ pub struct IvfArgs {
     /// Cells scanned per query (with --index ivf): more is slower and closer to exact.
     #[arg(long, default_value_t = liploc_search::DEFAULT_NPROBE, value_parser = clap::value_parser!(u32).range(1..).map(|v| v as usize))]
     pub nprobe: usize,
+    /// Principal directions the IVF cells are scanned in, the best candidates then ranked
+    /// by the full vectors (0: scan the full vectors).
+    #[arg(long, default_value_t = 64)]
+    pub reduce: usize,
     /// Store the IVF index's vectors as half floats (half the memory).
     #[arg(long)]
     pub half: bool,
@@ -205,6 +209,7 @@ impl IvfArgs {
     pub fn params(&self) -> liploc_search::IvfParams {
         liploc_search::IvfParams {
             nlist: self.nlist,
+            reduce: self.reduce,
             half: self.half,
             ..liploc_search::IvfParams::default()
         }

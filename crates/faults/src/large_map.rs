@@ -111,7 +111,22 @@ pub fn measure(
         let _ = std::fs::remove_file(map_path.with_extension(format!("safetensors.{stale}")));
     }
     let half_index = map_path.with_extension("safetensors.f16.ivf");
-    let runs: [(&str, Vec<String>); 5] = [
+    // One image of the frames file as a PNG: a single query, start-up and all.
+    let first = liploc_core::frames::FramesReader::open(frames)?
+        .iter()
+        .next()
+        .context("the frames file holds no frame")??;
+    let png = work.join("query.png");
+    let cam = &first.camera;
+    image::RgbImage::from_raw(cam.width, cam.height, cam.data.clone())
+        .context("the first camera image")?
+        .save(&png)?;
+    let one = |index: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = index.iter().map(|s| s.to_string()).collect();
+        a.extend(["--images".into(), png.display().to_string()]);
+        a
+    };
+    let runs: [(&str, Vec<String>); 7] = [
         ("exact", vec![]),
         (
             "ivf, first run (builds the index)",
@@ -138,6 +153,8 @@ pub fn measure(
                 half_index.display().to_string(),
             ],
         ),
+        ("exact, one image", one(&[])),
+        ("ivf, saved index, one image", one(&["--index", "ivf"])),
     ];
     let mut out = Vec::new();
     for (label, extra) in runs {
@@ -146,13 +163,11 @@ pub fn measure(
         c.arg("--checkpoint")
             .arg(checkpoint)
             .arg("--map")
-            .arg(&map_path)
-            .arg("--frames")
-            .arg(frames)
-            .arg("--out")
-            .arg(&dest)
-            .arg("-q")
-            .args(&extra);
+            .arg(&map_path);
+        if !extra.iter().any(|a| a == "--images") {
+            c.arg("--frames").arg(frames);
+        }
+        c.arg("--out").arg(&dest).arg("-q").args(&extra);
         let (peak_mib, process_s) =
             peak_of(c).with_context(|| format!("liploc-localize, {label}"))?;
         let record: serde_json::Value =
@@ -176,7 +191,7 @@ pub fn measure(
 /// The runs as a markdown table.
 pub fn markdown(n: usize, runs: &[LocalizeRun]) -> String {
     let mut s = format!(
-        "liploc-localize on a {n}-entry map\n\n| run | process s | start-up s (map read, index ready) | embedding ms/image | search ms/image | peak MiB |\n| --- | ---: | ---: | ---: | ---: | ---: |\n"
+        "liploc-localize on a {n}-entry map (the frames file's images searched together; one image: its whole run)\n\n| run | process s | start-up s (map read, index ready) | embedding ms/image | search ms/image | peak MiB |\n| --- | ---: | ---: | ---: | ---: | ---: |\n"
     );
     for r in runs {
         s += &format!(
@@ -185,4 +200,36 @@ pub fn markdown(n: usize, runs: &[LocalizeRun]) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_synthetic_map_walks_on_the_unit_sphere_in_drives() {
+        let m = synthetic_map(2500, 16, "abc");
+        assert_eq!(
+            (m.len(), m.drives.len(), m.checkpoint_hash.as_str()),
+            (2500, 3, "abc")
+        );
+        for (i, v) in m.vectors.chunks_exact(16).enumerate() {
+            let n: f32 = v.iter().map(|x| x * x).sum();
+            assert!((n - 1.0).abs() < 1e-5, "entry {i}");
+        }
+        let dot = |a: usize, b: usize| -> f32 {
+            m.vectors[a * 16..(a + 1) * 16]
+                .iter()
+                .zip(&m.vectors[b * 16..(b + 1) * 16])
+                .map(|(x, y)| x * y)
+                .sum()
+        };
+        // Neighbours along a drive are alike; the first entries of two drives are not.
+        assert!(dot(10, 11) > 0.9, "{}", dot(10, 11));
+        assert!(dot(0, 1000) < 0.9);
+        assert_eq!(
+            (m.drive_of[999], m.drive_of[1000], m.frames[1001]),
+            (0, 1, 1)
+        );
+    }
 }

@@ -119,7 +119,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let dir = Path::new(
         args.get(1)
-            .expect("usage: scale_bench DIR [--profile-ivf NPROBE]"),
+            .expect("usage: scale_bench DIR [--profile-ivf NPROBE [REDUCE]]"),
     );
     let threads = rayon::current_num_threads();
     let (dshape, db) = read_npy(&dir.join("database.npy"));
@@ -137,7 +137,14 @@ fn main() {
     if let Some(at) = args.iter().position(|a| a == "--profile-ivf") {
         let nprobe: usize = args[at + 1].parse().expect("a probe count");
         let t = Instant::now();
-        let index = IvfIndex::build(dr, None, &IvfParams::default());
+        let reduce = args
+            .get(at + 2)
+            .map_or(64, |r| r.parse().expect("a dimension"));
+        let params = IvfParams {
+            reduce,
+            ..IvfParams::default()
+        };
+        let index = IvfIndex::build(dr, None, &params);
         println!("built in {:.1} s", t.elapsed().as_secs_f64());
         let t = Instant::now();
         for _ in 0..10 {
@@ -163,26 +170,33 @@ fn main() {
         .collect();
     write_npy_i64(&dir.join("exact_top1.npy"), &top1, truth.exact_top1.len());
     report("exact", "", 0.0, db.len() * 4, qps1, qps, &all, &truth);
-    for half in [false, true] {
+    // (reduce, half, probes): the default (64 principal directions), the full vectors,
+    // and the default in half floats.
+    let settings: [(usize, bool, &[usize]); 3] = [
+        (64, false, &[32, 64, 128, 256]),
+        (0, false, &[64, 128, 256]),
+        (64, true, &[64, 128]),
+    ];
+    for (reduce, half, probes) in settings {
         let t = Instant::now();
         let params = IvfParams {
+            reduce,
             half,
             ..IvfParams::default()
         };
         let index = IvfIndex::build(dr, None, &params);
         let build = t.elapsed().as_secs_f64();
-        let probes: &[usize] = if half {
-            &[64, 128]
-        } else {
-            &[16, 32, 64, 128, 256]
-        };
         for &nprobe in probes {
             let run = |qr: Rows| index.search(qr, K, nprobe, None);
             let (qps, n) = rate(threads, &q, dim, run);
             let (qps1, _) = rate(1, &q, dim, run);
-            let kind = if half { "ivf-f16" } else { "ivf" };
+            let kind = match (reduce, half) {
+                (0, _) => "ivf, full vectors".to_string(),
+                (r, false) => format!("ivf, reduce {r}"),
+                (r, true) => format!("ivf, reduce {r}, f16"),
+            };
             let p = format!("nlist {}, nprobe {nprobe}", index.nlist());
-            report(kind, &p, build, index.bytes(), qps1, qps, &n, &truth);
+            report(&kind, &p, build, index.bytes(), qps1, qps, &n, &truth);
         }
     }
 }

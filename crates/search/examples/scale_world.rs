@@ -11,10 +11,12 @@
 //! mostly do not, and with so few features some far places alias, as real ones do),
 //! a_drive is a unit vector per drive (its light and weather), n_frame one per frame
 //! (sensor noise), w_i = i^-0.5 weighs the latent dimensions, and A [256 x 32] of N(0, 1)
-//! entries lifts them into the embedding. That matches what a trained liploc map looks
+//! entries lifts them into the embedding; a random unit vector of 0.12 times the lifted
+//! vector's length is added (so the top 32 principal directions hold about 98.5 % of the
+//! variance, as in a trained map, not all of it). That matches what a trained liploc map looks
 //! like (the demo model's map against its camera queries: top-1 cosine 0.81, gap to the
 //! second 0.015, participation ratio of the covariance 8.8 of 256; this generator at 20k
-//! entries: 0.83, 0.017, 11.5), where uniform noise (participation ratio ~250) would make
+//! entries: 0.75, 0.017, 12.5), where uniform noise (participation ratio ~250) would make
 //! every index look alike. Query drives re-drive database routes from a random frame,
 //! 0 to 2 m off the route on each axis, with their own appearance, so each has a true
 //! place within 20 m.
@@ -28,6 +30,7 @@ const LATENT: usize = 32;
 const LENGTH_SCALE: f64 = 25.0;
 const DRIVE_SCALE: f32 = 0.5;
 const FRAME_SCALE: f32 = 0.5;
+const RESIDUAL: f32 = 0.12;
 
 /// SplitMix64: the generator is a function of the seed alone.
 struct Rng(u64);
@@ -121,6 +124,11 @@ fn embed(positions: &[[f64; 2]], appearance: &[f32], f: &Features, rng: &mut Rng
                 .zip(&z)
                 .map(|(a, b)| a * b)
                 .sum();
+        }
+        // The residual in all 256 dimensions that a real map has beside its dominant few.
+        let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+        for (e, r) in row.iter_mut().zip(rng.unit_vector(DIM)) {
+            *e += RESIDUAL * norm * r;
         }
         let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
         row.iter_mut().for_each(|x| *x /= n);

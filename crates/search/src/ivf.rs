@@ -1,28 +1,34 @@
 //! Approximate cosine search by an inverted file (IVF), the way faiss's `IndexIVFFlat`
 //! shapes it: spherical k-means cuts the database into `nlist` cells; each cell's vectors
 //! lie together, and a query scans only the `nprobe` cells whose centres are nearest.
+//! Cells are scanned in the database's `reduce` principal directions (embeddings hold
+//! nearly all their variance in a few dozen: a trained map 99.6 % in 64 of 256), and the
+//! best few candidates of each query are then ranked again by the full vectors.
 //!
-//! Why this and not a graph: a batch of queries is searched cell by cell, every cell as
-//! one matrix product against the queries that probe it, so the work runs at the speed of
-//! the exact search's kernels instead of one pointer chase per visited node; a single
-//! query (an image placed in a map) scans `nprobe` contiguous runs of memory. With
-//! `nprobe = nlist` it is the exact search. The index is written as `liploc.ivf/1` and
-//! read back memory-mapped, so a large map's index opens at once and costs the pages the
-//! searches touch.
+//! Why this and not a graph: a batch of queries is searched cell by cell, each cell read
+//! once for all the queries that probe it by a kernel that keeps one vector's running sum
+//! in each register lane, so the work runs at the speed of a matrix product instead of
+//! one pointer chase per visited node; a single query (an image placed in a map) scans
+//! `nprobe` contiguous runs of memory. Without the reduction and with `nprobe = nlist` it
+//! is the exact search. The index is written as `liploc.ivf/1` ([`file`]) and read back
+//! memory-mapped, so a large map's index opens at once and costs the pages searches touch.
 
-use crate::{l2_normalized, search, Neighbours, Rows, RunningTopK, Similarity};
-use liploc_core::error::{Error, Result};
+mod file;
+mod train;
+
+use crate::kernel::{LANES, QUERY_TILE};
+use crate::{l2_normalized, rank_order, search, Neighbours, Rows, RunningTopK, Similarity};
 use liploc_core::format::FormatTag;
 use liploc_core::rng::Rng;
-use liploc_core::tensorfile::{write_tensor_file, TensorData, TensorFile};
+use liploc_core::tensorfile::TensorFile;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::ops::Range;
-use std::path::Path;
+use std::sync::Arc;
 
 /// Cells scanned per query unless told: on the scale benchmark's million entries (4 000
 /// cells) the top-1 of 99 % of queries agrees with exact search (docs/results/scale.md).
-pub const DEFAULT_NPROBE: usize = 64;
+pub const DEFAULT_NPROBE: usize = 128;
 
 pub const IVF_FORMAT: FormatTag = FormatTag::new("liploc.ivf", 1);
 
@@ -31,6 +37,9 @@ pub const IVF_FORMAT: FormatTag = FormatTag::new("liploc.ivf", 1);
 pub struct IvfParams {
     /// Cells (0: about 4 sqrt(n), faiss's rule of thumb).
     pub nlist: usize,
+    /// Principal directions the cells are scanned in (0, or not below the dimension: the
+    /// full vectors, no second ranking).
+    pub reduce: usize,
     /// Training points per cell for k-means (a sample; faiss uses 256).
     pub train_per_list: usize,
     pub iterations: usize,
@@ -43,6 +52,7 @@ impl Default for IvfParams {
     fn default() -> Self {
         IvfParams {
             nlist: 0,
+            reduce: 64,
             train_per_list: 64,
             iterations: 10,
             seed: 42,
@@ -52,150 +62,117 @@ impl Default for IvfParams {
 }
 
 impl IvfParams {
+    /// The cells for `n` vectors: as given, else about 4 sqrt(n); never more than `n`.
+    pub fn lists_for(&self, n: usize) -> usize {
+        let auto = (4.0 * (n as f64).sqrt()).round() as usize;
+        (if self.nlist == 0 { auto } else { self.nlist }).clamp(1, n.max(1))
+    }
+
     /// The parameters as a saved index records them.
     pub fn describe(&self) -> String {
+        let nlist = match self.nlist {
+            0 => "auto".to_string(),
+            n => n.to_string(),
+        };
         format!(
-            "nlist {}, {} training points per cell, {} iterations, seed {}, {} vectors",
-            if self.nlist == 0 {
-                "auto".to_string()
-            } else {
-                self.nlist.to_string()
-            },
+            "nlist {nlist}, reduce {}, {} training points per cell, {} iterations, seed {}, {} vectors",
+            self.reduce,
             self.train_per_list,
             self.iterations,
             self.seed,
             if self.half { "f16" } else { "f32" }
         )
     }
-
-    /// The cells for `n` vectors: as given, else about 4 sqrt(n); never more than `n`.
-    pub fn lists_for(&self, n: usize) -> usize {
-        let auto = (4.0 * (n as f64).sqrt()).round() as usize;
-        (if self.nlist == 0 { auto } else { self.nlist }).clamp(1, n.max(1))
-    }
 }
 
-/// The cells' vectors, in cell order: owned, or read in place from an index file.
+/// Candidates a query keeps from the reduced scan for the second ranking.
+fn rerank_size(k: usize) -> usize {
+    k + 8
+}
+
+/// Vectors of the index: owned, or read in place from an index file.
 enum Store {
     F32(Vec<f32>),
     F16(Vec<u16>),
     Mapped {
-        file: TensorFile,
+        file: Arc<TensorFile>,
         span: Range<usize>,
         half: bool,
     },
+}
+
+impl Store {
+    fn new(values: Vec<f32>, half: bool) -> Self {
+        if half {
+            Store::F16(
+                values
+                    .iter()
+                    .map(|&v| half::f16::from_f32(v).to_bits())
+                    .collect(),
+            )
+        } else {
+            Store::F32(values)
+        }
+    }
+
+    fn is_half(&self) -> bool {
+        matches!(self, Store::F16(_) | Store::Mapped { half: true, .. })
+    }
+
+    /// Values `span` as f32: in place, or converted from half floats into `scratch`.
+    fn get<'a>(&'a self, span: Range<usize>, scratch: &'a mut Vec<f32>) -> &'a [f32] {
+        let bits: &[u16] = match self {
+            Store::F32(v) => return &v[span],
+            Store::Mapped {
+                file,
+                span: s,
+                half: false,
+            } => return &file.f32_at(s)[span],
+            Store::F16(v) => &v[span],
+            Store::Mapped {
+                file,
+                span: s,
+                half: true,
+            } => &file.u16_at(s)[span],
+        };
+        scratch.clear();
+        scratch.extend(bits.iter().map(|&b| half::f16::from_bits(b).to_f32()));
+        scratch
+    }
+
+    fn len(&self) -> usize {
+        match self {
+            Store::F32(v) => v.len(),
+            Store::F16(v) => v.len(),
+            Store::Mapped { span, half, .. } => span.len() / if *half { 2 } else { 4 },
+        }
+    }
 }
 
 pub struct IvfIndex {
     dim: usize,
     /// Unit-length cell centres [nlist x dim].
     centroids: Vec<f32>,
+    /// The principal directions scanned in [reduced x dim]; empty: the full vectors.
+    directions: Vec<f32>,
+    /// The centres in the scanned space [nlist x scan_dim].
+    scan_centroids: Vec<f32>,
     /// Cell `c` holds entries `offsets[c]..offsets[c + 1]`.
     offsets: Vec<usize>,
+    /// Cell `c`'s scanned vectors are blocks `block_start[c]..block_start[c + 1]` of
+    /// `blocks`, each [`LANES`] vectors laid out for the scan kernel (see
+    /// [`crate::kernel`]).
+    block_start: Vec<usize>,
     /// The database row of each entry.
     rows: Vec<u32>,
-    store: Store,
+    blocks: Store,
+    /// With a reduction: the full unit vectors of the entries [n x dim], for the second
+    /// ranking.
+    full: Option<Store>,
     /// Rows of the database the index was built from (masked rows included).
     database_len: usize,
     /// The header metadata of the file it was read from (empty when built here).
     pub metadata: HashMap<String, String>,
-}
-
-/// k-means on the unit sphere: centres are normalised means; a cell left empty takes a
-/// random member of the largest cell, so every centre serves.
-fn spherical_kmeans(
-    sample: &[f32],
-    dim: usize,
-    nlist: usize,
-    iterations: usize,
-    rng: &mut Rng,
-) -> Vec<f32> {
-    let n = sample.len() / dim;
-    // Seeded from part of the sample (enough that no group is missing from it).
-    let seeding = n.min((4 * nlist).max(2048));
-    let mut centroids = kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng);
-    for _ in 0..iterations {
-        let assign = nearest_cells(sample, &centroids, dim);
-        let mut sums = vec![0f64; nlist * dim];
-        let mut counts = vec![0usize; nlist];
-        for (r, &c) in assign.iter().enumerate() {
-            counts[c] += 1;
-            for (s, v) in sums[c * dim..(c + 1) * dim]
-                .iter_mut()
-                .zip(&sample[r * dim..])
-            {
-                *s += *v as f64;
-            }
-        }
-        for c in 0..nlist {
-            if counts[c] == 0 {
-                let largest = (0..nlist).max_by_key(|&c| counts[c]).expect("cells");
-                let members: Vec<usize> = (0..n).filter(|&r| assign[r] == largest).collect();
-                let r = members[rng.below(members.len())];
-                centroids[c * dim..(c + 1) * dim].copy_from_slice(&sample[r * dim..(r + 1) * dim]);
-                continue;
-            }
-            for (dst, s) in centroids[c * dim..(c + 1) * dim]
-                .iter_mut()
-                .zip(&sums[c * dim..])
-            {
-                *dst = *s as f32;
-            }
-        }
-        crate::l2_normalize(&mut centroids, dim);
-    }
-    centroids
-}
-
-/// k-means++ seeding on `points` (unit vectors): each next centre drawn with probability
-/// proportional to its squared distance from the nearest centre so far, so that no group of
-/// points starts without a centre of its own (random seeding leaves some to share one,
-/// and Lloyd's iterations rarely part them again).
-fn kmeans_plus_plus(points: &[f32], dim: usize, nlist: usize, rng: &mut Rng) -> Vec<f32> {
-    let n = points.len() / dim;
-    let mut centroids = Vec::with_capacity(nlist * dim);
-    let mut nearest = vec![f32::INFINITY; n];
-    let mut next = rng.below(n);
-    for _ in 0..nlist {
-        let c = &points[next * dim..(next + 1) * dim];
-        centroids.extend_from_slice(c);
-        nearest.par_iter_mut().enumerate().for_each(|(r, best)| {
-            // |a - b|^2 = 2 - 2 a.b for unit vectors.
-            let d2 = (2.0 - 2.0 * crate::dot(c, &points[r * dim..(r + 1) * dim])).max(0.0);
-            *best = best.min(d2);
-        });
-        let total: f64 = nearest.iter().map(|&d| d as f64).sum();
-        if total <= 0.0 {
-            next = rng.below(n);
-            continue;
-        }
-        let mut target = rng.f() * total;
-        next = n - 1;
-        for (r, &d) in nearest.iter().enumerate() {
-            target -= d as f64;
-            if target < 0.0 {
-                next = r;
-                break;
-            }
-        }
-    }
-    centroids
-}
-
-/// The nearest centre of each unit vector.
-fn nearest_cells(vectors: &[f32], centroids: &[f32], dim: usize) -> Vec<usize> {
-    let nn = search(
-        Rows { data: vectors, dim },
-        Rows {
-            data: centroids,
-            dim,
-        },
-        1,
-        Similarity::Dot,
-        None,
-        None,
-    );
-    nn.index.iter().map(|&c| c as usize).collect()
 }
 
 impl IvfIndex {
@@ -207,34 +184,41 @@ impl IvfIndex {
         if let Some(a) = allowed {
             assert_eq!(a.len(), database_len, "one mask entry per database row");
         }
-        let unit = l2_normalized(database.data, dim);
         let kept: Vec<usize> = (0..database_len)
             .filter(|&r| allowed.is_none_or(|a| a[r]))
             .collect();
+        let kept_vectors: Vec<f32> = l2_normalized(
+            &kept
+                .iter()
+                .flat_map(|&r| database.data[r * dim..(r + 1) * dim].iter().copied())
+                .collect::<Vec<_>>(),
+            dim,
+        );
         let nlist = params.lists_for(kept.len());
         let mut rng = Rng::new(params.seed);
-        // A seeded sample of the kept rows trains the centres.
+        // A seeded sample of the entries trains the centres and the directions.
         let want = (nlist * params.train_per_list).min(kept.len());
-        let mut pick = kept.clone();
+        let mut pick: Vec<usize> = (0..kept.len()).collect();
         for i in 0..want {
             let j = i + rng.below(pick.len() - i);
             pick.swap(i, j);
         }
         let sample: Vec<f32> = pick[..want]
             .iter()
-            .flat_map(|&r| unit[r * dim..(r + 1) * dim].iter().copied())
+            .flat_map(|&i| kept_vectors[i * dim..(i + 1) * dim].iter().copied())
             .collect();
         let centroids = if kept.is_empty() {
             vec![0.0; dim]
         } else {
-            spherical_kmeans(&sample, dim, nlist, params.iterations, &mut rng)
+            train::spherical_kmeans(&sample, dim, nlist, params.iterations, &mut rng)
         };
-        let kept_vectors: Vec<f32> = kept
-            .iter()
-            .flat_map(|&r| unit[r * dim..(r + 1) * dim].iter().copied())
-            .collect();
-        drop(unit);
-        let cell = nearest_cells(&kept_vectors, &centroids, dim);
+        let directions = if params.reduce > 0 && params.reduce < dim && !kept.is_empty() {
+            let n = (sample.len() / dim).min(16_384);
+            train::principal_directions(&sample[..n * dim], dim, params.reduce)
+        } else {
+            Vec::new()
+        };
+        let cell = train::nearest_cells(&kept_vectors, &centroids, dim);
         // Counting sort by cell; within a cell rows stay in database order.
         let mut offsets = vec![0usize; nlist + 1];
         for &c in &cell {
@@ -243,32 +227,37 @@ impl IvfIndex {
         for c in 0..nlist {
             offsets[c + 1] += offsets[c];
         }
+        let mut order = vec![0usize; kept.len()];
         let mut next = offsets.clone();
-        let mut rows = vec![0u32; kept.len()];
-        let mut vectors = vec![0f32; kept.len() * dim];
         for (i, &c) in cell.iter().enumerate() {
-            let at = next[c];
+            order[next[c]] = i;
             next[c] += 1;
-            rows[at] = kept[i] as u32;
-            vectors[at * dim..(at + 1) * dim]
-                .copy_from_slice(&kept_vectors[i * dim..(i + 1) * dim]);
         }
-        let store = if params.half {
-            Store::F16(
-                vectors
-                    .iter()
-                    .map(|&v| half::f16::from_f32(v).to_bits())
-                    .collect(),
-            )
+        let rows: Vec<u32> = order.iter().map(|&i| kept[i] as u32).collect();
+        let in_cells: Vec<f32> = order
+            .iter()
+            .flat_map(|&i| kept_vectors[i * dim..(i + 1) * dim].iter().copied())
+            .collect();
+        drop(kept_vectors);
+        let (scanned, full) = if directions.is_empty() {
+            (in_cells, None)
         } else {
-            Store::F32(vectors)
+            let reduced = train::project(&in_cells, dim, &directions);
+            (reduced, Some(Store::new(in_cells, params.half)))
         };
+        let scan_dim = scanned.len() / kept.len().max(1);
+        let block_start = train::blocks_of(&offsets);
+        let blocks = train::to_blocks(&scanned, scan_dim.max(1), &offsets, &block_start);
         IvfIndex {
             dim,
+            scan_centroids: scan_space(&centroids, dim, &directions),
             centroids,
+            directions,
             offsets,
+            block_start,
             rows,
-            store,
+            blocks: Store::new(blocks, params.half),
+            full,
             database_len,
             metadata: HashMap::new(),
         }
@@ -292,36 +281,25 @@ impl IvfIndex {
     }
 
     pub fn is_half(&self) -> bool {
-        matches!(self.store, Store::F16(_) | Store::Mapped { half: true, .. })
+        self.blocks.is_half()
+    }
+
+    /// The dimension cells are scanned in.
+    fn scan_dim(&self) -> usize {
+        if self.directions.is_empty() {
+            self.dim
+        } else {
+            self.directions.len() / self.dim
+        }
     }
 
     /// Bytes the index holds (vectors, centres, rows, offsets), whether in memory or
     /// mapped (a mapped index holds only the pages that searches touched).
     pub fn bytes(&self) -> usize {
         let per = if self.is_half() { 2 } else { 4 };
-        self.rows.len() * (self.dim * per + 4) + self.centroids.len() * 4 + self.offsets.len() * 8
-    }
-
-    /// Cell `c`'s vectors as f32: in place, or converted from half floats into `scratch`.
-    fn cell<'a>(&'a self, c: usize, scratch: &'a mut Vec<f32>) -> &'a [f32] {
-        let span = self.offsets[c] * self.dim..self.offsets[c + 1] * self.dim;
-        let bits: &[u16] = match &self.store {
-            Store::F32(v) => return &v[span],
-            Store::Mapped {
-                file,
-                span: s,
-                half: false,
-            } => return &file.f32_at(s)[span],
-            Store::F16(v) => &v[span],
-            Store::Mapped {
-                file,
-                span: s,
-                half: true,
-            } => &file.u16_at(s)[span],
-        };
-        scratch.clear();
-        scratch.extend(bits.iter().map(|&b| half::f16::from_bits(b).to_f32()));
-        scratch
+        let vectors = (self.blocks.len() + self.full.as_ref().map_or(0, Store::len)) * per;
+        let small = self.centroids.len() + self.scan_centroids.len() + self.directions.len();
+        vectors + self.rows.len() * 4 + small * 4 + self.offsets.len() * 16
     }
 
     /// The top `k` rows of each query by cosine, scanning the `nprobe` nearest cells;
@@ -335,14 +313,52 @@ impl IvfIndex {
         exclude: Option<&[Option<usize>]>,
     ) -> Neighbours {
         assert_eq!(queries.dim, self.dim, "dimensions differ");
-        let dim = self.dim;
-        let nq = queries.len();
-        let q = l2_normalized(queries.data, dim);
+        let q = l2_normalized(queries.data, self.dim);
+        let scanned_q = scan_space(&q, self.dim, &self.directions);
+        let reduced = !self.directions.is_empty();
+        let keep = if reduced { rerank_size(k) } else { k };
+        let tops = self.scan(&scanned_q, keep, nprobe, exclude);
+        let tops = if reduced {
+            self.rerank(&q, tops, k)
+        } else {
+            tops.into_iter()
+                .map(|t| {
+                    t.sorted()
+                        .iter()
+                        .map(|&(s, e)| (s, self.rows[e as usize]))
+                        .collect()
+                })
+                .collect()
+        };
+        // Best first, ties to the lower database row (as the exact search).
+        let mut merged = Vec::with_capacity(tops.len());
+        for mut found in tops {
+            found.sort_by(rank_order);
+            let mut top = RunningTopK::new(k);
+            for (s, r) in found {
+                top.push(s, r);
+            }
+            merged.push(top);
+        }
+        crate::collect_neighbours(merged, k)
+    }
+
+    /// The best `keep` entries (scores in the scanned space, entry indices) of each query
+    /// `q` [nq x scan_dim].
+    fn scan(
+        &self,
+        q: &[f32],
+        keep: usize,
+        nprobe: usize,
+        exclude: Option<&[Option<usize>]>,
+    ) -> Vec<RunningTopK> {
+        let dim = self.scan_dim();
+        let nq = q.len() / dim;
         let nprobe = nprobe.clamp(1, self.nlist());
         let coarse = search(
-            Rows { data: &q, dim },
+            Rows { data: q, dim },
             Rows {
-                data: &self.centroids,
+                data: &self.scan_centroids,
                 dim,
             },
             nprobe,
@@ -357,7 +373,19 @@ impl IvfIndex {
                 probing[c as usize].push(qi as u32);
             }
         }
-        // A floor for each query's k-th score, from its nearest cell alone: whatever
+        let skip_of = |qi: usize| exclude.and_then(|e| e[qi]);
+        // Cell `c`'s blocks in the store.
+        let per_block = LANES * dim;
+        let cell_span =
+            |c: usize| self.block_start[c] * per_block..self.block_start[c + 1] * per_block;
+        // The scores of some queries against a cell's padded entries, `width` a query.
+        let cell_scores = |blocks: &[f32], queries: &[&[f32]], out: &mut Vec<f32>| {
+            let width = blocks.len() / dim;
+            out.resize(width * QUERY_TILE, 0.0);
+            crate::kernel::scores(queries, blocks, dim, out);
+            width
+        };
+        // A floor for each query's keep-th score, from its nearest cell alone: whatever
         // scores below it cannot be among the query's best, however the cells are split
         // between workers (so every worker's lists start with a high bar, not empty).
         let floor: Vec<f32> = (0..nq)
@@ -368,57 +396,52 @@ impl IvfIndex {
                     return f32::NEG_INFINITY;
                 }
                 let (base, end) = (self.offsets[c as usize], self.offsets[c as usize + 1]);
-                if end - base < k.max(1) {
+                if end - base < keep.max(1) {
                     return f32::NEG_INFINITY;
                 }
-                let mut scratch = Vec::new();
-                let vectors = self.cell(c as usize, &mut scratch);
-                let mut scores = vec![0f32; end - base];
-                crate::kernel::scores(&[&q[qi * dim..(qi + 1) * dim]], vectors, dim, &mut scores);
-                let skip = exclude.and_then(|e| e[qi]);
-                let mut s: Vec<f32> = scores
+                let (mut scratch, mut scores) = (Vec::new(), Vec::new());
+                let blocks = self.blocks.get(cell_span(c as usize), &mut scratch);
+                cell_scores(blocks, &[&q[qi * dim..(qi + 1) * dim]], &mut scores);
+                let skip = skip_of(qi);
+                let mut s: Vec<f32> = scores[..end - base]
                     .iter()
                     .zip(&self.rows[base..end])
                     .filter(|(_, &r)| Some(r as usize) != skip)
                     .map(|(&s, _)| s)
                     .collect();
-                if s.len() < k.max(1) {
+                if s.len() < keep.max(1) {
                     return f32::NEG_INFINITY;
                 }
-                let kth = s.len() - k.max(1);
+                let kth = s.len() - keep.max(1);
                 *s.select_nth_unstable_by(kth, f32::total_cmp).1
             })
             .collect();
-        // Cell by cell, each cell's vectors read once for all the queries that probe it;
-        // each worker keeps one running top-K per query across the cells it scans (the
-        // bar rises early, so few candidates are inserted), and the workers' lists are
-        // merged at the end (the order of candidates is total, so the merge is exact).
-        let scan = |mut tops: Vec<RunningTopK>, (c, qs): (usize, &Vec<u32>)| {
+        // Cell by cell, each cell read once for all the queries that probe it; each
+        // worker keeps one running list per query across the cells it scans (the bar
+        // rises early, so few candidates are inserted), merged at the end (the order of
+        // candidates is total, so the merge is exact).
+        let scan_cell = |mut tops: Vec<RunningTopK>, (c, qs): (usize, &Vec<u32>)| {
             let (base, end) = (self.offsets[c], self.offsets[c + 1]);
             if qs.is_empty() || end == base {
                 return tops;
             }
-            let (mut scratch, mut candidates) = (Vec::new(), Vec::new());
-            let vectors = self.cell(c, &mut scratch);
-            let rows = &self.rows[base..end];
-            let query_rows: Vec<&[f32]> = qs
-                .iter()
-                .map(|&qi| &q[qi as usize * dim..(qi as usize + 1) * dim])
-                .collect();
-            let mut scores = vec![0f32; rows.len() * crate::kernel::QUERY_TILE];
-            for (chunk, ids) in query_rows
-                .chunks(crate::kernel::QUERY_TILE)
-                .zip(qs.chunks(crate::kernel::QUERY_TILE))
-            {
-                crate::kernel::scores(chunk, vectors, dim, &mut scores);
+            let (mut scratch, mut scores) = (Vec::new(), Vec::new());
+            // Read (from half floats: converted) once for all the cell's queries.
+            let blocks = self.blocks.get(cell_span(c), &mut scratch);
+            for ids in qs.chunks(QUERY_TILE) {
+                let tile: Vec<&[f32]> = ids
+                    .iter()
+                    .map(|&qi| &q[qi as usize * dim..(qi as usize + 1) * dim])
+                    .collect();
+                let width = cell_scores(blocks, &tile, &mut scores);
                 for (i, &qi) in ids.iter().enumerate() {
-                    let skip = exclude.and_then(|e| e[qi as usize]);
-                    let cell_scores = scores[i * rows.len()..(i + 1) * rows.len()].iter();
-                    let kept = cell_scores
-                        .zip(rows)
-                        .map(|(&s, &r)| (s, r))
-                        .filter(|&(_, r)| Some(r as usize) != skip);
-                    tops[qi as usize].push_all(kept, floor[qi as usize], &mut candidates);
+                    let skip = skip_of(qi as usize);
+                    tops[qi as usize].push_scores(
+                        &scores[i * width..i * width + (end - base)],
+                        base as u32,
+                        floor[qi as usize],
+                        |e| Some(self.rows[e as usize] as usize) != skip,
+                    );
                 }
             }
             tops
@@ -429,18 +452,18 @@ impl IvfIndex {
             .nlist()
             .div_ceil(4 * rayon::current_num_threads())
             .max(1);
-        let merged = probing
+        probing
             .par_chunks(run)
             .enumerate()
             .map(|(r, cells)| {
-                let tops = vec![RunningTopK::new(k); nq];
+                let tops = vec![RunningTopK::new(keep); nq];
                 cells
                     .iter()
                     .enumerate()
-                    .fold(tops, |tops, (i, qs)| scan(tops, (r * run + i, qs)))
+                    .fold(tops, |tops, (i, qs)| scan_cell(tops, (r * run + i, qs)))
             })
             .reduce(
-                || vec![RunningTopK::new(k); nq],
+                || vec![RunningTopK::new(keep); nq],
                 |mut a, b| {
                     for (top, other) in a.iter_mut().zip(b) {
                         for (s, r) in other.items {
@@ -449,161 +472,45 @@ impl IvfIndex {
                     }
                     a
                 },
-            );
-        crate::collect_neighbours(merged, k)
+            )
     }
 
-    /// Write as `liploc.ivf/1`; `metadata` names what it indexes (see [`Self::open`]).
-    pub fn write(&self, path: &Path, mut metadata: HashMap<String, String>) -> Result<()> {
-        let offsets: Vec<i64> = self.offsets.iter().map(|&o| o as i64).collect();
-        let rows: Vec<i64> = self.rows.iter().map(|&r| r as i64).collect();
-        let (n, dim) = (self.rows.len(), self.dim);
-        let mut scratch = Vec::new();
-        let vectors: Vec<f32>;
-        let bits: Vec<u16>;
-        let data = match &self.store {
-            Store::F32(v) => TensorData::F32(v),
-            Store::F16(v) => TensorData::F16(v),
-            Store::Mapped { .. } => {
-                // Rewritten from a mapped index: gathered through the cells.
-                if self.is_half() {
-                    bits = (0..self.nlist())
-                        .flat_map(|c| {
-                            self.cell(c, &mut scratch)
-                                .iter()
-                                .map(|&v| half::f16::from_f32(v).to_bits())
-                                .collect::<Vec<_>>()
-                        })
-                        .collect();
-                    TensorData::F16(&bits)
-                } else {
-                    vectors = (0..self.nlist())
-                        .flat_map(|c| self.cell(c, &mut scratch).to_vec())
-                        .collect();
-                    TensorData::F32(&vectors)
-                }
-            }
-        };
-        metadata.insert("database_rows".into(), self.database_len.to_string());
-        metadata.insert(
-            "vector_type".into(),
-            if self.is_half() { "f16" } else { "f32" }.into(),
-        );
-        write_tensor_file(
-            path,
-            IVF_FORMAT,
-            vec![
-                (
-                    "centroids",
-                    vec![self.nlist(), dim],
-                    TensorData::F32(&self.centroids),
-                ),
-                ("offsets", vec![self.nlist() + 1], TensorData::I64(&offsets)),
-                ("rows", vec![n], TensorData::I64(&rows)),
-                ("vectors", vec![n, dim], data),
-            ],
-            metadata,
-        )
+    /// Each query's candidates scored again by the full vectors: its best `k` (score,
+    /// database row).
+    fn rerank(&self, q: &[f32], tops: Vec<RunningTopK>, k: usize) -> Vec<Vec<(f32, u32)>> {
+        let full = self
+            .full
+            .as_ref()
+            .expect("a reduced index keeps its full vectors");
+        let dim = self.dim;
+        tops.into_par_iter()
+            .enumerate()
+            .map(|(qi, top)| {
+                let query = &q[qi * dim..(qi + 1) * dim];
+                let mut scratch = Vec::new();
+                let mut found: Vec<(f32, u32)> = top
+                    .items
+                    .iter()
+                    .map(|&(_, e)| {
+                        let e = e as usize;
+                        let v = full.get(e * dim..(e + 1) * dim, &mut scratch);
+                        (crate::dot(query, v), self.rows[e])
+                    })
+                    .collect();
+                found.sort_by(rank_order);
+                found.truncate(k);
+                found
+            })
+            .collect()
     }
+}
 
-    /// Read a `liploc.ivf/1` file, its vectors memory-mapped (only the pages searches
-    /// touch become resident); the shapes and offsets are checked.
-    pub fn open(path: &Path) -> Result<Self> {
-        let file = TensorFile::open(path, IVF_FORMAT)?;
-        let (cshape, centroids) = file.f32("centroids")?;
-        let (oshape, offsets) = file.i64("offsets")?;
-        let (rshape, rows) = file.i64("rows")?;
-        let half = file.meta("vector_type")? == "f16";
-        let dtype = if half {
-            safetensors::Dtype::F16
-        } else {
-            safetensors::Dtype::F32
-        };
-        let (vshape, span) = file.span("vectors", dtype)?;
-        let bad = |what: String| Error::invalid(path, what);
-        let (nlist, dim) = match cshape[..] {
-            [l, d] if l > 0 && d > 0 => (l, d),
-            _ => return Err(bad(format!("centroids of shape {cshape:?}"))),
-        };
-        let n = rshape.first().copied().unwrap_or(0);
-        let database_len: usize = file
-            .meta("database_rows")?
-            .parse()
-            .map_err(|_| bad("bad database_rows".into()))?;
-        let monotone = offsets.windows(2).all(|w| w[0] <= w[1]);
-        if oshape != [nlist + 1]
-            || vshape != [n, dim]
-            || offsets.first() != Some(&0)
-            || offsets.last() != Some(&(n as i64))
-            || !monotone
-            || rows.iter().any(|&r| r < 0 || r as usize >= database_len)
-        {
-            return Err(bad(format!(
-                "inconsistent index: centroids {cshape:?}, offsets {oshape:?}, rows {rshape:?}, vectors {vshape:?}"
-            )));
-        }
-        Ok(IvfIndex {
-            dim,
-            centroids,
-            offsets: offsets.iter().map(|&o| o as usize).collect(),
-            rows: rows.iter().map(|&r| r as u32).collect(),
-            metadata: file.metadata.clone(),
-            store: Store::Mapped { file, span, half },
-            database_len,
-        })
-    }
-
-    /// The index saved at `path` if it was built from the database `identity` names
-    /// ([`liploc_core::tensorfile::TensorFile::identity`]) with `params`; else one made by
-    /// `build` and saved there (atomically) for the next run. Says which on `log`.
-    pub fn open_or_build(
-        path: &Path,
-        identity: &str,
-        params: &IvfParams,
-        build: impl FnOnce() -> Result<IvfIndex>,
-        log: impl Fn(&str),
-    ) -> Result<Self> {
-        let built_with = params.describe();
-        if path.exists() {
-            let saved = IvfIndex::open(path).map_err(|e| {
-                Error::invalid(
-                    path,
-                    format!("unreadable saved index ({e}); delete it to rebuild"),
-                )
-            })?;
-            let get = |k: &str| saved.metadata.get(k).map(String::as_str);
-            if get("indexes") == Some(identity) && get("built_with") == Some(&built_with) {
-                log(&format!("read the saved index {}", path.display()));
-                return Ok(saved);
-            }
-            log(&format!(
-                "{} indexes another map or other parameters: rebuilding it",
-                path.display()
-            ));
-        }
-        let started = std::time::Instant::now();
-        let index = build()?;
-        let provenance = liploc_core::provenance::Provenance::new(
-            "liploc-search",
-            env!("CARGO_PKG_VERSION"),
-            serde_json::json!({ "built_with": built_with, "indexes": identity }),
-        );
-        let meta = HashMap::from([
-            ("indexes".to_string(), identity.to_string()),
-            ("built_with".to_string(), built_with),
-            (
-                "provenance".to_string(),
-                serde_json::to_string(&provenance).expect("serialises"),
-            ),
-        ]);
-        index.write(path, meta)?;
-        log(&format!(
-            "built an index of {} cells in {:.1} s, saved as {}",
-            index.nlist(),
-            started.elapsed().as_secs_f64(),
-            path.display()
-        ));
-        Ok(index)
+/// Unit vectors [n x dim] in the scanned space: projected on `directions`, or as they are.
+fn scan_space(vectors: &[f32], dim: usize, directions: &[f32]) -> Vec<f32> {
+    if directions.is_empty() {
+        vectors.to_vec()
+    } else {
+        train::project(vectors, dim, directions)
     }
 }
 

@@ -61,20 +61,20 @@ pub fn l2_normalize(data: &mut [f32], dim: usize) {
     }
 }
 
-/// Best-first list of (score, row) of bounded length.
+/// The best `k` of a stream of (score, row) candidates. Candidates at or above the bar
+/// are appended, and when twice `k` have gathered the best `k` are selected and the bar
+/// raised to the worst of them: constant work per candidate, where a sorted list would
+/// shift once per insertion (and rows in rising order, a drive approaching the query's
+/// place, would insert every one). `sorted` gives them best first.
 #[derive(Debug, Clone)]
 struct RunningTopK {
     k: usize,
     items: Vec<(f32, u32)>,
+    /// Every candidate below it is worse than `k` already held.
+    bar: f32,
 }
 
-/// `a` ranks before `b`: higher score, then lower row.
-#[inline]
-fn better(a: (f32, u32), b: (f32, u32)) -> bool {
-    a.0 > b.0 || (a.0 == b.0 && a.1 < b.1)
-}
-
-/// [`better`] as an ordering: best first.
+/// Best first: higher score, then lower row.
 fn rank_order(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
     b.0.total_cmp(&a.0).then(a.1.cmp(&b.1))
 }
@@ -83,54 +83,73 @@ impl RunningTopK {
     fn new(k: usize) -> Self {
         Self {
             k,
-            items: Vec::with_capacity(k + 1),
-        }
-    }
-    /// The score a candidate must reach to be kept (ties decided by row in `push`).
-    #[inline]
-    fn bar(&self) -> f32 {
-        if self.items.len() < self.k || self.k == 0 {
-            if self.k == 0 {
+            items: Vec::with_capacity(2 * k.max(8)),
+            bar: if k == 0 {
                 f32::INFINITY
             } else {
                 f32::NEG_INFINITY
-            }
-        } else {
-            self.items[self.k - 1].0
+            },
         }
     }
-    /// Push many candidates at once (those at or above `floor` only): the block's own
-    /// best `k` are selected first, so that rows in rising order (a drive approaching
-    /// the query's place) do not shift the list once each. `buffer` is scratch.
-    fn push_all(
-        &mut self,
-        candidates: impl Iterator<Item = (f32, u32)>,
-        floor: f32,
-        buffer: &mut Vec<(f32, u32)>,
-    ) {
-        let bar = self.bar().max(floor);
-        buffer.clear();
-        buffer.extend(candidates.filter(|c| c.0 >= bar));
-        if buffer.len() > self.k && self.k > 0 {
-            buffer.select_nth_unstable_by(self.k - 1, rank_order);
-            buffer.truncate(self.k);
+
+    /// Push many candidates, those at or above `floor` only (a bar known in advance).
+    fn push_all(&mut self, candidates: impl Iterator<Item = (f32, u32)>, floor: f32) {
+        for (s, r) in candidates {
+            if s >= floor {
+                self.push(s, r);
+            }
         }
-        for &(s, r) in buffer.iter() {
-            self.push(s, r);
+    }
+
+    /// Push `scores[j]` as row `first + j`, those at or above `floor` and for which
+    /// `keep(row)` holds. Eight scores at a time are ruled out by their maximum (most
+    /// are far below the bar), so the common case is a vectorised pass.
+    fn push_scores(&mut self, scores: &[f32], first: u32, floor: f32, keep: impl Fn(u32) -> bool) {
+        const LANES: usize = 8;
+        for (c, chunk) in scores.chunks(LANES).enumerate() {
+            let bar = self.bar.max(floor);
+            let mut m = [f32::NEG_INFINITY; LANES];
+            for (a, &b) in m.iter_mut().zip(chunk) {
+                *a = if b > *a { b } else { *a };
+            }
+            if m.iter().all(|&v| v < bar) {
+                continue;
+            }
+            for (j, &s) in chunk.iter().enumerate() {
+                let row = first + (c * LANES + j) as u32;
+                if s >= bar.max(self.bar) && keep(row) {
+                    self.push(s, row);
+                }
+            }
         }
     }
 
     #[inline]
     fn push(&mut self, score: f32, row: u32) {
-        if self.k == 0 {
+        if score < self.bar || self.k == 0 {
             return;
         }
-        if self.items.len() == self.k && !better((score, row), self.items[self.k - 1]) {
-            return;
+        self.items.push((score, row));
+        if self.items.len() >= 2 * self.k.max(8) {
+            self.compact();
         }
-        let pos = self.items.partition_point(|&it| better(it, (score, row)));
-        self.items.insert(pos, (score, row));
-        self.items.truncate(self.k);
+    }
+
+    /// Keep the best `k`, the bar at the worst of them.
+    fn compact(&mut self) {
+        if self.items.len() > self.k {
+            self.items.select_nth_unstable_by(self.k - 1, rank_order);
+            self.items.truncate(self.k);
+            // After the selection the k-th is the worst kept: the others rank before it.
+            self.bar = self.items[self.k - 1].0;
+        }
+    }
+
+    /// The best `k`, best first.
+    fn sorted(mut self) -> Vec<(f32, u32)> {
+        self.compact();
+        self.items.sort_by(rank_order);
+        self.items
     }
 }
 
@@ -249,7 +268,6 @@ pub fn search(
             let qb = QUERY_BLOCK.min(nq - q0);
             let mut tops = vec![RunningTopK::new(k); qb];
             let mut scores = vec![0f32; qb * DB_BLOCK];
-            let mut buffer = Vec::new();
             let end = nd.min((span + 1) * span_len);
             for d0 in (span * span_len..end).step_by(DB_BLOCK) {
                 let db = DB_BLOCK.min(end - d0);
@@ -262,7 +280,7 @@ pub fn search(
                         .filter(|&(_, r)| {
                             Some(r as usize) != skip && allowed.is_none_or(|a| a[r as usize])
                         });
-                    top.push_all(kept, f32::NEG_INFINITY, &mut buffer);
+                    top.push_all(kept, f32::NEG_INFINITY);
                 }
             }
             tops
@@ -290,12 +308,13 @@ fn collect_neighbours(tops: impl IntoIterator<Item = RunningTopK>, k: usize) -> 
     let mut index = Vec::new();
     let mut score = Vec::new();
     for top in tops {
-        for &(s, r) in &top.items {
+        let items = top.sorted();
+        for &(s, r) in &items {
             index.push(r as i64);
             score.push(s);
         }
         // Fewer candidates than k (only possible with masks): pad with -1 / -inf.
-        for _ in top.items.len()..k {
+        for _ in items.len()..k {
             index.push(-1);
             score.push(f32::NEG_INFINITY);
         }

@@ -1,6 +1,7 @@
 use super::*;
 use crate::tests::random;
 use crate::{search, Similarity};
+use liploc_core::tensorfile::{write_tensor_file, TensorData};
 
 /// `n` unit-ish vectors around `clusters` centres (places seen several times).
 fn clustered(n: usize, dim: usize, clusters: usize, spread: f32, seed: u64) -> Vec<f32> {
@@ -166,6 +167,7 @@ fn a_damaged_index_is_refused() {
     let mut meta = HashMap::new();
     meta.insert("database_rows".to_string(), "4".to_string());
     meta.insert("vector_type".to_string(), "f32".to_string());
+    meta.insert("reduced_dim".to_string(), "0".to_string());
     let bad = dir.path().join("bad.ivf");
     write_tensor_file(
         &bad,
@@ -174,11 +176,7 @@ fn a_damaged_index_is_refused() {
             ("centroids", vec![1, 2], TensorData::F32(&[1.0, 0.0])),
             ("offsets", vec![2], TensorData::I64(&[0, 5])),
             ("rows", vec![2], TensorData::I64(&[0, 1])),
-            (
-                "vectors",
-                vec![2, 2],
-                TensorData::F32(&[1.0, 0.0, 0.0, 1.0]),
-            ),
+            ("blocks", vec![2, 2], TensorData::F32(&[1.0, 0.0, 0.0, 1.0])),
         ],
         meta,
     )
@@ -244,4 +242,69 @@ fn a_saved_index_is_reused_only_for_its_database_and_parameters() {
         .unwrap()
         .to_string();
     assert!(err.contains("m.ivf") && err.contains("delete it"), "{err}");
+}
+
+/// Vectors of `dim` near a `rank`-dimensional subspace (plus a little noise in all).
+fn low_rank(n: usize, dim: usize, rank: usize, seed: u64) -> Vec<f32> {
+    let basis = random(rank, dim, 99);
+    let coef = random(n, rank, seed);
+    let noise = random(n, dim, seed + 1);
+    (0..n)
+        .flat_map(|i| {
+            (0..dim)
+                .map(|d| {
+                    let s: f32 = (0..rank)
+                        .map(|j| coef[i * rank + j] * basis[j * dim + d])
+                        .sum();
+                    s + 0.02 * noise[i * dim + d]
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn a_reduced_scan_reranked_by_the_full_vectors_keeps_the_exact_neighbours() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dim, rank, nd, nq, k) = (96, 12, 3000, 200, 5);
+    let d = low_rank(nd, dim, rank, 3);
+    let q = low_rank(nq, dim, rank, 5);
+    let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
+    let exact = search(qr, dr, k, Similarity::Cosine, None, None);
+    for half in [false, true] {
+        let params = IvfParams {
+            nlist: 16,
+            reduce: 16,
+            half,
+            ..IvfParams::default()
+        };
+        let index = IvfIndex::build(dr, None, &params);
+        assert_eq!(index.scan_dim(), 16);
+        let got = index.search(qr, k, 16, None);
+        // Every cell probed: the scan in 16 of 96 dimensions loses almost nothing once
+        // its best candidates are ranked again by the full vectors.
+        let agree = top1_agreement(&got, &exact);
+        assert!(agree >= 0.98, "half {half}: {agree}");
+        // The scores are the full cosines of the rows returned.
+        let tol = if half { 2e-3 } else { 1e-5 };
+        for (qi, (rows, scores)) in got.index.chunks(k).zip(got.score.chunks(k)).enumerate() {
+            for (&r, &s) in rows.iter().zip(scores) {
+                let cos: f32 = crate::l2_normalized(&q[qi * dim..(qi + 1) * dim], dim)
+                    .iter()
+                    .zip(crate::l2_normalized(
+                        &d[r as usize * dim..(r as usize + 1) * dim],
+                        dim,
+                    ))
+                    .map(|(a, b)| a * b)
+                    .sum();
+                assert!((s - cos).abs() < tol, "{s} vs {cos}");
+            }
+        }
+        // Written and read back mapped: the same results.
+        let p = dir.path().join(format!("r{half}.ivf"));
+        index.write(&p, HashMap::new()).unwrap();
+        let back = IvfIndex::open(&p).unwrap();
+        assert_eq!(back.search(qr, k, 4, None), index.search(qr, k, 4, None));
+        assert_eq!(back.bytes(), index.bytes());
+    }
 }
