@@ -40,36 +40,17 @@ fn unit(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x /= n);
 }
 
-/// A map of `n` entries of `dim` made by the weights `checkpoint_hash`.
-pub fn synthetic_map(n: usize, dim: usize, checkpoint_hash: &str) -> Map {
-    let mut rng = Rng::new(11);
-    let mut vectors = Vec::with_capacity(n * dim);
-    let mut v = vec![0f32; dim];
-    for i in 0..n {
-        if i % DRIVE == 0 {
-            v.iter_mut().for_each(|x| *x = normal(&mut rng));
-        } else {
-            v.iter_mut()
-                .for_each(|x| *x += 0.08 * normal(&mut rng) / (dim as f32).sqrt() * 4.0);
-        }
-        unit(&mut v);
-        vectors.extend_from_slice(&v);
-    }
+/// Writes a map of `n` entries of `dim` made by the weights `checkpoint_hash` to `path`, a
+/// drive at a time: this process stays small, which matters because a measured child's
+/// peak counts the resident set of the process that started it.
+pub fn write_synthetic_map(path: &Path, n: usize, dim: usize, checkpoint_hash: &str) -> Result<()> {
     let drives = n.div_ceil(DRIVE);
-    Map {
+    let header = Map {
         dim,
-        vectors,
-        frames: (0..n).map(|i| (i % DRIVE) as i64).collect(),
-        drive_of: (0..n).map(|i| i / DRIVE).collect(),
-        poses: (0..n)
-            .map(|i| {
-                let (d, f) = ((i / DRIVE) as f64, (i % DRIVE) as f64);
-                Some(Pose::from_translation_quaternion(
-                    [f, 0.0, 20.0 * d],
-                    [0.0, 0.0, 0.0, 1.0],
-                ))
-            })
-            .collect(),
+        vectors: Vec::new(),
+        frames: Vec::new(),
+        drive_of: Vec::new(),
+        poses: Vec::new(),
         drives: (0..drives)
             .map(|d| MapDrive {
                 dataset: "synthetic".into(),
@@ -86,7 +67,36 @@ pub fn synthetic_map(n: usize, dim: usize, checkpoint_hash: &str) -> Map {
             env!("CARGO_PKG_VERSION"),
             serde_json::json!({ "large_map": n, "walk": "random turn per entry" }),
         ),
+    };
+    let mut stream = header.stream_to(path, n)?;
+    let mut rng = Rng::new(11);
+    let mut v = vec![0f32; dim];
+    for d in 0..drives {
+        let len = DRIVE.min(n - d * DRIVE);
+        let mut vectors = Vec::with_capacity(len * dim);
+        for f in 0..len {
+            if f == 0 {
+                v.iter_mut().for_each(|x| *x = normal(&mut rng));
+            } else {
+                v.iter_mut()
+                    .for_each(|x| *x += 0.32 * normal(&mut rng) / (dim as f32).sqrt());
+            }
+            unit(&mut v);
+            vectors.extend_from_slice(&v);
+        }
+        let frames: Vec<i64> = (0..len as i64).collect();
+        let poses: Vec<Option<Pose>> = (0..len)
+            .map(|f| {
+                Some(Pose::from_translation_quaternion(
+                    [f as f64, 0.0, 20.0 * d as f64],
+                    [0.0, 0.0, 0.0, 1.0],
+                ))
+            })
+            .collect();
+        stream.push(d, &vectors, &frames, &poses)?;
     }
+    stream.commit()?;
+    Ok(())
 }
 
 /// The measured runs on a map of `n` entries in `work`.
@@ -106,7 +116,7 @@ pub fn measure(
         .context("config.json names no train.model.projection_dim")? as usize;
     let map_path = work.join(format!("large-{n}.map.safetensors"));
     let weights = hash_file(&checkpoint.join("model.safetensors"))?;
-    synthetic_map(n, dim, &weights).write(&map_path)?;
+    write_synthetic_map(&map_path, n, dim, &weights)?;
     for stale in ["ivf", "f16.ivf"] {
         let _ = std::fs::remove_file(map_path.with_extension(format!("safetensors.{stale}")));
     }
@@ -208,7 +218,10 @@ mod tests {
 
     #[test]
     fn the_synthetic_map_walks_on_the_unit_sphere_in_drives() {
-        let m = synthetic_map(2500, 16, "abc");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.map.safetensors");
+        write_synthetic_map(&p, 2500, 16, "abc").unwrap();
+        let m = Map::read(&p).unwrap();
         assert_eq!(
             (m.len(), m.drives.len(), m.checkpoint_hash.as_str()),
             (2500, 3, "abc")
@@ -218,11 +231,11 @@ mod tests {
             assert!((n - 1.0).abs() < 1e-5, "entry {i}");
         }
         let dot = |a: usize, b: usize| -> f32 {
-            m.vectors[a * 16..(a + 1) * 16]
-                .iter()
-                .zip(&m.vectors[b * 16..(b + 1) * 16])
-                .map(|(x, y)| x * y)
-                .sum()
+            let (x, y) = (
+                &m.vectors[a * 16..(a + 1) * 16],
+                &m.vectors[b * 16..(b + 1) * 16],
+            );
+            x.iter().zip(y).map(|(x, y)| x * y).sum()
         };
         // Neighbours along a drive are alike; the first entries of two drives are not.
         assert!(dot(10, 11) > 0.9, "{}", dot(10, 11));
@@ -231,5 +244,6 @@ mod tests {
             (m.drive_of[999], m.drive_of[1000], m.frames[1001]),
             (0, 1, 1)
         );
+        assert!(m.poses.iter().all(Option::is_some));
     }
 }
