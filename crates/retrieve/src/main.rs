@@ -22,8 +22,8 @@ liploc-retrieve --query emb/08.camera.emb.safetensors --database emb/08.lidar.em
 --k 25 --out topk/08.2d3d.topk.safetensors\n\n\
 Database frames without a pose are never returned (they cannot be scored).\n\n\
 Memory: the query and database vectors once (4 bytes a dimension a frame, decoded from the files' \
-pages, which are handed back), and per thread one block of 64 queries x 2048 database frames of \
-scores (512 KiB) with each query's running top K. --index ivf: the database vectors once more, in cell order (2 bytes a dimension with --half), or memory-mapped from --index-file.
+pages, which are handed back), and per thread one block of 256 queries x 1024 database frames of \
+scores (1 MiB) with each query's running top K. --index ivf: the database vectors once more, in cell order (2 bytes a dimension with --half), or memory-mapped from --index-file.
 
 Approximate search (--index ivf) cuts the database into --nlist cells by k-means and scans the --nprobe cells nearest each query; more probes: slower, closer to exact (docs/results/scale.md measures the trade on a million entries). With --index-file the index is saved there and read back, not rebuilt, while the database and the parameters are the same."
 )]

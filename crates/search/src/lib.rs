@@ -161,8 +161,8 @@ pub struct Neighbours {
     pub score: Vec<f32>,
 }
 
-const QUERY_BLOCK: usize = 64;
-const DB_BLOCK: usize = 2048;
+const QUERY_BLOCK: usize = 256;
+const DB_BLOCK: usize = 1024;
 /// Below this many queries in a block, one dot product per pair: a matrix product would
 /// spend more on packing the database than on the products (a single query in a map).
 const DIRECT_BELOW: usize = 4;
@@ -399,10 +399,10 @@ mod tests {
     #[test]
     fn a_few_queries_take_the_direct_path_with_the_same_result() {
         // 1 to 3 queries (below DIRECT_BELOW), a dimension that is no multiple of 8, a
-        // database over several blocks; and 65 queries: a full block and a single one.
+        // database over several blocks; and QUERY_BLOCK + 1 queries: a full block and a single one.
         let (dim, nd, k) = (13, 4500, 7);
         let d = random(nd, dim, 3);
-        for nq in [1, 2, 3, 65] {
+        for nq in [1, 2, 3, QUERY_BLOCK + 1] {
             let q = random(nq, dim, 4 + nq as u64);
             for sim in [Similarity::Cosine, Similarity::Dot] {
                 let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
