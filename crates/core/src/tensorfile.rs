@@ -335,13 +335,8 @@ impl TensorFile {
             .map_err(|e| Error::invalid(&self.path, format!("bad provenance: {e}")))
     }
 
-    /// Tensor `name`'s shape and its elements decoded by `decode` from N-byte words.
-    fn decoded<T, const N: usize>(
-        &self,
-        name: &str,
-        dtype: Dtype,
-        decode: fn([u8; N]) -> T,
-    ) -> Result<(Vec<usize>, Vec<T>)> {
+    /// Tensor `name`, checked to be `dtype`.
+    fn view(&self, name: &str, dtype: Dtype) -> Result<TensorView<'_>> {
         let st = SafeTensors::deserialize(&self.data).expect("checked at open");
         let t = st
             .tensor(name)
@@ -352,6 +347,17 @@ impl TensorFile {
                 format!("tensor '{name}' is {:?}, expected {dtype:?}", t.dtype()),
             ));
         }
+        Ok(t)
+    }
+
+    /// Tensor `name`'s shape and its elements decoded by `decode` from N-byte words.
+    fn decoded<T, const N: usize>(
+        &self,
+        name: &str,
+        dtype: Dtype,
+        decode: fn([u8; N]) -> T,
+    ) -> Result<(Vec<usize>, Vec<T>)> {
+        let t = self.view(name, dtype)?;
         // Decoded a block at a time, each block's pages handed back to the page cache once
         // decoded, so that the file's pages and the vectors are never resident together
         // (best effort: a kernel that refuses only keeps them resident).
@@ -404,16 +410,7 @@ impl TensorFile {
     /// and aligned for it (the header is padded to 8 bytes and the serialiser orders
     /// tensors by alignment, so liploc's own files always are).
     pub fn span(&self, name: &str, dtype: Dtype) -> Result<(Vec<usize>, std::ops::Range<usize>)> {
-        let st = SafeTensors::deserialize(&self.data).expect("checked at open");
-        let t = st
-            .tensor(name)
-            .map_err(|_| Error::invalid(&self.path, format!("no tensor '{name}'")))?;
-        if t.dtype() != dtype {
-            return Err(Error::invalid(
-                &self.path,
-                format!("tensor '{name}' is {:?}, expected {dtype:?}", t.dtype()),
-            ));
-        }
+        let t = self.view(name, dtype)?;
         let start = t.data().as_ptr() as usize - self.data.as_ptr() as usize;
         if !start.is_multiple_of(byte_size(dtype)) || cfg!(not(target_endian = "little")) {
             return Err(Error::invalid(

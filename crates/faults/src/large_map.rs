@@ -136,6 +136,11 @@ pub fn measure(
         a.extend(["--images".into(), png.display().to_string()]);
         a
     };
+    let half: Vec<String> = ["--index", "ivf", "--half", "--index-file"]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([half_index.display().to_string()])
+        .collect();
     let runs: [(&str, Vec<String>); 7] = [
         ("exact", vec![]),
         (
@@ -143,26 +148,8 @@ pub fn measure(
             vec!["--index".into(), "ivf".into()],
         ),
         ("ivf, saved index", vec!["--index".into(), "ivf".into()]),
-        (
-            "ivf f16, first run",
-            vec![
-                "--index".into(),
-                "ivf".into(),
-                "--half".into(),
-                "--index-file".into(),
-                half_index.display().to_string(),
-            ],
-        ),
-        (
-            "ivf f16, saved index",
-            vec![
-                "--index".into(),
-                "ivf".into(),
-                "--half".into(),
-                "--index-file".into(),
-                half_index.display().to_string(),
-            ],
-        ),
+        ("ivf f16, first run", half.clone()),
+        ("ivf f16, saved index", half),
         ("exact, one image", one(&[])),
         ("ivf, saved index, one image", one(&["--index", "ivf"])),
     ];
