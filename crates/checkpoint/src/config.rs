@@ -339,6 +339,20 @@ pub struct CheckpointConfig {
     pub best_metric_name: String,
     pub best_epoch: usize,
     pub model_blake3: String,
+    /// The replicas the run trained on, when more than one (absent: one device).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_parallel: Option<DataParallel>,
+}
+
+/// A data-parallel run's layout, as its last epoch ran.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DataParallel {
+    /// Replicas in all (devices x nodes); each held `batch_size / replicas` of a batch.
+    pub replicas: usize,
+    pub nodes: usize,
+    /// Which negatives the contrastive loss saw: "gathered" (every replica's, the whole
+    /// batch, as on one device).
+    pub negatives: String,
 }
 
 impl CheckpointConfig {

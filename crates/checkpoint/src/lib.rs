@@ -22,8 +22,8 @@ mod state;
 mod weights;
 
 pub use config::{
-    CheckpointConfig, CrossDrive, EpochMetrics, LrSchedule, ResumeChange, TrainConfig,
-    CHECKPOINT_FORMAT,
+    CheckpointConfig, CrossDrive, DataParallel, EpochMetrics, LrSchedule, ResumeChange,
+    TrainConfig, CHECKPOINT_FORMAT,
 };
 pub use state::StateDir;
 pub use weights::{

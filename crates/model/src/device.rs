@@ -52,3 +52,28 @@ pub fn on_backend<T: BackendTask>(cuda: Option<usize>, task: T) -> T::Output {
         Some(_) => unreachable!("check_cuda refuses CUDA in a build without it"),
     }
 }
+
+/// Work for one replica on each of several devices of one backend (data-parallel
+/// training), run by [`on_devices`].
+pub trait DevicesTask {
+    type Output;
+    fn run<B: burn::tensor::backend::Backend>(self, devices: &[B::Device]) -> Self::Output;
+}
+
+/// Runs `task` on `replicas` CPU workers (`cuda: None`) or on the CUDA devices numbered
+/// in `cuda` (each accepted by [`check_cuda`]).
+pub fn on_devices<T: DevicesTask>(cuda: Option<&[usize]>, replicas: usize, task: T) -> T::Output {
+    match cuda {
+        None => task.run::<crate::CpuBackend>(&vec![Default::default(); replicas]),
+        #[cfg(feature = "cuda")]
+        Some(indices) => {
+            let devices: Vec<_> = indices
+                .iter()
+                .map(|&i| burn::backend::cuda::CudaDevice::new(i))
+                .collect();
+            task.run::<burn::backend::Cuda>(&devices)
+        }
+        #[cfg(not(feature = "cuda"))]
+        Some(_) => unreachable!("check_cuda refuses CUDA in a build without it"),
+    }
+}

@@ -122,6 +122,7 @@ pub fn untrained_run(cfg: &TrainConfig, frames: &[PathBuf], out: &Path) {
         best_metric_name: "val_loss".into(),
         best_epoch: 0,
         model_blake3: liploc_core::provenance::hash_bytes(&bytes),
+        data_parallel: None,
     }
     .write(out)
     .unwrap();

@@ -94,7 +94,7 @@ fn bench_on<B: AutodiffBackend>(
 /// The data loader alone on a real frames file: batches of 32 with the liploc recipe's
 /// augmentation, delivered through the prefetch queue.
 fn loader(path: &str) {
-    use liploc_train::data::{epoch_batches, prefetch, BatchSpec, FrameSet};
+    use liploc_train::data::{epoch_batches, prefetch, BatchSpec, FrameSet, Shard};
     let set = std::sync::Arc::new(FrameSet::open(&[path.into()], 4096).expect("frames file"));
     let batches = epoch_batches(set.len(), 32, 0, 0);
     let n: usize = batches.iter().map(|b| b.len()).sum();
@@ -111,7 +111,7 @@ fn loader(path: &str) {
             epoch: 0,
         };
         let t = Instant::now();
-        for b in prefetch(set.clone(), batches.clone(), spec, workers, 4) {
+        for b in prefetch(set.clone(), batches.clone(), spec, workers, 4, Shard::WHOLE) {
             std::hint::black_box(b.expect("batch"));
         }
         println!(

@@ -194,6 +194,8 @@ pub struct Args {
     #[arg(long, default_value = "cpu", value_name = "DEVICE")]
     pub device: Device,
     #[command(flatten)]
+    pub replicas: ReplicaArgs,
+    #[command(flatten)]
     pub quiet: QuietArg,
 }
 
@@ -589,6 +591,9 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     cfg.check().map_err(usage)?;
     Ok(())
 }
+
+mod replicas;
+pub use replicas::{coordinator_port, ReplicaArgs};
 
 #[cfg(test)]
 mod tests;

@@ -215,6 +215,24 @@ pub struct BatchSpec {
     pub epoch: usize,
 }
 
+/// Which slots of every batch a data-parallel replica builds: part `index` of `count`
+/// equal parts, in slot order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    /// The whole batch (one replica).
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    fn slots(self, n: usize) -> std::ops::Range<usize> {
+        let part = n / self.count;
+        self.index * part..(self.index + 1) * part
+    }
+}
+
 /// Build one batch from sample positions `members` of `set`.
 pub fn make_batch(
     set: &FrameSet,
@@ -222,8 +240,22 @@ pub fn make_batch(
     spec: &BatchSpec,
     batch_no: usize,
 ) -> Result<Batch> {
+    make_shard(set, members, spec, batch_no, Shard::WHOLE)
+}
+
+/// Build `shard`'s slots of the batch of `members`: each slot as the whole batch would
+/// hold it (its augmentation is drawn for its slot, not its replica), and the positives'
+/// mask of the whole batch (the loss sees every replica's rows).
+pub fn make_shard(
+    set: &FrameSet,
+    members: &[usize],
+    spec: &BatchSpec,
+    batch_no: usize,
+    shard: Shard,
+) -> Result<Batch> {
+    let slots = shard.slots(members.len());
     let mut b = Batch {
-        n: members.len(),
+        n: slots.len(),
         camera: Vec::new(),
         lidar: Vec::new(),
         negative_camera: spec.negatives.then(Vec::new),
@@ -233,7 +265,8 @@ pub fn make_batch(
             .positive_radius_m
             .map(|r| positive_mask(set, members, r)),
     };
-    for (k, &i) in members.iter().enumerate() {
+    for k in slots {
+        let i = members[k];
         let frame = set.frame(i)?;
         // Augmentation randomness depends on (seed, epoch, batch, slot) only.
         let mut rng = Rng::from_parts(&[spec.seed, spec.epoch as u64, batch_no as u64, k as u64]);
@@ -440,6 +473,7 @@ pub fn prefetch(
     spec: BatchSpec,
     workers: usize,
     prefetch: usize,
+    shard: Shard,
 ) -> impl Iterator<Item = Result<Batch>> {
     let workers = workers.max(1);
     let (tx, rx) = sync_channel::<(usize, Result<Batch>)>(prefetch.max(1));
@@ -448,7 +482,7 @@ pub fn prefetch(
         let (tx, set, batches, spec) = (tx.clone(), set.clone(), batches.clone(), spec.clone());
         std::thread::spawn(move || {
             for b in (w..batches.len()).step_by(workers) {
-                let result = make_batch(&set, &batches[b], &spec, b);
+                let result = make_shard(&set, &batches[b], &spec, b, shard);
                 if tx.send((b, result)).is_err() {
                     return; // the consumer stopped
                 }

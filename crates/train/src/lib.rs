@@ -8,7 +8,8 @@
 //! - [`validate`]: validation metrics after each epoch;
 //! - [`average`]: the weight average of the last epochs (`--average-from`);
 //! - [`state`]: initial weights, and the resumable state saved after each epoch;
-//! - [`logs`]: progress callbacks, `metrics.jsonl` and plots.
+//! - [`logs`]: progress callbacks, `metrics.jsonl` and plots;
+//! - [`parallel`]: data-parallel replicas on burn's collective operations.
 //!
 //! The run directory it writes is `liploc.checkpoint/1`, defined in
 //! [`liploc_checkpoint`].
@@ -18,6 +19,7 @@ pub mod average;
 pub mod config;
 pub mod data;
 pub mod logs;
+pub mod parallel;
 pub mod partners;
 pub mod schedule;
 pub mod state;
@@ -27,14 +29,15 @@ pub mod validate;
 pub use config::{Start, TrainData};
 pub use liploc_checkpoint::{EpochMetrics, TrainConfig};
 pub use logs::{Observer, Silent};
+pub use parallel::{Layout, Nodes, Peer};
 pub use schedule::{optimizers, Optimizers, Plateau};
 pub use state::{InitWeights, ResumeState};
-pub use step::step;
+pub use step::{parallel_step, step};
 
-use burn::module::AutodiffModule;
+use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::AutodiffBackend;
 use liploc_checkpoint::{
-    model_bytes, CheckpointConfig, BEST_WEIGHTS, CHECKPOINT_FORMAT, LAST_WEIGHTS,
+    model_bytes, CheckpointConfig, DataParallel, BEST_WEIGHTS, CHECKPOINT_FORMAT, LAST_WEIGHTS,
 };
 use liploc_core::atomic::write_atomic;
 use liploc_core::provenance::{hash_bytes, hash_file, InputHash};
@@ -44,7 +47,9 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use data::{epoch_batches, epoch_batches_by_drive, prefetch, release_split, BatchSpec, FrameSet};
+use data::{
+    epoch_batches, epoch_batches_by_drive, prefetch, release_split, BatchSpec, FrameSet, Shard,
+};
 use validate::{validate, Validation};
 
 /// The training loop, writing the run directory `out` (see [`Start`] for what may already
@@ -58,128 +63,337 @@ pub fn train<B: AutodiffBackend>(
     device: &B::Device,
     obs: &mut dyn Observer,
 ) -> Result<Vec<EpochMetrics>> {
+    let devices = std::slice::from_ref(device);
+    train_parallel::<B>(cfg, data, out, init, start, devices, &Layout::single(), obs)
+}
+
+/// [`train`] with one replica on each of `devices` (threads of this process) and, with
+/// `layout.nodes`, on every node's devices alike (see [`parallel`]). Rank 0 (this
+/// process's first device on node 0) validates and writes the run directory; the
+/// replicas of other nodes read it only to resume. Returns rank 0's metrics (none on
+/// other nodes).
+#[allow(clippy::too_many_arguments)]
+pub fn train_parallel<B: AutodiffBackend>(
+    cfg: &TrainConfig,
+    data: &TrainData,
+    out: &Path,
+    init: &InitWeights,
+    start: Start,
+    devices: &[B::Device],
+    layout: &Layout,
+    obs: &mut dyn Observer,
+) -> Result<Vec<EpochMetrics>> {
     cfg.check().map_err(Error::Usage)?;
+    layout.check()?;
+    let world = layout.world();
+    if !cfg.batch_size.is_multiple_of(world) {
+        return Err(Error::Usage(format!(
+            "batch size {} does not divide among {world} replicas; use a multiple of {world}",
+            cfg.batch_size
+        )));
+    }
+    let writes = layout.node_rank() == 0;
     // One writer per run directory; a lock left by a killed run is taken over.
-    let writer = liploc_core::lock::OutputLock::acquire(out, "liploc-train")?;
-    if let Some(warning) = writer.takeover_warning() {
+    let _writer = match writes {
+        true => Some(liploc_core::lock::OutputLock::acquire(out, "liploc-train")?),
+        false => None,
+    };
+    if let Some(warning) = _writer.as_ref().and_then(|w| w.takeover_warning()) {
         obs.warn(&warning);
     }
-    config::prepare_out(out, start)?;
+    if writes {
+        config::prepare_out(out, start)?;
+    }
     if start == Start::Resume {
         config::check_resumable(out, cfg)?;
     }
-    let (preprocessing, axes) = config::common_preprocessing(&data.all_files())?;
-    let (train_set, val_set) = open_sets(cfg, data, obs)?;
-    let inputs = data
-        .all_files()
-        .iter()
-        .map(|f| {
-            Ok(InputHash {
-                path: f.display().to_string(),
-                blake3: hash_file(f)?,
+    let run = Run::open(cfg, data, out, layout, obs)?;
+    let begun = begin::<B>(cfg, out, init, start, &devices[0], writes)?;
+    if world == 1 {
+        return epochs(&run, begun, None, &devices[0], obs);
+    }
+    // burn initialises a parameter on its first use, from the backend's one generator, and
+    // a clone of an uninitialised parameter initialises apart: the replicas' threads would
+    // draw at once, in no fixed order. Drawn here, in the modules' order, before any clone,
+    // every replica starts from the same weights and a run repeats itself.
+    let _ = liploc_model::weights::named_tensors::<B, _>(&begun.model);
+    std::thread::scope(|scope| {
+        let followers: Vec<_> = devices
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(k, device)| {
+                let replica = begun.replica(device);
+                let run = &run;
+                scope.spawn(move || {
+                    let peer = Peer::join::<B>(layout, k, device)?;
+                    let done = epochs(run, replica, Some(&peer), device, &mut Silent);
+                    peer.finish::<B>();
+                    done
+                })
             })
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let (mut model, mut opt, mut state, mut average) = begin::<B>(cfg, out, init, start, device)?;
-    let best = Criterion::for_run(&val_set, data);
+            .collect();
+        let peer = Peer::join::<B>(layout, 0, &devices[0])?;
+        let done = epochs(&run, begun, Some(&peer), &devices[0], obs);
+        peer.finish::<B>();
+        let others = followers
+            .into_iter()
+            .map(|f| f.join().expect("a replica's thread panicked"));
+        others.fold(done, |first, other| first.and_then(|d| other.map(|_| d)))
+    })
+}
 
+/// What every replica of a run reads and none changes: the settings, the frame sets and
+/// the provenance the writer records.
+struct Run<'a> {
+    cfg: &'a TrainConfig,
+    data: &'a TrainData,
+    out: &'a Path,
+    layout: &'a Layout,
+    preprocessing: serde_json::Value,
+    axes: [usize; 2],
+    train_set: Arc<FrameSet>,
+    val_set: Arc<FrameSet>,
+    inputs: Vec<InputHash>,
+    best: Criterion,
+}
+
+impl<'a> Run<'a> {
+    fn open(
+        cfg: &'a TrainConfig,
+        data: &'a TrainData,
+        out: &'a Path,
+        layout: &'a Layout,
+        obs: &mut dyn Observer,
+    ) -> Result<Self> {
+        let (preprocessing, axes) = config::common_preprocessing(&data.all_files())?;
+        let (train_set, val_set) = open_sets(cfg, data, obs)?;
+        let inputs = data
+            .all_files()
+            .iter()
+            .map(|f| {
+                Ok(InputHash {
+                    path: f.display().to_string(),
+                    blake3: hash_file(f)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let best = Criterion::for_run(&val_set, data);
+        Ok(Run {
+            cfg,
+            data,
+            out,
+            layout,
+            preprocessing,
+            axes,
+            train_set,
+            val_set,
+            inputs,
+            best,
+        })
+    }
+}
+
+/// One replica's epochs from its state on: train, then (rank 0) validate and write the
+/// epoch; with a `peer`, in step with the other replicas.
+fn epochs<B: AutodiffBackend>(
+    run: &Run,
+    begun: Begun<B>,
+    peer: Option<&Peer>,
+    device: &B::Device,
+    obs: &mut dyn Observer,
+) -> Result<Vec<EpochMetrics>> {
+    let Begun {
+        mut model,
+        mut opt,
+        mut state,
+        mut average,
+    } = begun;
+    if let Some(p) = peer {
+        model = p.same_weights(model)?;
+    }
+    let (cfg, out) = (run.cfg, run.out);
     for epoch in state.epoch..cfg.epochs {
-        if obs.should_stop() {
+        let stop = obs.should_stop();
+        let stop = match peer {
+            Some(p) => p.agree::<B>(&[stop as u8 as f32], device)?[0] > 0.0,
+            None => stop,
+        };
+        if stop {
             return Err(stopped(out, epoch));
         }
         let started = Instant::now();
         let lrs = schedule::learning_rates(&state.plateau, cfg, epoch);
-        let Some((m, train_loss, pairs)) =
-            train_epoch(model, &mut opt, cfg, &train_set, epoch, lrs, device, obs)?
+        let Some((m, train_loss, pairs)) = train_epoch(
+            model,
+            &mut opt,
+            cfg,
+            &run.train_set,
+            epoch,
+            lrs,
+            device,
+            peer,
+            obs,
+        )?
         else {
             return Err(stopped(out, epoch));
         };
         model = m;
-        let train_secs = started.elapsed().as_secs_f64();
-
-        let valid = model.valid();
-        let v = validate(&valid, cfg, &val_set, axes, device)?;
-        state
-            .plateau
-            .step(v.loss, cfg.plateau_patience, cfg.plateau_factor);
-        if v.collapsed() {
-            obs.warn(&logs::collapse_warning(
-                epoch,
-                [v.mean_cosine_camera, v.mean_cosine_lidar],
-                cfg.model.normalize,
-            ));
-        }
-        let metrics = EpochMetrics {
+        let train = EpochTrained {
             epoch,
             train_loss,
-            val_loss: v.loss,
-            lr_camera: lrs[0],
-            lr_lidar: lrs[1],
-            lr_head: lrs[2],
-            logit_scale: step::to_vec(valid.logit_multiplier(&cfg.model.temperature))[0] as f64,
-            mean_cosine_camera: v.mean_cosine_camera,
-            mean_cosine_lidar: v.mean_cosine_lidar,
-            top1_lidar_to_camera: v.top1_l2c,
-            top1_camera_to_lidar: v.top1_c2l,
-            val_recall1_2d3d: v.recall1,
-            pairs_per_s: pairs as f64 / train_secs,
-            seconds: started.elapsed().as_secs_f64(),
-            collapsed: v.collapsed(),
+            lrs,
+            pairs_per_s: pairs as f64 / started.elapsed().as_secs_f64(),
+            started,
         };
-
-        // Weights, config, logs, then the resumable state: a kill between any two leaves a
-        // run that resumes from its last complete state.
-        let bytes = model_bytes(&valid, &cfg.model);
-        write_atomic(&out.join(LAST_WEIGHTS), &bytes)?;
-        let averaged = match cfg.average_from {
-            // From epoch N on the best weights are the average, scored by its validation.
-            Some(from) if epoch + 1 >= from => {
-                average.add(&valid);
-                let mean = average.apply(valid.clone());
-                let v = validate(&mean, cfg, &val_set, axes, device)?;
-                Some((model_bytes(&mean, &cfg.model), best.score(&v)))
+        match peer {
+            Some(p) if p.rank > 0 => {
+                // Rank 0's validation loss (its plateau step), and whether it wrote the epoch.
+                let [val_loss, failed] = p.agree::<B>(&[0.0, 0.0], device)?[..] else {
+                    unreachable!("two values agreed")
+                };
+                if failed > 0.0 {
+                    return Err(Error::Usage(format!(
+                        "data-parallel replica {}: rank 0 could not finish epoch {epoch} (its error says why)",
+                        p.rank
+                    )));
+                }
+                let (patience, factor) = (cfg.plateau_patience, cfg.plateau_factor);
+                state.plateau.step(val_loss as f64, patience, factor);
+                state.epoch = epoch + 1;
             }
-            _ => None,
-        };
-        if let Some((bytes, score)) = &averaged {
-            state.best_metric = *score;
-            state.best_epoch = epoch;
-            write_atomic(&out.join(BEST_WEIGHTS), bytes)?;
-        } else {
-            let score = best.score(&v);
-            // Also when no best weights exist yet (a first epoch whose metric is not finite).
-            if score < state.best_metric || !out.join(BEST_WEIGHTS).is_file() {
-                state.best_metric = score;
-                state.best_epoch = epoch;
-                write_atomic(&out.join(BEST_WEIGHTS), &bytes)?;
+            _ => {
+                let done = end_epoch(
+                    run,
+                    &model,
+                    &opt,
+                    &mut state,
+                    &mut average,
+                    train,
+                    device,
+                    obs,
+                );
+                if let Some(p) = peer {
+                    let val_loss = done.as_ref().map_or(0.0, |m| m.val_loss as f32);
+                    p.agree::<B>(&[val_loss, done.is_err() as u8 as f32], device)?;
+                }
+                obs.epoch_end(&done?);
             }
         }
-        state.averaged_epochs = average.epochs();
-        state.epoch = epoch + 1;
-        state.history.push(metrics.clone());
-        // The config before the state: a run whose state exists always has its config, so
-        // it can be resumed (a kill in between repeats this epoch).
-        CheckpointConfig {
-            format: CHECKPOINT_FORMAT.to_string(),
-            tool_version: env!("CARGO_PKG_VERSION").into(),
-            train: cfg.clone(),
-            preprocessing: preprocessing.clone(),
-            ground_axes: axes,
-            inputs: inputs.clone(),
-            train_files: data.train_files.clone(),
-            val_files: data.val_files.clone(),
-            epoch: state.epoch,
-            best_metric: best.reported(state.best_metric),
-            best_metric_name: best.name().into(),
-            best_epoch: state.best_epoch,
-            model_blake3: hash_bytes(&liploc_core::error::read_file(&out.join(BEST_WEIGHTS))?),
-        }
-        .write(out)?;
-        logs::write_logs(out, &state.history)?;
-        state::save_state(out, &model, &opt, &state, averaged.map(|(bytes, _)| bytes))?;
-        obs.epoch_end(&metrics);
     }
     Ok(state.history)
+}
+
+/// An epoch's training figures, for its metrics.
+struct EpochTrained {
+    epoch: usize,
+    train_loss: f64,
+    lrs: [f64; 3],
+    pairs_per_s: f64,
+    started: Instant,
+}
+
+/// Rank 0's end of an epoch: validation, the plateau's step, then the epoch's files.
+#[allow(clippy::too_many_arguments)]
+fn end_epoch<B: AutodiffBackend>(
+    run: &Run,
+    model: &LipLoc<B>,
+    opt: &Optimizers<B>,
+    state: &mut ResumeState,
+    average: &mut average::WeightAverage,
+    t: EpochTrained,
+    device: &B::Device,
+    obs: &mut dyn Observer,
+) -> Result<EpochMetrics> {
+    let (cfg, data, out, axes, best) = (run.cfg, run.data, run.out, run.axes, &run.best);
+    let (epoch, lrs) = (t.epoch, t.lrs);
+    let valid = model.valid();
+    let v = validate(&valid, cfg, &run.val_set, axes, device)?;
+    state
+        .plateau
+        .step(v.loss, cfg.plateau_patience, cfg.plateau_factor);
+    if v.collapsed() {
+        obs.warn(&logs::collapse_warning(
+            epoch,
+            [v.mean_cosine_camera, v.mean_cosine_lidar],
+            cfg.model.normalize,
+        ));
+    }
+    let metrics = EpochMetrics {
+        epoch,
+        train_loss: t.train_loss,
+        val_loss: v.loss,
+        lr_camera: lrs[0],
+        lr_lidar: lrs[1],
+        lr_head: lrs[2],
+        logit_scale: step::to_vec(valid.logit_multiplier(&cfg.model.temperature))[0] as f64,
+        mean_cosine_camera: v.mean_cosine_camera,
+        mean_cosine_lidar: v.mean_cosine_lidar,
+        top1_lidar_to_camera: v.top1_l2c,
+        top1_camera_to_lidar: v.top1_c2l,
+        val_recall1_2d3d: v.recall1,
+        pairs_per_s: t.pairs_per_s,
+        seconds: t.started.elapsed().as_secs_f64(),
+        collapsed: v.collapsed(),
+    };
+
+    // Weights, config, logs, then the resumable state: a kill between any two leaves a
+    // run that resumes from its last complete state.
+    let bytes = model_bytes(&valid, &cfg.model);
+    write_atomic(&out.join(LAST_WEIGHTS), &bytes)?;
+    let averaged = match cfg.average_from {
+        // From epoch N on the best weights are the average, scored by its validation.
+        Some(from) if epoch + 1 >= from => {
+            average.add(&valid);
+            let mean = average.apply(valid.clone());
+            let v = validate(&mean, cfg, &run.val_set, axes, device)?;
+            Some((model_bytes(&mean, &cfg.model), best.score(&v)))
+        }
+        _ => None,
+    };
+    if let Some((bytes, score)) = &averaged {
+        state.best_metric = *score;
+        state.best_epoch = epoch;
+        write_atomic(&out.join(BEST_WEIGHTS), bytes)?;
+    } else {
+        let score = best.score(&v);
+        // Also when no best weights exist yet (a first epoch whose metric is not finite).
+        if score < state.best_metric || !out.join(BEST_WEIGHTS).is_file() {
+            state.best_metric = score;
+            state.best_epoch = epoch;
+            write_atomic(&out.join(BEST_WEIGHTS), &bytes)?;
+        }
+    }
+    state.averaged_epochs = average.epochs();
+    state.epoch = epoch + 1;
+    state.history.push(metrics.clone());
+    let world = run.layout.world();
+    // The config before the state: a run whose state exists always has its config, so
+    // it can be resumed (a kill in between repeats this epoch).
+    CheckpointConfig {
+        format: CHECKPOINT_FORMAT.to_string(),
+        tool_version: env!("CARGO_PKG_VERSION").into(),
+        train: cfg.clone(),
+        preprocessing: run.preprocessing.clone(),
+        ground_axes: axes,
+        inputs: run.inputs.clone(),
+        train_files: data.train_files.clone(),
+        val_files: data.val_files.clone(),
+        epoch: state.epoch,
+        best_metric: best.reported(state.best_metric),
+        best_metric_name: best.name().into(),
+        best_epoch: state.best_epoch,
+        model_blake3: hash_bytes(&liploc_core::error::read_file(&out.join(BEST_WEIGHTS))?),
+        data_parallel: (world > 1).then(|| DataParallel {
+            replicas: world,
+            nodes: run.layout.nodes.as_ref().map_or(1, |n| n.count),
+            negatives: "gathered".into(),
+        }),
+    }
+    .write(out)?;
+    logs::write_logs(out, &state.history)?;
+    state::save_state(out, model, opt, state, averaged.map(|(bytes, _)| bytes))?;
+    Ok(metrics)
 }
 
 /// A run stopped by a signal during `epoch`: what is on disk, and how to go on.
@@ -252,20 +466,37 @@ fn open_sets(
     Ok((Arc::new(train_set), Arc::new(val_set)))
 }
 
+/// What a replica starts its epochs from.
+struct Begun<B: AutodiffBackend> {
+    model: LipLoc<B>,
+    opt: Optimizers<B>,
+    state: ResumeState,
+    average: average::WeightAverage,
+}
+
+impl<B: AutodiffBackend> Begun<B> {
+    /// Another replica's start on `device`: the same weights, optimiser state and schedule
+    /// (the weight average is rank 0's alone).
+    fn replica(&self, device: &B::Device) -> Self {
+        Begun {
+            model: self.model.clone().fork(device),
+            opt: self.opt.clone(),
+            state: self.state.clone(),
+            average: Default::default(),
+        }
+    }
+}
+
 /// The model, optimisers, state and weight average to start from: fresh (with initial
-/// weights) or the run's last completed epoch.
+/// weights) or the run's last completed epoch. Only the writer makes the run directory.
 fn begin<B: AutodiffBackend>(
     cfg: &TrainConfig,
     out: &Path,
     init: &InitWeights,
     start: Start,
     device: &B::Device,
-) -> Result<(
-    LipLoc<B>,
-    Optimizers<B>,
-    ResumeState,
-    average::WeightAverage,
-)> {
+    writes: bool,
+) -> Result<Begun<B>> {
     B::seed(device, cfg.seed);
     let mut model: LipLoc<B> = LipLoc::new(&cfg.model, device);
     if let Temperature::Fixed { .. } = cfg.model.temperature {
@@ -273,11 +504,24 @@ fn begin<B: AutodiffBackend>(
     }
     let opt = optimizers::<B>(cfg);
     if start == Start::Resume {
-        return state::load_state(out, model, opt, device);
+        let (model, opt, state, average) = state::load_state(out, model, opt, device)?;
+        return Ok(Begun {
+            model,
+            opt,
+            state,
+            average,
+        });
     }
     let model = state::load_init(model, init)?;
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    Ok((model, opt, ResumeState::new(), Default::default()))
+    if writes {
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    }
+    Ok(Begun {
+        model,
+        opt,
+        state: ResumeState::new(),
+        average: Default::default(),
+    })
 }
 
 /// One pass over the training batches; returns the model, the mean loss and the pairs
@@ -291,6 +535,7 @@ fn train_epoch<B: AutodiffBackend>(
     epoch: usize,
     lrs: [f64; 3],
     device: &B::Device,
+    peer: Option<&Peer>,
     obs: &mut dyn Observer,
 ) -> Result<Option<(LipLoc<B>, f64, usize)>> {
     let started = Instant::now();
@@ -323,9 +568,39 @@ fn train_epoch<B: AutodiffBackend>(
     };
     obs.epoch_start(epoch, batches.len());
     let (mut loss_sum, mut steps, mut pairs) = (0.0, 0usize, 0usize);
-    for batch in prefetch(train_set.clone(), batches, spec, cfg.workers, cfg.prefetch) {
-        let batch = batch?;
-        let (m, value) = step(model, opt, &cfg.model, &batch, lrs, device);
+    let shard = peer.map_or(Shard::WHOLE, |p| Shard {
+        index: p.rank,
+        count: p.world,
+    });
+    for batch in prefetch(
+        train_set.clone(),
+        batches,
+        spec,
+        cfg.workers,
+        cfg.prefetch,
+        shard,
+    ) {
+        let (m, value) = match peer {
+            None => step(model, opt, &cfg.model, &batch?, lrs, device),
+            Some(p) => {
+                // All replicas go on only if every one read its shard and none was stopped.
+                let (failed, stop) = (batch.is_err() as u8 as f32, obs.should_stop() as u8 as f32);
+                let [failed, stop] = p.agree::<B>(&[failed, stop], device)?[..] else {
+                    unreachable!("two values agreed")
+                };
+                let batch = batch?;
+                if failed > 0.0 {
+                    return Err(Error::Usage(format!(
+                        "data-parallel replica {}: another replica could not read its shard of step {steps} (its error says why)",
+                        p.rank
+                    )));
+                }
+                if stop > 0.0 {
+                    return Ok(None);
+                }
+                parallel_step(model, opt, &cfg.model, &batch, lrs, device, p)?
+            }
+        };
         model = m;
         if !value.is_finite() {
             return Err(Error::Usage(format!(
@@ -334,9 +609,9 @@ fn train_epoch<B: AutodiffBackend>(
         }
         loss_sum += value;
         steps += 1;
-        pairs += batch.n;
+        pairs += cfg.batch_size;
         obs.step(value, pairs as f64 / started.elapsed().as_secs_f64());
-        if obs.should_stop() {
+        if peer.is_none() && obs.should_stop() {
             return Ok(None);
         }
     }

@@ -4,9 +4,11 @@ mod args;
 
 use args::{request, Args, Request};
 use liploc_cli::{progress_bar, Device, ProgressBar};
-use liploc_model::device::{check_cuda, on_backend, BackendTask};
+use liploc_model::device::{check_cuda, on_devices, DevicesTask};
 use liploc_model::transforms::CameraNormalise;
-use liploc_train::{train, EpochMetrics, InitWeights, Observer, Start, TrainConfig, TrainData};
+use liploc_train::{
+    train_parallel, EpochMetrics, InitWeights, Layout, Observer, Start, TrainConfig, TrainData,
+};
 
 struct Progress {
     bar: ProgressBar,
@@ -54,10 +56,17 @@ impl Observer for Progress {
 
 fn run(a: Args) -> anyhow::Result<()> {
     let quiet = a.quiet.quiet;
-    // The device first: nothing is read or written for a device that is not there.
-    if let Device::Cuda(index) = a.device {
-        check_cuda(index, "liploc-train").map_err(anyhow::Error::msg)?;
+    // The devices first: nothing is read or written for a device that is not there.
+    let devices = a.replicas.devices(a.device)?;
+    for d in &devices {
+        if let Device::Cuda(index) = d {
+            check_cuda(*index, "liploc-train").map_err(anyhow::Error::msg)?;
+        }
     }
+    let layout = a
+        .replicas
+        .layout(devices.len(), &|name| std::env::var(name).ok())?;
+    layout.check()?;
     let Request {
         cfg,
         out,
@@ -96,6 +105,19 @@ fn run(a: Args) -> anyhow::Result<()> {
                 c.worlds.len()
             );
         }
+        if layout.world() > 1 {
+            extras += &format!(
+                ", {} replicas of batch {} ({} per node{}), negatives gathered from all",
+                layout.world(),
+                cfg.batch_size / layout.world().max(1),
+                layout.local,
+                layout
+                    .nodes
+                    .as_ref()
+                    .map(|n| format!(", node {} of {}", n.rank, n.count))
+                    .unwrap_or_default()
+            );
+        }
         eprintln!(
             "liploc-train: {}; camera {} lidar {} (WxH), batch {}, {} epoch{}, lr {:.0e}/{:.0e}/{:.0e}{extras}",
             m.summary(), size(m.camera_input), size(m.lidar_input), cfg.batch_size, cfg.epochs,
@@ -105,9 +127,16 @@ fn run(a: Args) -> anyhow::Result<()> {
     // SIGTERM / SIGINT: finish the current step, keep the last complete epoch, exit 75.
     liploc_cli::stop::stop_between_steps();
     let started = std::time::Instant::now();
-    let history = on_backend(
-        a.device.cuda_index(),
+    // Node 0 runs the orchestrator every node registers with (itself included).
+    if let Some(n) = layout.nodes.as_ref().filter(|n| n.rank == 0) {
+        liploc_train::parallel::start_orchestrator(args::coordinator_port(&n.coordinator)?)?;
+    }
+    let cuda: Option<Vec<usize>> = devices.iter().map(|d| d.cuda_index()).collect();
+    let history = on_devices(
+        cuda.as_deref(),
+        devices.len(),
         Train {
+            layout: &layout,
             cfg: &cfg,
             data: &data,
             out: &out,
@@ -117,7 +146,14 @@ fn run(a: Args) -> anyhow::Result<()> {
         },
     )?;
     progress.bar.finish_and_clear();
-    if !quiet {
+    if !quiet && layout.node_rank() > 0 {
+        eprintln!(
+            "liploc-train: node {} done in {:.1} s; node 0 wrote {}",
+            layout.node_rank(),
+            started.elapsed().as_secs_f64(),
+            out.display()
+        );
+    } else if !quiet {
         let last = history.last();
         eprintln!(
             "wrote {}: {} epoch{}, last val loss {:.4}{}, {:.1} s",
@@ -135,6 +171,7 @@ fn run(a: Args) -> anyhow::Result<()> {
 }
 
 struct Train<'a> {
+    layout: &'a Layout,
     cfg: &'a TrainConfig,
     data: &'a TrainData,
     out: &'a std::path::Path,
@@ -143,11 +180,18 @@ struct Train<'a> {
     obs: &'a mut dyn Observer,
 }
 
-impl BackendTask for Train<'_> {
+impl DevicesTask for Train<'_> {
     type Output = liploc_core::Result<Vec<EpochMetrics>>;
-    fn run<B: burn::tensor::backend::Backend>(self, device: &B::Device) -> Self::Output {
-        train::<burn::backend::Autodiff<B>>(
-            self.cfg, self.data, self.out, self.init, self.start, device, self.obs,
+    fn run<B: burn::tensor::backend::Backend>(self, devices: &[B::Device]) -> Self::Output {
+        train_parallel::<burn::backend::Autodiff<B>>(
+            self.cfg,
+            self.data,
+            self.out,
+            self.init,
+            self.start,
+            devices,
+            self.layout,
+            self.obs,
         )
     }
 }

@@ -71,6 +71,7 @@ impl Default for Plateau {
 pub(crate) type Adam<B> = OptimizerAdaptor<FusedAdamW, LipLoc<B>, B>;
 
 /// One AdamW per parameter group.
+#[derive(Clone)]
 pub struct Optimizers<B: AutodiffBackend> {
     pub(crate) camera: Adam<B>,
     pub(crate) lidar: Adam<B>,

@@ -7,6 +7,7 @@ use burn::tensor::{Tensor, TensorData};
 use liploc_model::{loss, range_prediction, LipLoc, LossKind, ModelConfig};
 
 use crate::data::Batch;
+use crate::parallel::Peer;
 use crate::schedule::Optimizers;
 
 pub(crate) fn to_tensor<B: Backend>(
@@ -25,6 +26,25 @@ pub(crate) fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
         .expect("float data")
 }
 
+/// A batch's loss in its two kinds of terms: those over the whole batch's pairs (the
+/// contrastive losses) and the means over samples (triplet, range prediction).
+pub struct LossParts<B: Backend> {
+    pub pairs: Option<Tensor<B, 1>>,
+    pub samples: Option<Tensor<B, 1>>,
+    pub camera: Tensor<B, 2>,
+    pub lidar: Tensor<B, 2>,
+}
+
+impl<B: Backend> LossParts<B> {
+    pub fn total(&self) -> Tensor<B, 1> {
+        match (&self.pairs, &self.samples) {
+            (Some(p), Some(s)) => p.clone() + s.clone(),
+            (Some(t), None) | (None, Some(t)) => t.clone(),
+            (None, None) => unreachable!("every loss has a term"),
+        }
+    }
+}
+
 /// Loss of one batch under the configured loss (plus the range prediction objective when
 /// configured), with the camera and LiDAR embeddings.
 pub fn batch_loss<B: Backend>(
@@ -33,6 +53,20 @@ pub fn batch_loss<B: Backend>(
     b: &Batch,
     device: &B::Device,
 ) -> (Tensor<B, 1>, Tensor<B, 2>, Tensor<B, 2>) {
+    let parts = loss_parts(model, cfg, b, device, &|t| Ok(t)).expect("no collective");
+    (parts.total(), parts.camera, parts.lidar)
+}
+
+/// [`LossParts`] of a batch, the pair terms over `gather`'s rows: this replica's
+/// embeddings as they are on one device, every replica's in data-parallel training (see
+/// [`crate::parallel`]). The positives' mask, when there is one, is the gathered batch's.
+pub fn loss_parts<B: Backend>(
+    model: &LipLoc<B>,
+    cfg: &ModelConfig,
+    b: &Batch,
+    device: &B::Device,
+    gather: &dyn Fn(Tensor<B, 2>) -> liploc_core::Result<Tensor<B, 2>>,
+) -> liploc_core::Result<LossParts<B>> {
     let camera = |data: &[f32]| {
         model.embed_camera(
             to_tensor(data.to_vec(), b.n, cfg.camera_input, device),
@@ -52,31 +86,45 @@ pub fn batch_loss<B: Backend>(
     );
     let lid = model.embed_lidar(lidar_x.clone(), cfg.normalize);
     let scale = model.logit_multiplier(&cfg.temperature);
-    let l = match cfg.loss {
-        LossKind::Infonce => match &b.positives {
-            Some(mask) => {
-                let data = TensorData::new(mask.clone(), [b.n, b.n]);
-                let mask = Tensor::from_data(data, device);
-                loss::infonce_multi_positive(lid.clone(), cam.clone(), scale, mask)
-            }
-            None => loss::infonce(lid.clone(), cam.clone(), scale),
-        },
-        LossKind::SoftClip => loss::soft_clip(lid.clone(), cam.clone(), scale),
+    let (pairs, samples) = match cfg.loss {
+        LossKind::Infonce | LossKind::SoftClip => {
+            let (all_lid, all_cam) = (gather(lid.clone())?, gather(cam.clone())?);
+            let l = match (cfg.loss, &b.positives) {
+                (LossKind::Infonce, Some(mask)) => {
+                    let n = all_lid.dims()[0];
+                    let mask = Tensor::from_data(TensorData::new(mask.clone(), [n, n]), device);
+                    loss::infonce_multi_positive(all_lid, all_cam, scale, mask)
+                }
+                (LossKind::Infonce, None) => loss::infonce(all_lid, all_cam, scale),
+                _ => loss::soft_clip(all_lid, all_cam, scale),
+            };
+            (Some(l), None)
+        }
         LossKind::Triplet => {
             // The batch builder adds negatives whenever the loss is triplet.
             let nc = camera(b.negative_camera.as_deref().expect("negatives"));
             let nl = lidar(b.negative_lidar.as_deref().expect("negatives"));
-            loss::triplet(lid.clone(), cam.clone(), nl, nc, cfg.triplet_margin)
+            let l = loss::triplet(lid.clone(), cam.clone(), nl, nc, cfg.triplet_margin);
+            (None, Some(l))
         }
     };
-    let l = match (predicted_range, cfg.range_prediction) {
+    let samples = match (predicted_range, cfg.range_prediction) {
         (Some(predicted), Some(r)) => {
             let target = range_prediction::target(lidar_x, r.cell);
-            l + range_prediction::loss(predicted, target) * r.weight
+            let term = range_prediction::loss(predicted, target) * r.weight;
+            Some(match samples {
+                Some(s) => s + term,
+                None => term,
+            })
         }
-        _ => l,
+        _ => samples,
     };
-    (l, cam, lid)
+    Ok(LossParts {
+        pairs,
+        samples,
+        camera: cam,
+        lidar: lid,
+    })
 }
 
 /// One optimisation step: forward both encoders, loss, backward, AdamW per group
@@ -99,4 +147,46 @@ pub fn step<B: AutodiffBackend>(
     let model = opt.lidar.step(lrs[1], model, g_lidar);
     let model = opt.heads.step(lrs[2], model, g_heads);
     (model, value)
+}
+
+/// [`step`] of one data-parallel replica on its shard: the pair terms over every
+/// replica's embeddings, the sample terms over its own weighted by its share, the
+/// gradients summed over the replicas (the temperature's excepted: the pair terms give it
+/// the whole batch's on every replica). Returns the model and the whole batch's loss.
+pub fn parallel_step<B: AutodiffBackend>(
+    model: LipLoc<B>,
+    opt: &mut Optimizers<B>,
+    cfg: &ModelConfig,
+    batch: &Batch,
+    lrs: [f64; 3],
+    device: &B::Device,
+    peer: &Peer,
+) -> liploc_core::Result<(LipLoc<B>, f64)> {
+    let parts = loss_parts(&model, cfg, batch, device, &|t| peer.gather(t))?;
+    let samples = parts.samples.map(|s| s.div_scalar(peer.world as f32));
+    let value = |t: &Option<Tensor<B, 1>>| t.clone().map_or(0.0, |t| to_vec(t)[0]);
+    let (pairs_value, share) = (value(&parts.pairs), value(&samples));
+    let l = LossParts {
+        pairs: parts.pairs,
+        samples,
+        ..parts
+    }
+    .total();
+    let mut grads = l.backward();
+    let g_camera = GradientsParams::from_module(&mut grads, &model.encoder_camera);
+    let g_lidar = GradientsParams::from_module(&mut grads, &model.encoder_lidar);
+    let mut g_heads = GradientsParams::from_grads(grads, &model);
+    let scale_id = model.logit_scale.id;
+    let g_scale = g_heads.remove::<B::InnerBackend, 1>(scale_id);
+    let g_camera = peer.sum_gradients::<B>(g_camera)?;
+    let g_lidar = peer.sum_gradients::<B>(g_lidar)?;
+    let mut g_heads = peer.sum_gradients::<B>(g_heads)?;
+    if let Some(g) = g_scale {
+        g_heads.register::<B::InnerBackend, 1>(scale_id, g);
+    }
+    let model = opt.camera.step(lrs[0], model, g_camera);
+    let model = opt.lidar.step(lrs[1], model, g_lidar);
+    let model = opt.heads.step(lrs[2], model, g_heads);
+    let shares = peer.agree::<B>(&[share], device)?;
+    Ok((model, (pairs_value + shares[0]) as f64))
 }

@@ -124,3 +124,99 @@ fn the_unseen_recipe_derives_averaging_and_cross_drive_pairs() {
     assert_eq!(liploc_cli::exit_code(&e), 2);
     assert!(e.to_string().contains("--cross-drive"), "{e}");
 }
+
+#[test]
+fn devices_are_one_kind_and_named_once() {
+    let devices = |args: &[&str]| {
+        let a = Args::try_parse_from(["liploc-train"].iter().chain(args)).unwrap();
+        a.replicas.devices(a.device)
+    };
+    assert_eq!(devices(&[]).unwrap(), vec![Device::Cpu]);
+    assert_eq!(
+        devices(&["--devices", "cpu,cpu"]).unwrap(),
+        vec![Device::Cpu; 2]
+    );
+    assert_eq!(
+        devices(&["--devices", "cuda:1,cuda:0"]).unwrap(),
+        vec![Device::Cuda(1), Device::Cuda(0)]
+    );
+    assert!(devices(&["--devices", "cpu,cuda:0"]).is_err());
+    assert!(
+        devices(&["--devices", "cuda:0,cuda"]).is_err(),
+        "cuda is cuda:0"
+    );
+    assert!(Args::try_parse_from(["liploc-train", "--device", "cpu", "--devices", "cpu"]).is_err());
+}
+
+#[test]
+fn nodes_come_from_flags_or_from_slurm() {
+    let layout = |args: &[&str], env: &[(&str, &str)]| {
+        let a = Args::try_parse_from(["liploc-train"].iter().chain(args)).unwrap();
+        let env: std::collections::HashMap<String, String> = env
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        a.replicas.layout(2, &|name| env.get(name).cloned())
+    };
+    let slurm = [
+        ("SLURM_NNODES", "4"),
+        ("SLURM_NODEID", "3"),
+        ("SLURMD_NODENAME", "gpu07"),
+        ("LIPLOC_COORDINATOR", "gpu01:29500"),
+    ];
+    // One node: no network at all, whatever the environment says without --slurm.
+    let one = layout(&[], &slurm).unwrap();
+    assert_eq!((one.local, one.world()), (2, 2));
+    assert!(one.nodes.is_none());
+    let flags = [
+        "--nodes",
+        "2",
+        "--node-rank",
+        "1",
+        "--coordinator",
+        "gpu01:29500",
+        "--node-address",
+        "gpu02",
+    ];
+    let l = layout(&flags, &[]).unwrap();
+    let n = l.nodes.clone().unwrap();
+    assert_eq!(
+        (n.count, n.rank, n.host.as_str(), n.port),
+        (2, 1, "gpu02", 29502)
+    );
+    assert_eq!((l.world(), l.rank(0), l.rank(1)), (4, 2, 3));
+    let l = layout(&["--slurm"], &slurm).unwrap();
+    let n = l.nodes.unwrap();
+    assert_eq!((n.count, n.rank, n.host.as_str()), (4, 3, "gpu07"));
+    assert_eq!((n.coordinator.as_str(), n.port), ("gpu01:29500", 29504));
+    // Flags win over Slurm's variables.
+    let l = layout(
+        &["--slurm", "--node-rank", "0", "--node-port", "4000"],
+        &slurm,
+    )
+    .unwrap();
+    let n = l.nodes.unwrap();
+    assert_eq!((n.rank, n.port), (0, 4000));
+    for (args, env, says) in [
+        (
+            &["--nodes", "2", "--coordinator", "h:1"][..],
+            &[][..],
+            "--node-rank",
+        ),
+        (
+            &["--nodes", "2", "--node-rank", "2", "--coordinator", "h:1"],
+            &[],
+            "0 to 1",
+        ),
+        (&["--nodes", "2", "--node-rank", "0"], &[], "--coordinator"),
+        (
+            &["--nodes", "2", "--node-rank", "0", "--coordinator", "h"],
+            &[],
+            "HOST:PORT",
+        ),
+        (&["--slurm"], &[("SLURM_NNODES", "two")], "SLURM_NNODES=two"),
+    ] {
+        let err = layout(args, env).unwrap_err().to_string();
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
