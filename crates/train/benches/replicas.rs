@@ -1,0 +1,144 @@
+//! Data-parallel training on CPU workers: one replica against two (threads of one
+//! process, burn's collective all-reduce between them) at the same whole batch, on a
+//! test-made frames file: median s/step and pairs/s of each, and how far the two runs'
+//! per-step losses lie apart from the same initial weights (LayerNorm ViT: rounding;
+//! BatchNorm ResNet: each replica normalises over its own half of the batch).
+//! `cargo bench -p liploc-train --bench replicas`.
+
+use burn::tensor::backend::Backend;
+use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
+use liploc_train::{train_parallel, InitWeights, Layout, Observer, Start, TrainConfig, TrainData};
+use std::path::Path;
+use std::time::Instant;
+
+/// Each step's loss and the time it ended.
+struct Steps(Vec<(f64, Instant)>);
+
+impl Observer for Steps {
+    fn step(&mut self, loss: f64, _pairs_per_s: f64) {
+        self.0.push((loss, Instant::now()));
+    }
+}
+
+fn config(
+    arch: &str,
+    camera: [usize; 2],
+    lidar: [usize; 2],
+    batch: usize,
+    steps: usize,
+) -> TrainConfig {
+    let mut m = ModelConfig::new(arch).expect("known arch");
+    (m.camera_input, m.lidar_input, m.dropout) = (camera, lidar, 0.0);
+    let mut c = TrainConfig::new(m, liploc_model::transforms::InputConfig::release());
+    (c.batch_size, c.epochs, c.max_steps_per_epoch, c.workers) = (batch, 1, Some(steps), 2);
+    c
+}
+
+/// Median seconds per step (the first two left out: warm-up) and the per-step losses.
+fn run(
+    cfg: &TrainConfig,
+    files: &[std::path::PathBuf],
+    init: &InitWeights,
+    dir: &Path,
+    replicas: usize,
+) -> (f64, Vec<f64>) {
+    let out = dir.join(format!("run-{replicas}"));
+    let _ = std::fs::remove_dir_all(&out);
+    let data = TrainData {
+        train_files: files.to_vec(),
+        val_files: vec![],
+    };
+    let layout = Layout {
+        local: replicas,
+        nodes: None,
+    };
+    let devices = vec![Default::default(); replicas];
+    let mut steps = Steps(vec![]);
+    let started = Instant::now();
+    train_parallel::<B>(
+        cfg,
+        &data,
+        &out,
+        init,
+        Start::New,
+        &devices,
+        &layout,
+        &mut steps,
+    )
+    .expect("training");
+    let mut times: Vec<f64> = steps
+        .0
+        .iter()
+        .scan(started, |last, (_, t)| {
+            let dt = t.duration_since(*last).as_secs_f64();
+            *last = *t;
+            Some(dt)
+        })
+        .skip(2)
+        .collect();
+    times.sort_by(f64::total_cmp);
+    (
+        times[times.len() / 2],
+        steps.0.iter().map(|s| s.0).collect(),
+    )
+}
+
+/// The CPU's model name and family, from /proc/cpuinfo.
+fn cpu_name() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split(':').nth(1))
+            .map_or("?".to_string(), |v| v.trim().to_string())
+    };
+    format!("{} (family {})", field("model name"), field("cpu family"))
+}
+
+fn main() {
+    liploc_cli::keep_freed_memory();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let frames = dir.path().join("f.mcap");
+    liploc_testkit::frames_file(&frames, 96, 3, true);
+    let files = vec![frames];
+    println!(
+        "data-parallel CPU workers on {} ({} threads): the whole batch on 1 replica vs 2",
+        cpu_name(),
+        rayon::current_num_threads()
+    );
+    println!("| config | batch | 1 replica s/step | 2 replicas s/step | speed-up | pairs/s 1 / 2 | loss apart (max rel.) |");
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for (arch, camera, lidar, batch, steps) in [
+        ("vit_nano", [64, 160], [32, 160], 16, 8),
+        ("resnet_nano", [64, 160], [32, 160], 16, 8),
+        ("vit_micro", [64, 160], [32, 160], 16, 6),
+    ] {
+        let cfg = config(arch, camera, lidar, batch, steps);
+        // The same initial weights for both (a data-parallel run draws them in another order).
+        let device = Default::default();
+        B::seed(&device, 7);
+        let model = LipLoc::<B>::new(&cfg.model, &device);
+        let weights = dir.path().join(format!("{arch}.safetensors"));
+        std::fs::write(&weights, liploc_checkpoint::model_bytes(&model, &cfg.model))
+            .expect("write");
+        let init = InitWeights {
+            full: Some(weights),
+            ..Default::default()
+        };
+        let (one, l1) = run(&cfg, &files, &init, dir.path(), 1);
+        let (two, l2) = run(&cfg, &files, &init, dir.path(), 2);
+        let apart = l1
+            .iter()
+            .zip(&l2)
+            .map(|(a, b)| (a - b).abs() / a.abs())
+            .fold(0.0, f64::max);
+        println!(
+            "| {arch} {}x{} | {batch} | {one:.3} | {two:.3} | {:.2}x | {:.1} / {:.1} | {apart:.1e} |",
+            camera[1],
+            camera[0],
+            one / two,
+            batch as f64 / one,
+            batch as f64 / two
+        );
+    }
+}
