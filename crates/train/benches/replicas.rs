@@ -1,6 +1,7 @@
 //! Data-parallel training on CPU workers: one replica against two (threads of one
 //! process, burn's collective all-reduce between them) at the same whole batch, on a
-//! test-made frames file: median s/step and pairs/s of each, and how far the two runs'
+//! test-made frames file: median s/step (fastest of three alternating rounds) and pairs/s
+//! of each, and how far the two runs'
 //! per-step losses lie apart from the same initial weights (LayerNorm ViT: rounding;
 //! BatchNorm ResNet: each replica normalises over its own half of the batch).
 //! `cargo bench -p liploc-train --bench replicas`.
@@ -109,9 +110,9 @@ fn main() {
     println!("| config | batch | 1 replica s/step | 2 replicas s/step | speed-up | pairs/s 1 / 2 | loss apart (max rel.) |");
     println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: |");
     for (arch, camera, lidar, batch, steps) in [
-        ("vit_nano", [64, 160], [32, 160], 16, 8),
-        ("resnet_nano", [64, 160], [32, 160], 16, 8),
-        ("vit_micro", [64, 160], [32, 160], 16, 6),
+        ("vit_nano", [64, 160], [32, 160], 16, 40),
+        ("resnet_nano", [64, 160], [32, 160], 16, 40),
+        ("vit_micro", [64, 160], [32, 160], 16, 16),
     ] {
         let cfg = config(arch, camera, lidar, batch, steps);
         // The same initial weights for both (a data-parallel run draws them in another order).
@@ -125,8 +126,15 @@ fn main() {
             full: Some(weights),
             ..Default::default()
         };
-        let (one, l1) = run(&cfg, &files, &init, dir.path(), 1);
-        let (two, l2) = run(&cfg, &files, &init, dir.path(), 2);
+        // Three alternating rounds, the fastest median of each side (the machine is shared).
+        let (mut one, mut two) = (f64::INFINITY, f64::INFINITY);
+        let (mut l1, mut l2) = (vec![], vec![]);
+        for _ in 0..3 {
+            let (t, l) = run(&cfg, &files, &init, dir.path(), 1);
+            (one, l1) = (one.min(t), l);
+            let (t, l) = run(&cfg, &files, &init, dir.path(), 2);
+            (two, l2) = (two.min(t), l);
+        }
         let apart = l1
             .iter()
             .zip(&l2)
