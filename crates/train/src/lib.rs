@@ -85,6 +85,13 @@ pub fn train_parallel<B: AutodiffBackend>(
 ) -> Result<Vec<EpochMetrics>> {
     cfg.check().map_err(Error::Usage)?;
     layout.check()?;
+    if devices.len() != layout.local {
+        return Err(Error::Usage(format!(
+            "{} device(s) given for a layout of {} per node",
+            devices.len(),
+            layout.local
+        )));
+    }
     let world = layout.world();
     if !cfg.batch_size.is_multiple_of(world) {
         return Err(Error::Usage(format!(
@@ -94,11 +101,11 @@ pub fn train_parallel<B: AutodiffBackend>(
     }
     let writes = layout.node_rank() == 0;
     // One writer per run directory; a lock left by a killed run is taken over.
-    let _writer = match writes {
+    let lock = match writes {
         true => Some(liploc_core::lock::OutputLock::acquire(out, "liploc-train")?),
         false => None,
     };
-    if let Some(warning) = _writer.as_ref().and_then(|w| w.takeover_warning()) {
+    if let Some(warning) = lock.as_ref().and_then(|w| w.takeover_warning()) {
         obs.warn(&warning);
     }
     if writes {
