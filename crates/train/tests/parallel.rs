@@ -360,3 +360,64 @@ fn a_run_across_nodes_is_held_back_with_the_reason() {
     );
     assert!(!out.exists(), "nothing is written");
 }
+
+/// Asks to stop after `after` steps (rank 0's observer: the signal handler's part).
+struct StopAfter {
+    after: usize,
+    seen: usize,
+}
+
+impl Observer for StopAfter {
+    fn step(&mut self, _loss: f64, _pairs_per_s: f64) {
+        self.seen += 1;
+    }
+    fn should_stop(&mut self) -> bool {
+        self.seen >= self.after
+    }
+}
+
+#[test]
+fn replicas_stop_together_and_the_run_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let files = frames(dir.path());
+    let cfg = config();
+    let whole = run(&cfg, &files, &dir.path().join("whole"), 2, Start::New);
+    let init = init_weights(&cfg, dir.path());
+    let out = dir.path().join("stopped");
+    {
+        let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+        let layout = Layout {
+            local: 2,
+            nodes: None,
+        };
+        let devices = vec![Default::default(); 2];
+        // A stop asked for during epoch 1's first step: every replica stops after it, the
+        // epoch is abandoned and epoch 0's state is what is on disk.
+        let mut stop = StopAfter { after: 3, seen: 0 };
+        let err = train_parallel::<B>(
+            &cfg,
+            &data(&files),
+            &out,
+            &init,
+            Start::New,
+            &devices,
+            &layout,
+            &mut stop,
+        )
+        .unwrap_err();
+        assert!(matches!(err, liploc_core::Error::Stopped(_)), "{err}");
+        assert_eq!(
+            stop.seen, 3,
+            "no replica went past the step it was stopped after"
+        );
+    }
+    let config = liploc_checkpoint::CheckpointConfig::read(&out).unwrap();
+    assert_eq!(config.epoch, 1, "epoch 0 complete, epoch 1 abandoned");
+    let rest = run(&cfg, &files, &out, 2, Start::Resume);
+    assert_eq!(
+        rest,
+        whole[2..],
+        "the resumed epoch repeats the uninterrupted one"
+    );
+    assert_eq!(last_weights(&out), last_weights(&dir.path().join("whole")));
+}
