@@ -133,6 +133,7 @@ pub fn train_parallel<B: AutodiffBackend>(
                 let replica = begun.replica(device);
                 let run = &run;
                 scope.spawn(move || {
+                    let _abort = parallel::AbortOnPanic;
                     let peer = Peer::join::<B>(layout, k, device)?;
                     let done = epochs(run, replica, Some(&peer), device, &mut Silent);
                     peer.finish::<B>();
@@ -140,6 +141,7 @@ pub fn train_parallel<B: AutodiffBackend>(
                 })
             })
             .collect();
+        let _abort = parallel::AbortOnPanic;
         let peer = Peer::join::<B>(layout, 0, &devices[0])?;
         let done = epochs(&run, begun, Some(&peer), &devices[0], obs);
         peer.finish::<B>();

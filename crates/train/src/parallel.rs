@@ -125,6 +125,19 @@ pub fn start_orchestrator(port: u16) -> Result<()> {
     Ok(())
 }
 
+/// Held by every replica's thread: a replica that panics takes the process with it
+/// (abort, after the panic's message), since the others wait in the collective for it
+/// and would wait forever.
+pub struct AbortOnPanic;
+
+impl Drop for AbortOnPanic {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            std::process::abort();
+        }
+    }
+}
+
 /// One replica's handle on the collective, on backend `B` (the autodiff backend; the
 /// collective itself runs on its inner backend).
 pub struct Peer {
