@@ -235,31 +235,89 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// liploc-train runs of [`config`] with one step an epoch (a run's per-epoch metrics are
+/// then its per-step losses), from the same initial weights.
+struct Cli {
+    files: Vec<PathBuf>,
+    cfg_path: PathBuf,
+    init: PathBuf,
+}
+
+impl Cli {
+    fn new(dir: &Path) -> Self {
+        let mut cfg = config();
+        (cfg.epochs, cfg.max_steps_per_epoch) = (3, Some(1));
+        let cfg_path = dir.join("train.json");
+        std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
+        let init = init_weights(&cfg, dir).full.unwrap();
+        Cli {
+            files: frames(dir),
+            cfg_path,
+            init,
+        }
+    }
+
+    fn train(&self, out: &Path, extra: &[String]) -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_liploc-train"));
+        c.arg("--frames").args(&self.files);
+        c.arg("--config").arg(&self.cfg_path);
+        c.arg("--init-release").arg(&self.init);
+        c.arg("--out").arg(out).args(extra);
+        c
+    }
+}
+
+/// A run's per-epoch training losses, from its metrics.jsonl.
+fn losses(run: &Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let loss =
+        |l: &str| serde_json::from_str::<serde_json::Value>(l).unwrap()["train_loss"].as_f64();
+    text.lines().map(|l| loss(l).unwrap()).collect()
+}
+
+#[test]
+fn the_binary_trains_two_cpu_workers_as_one_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let cli = Cli::new(dir.path());
+    let (one, two) = (dir.path().join("one"), dir.path().join("two"));
+    let o = cli.train(&one, &[]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = cli
+        .train(&two, &["--devices".into(), "cpu,cpu".into()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("2 replicas of batch 4") && err.contains("negatives gathered"),
+        "{err}"
+    );
+    let (a, b) = (losses(&one), losses(&two));
+    assert_eq!(a.len(), 3);
+    assert_close(
+        &a,
+        &b,
+        "per-step losses, --device cpu x 8 vs --devices cpu,cpu x 4",
+    );
+    let d = weight_difference(&one, &two, &cli.init);
+    assert!(
+        d < 0.01,
+        "final weights differ by {d} of training's movement"
+    );
+    let config = liploc_checkpoint::CheckpointConfig::read(&two).unwrap();
+    let dp = config.data_parallel.expect("a data-parallel run says so");
+    assert_eq!((dp.replicas, dp.nodes), (2, 1));
+}
+
 #[test]
 #[ignore = "burn-collective 0.21.0's node sync never resets (SyncService::sync clears a copy of \
             its list of synced nodes), so the second all-reduce between processes never returns; \
             run with --ignored once burn is upgraded"]
 fn two_processes_meet_through_the_network_and_train_as_one_device() {
     let dir = tempfile::tempdir().unwrap();
-    let files = frames(dir.path());
-    // One step an epoch: the run's per-epoch metrics are then its per-step losses.
-    let mut cfg = config();
-    (cfg.epochs, cfg.max_steps_per_epoch) = (3, Some(1));
-    let cfg_path = dir.path().join("train.json");
-    std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
-    let init = init_weights(&cfg, dir.path());
-    let train = |out: &Path, extra: &[String]| {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_liploc-train"));
-        c.arg("--frames")
-            .args(&files)
-            .arg("--config")
-            .arg(&cfg_path);
-        c.arg("--init-release").arg(init.full.as_ref().unwrap());
-        c.arg("--out").arg(out).args(extra);
-        c
-    };
+    let cli = Cli::new(dir.path());
     let one = dir.path().join("one");
-    let o = train(&one, &[]).output().unwrap();
+    let o = cli.train(&one, &[]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let port = free_port();
@@ -276,7 +334,7 @@ fn two_processes_meet_through_the_network_and_train_as_one_device() {
             "127.0.0.1".into(),
         ];
         let log = std::fs::File::create(dir.path().join(format!("node{rank}.log"))).unwrap();
-        train(&two, &flags)
+        cli.train(&two, &flags)
             .env(ALLOW_NODES, "1")
             .stdout(std::process::Stdio::null())
             .stderr(log)
@@ -307,22 +365,11 @@ fn two_processes_meet_through_the_network_and_train_as_one_device() {
             );
         }
     }
-    // Per-step losses, from the runs' metrics.
-    let losses = |run: &Path| -> Vec<f64> {
-        let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-        text.lines()
-            .map(|l| {
-                serde_json::from_str::<serde_json::Value>(l).unwrap()["train_loss"]
-                    .as_f64()
-                    .unwrap()
-            })
-            .collect()
-    };
     let (a, b) = (losses(&one), losses(&two));
     assert_eq!(a.len(), 3);
     assert!(a.iter().any(|l| (l - a[0]).abs() > 1e-3), "{a:?}");
     assert_close(&a, &b, "per-step losses, 1 process x 8 vs 2 processes x 4");
-    let d = weight_difference(&one, &two, &dir.path().join("init.safetensors"));
+    let d = weight_difference(&one, &two, &cli.init);
     assert!(
         d < 0.01,
         "final weights differ by {d} of training's movement"
