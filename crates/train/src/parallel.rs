@@ -17,7 +17,8 @@
 //!   follow one learning-rate schedule, and none waits forever on one that has gone.
 //!
 //! Replicas in one process are threads (`--devices`); across machines, one process per
-//! node, meeting at an orchestrator that node 0 runs (`--nodes`, see docs/cluster.md).
+//! node, meeting at an orchestrator that node 0 runs (`--nodes`, see docs/cluster.md; held
+//! back by [`Layout::check`] until burn-collective's node sync is fixed).
 
 use burn::collective::{
     self, AllReduceStrategy, CollectiveConfig, CollectiveError, PeerId, ReduceOperation,
@@ -157,7 +158,8 @@ fn failed(what: &str, e: CollectiveError) -> Error {
 
 impl Peer {
     /// Registers replica `k` of this process on `device`; returns once every replica of
-    /// the run (all nodes) has registered.
+    /// the run (all nodes) has registered. burn-collective keeps one server per backend
+    /// and process, so a process runs one data-parallel training at a time.
     pub fn join<B: AutodiffBackend>(layout: &Layout, k: usize, device: &B::Device) -> Result<Peer> {
         let rank = layout.rank(k);
         let id = PeerId::from(rank as u32);
