@@ -6,6 +6,8 @@
 #   FRAMES="work/frames/03.mcap work/frames/04.mcap" sbatch scripts/cluster/slurm-ddp.sh
 # BATCH is the whole batch over all replicas (nodes x GPUS); each replica holds
 # BATCH / (nodes x GPUS) pairs of it. A requeued job (preemption, time limit) resumes.
+# Held back: liploc-train refuses --nodes > 1 until burn-collective's node sync is fixed
+# (docs/cluster.md, "Across nodes"); LIPLOC_ALLOW_NODES=1 lets it start with a fixed burn.
 #SBATCH --job-name=liploc-ddp
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=1

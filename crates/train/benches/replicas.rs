@@ -3,7 +3,8 @@
 //! test-made frames file: median s/step (fastest of three alternating rounds) and pairs/s
 //! of each, and how far the two runs'
 //! per-step losses lie apart from the same initial weights (LayerNorm ViT: rounding;
-//! BatchNorm ResNet: each replica normalises over its own half of the batch).
+//! BatchNorm ResNet: each replica normalises over its own half of the batch); and the
+//! gradients' all-reduce one parameter at a time against all at once.
 //! `cargo bench -p liploc-train --bench replicas`.
 
 use burn::tensor::backend::Backend;
@@ -96,6 +97,74 @@ fn cpu_name() -> String {
     format!("{} (family {})", field("model name"), field("cpu family"))
 }
 
+/// Two CPU replicas summing vit_micro's gradients (its parameters' shapes): one
+/// all-reduce per parameter against one of them all laid end to end (what
+/// `Peer::sum_gradients` does), median ms of 20 rounds each.
+fn gradient_all_reduce() {
+    use burn::collective::{self, CollectiveConfig, PeerId, ReduceOperation};
+    use burn::tensor::{Tensor, TensorPrimitive};
+    type Inner = liploc_model::CpuBackend;
+    let cfg = config("vit_micro", [64, 160], [32, 160], 16, 1);
+    let device = Default::default();
+    let (named, _) = liploc_model::weights::named_tensors::<Inner, _>(&LipLoc::<Inner>::new(
+        &cfg.model, &device,
+    ));
+    let lengths: Vec<usize> = named.values().map(|t| t.data.len()).collect();
+    let total: usize = lengths.iter().sum();
+    let timed = |k: u32, lengths: Vec<usize>| {
+        std::thread::spawn(move || {
+            let id = PeerId::from(k);
+            let config = CollectiveConfig::default().with_num_devices(2);
+            collective::register::<Inner>(id, Default::default(), config).expect("register");
+            let (mut each, mut once) = (vec![], vec![]);
+            for _ in 0..20 {
+                let parts: Vec<Tensor<Inner, 1>> = lengths
+                    .iter()
+                    .map(|&n| Tensor::ones([n], &Default::default()))
+                    .collect();
+                let t = Instant::now();
+                for p in parts.clone() {
+                    collective::all_reduce::<Inner>(
+                        id,
+                        p.into_primitive().tensor(),
+                        ReduceOperation::Sum,
+                    )
+                    .expect("all-reduce");
+                }
+                each.push(t.elapsed().as_secs_f64());
+                let t = Instant::now();
+                let flat = Tensor::cat(parts, 0);
+                let summed = collective::all_reduce::<Inner>(
+                    id,
+                    flat.into_primitive().tensor(),
+                    ReduceOperation::Sum,
+                )
+                .expect("all-reduce");
+                let summed = Tensor::<Inner, 1>::from_primitive(TensorPrimitive::Float(summed));
+                let mut at = 0;
+                for &n in &lengths {
+                    let _ = summed.clone().slice(at..at + n);
+                    at += n;
+                }
+                once.push(t.elapsed().as_secs_f64());
+            }
+            collective::finish_collective::<Inner>(id).expect("finish");
+            let median = |mut v: Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2] * 1e3
+            };
+            (median(each), median(once))
+        })
+    };
+    let (a, b) = (timed(0, lengths.clone()), timed(1, lengths.clone()));
+    let ((each, once), _) = (a.join().expect("replica 0"), b.join().expect("replica 1"));
+    println!(
+        "gradient all-reduce, vit_micro ({} tensors, {:.1} M values), 2 CPU replicas: one per parameter {each:.2} ms, all in one {once:.2} ms",
+        lengths.len(),
+        total as f64 / 1e6
+    );
+}
+
 fn main() {
     liploc_cli::keep_freed_memory();
     let dir = tempfile::tempdir().expect("temp dir");
@@ -109,6 +178,7 @@ fn main() {
     );
     println!("| config | batch | 1 replica s/step | 2 replicas s/step | speed-up | pairs/s 1 / 2 | loss apart (max rel.) |");
     println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: |");
+    gradient_all_reduce();
     for (arch, camera, lidar, batch, steps) in [
         ("vit_nano", [64, 160], [32, 160], 16, 40),
         ("resnet_nano", [64, 160], [32, 160], 16, 40),

@@ -23,6 +23,7 @@
 use burn::collective::{
     self, AllReduceStrategy, CollectiveConfig, CollectiveError, PeerId, ReduceOperation,
 };
+use burn::module::{AutodiffModule, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData, TensorPrimitive};
@@ -216,11 +217,32 @@ impl Peer {
         Ok(Tensor::cat(parts, 0))
     }
 
-    /// The sum of every replica's gradients, parameter by parameter (in the order of their
-    /// ids, the same on every replica).
-    pub fn sum_gradients<B: AutodiffBackend>(&self, g: GradientsParams) -> Result<GradientsParams> {
-        g.all_reduce::<B::InnerBackend>(self.id, ReduceOperation::Sum)
-            .map_err(|e| failed("gradient all-reduce", e))
+    /// The sum of every replica's gradients of `model`'s parameters in `g`: one
+    /// all-reduce of them all laid end to end (in the modules' order, the same on every
+    /// replica), not one per parameter.
+    pub fn sum_gradients<B: AutodiffBackend, M: AutodiffModule<B>>(
+        &self,
+        model: &M,
+        mut g: GradientsParams,
+    ) -> Result<GradientsParams> {
+        let mut flat = Flatten::<B> {
+            grads: &mut g,
+            parts: vec![],
+            lengths: vec![],
+        };
+        model.visit(&mut flat);
+        let Flatten { parts, lengths, .. } = flat;
+        if parts.is_empty() {
+            return Ok(g);
+        }
+        let summed = self.sum(Tensor::cat(parts, 0))?;
+        model.visit(&mut Unflatten::<B> {
+            grads: &mut g,
+            summed,
+            lengths: lengths.into_iter(),
+            at: 0,
+        });
+        Ok(g)
     }
 
     /// `model` with rank 0's weights (BatchNorm statistics included), so that replicas
@@ -245,5 +267,46 @@ impl Peer {
         let (model, report) = load_from(model, &TensorSource::from_named(&named), "", "");
         assert!(report.is_complete(), "a model's own weights fit it");
         Ok(model)
+    }
+}
+
+/// Takes the gradients of a module's parameters out of `grads`, flattened, in visiting
+/// order (a parameter without one is skipped).
+struct Flatten<'a, B: AutodiffBackend> {
+    grads: &'a mut GradientsParams,
+    parts: Vec<Tensor<B::InnerBackend, 1>>,
+    lengths: Vec<(ParamId, usize)>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for Flatten<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        if let Some(g) = self.grads.remove::<B::InnerBackend, D>(param.id) {
+            let flat: Tensor<B::InnerBackend, 1> = g.flatten(0, D - 1);
+            self.lengths.push((param.id, flat.dims()[0]));
+            self.parts.push(flat);
+        }
+    }
+}
+
+/// Puts the summed gradients back, each its parameter's shape, in the same order.
+struct Unflatten<'a, B: AutodiffBackend> {
+    grads: &'a mut GradientsParams,
+    summed: Tensor<B::InnerBackend, 1>,
+    lengths: std::vec::IntoIter<(ParamId, usize)>,
+    at: usize,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for Unflatten<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let next = self.lengths.as_slice().first().map(|(id, n)| (*id, *n));
+        let Some((id, n)) = next.filter(|(id, _)| *id == param.id) else {
+            return;
+        };
+        self.lengths.next();
+        let part = self.summed.clone().slice(self.at..self.at + n);
+        self.at += n;
+        let shape: [usize; D] = param.val().dims();
+        self.grads
+            .register::<B::InnerBackend, D>(id, part.reshape(shape));
     }
 }

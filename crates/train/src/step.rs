@@ -178,9 +178,9 @@ pub fn parallel_step<B: AutodiffBackend>(
     let mut g_heads = GradientsParams::from_grads(grads, &model);
     let scale_id = model.logit_scale.id;
     let g_scale = g_heads.remove::<B::InnerBackend, 1>(scale_id);
-    let g_camera = peer.sum_gradients::<B>(g_camera)?;
-    let g_lidar = peer.sum_gradients::<B>(g_lidar)?;
-    let mut g_heads = peer.sum_gradients::<B>(g_heads)?;
+    let g_camera = peer.sum_gradients(&model.encoder_camera, g_camera)?;
+    let g_lidar = peer.sum_gradients(&model.encoder_lidar, g_lidar)?;
+    let mut g_heads = peer.sum_gradients(&model, g_heads)?;
     if let Some(g) = g_scale {
         g_heads.register::<B::InnerBackend, 1>(scale_id, g);
     }
