@@ -8,6 +8,7 @@ import time
 
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 from timm.models.resnet import Bottleneck, ResNet
 from timm.models.vision_transformer import VisionTransformer
 
@@ -71,7 +72,12 @@ def bench(name, camera, lidar, dims, batch, steps):
         loss.backward()
         opt.step()
 
-    step()  # warm-up
+    # The step's FLOPs, counted once by torch (matmuls, convolutions and their gradients):
+    # speed_table.py turns them into each side's share of the machine's sgemm peak.
+    with FlopCounterMode(display=False) as counter:
+        step()  # also the warm-up
+    print(f"flops {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
+          f"{counter.get_total_flops() / 1e9:.2f} GFLOP/step")
     # The median step, as the Rust bench reports it.
     times = []
     for _ in range(steps):

@@ -2,12 +2,32 @@
 --bench train_step` output and PyTorch's `bench_step.py` output (run one after the other
 on the same machine) side by side, with the ratio liploc / PyTorch per config. Where the
 outputs hold several rounds (the halves alternating), each side's figure is its fastest
-round. The last line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
+round. Each config's FLOPs are PyTorch's count of its step (FlopCounterMode), and each
+side's share of the machine's limit is FLOPs / step time / the sgemm peak liploc's bench
+measured in the same run. The last line reads `worst liploc/PyTorch ratio: X.XX` for
+scripts.
 Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
 import re
 import sys
 
 STEP = re.compile(r"^(cpu|burn|pytorch)\s+(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+([\d.]+) s/step")
+FLOPS = re.compile(r"^flops\s+(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+([\d.]+) GFLOP/step")
+PEAK = re.compile(r"^sgemm peak: ([\d.]+) GFLOP/s")
+
+
+def flops_and_peak(path):
+    """The step GFLOP per config (PyTorch's count) and the best sgemm peak (liploc's run)."""
+    flops, peak = {}, None
+    for line in open(path):
+        line = line.strip()
+        m = FLOPS.match(line)
+        if m:
+            arch, ch, cw, lh, lw, batch, gflop = m.groups()
+            flops[(arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))] = float(gflop)
+        m = PEAK.match(line)
+        if m:
+            peak = max(peak or 0.0, float(m.group(1)))
+    return flops, peak
 
 
 def steps(path):
@@ -19,7 +39,7 @@ def steps(path):
             key = (arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))
             found[(who, key)] = min(float(sec), found.get((who, key), float("inf")))
             rounds[(who, key)] = rounds.get((who, key), 0) + 1
-        elif line.startswith(("data loader", "torch ", "threads")):
+        elif line.startswith(("data loader", "torch ", "threads", "cpu:", "sgemm peak")):
             # The first round's line of each kind.
             if not any(o.split(":")[0] == line.strip().split(":")[0] for o in other):
                 other.append(line.strip())
@@ -28,8 +48,11 @@ def steps(path):
 
 ours, rounds, ours_other = steps(sys.argv[1])
 theirs, _, theirs_other = steps(sys.argv[2])
-print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) |")
-print("| --- | --- | --- | --- | --- |")
+flops, _ = flops_and_peak(sys.argv[2])
+_, peak = flops_and_peak(sys.argv[1])
+print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) "
+      "| step GFLOP (PyTorch's count) | liploc % of sgemm peak | PyTorch % |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- |")
 worst = 0.0
 for (who, key), sec in ours.items():
     if who != "cpu":
@@ -42,7 +65,13 @@ for (who, key), sec in ours.items():
         worst = max(worst, ratio)
     print(f"| {arch}, {sizes}, batch {batch} | {sec:.3f} | {ref:.3f} | {ratio:.2f} |"
           if ref else f"| {arch}, {sizes}, batch {batch} | {sec:.3f} | - | - |", end="")
-    print(f" {unfused:.3f} |" if unfused else " - |")
+    print(f" {unfused:.3f} |" if unfused else " - |", end="")
+    gflop = flops.get(key)
+    if gflop and peak:
+        share = lambda t: f"{100 * gflop / t / peak:.0f}" if t else "-"
+        print(f" {gflop:.2f} | {share(sec)} | {share(ref)} |")
+    else:
+        print(" - | - | - |")
 for line in ours_other + theirs_other:
     print(f"\n{line}", end="")
 print()

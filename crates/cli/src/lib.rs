@@ -402,10 +402,39 @@ fn collect_undocumented(cmd: &clap::Command, path: &str, missing: &mut Vec<Strin
     }
 }
 
+/// The CPU as benchmarks name it beside their figures: its model name and family, from
+/// /proc/cpuinfo (`unknown CPU` where there is none).
+pub fn cpu_name() -> String {
+    cpu_name_in(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default())
+}
+
+fn cpu_name_in(cpuinfo: &str) -> String {
+    let field = |name: &str| {
+        cpuinfo
+            .lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    match (field("model name"), field("cpu family")) {
+        (Some(model), Some(family)) => format!("{model} (family {family})"),
+        (Some(model), None) => model,
+        _ => "unknown CPU".into(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn the_cpu_is_named_by_model_and_family() {
+        let info = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC 7B13\n";
+        assert_eq!(cpu_name_in(info), "AMD EPYC 7B13 (family 25)");
+        assert_eq!(cpu_name_in("model name : Xeon\n"), "Xeon");
+        assert_eq!(cpu_name_in(""), "unknown CPU");
+    }
 
     #[test]
     fn indexes_are_named_once() {

@@ -85,18 +85,6 @@ fn run(
     )
 }
 
-/// The CPU's model name and family, from /proc/cpuinfo.
-fn cpu_name() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |name: &str| {
-        info.lines()
-            .find(|l| l.starts_with(name))
-            .and_then(|l| l.split(':').nth(1))
-            .map_or("?".to_string(), |v| v.trim().to_string())
-    };
-    format!("{} (family {})", field("model name"), field("cpu family"))
-}
-
 /// Two CPU replicas summing vit_micro's gradients (its parameters' shapes): one
 /// all-reduce per parameter against one of them all laid end to end (what
 /// `Peer::sum_gradients` does), median ms of 20 rounds each.
@@ -173,7 +161,7 @@ fn main() {
     let files = vec![frames];
     println!(
         "data-parallel CPU workers on {} ({} threads): the whole batch on 1 replica vs 2",
-        cpu_name(),
+        liploc_cli::cpu_name(),
         rayon::current_num_threads()
     );
     println!("| config | batch | 1 replica s/step | 2 replicas s/step | speed-up | pairs/s 1 / 2 | loss apart (max rel.) |");

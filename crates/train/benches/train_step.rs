@@ -133,6 +133,51 @@ fn gpu() {
     );
 }
 
+/// The machine's limit for the step's products: a large square sgemm through the gemm
+/// crate (the build the fused kernels use) on all threads, GFLOP/s of the best of 5.
+fn sgemm_peak(threads: usize) -> f64 {
+    const N: usize = 2048;
+    let mut rng = Rng::new(3);
+    let a: Vec<f32> = (0..N * N).map(|_| rng.normal() as f32).collect();
+    let b: Vec<f32> = (0..N * N).map(|_| rng.normal() as f32).collect();
+    let mut c = vec![0f32; N * N];
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        let t = Instant::now();
+        // SAFETY: three row-major N x N buffers, each N * N long; `c` is not aliased.
+        unsafe {
+            gemm::gemm(
+                N,
+                N,
+                N,
+                c.as_mut_ptr(),
+                1,
+                N as isize,
+                false,
+                a.as_ptr(),
+                1,
+                N as isize,
+                b.as_ptr(),
+                1,
+                N as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                if threads > 1 {
+                    gemm::Parallelism::Rayon(threads)
+                } else {
+                    gemm::Parallelism::None
+                },
+            );
+        }
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    assert!(c[N + 1].is_finite());
+    2.0 * (N * N * N) as f64 / best / 1e9
+}
+
 fn main() {
     // The allocator policy the stage binaries run under.
     liploc_cli::keep_freed_memory();
@@ -145,12 +190,16 @@ fn main() {
     if let Ok(path) = std::env::var("LIPLOC_BENCH_FRAMES") {
         loader(&path);
     }
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    println!("threads: {threads}");
+    println!("cpu: {}", liploc_cli::cpu_name());
     println!(
-        "threads: {}",
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
+        "sgemm peak: {:.1} GFLOP/s (gemm crate, 2048^3 f32, {threads} threads, best of 5)",
+        sgemm_peak(threads)
     );
+    println!("sgemm one thread: {:.1} GFLOP/s", sgemm_peak(1));
     let batch: usize = std::env::var("LIPLOC_BENCH_BATCH")
         .ok()
         .and_then(|v| v.parse().ok())
