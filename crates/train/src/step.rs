@@ -139,14 +139,32 @@ pub fn step<B: AutodiffBackend>(
 ) -> (LipLoc<B>, f64) {
     let (l, _, _) = batch_loss(&model, cfg, batch, device);
     let value = to_vec(l.clone())[0] as f64;
-    let mut grads = l.backward();
-    let g_camera = GradientsParams::from_module(&mut grads, &model.encoder_camera);
-    let g_lidar = GradientsParams::from_module(&mut grads, &model.encoder_lidar);
-    let g_heads = GradientsParams::from_grads(grads, &model);
-    let model = opt.camera.step(lrs[0], model, g_camera);
-    let model = opt.lidar.step(lrs[1], model, g_lidar);
-    let model = opt.heads.step(lrs[2], model, g_heads);
-    (model, value)
+    let groups = gradient_groups(l, &model);
+    (update(model, opt, lrs, groups), value)
+}
+
+/// Backward of `loss`, its gradients parted into the three AdamW groups: camera encoder,
+/// LiDAR encoder, heads.
+fn gradient_groups<B: AutodiffBackend>(
+    loss: Tensor<B, 1>,
+    model: &LipLoc<B>,
+) -> [GradientsParams; 3] {
+    let mut grads = loss.backward();
+    let camera = GradientsParams::from_module(&mut grads, &model.encoder_camera);
+    let lidar = GradientsParams::from_module(&mut grads, &model.encoder_lidar);
+    [camera, lidar, GradientsParams::from_grads(grads, model)]
+}
+
+/// Each group's AdamW step at its learning rate.
+fn update<B: AutodiffBackend>(
+    model: LipLoc<B>,
+    opt: &mut Optimizers<B>,
+    lrs: [f64; 3],
+    [camera, lidar, heads]: [GradientsParams; 3],
+) -> LipLoc<B> {
+    let model = opt.camera.step(lrs[0], model, camera);
+    let model = opt.lidar.step(lrs[1], model, lidar);
+    opt.heads.step(lrs[2], model, heads)
 }
 
 /// [`step`] of one data-parallel replica on its shard: the pair terms over every
@@ -172,10 +190,7 @@ pub fn parallel_step<B: AutodiffBackend>(
         ..parts
     }
     .total();
-    let mut grads = l.backward();
-    let g_camera = GradientsParams::from_module(&mut grads, &model.encoder_camera);
-    let g_lidar = GradientsParams::from_module(&mut grads, &model.encoder_lidar);
-    let mut g_heads = GradientsParams::from_grads(grads, &model);
+    let [g_camera, g_lidar, mut g_heads] = gradient_groups(l, &model);
     let scale_id = model.logit_scale.id;
     let g_scale = g_heads.remove::<B::InnerBackend, 1>(scale_id);
     let g_camera = peer.sum_gradients(&model.encoder_camera, g_camera)?;
@@ -184,9 +199,7 @@ pub fn parallel_step<B: AutodiffBackend>(
     if let Some(g) = g_scale {
         g_heads.register::<B::InnerBackend, 1>(scale_id, g);
     }
-    let model = opt.camera.step(lrs[0], model, g_camera);
-    let model = opt.lidar.step(lrs[1], model, g_lidar);
-    let model = opt.heads.step(lrs[2], model, g_heads);
+    let model = update(model, opt, lrs, [g_camera, g_lidar, g_heads]);
     let shares = peer.agree::<B>(&[share], device)?;
     Ok((model, (pairs_value + shares[0]) as f64))
 }

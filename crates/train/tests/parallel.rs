@@ -81,24 +81,27 @@ fn run(
 ) -> Vec<f64> {
     let init = init_weights(cfg, out.parent().unwrap());
     let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let mut losses = StepLosses::default();
+    train_on(cfg, files, out, &init, start, replicas, &mut losses).unwrap();
+    losses.0
+}
+
+/// [`train_parallel`] with `replicas` CPU replicas in this process.
+fn train_on(
+    cfg: &TrainConfig,
+    files: &[PathBuf],
+    out: &Path,
+    init: &InitWeights,
+    start: Start,
+    replicas: usize,
+    obs: &mut dyn Observer,
+) -> liploc_core::Result<Vec<liploc_train::EpochMetrics>> {
     let devices = vec![Default::default(); replicas];
     let layout = Layout {
         local: replicas,
         nodes: None,
     };
-    let mut losses = StepLosses::default();
-    train_parallel::<B>(
-        cfg,
-        &data(files),
-        out,
-        &init,
-        start,
-        &devices,
-        &layout,
-        &mut losses,
-    )
-    .unwrap();
-    losses.0
+    train_parallel::<B>(cfg, &data(files), out, init, start, &devices, &layout, obs)
 }
 
 fn weights(file: &Path) -> BTreeMap<String, Vec<f32>> {
@@ -202,19 +205,14 @@ fn a_batch_that_does_not_divide_among_the_replicas_is_refused() {
     let mut cfg = config();
     cfg.batch_size = 9;
     let out = dir.path().join("run");
-    let devices = vec![Default::default(); 2];
-    let layout = Layout {
-        local: 2,
-        nodes: None,
-    };
-    let err = train_parallel::<B>(
+    let init = InitWeights::default();
+    let err = train_on(
         &cfg,
-        &data(&files),
+        &files,
         &out,
-        &InitWeights::default(),
+        &init,
         Start::New,
-        &devices,
-        &layout,
+        2,
         &mut liploc_train::Silent,
     )
     .unwrap_err()
@@ -433,25 +431,10 @@ fn replicas_stop_together_and_the_run_resumes() {
     let out = dir.path().join("stopped");
     {
         let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
-        let layout = Layout {
-            local: 2,
-            nodes: None,
-        };
-        let devices = vec![Default::default(); 2];
         // A stop asked for during epoch 1's first step: every replica stops after it, the
         // epoch is abandoned and epoch 0's state is what is on disk.
         let mut stop = StopAfter { after: 3, seen: 0 };
-        let err = train_parallel::<B>(
-            &cfg,
-            &data(&files),
-            &out,
-            &init,
-            Start::New,
-            &devices,
-            &layout,
-            &mut stop,
-        )
-        .unwrap_err();
+        let err = train_on(&cfg, &files, &out, &init, Start::New, 2, &mut stop).unwrap_err();
         assert!(matches!(err, liploc_core::Error::Stopped(_)), "{err}");
         assert_eq!(
             stop.seen, 3,
