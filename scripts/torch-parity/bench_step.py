@@ -9,7 +9,7 @@ import time
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
-from timm.models.resnet import Bottleneck, ResNet
+from timm.models.resnet import Bottleneck, ResNet, downsample_conv
 from timm.models.vision_transformer import VisionTransformer
 
 threads = int(sys.argv[1]) if len(sys.argv) > 1 else 2
@@ -27,6 +27,13 @@ class Encoder(nn.Module):
             _, layers, w = dims
             self.model = ResNet(Bottleneck, layers, stem_width=w, channels=(w, 2 * w, 4 * w, 8 * w),
                                 num_classes=0)
+            if w != 64:
+                # timm's single-conv stem is 64 wide whatever stem_width says; liploc's is
+                # w wide, so the stem and the first block's inputs are rebuilt at w.
+                m = self.model
+                m.conv1, m.bn1 = nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w)
+                m.layer1[0].conv1 = nn.Conv2d(w, w, 1, bias=False)
+                m.layer1[0].downsample = downsample_conv(w, 4 * w, 1, 1, norm_layer=nn.BatchNorm2d)
             self.fc, self.features = nn.Identity(), 32 * w
         else:
             width, depth, heads, patch = dims
@@ -74,10 +81,15 @@ def bench(name, camera, lidar, dims, batch, steps):
 
     # The step's FLOPs, counted once by torch (matmuls, convolutions and their gradients):
     # speed_table.py turns them into each side's share of the machine's sgemm peak.
+    # Its attention backward recomputes the scores (one of the forward's two products),
+    # which liploc keeps from the forward instead: that share is printed apart.
     with FlopCounterMode(display=False) as counter:
         step()  # also the warm-up
+    recompute = sum(n for op, n in counter.get_flop_counts()["Global"].items()
+                    if "scaled_dot_product" in str(op) and "backward" not in str(op)) / 2
     print(f"flops {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
-          f"{counter.get_total_flops() / 1e9:.2f} GFLOP/step")
+          f"{counter.get_total_flops() / 1e9:.2f} GFLOP/step, "
+          f"{recompute / 1e9:.2f} of them recomputing attention scores")
     # The median step, as the Rust bench reports it.
     times = []
     for _ in range(steps):
@@ -89,12 +101,38 @@ def bench(name, camera, lidar, dims, batch, steps):
           f"{per:7.3f} s/step, {batch / per:7.1f} pairs/s")
 
 
+def infer(name, camera, lidar, dims, batch, reps):
+    """Both encoders and heads forward under torch.no_grad() in eval mode (BatchNorm on
+    its running statistics), normalised embeddings: the median of `reps` batches, a frame
+    being one image and one scan, as the Rust bench's `infer` lines."""
+    enc_c, enc_l = Encoder(camera, dims).eval(), Encoder(lidar, dims).eval()
+    head_c, head_l = Head(enc_c.features).eval(), Head(enc_l.features).eval()
+    xc, xl = torch.randn(batch, 3, *camera), torch.randn(batch, 3, *lidar)
+
+    def run():
+        with torch.no_grad():
+            nn.functional.normalize(head_c(enc_c(xc)), dim=-1)
+            nn.functional.normalize(head_l(enc_l(xl)), dim=-1)
+
+    run()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t)
+    per = sorted(times)[reps // 2]
+    print(f"pytorch-infer {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
+          f"{per:7.3f} s/batch, {batch / per:7.1f} frames/s")
+
+
 print(f"torch {torch.__version__}, {threads} threads")
 quick = len(sys.argv) > 2 and sys.argv[2] == "quick"
 bench("resnet_micro", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 16), 16, 7)
 bench("resnet_nano", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 4), 16, 9)
 bench("vit_micro", (64, 160), (32, 160), (96, 4, 3, 8), 16, 7)
 bench("vit_nano", (64, 160), (32, 160), (32, 1, 2, 8), 16, 9)
+infer("resnet_nano", (64, 160), (32, 160), ("resnet", [1, 1, 1, 1], 4), 32, 7)
 if not quick:
     bench("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 8, 3)
     bench("resnet50", (224, 224), (224, 224), ("resnet", [3, 4, 6, 3], 64), 8, 3)
+    infer("vit_small_patch16_224", (224, 224), (224, 224), (384, 12, 6, 16), 16, 3)

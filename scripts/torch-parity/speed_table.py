@@ -1,44 +1,61 @@
 """The training-step table of `make bench-vs-torch`: liploc's `cargo bench -p liploc-train
 --bench train_step` output and PyTorch's `bench_step.py` output (run one after the other
-on the same machine) side by side, with the ratio liploc / PyTorch per config. Where the
-outputs hold several rounds (the halves alternating), each side's figure is its fastest
-round. Each config's FLOPs are PyTorch's count of its step (FlopCounterMode), and each
-side's share of the machine's limit is FLOPs / step time / the sgemm peak liploc's bench
-measured in the same run. The last line reads `worst liploc/PyTorch ratio: X.XX` for
-scripts.
+on the same machine) side by side, with the ratio liploc / PyTorch per config, then the
+inference table (both encoders and heads forward, liploc's CPU inference backend against
+torch.no_grad()). Where the outputs hold several rounds (the halves alternating), each
+side's figure is its fastest round.
+
+FLOPs: liploc counts its fused kernels' products as it runs a step (`counted` lines);
+PyTorch's FlopCounterMode counts its own (`flops` lines), which include recomputing the
+attention scores in the backward (liploc keeps them from the forward). The table gives
+both, checks that liploc's count and PyTorch's without the recompute agree within 2 %,
+and gives each side's share of the machine's limit as liploc's count / step time / the
+sgemm peak liploc's bench measured in the same run (the same work for both sides). The
+last line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
 Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
 import re
 import sys
 
-STEP = re.compile(r"^(cpu|burn|pytorch)\s+(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+([\d.]+) s/step")
-FLOPS = re.compile(r"^flops\s+(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+([\d.]+) GFLOP/step")
+CONFIG = r"(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+"
+STEP = re.compile(r"^(cpu|burn|pytorch)\s+" + CONFIG + r"([\d.]+) s/step")
+INFER = re.compile(r"^(infer|pytorch-infer)\s+" + CONFIG + r"([\d.]+) s/batch")
+FLOPS = re.compile(r"^(flops|counted)\s+" + CONFIG + r"([\d.]+) GFLOP/step(?:, ([\d.]+) of them recomputing)?")
+AGREE = 0.02
 PEAK = re.compile(r"^sgemm peak: ([\d.]+) GFLOP/s")
 
 
+def key_of(arch, ch, cw, lh, lw, batch):
+    return (arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))
+
+
 def flops_and_peak(path):
-    """The step GFLOP per config (PyTorch's count) and the best sgemm peak (liploc's run)."""
-    flops, peak = {}, None
+    """The step GFLOP per (counter, config) -- `flops` PyTorch's count less its recompute,
+    `counted` liploc's -- the recompute apart, and the best sgemm peak in the file."""
+    flops, recompute, peak = {}, {}, None
     for line in open(path):
         line = line.strip()
         m = FLOPS.match(line)
         if m:
-            arch, ch, cw, lh, lw, batch, gflop = m.groups()
-            flops[(arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))] = float(gflop)
+            who, *config, gflop, again = m.groups()
+            key = key_of(*config)
+            recompute[key] = float(again or 0.0)
+            flops[(who, key)] = float(gflop) - recompute[key]
         m = PEAK.match(line)
         if m:
             peak = max(peak or 0.0, float(m.group(1)))
-    return flops, peak
+    return flops, recompute, peak
 
 
-def steps(path):
+def timings(path, pattern):
+    """The fastest round's figure per (side, config), the rounds, and the context lines."""
     found, rounds, other = {}, {}, []
     for line in open(path):
-        m = STEP.match(line.strip())
+        m = pattern.match(line.strip())
         if m:
-            who, arch, ch, cw, lh, lw, batch, sec = m.groups()
-            key = (arch, f"{cw}x{ch} + {lw}x{lh}", int(batch))
-            found[(who, key)] = min(float(sec), found.get((who, key), float("inf")))
-            rounds[(who, key)] = rounds.get((who, key), 0) + 1
+            who, *config, sec = m.groups()
+            key = (who, key_of(*config))
+            found[key] = min(float(sec), found.get(key, float("inf")))
+            rounds[key] = rounds.get(key, 0) + 1
         elif line.startswith(("data loader", "torch ", "threads", "cpu:", "sgemm peak")):
             # The first round's line of each kind.
             if not any(o.split(":")[0] == line.strip().split(":")[0] for o in other):
@@ -46,14 +63,14 @@ def steps(path):
     return found, max(rounds.values(), default=0), other
 
 
-ours, rounds, ours_other = steps(sys.argv[1])
-theirs, _, theirs_other = steps(sys.argv[2])
-flops, _ = flops_and_peak(sys.argv[2])
-_, peak = flops_and_peak(sys.argv[1])
+ours, rounds, ours_other = timings(sys.argv[1], STEP)
+theirs, _, theirs_other = timings(sys.argv[2], STEP)
+counted, _, peak = flops_and_peak(sys.argv[1])
+torch_flops, recompute, _ = flops_and_peak(sys.argv[2])
 print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) "
-      "| step GFLOP (PyTorch's count) | liploc % of sgemm peak | PyTorch % |")
-print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-worst = 0.0
+      "| step GFLOP (liploc's count) | PyTorch's count (+ its recompute) | liploc % of sgemm peak | PyTorch % |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+worst, disagree = 0.0, []
 for (who, key), sec in ours.items():
     if who != "cpu":
         continue
@@ -63,18 +80,36 @@ for (who, key), sec in ours.items():
     ratio = sec / ref if ref else None
     if ratio is not None:
         worst = max(worst, ratio)
-    print(f"| {arch}, {sizes}, batch {batch} | {sec:.3f} | {ref:.3f} | {ratio:.2f} |"
-          if ref else f"| {arch}, {sizes}, batch {batch} | {sec:.3f} | - | - |", end="")
-    print(f" {unfused:.3f} |" if unfused else " - |", end="")
-    gflop = flops.get(key)
-    if gflop and peak:
-        share = lambda t: f"{100 * gflop / t / peak:.0f}" if t else "-"
-        print(f" {gflop:.2f} | {share(sec)} | {share(ref)} |")
-    else:
-        print(" - | - | - |")
+    cells = [f"{arch}, {sizes}, batch {batch}", f"{sec:.3f}", f"{ref:.3f}" if ref else "-",
+             f"{ratio:.2f}" if ratio else "-", f"{unfused:.3f}" if unfused else "-"]
+    ours_g, theirs_g = counted.get(("counted", key)), torch_flops.get(("flops", key))
+    cells.append(f"{ours_g:.2f}" if ours_g else "-")
+    cells.append(f"{theirs_g:.2f} (+ {recompute[key]:.2f})" if theirs_g is not None else "-")
+    if ours_g and theirs_g and abs(ours_g - theirs_g) > AGREE * theirs_g:
+        disagree.append(f"{arch}: {ours_g:.2f} against {theirs_g:.2f}")
+    share = lambda t: f"{100 * ours_g / t / peak:.0f}" if t and ours_g and peak else "-"
+    cells += [share(sec), share(ref)]
+    print("| " + " | ".join(cells) + " |")
 for line in ours_other + theirs_other:
     print(f"\n{line}", end="")
 print()
 if rounds > 1:
     print(f"rounds: {rounds}, liploc and PyTorch alternating; each figure the fastest round's median step")
+if disagree:
+    print(f"FLOP counts apart by more than {100 * AGREE:.0f} %: " + "; ".join(disagree))
+else:
+    print(f"FLOP counts: liploc's and PyTorch's (less its recompute) within {100 * AGREE:.0f} % on every config")
+
+ours_inf, _, _ = timings(sys.argv[1], INFER)
+theirs_inf, _, _ = timings(sys.argv[2], INFER)
+if ours_inf:
+    print()
+    print("| inference (both encoders and heads, a frame = an image and a scan) "
+          "| liploc (frames/s) | PyTorch no_grad (frames/s) | liploc / PyTorch (time) |")
+    print("| --- | --- | --- | --- |")
+    for (who, key), sec in ours_inf.items():
+        arch, sizes, batch = key
+        ref = theirs_inf.get(("pytorch-infer", key))
+        print(f"| {arch}, {sizes}, batch {batch} | {batch / sec:.1f} | "
+              + (f"{batch / ref:.1f} | {sec / ref:.2f} |" if ref else "- | - |"))
 print(f"worst liploc/PyTorch ratio: {worst:.2f}")

@@ -1,8 +1,10 @@
 //! One training step (forward both encoders, loss, backward, AdamW on the three groups)
 //! for ViT-S and ResNet-50 @224 batch 8 and the small configs, the median of several
-//! steps, in s/step and pairs/s; and the data loader alone.
-//! `cargo bench -p liploc-train` (ViT-S takes a while on 2 cores; LIPLOC_BENCH_QUICK=1
-//! skips it). Built with `--features cuda` and run with LIPLOC_BENCH_DEVICE=cuda, it times
+//! steps, in s/step and pairs/s, with the step's FLOPs as the fused kernels count them;
+//! inference of both encoders as liploc-embed runs it (frames/s); the data loader alone;
+//! and the machine's sgemm peak. `cargo bench -p liploc-train` (ViT-S takes a while on 2
+//! cores; LIPLOC_BENCH_QUICK=1 skips it; LIPLOC_BENCH_ONLY=arch,.. and
+//! LIPLOC_BENCH_STEPS=n profile one, without the peak). Built with `--features cuda` and run with LIPLOC_BENCH_DEVICE=cuda, it times
 //! ViT-S @224 at batch 32 on the GPU in f32 and bf16 instead.
 
 use burn::tensor::backend::AutodiffBackend;
@@ -78,8 +80,20 @@ fn bench_on<B: AutodiffBackend>(
         positives: None,
     };
     let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head];
-    // Warm-up, then the median step: this machine's other load comes and goes.
+    // LIPLOC_BENCH_STEPS=n: more steps (a profile of one architecture).
+    let steps = std::env::var("LIPLOC_BENCH_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(steps);
+    // Warm-up, then the median step: this machine's other load comes and goes. The
+    // warm-up's products are the step's FLOPs as the fused kernels count them (none on
+    // other backends).
+    let before = liploc_model::fused::product_flops();
     (model, _) = step(model, &mut opt, &mc, &b, lrs, device);
+    let flops = liploc_model::fused::product_flops() - before;
+    if flops > 0 {
+        println!("counted {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {:.2} GFLOP/step", flops as f64 / 1e9);
+    }
     let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
         let t = Instant::now();
@@ -89,6 +103,48 @@ fn bench_on<B: AutodiffBackend>(
     times.sort_by(f64::total_cmp);
     let per = times[steps / 2];
     println!("{label:<5} {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {per:>7.3} s/step, {:>7.1} pairs/s", batch as f64 / per);
+}
+
+/// Inference as liploc-embed runs it: both encoders and heads on the CPU inference backend
+/// (the fused forwards, BatchNorm on its running statistics), normalised embeddings, the
+/// median of `reps` batches; a frame is one image and one scan, both embedded.
+fn inference(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, reps: usize) {
+    use liploc_model::CpuBackend;
+    if let Ok(only) = std::env::var("LIPLOC_BENCH_ONLY") {
+        if !only.split(',').any(|a| a == arch) {
+            return;
+        }
+    }
+    let device = Default::default();
+    let mut mc = ModelConfig::new(arch).expect("known arch");
+    mc.camera_input = camera;
+    mc.lidar_input = lidar;
+    let model = LipLoc::<CpuBackend>::new(&mc, &device);
+    let mut rng = Rng::new(2);
+    let mut input = |s: [usize; 2]| {
+        let values: Vec<f32> = (0..batch * 3 * s[0] * s[1])
+            .map(|_| rng.normal() as f32)
+            .collect();
+        burn::tensor::Tensor::<CpuBackend, 1>::from_floats(values.as_slice(), &device)
+            .reshape([batch, 3, s[0], s[1]])
+    };
+    let (xc, xl) = (input(camera), input(lidar));
+    let run = || {
+        let c = model.embed_camera(xc.clone(), true);
+        let l = model.embed_lidar(xl.clone(), true);
+        std::hint::black_box((c.into_data(), l.into_data()));
+    };
+    run();
+    let mut times: Vec<f64> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            run();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    let per = times[reps / 2];
+    println!("infer {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {per:>7.3} s/batch, {:>7.1} frames/s", batch as f64 / per);
 }
 
 /// The data loader alone on a real frames file: batches of 32 with the liploc recipe's
@@ -195,11 +251,14 @@ fn main() {
         .unwrap_or(1);
     println!("threads: {threads}");
     println!("cpu: {}", liploc_cli::cpu_name());
-    println!(
-        "sgemm peak: {:.1} GFLOP/s (gemm crate, 2048^3 f32, {threads} threads, best of 5)",
-        sgemm_peak(threads)
-    );
-    println!("sgemm one thread: {:.1} GFLOP/s", sgemm_peak(1));
+    // A profile of one architecture (LIPLOC_BENCH_ONLY) wants its steps alone.
+    if std::env::var("LIPLOC_BENCH_ONLY").is_err() {
+        println!(
+            "sgemm peak: {:.1} GFLOP/s (gemm crate, 2048^3 f32, {threads} threads, best of 5)",
+            sgemm_peak(threads)
+        );
+        println!("sgemm one thread: {:.1} GFLOP/s", sgemm_peak(1));
+    }
     let batch: usize = std::env::var("LIPLOC_BENCH_BATCH")
         .ok()
         .and_then(|v| v.parse().ok())
@@ -208,8 +267,11 @@ fn main() {
     bench("resnet_nano", [64, 160], [32, 160], batch, 9);
     bench("vit_micro", [64, 160], [32, 160], batch, 7);
     bench("vit_nano", [64, 160], [32, 160], batch, 9);
+    // The demo's model at liploc-embed's default batch.
+    inference("resnet_nano", [64, 160], [32, 160], 32, 7);
     if std::env::var("LIPLOC_BENCH_QUICK").is_err() {
         bench("vit_small_patch16_224", [224, 224], [224, 224], 8, 3);
         bench("resnet50", [224, 224], [224, 224], 8, 3);
+        inference("vit_small_patch16_224", [224, 224], [224, 224], 16, 3);
     }
 }

@@ -5,6 +5,7 @@
 /// tiny positive number below, where e^x underflows: x = n ln 2 + r with |r| <= ln 2 / 2,
 /// e^r by its Taylor polynomial to r^7, 2^n from the exponent bits. Only multiplications,
 /// additions and conversions, so it vectorises, unlike libm's scalar `expf`.
+#[inline(always)]
 pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     // 1.5 * 2^23: adding it rounds to the nearest integer in f32 (SSE2, no round op).
     const ROUND: f32 = 12_582_912.0;
@@ -31,7 +32,7 @@ pub(crate) fn exp_nonpositive(x: f32) -> f32 {
 /// erf by a rational approximation in x^2 on [-4, 4] (erf is +-1 to f32 precision
 /// outside): only multiplications, additions and one division, so it vectorises; within
 /// 1e-6 of the exact function (tested).
-#[inline]
+#[inline(always)]
 pub(crate) fn erf_fast(x: f32) -> f32 {
     let x = x.clamp(-4.0, 4.0);
     let x2 = x * x;

@@ -5,6 +5,7 @@ use super::cpu::{contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record
 use super::dispatch::{route, Route};
 use super::gemm::matmul;
 use super::reduce::sum_map;
+use super::wide::wide;
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -37,6 +38,11 @@ pub fn attention<B: Backend>(
 }
 
 pub(crate) fn softmax_rows(s: &mut [f32], n: usize) {
+    wide(|| softmax_rows_inline(s, n))
+}
+
+#[inline(always)]
+fn softmax_rows_inline(s: &mut [f32], n: usize) {
     for row in s.chunks_exact_mut(n) {
         let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         row.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
@@ -88,6 +94,17 @@ pub(crate) fn attention_forward(
     (out, probs)
 }
 
+/// `dS = P (dP - rowsum(dP P))` over rows of `n`, written over `ds` (holding dP).
+#[inline(always)]
+fn softmax_backward(ds: &mut [f32], p: &[f32], n: usize) {
+    for (dsr, pr) in ds.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
+        let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
+        dsr.iter_mut()
+            .zip(pr)
+            .for_each(|(d, p)| *d = p * (*d - dot));
+    }
+}
+
 #[derive(Debug, Clone)]
 pub(crate) struct AttentionState {
     qkv: Values,
@@ -133,12 +150,7 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
                     );
                     // dP = dO V^T, then dS = P (dP - rowsum(dP P))
                     matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
-                    for (dsr, pr) in ds.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
-                        let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
-                        dsr.iter_mut()
-                            .zip(pr)
-                            .for_each(|(d, p)| *d = p * (*d - dot));
-                    }
+                    wide(|| softmax_backward(&mut ds, p, n));
                     // dQ = scale dS K, dK = scale dS^T Q
                     matmul(
                         n,

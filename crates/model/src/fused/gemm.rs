@@ -3,6 +3,18 @@
 //! one thread, so a result does not depend on the threads' timing.
 
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Floating-point operations of every product since the process began (2 m k n each).
+static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// The floating-point operations of the fused kernels' products so far (2 m k n per
+/// product, as PyTorch's FlopCounterMode counts matmuls and convolutions; a bias's
+/// gradient, a sum, is not counted): the step bench's count of a step, read before and
+/// after it.
+pub fn product_flops() -> u64 {
+    PRODUCT_FLOPS.load(Ordering::Relaxed)
+}
 
 /// `C = alpha * A B` for row-major views given by pointer offsets and row strides
 /// (column stride 1), or transposed (`*_t`: the view's rows are the matrix's columns);
@@ -38,6 +50,43 @@ pub(crate) enum Product {
 /// column strides.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn product(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    [(a, (rsa, csa)), (b, (rsb, csb))]: [(&[f32], (usize, usize)); 2],
+    c: &mut [f32],
+    rsc: usize,
+    into: Product,
+    threads: usize,
+) {
+    let flops = 2 * (m * k * n) as u64;
+    PRODUCT_FLOPS.fetch_add(flops, Ordering::Relaxed);
+    uncounted_product(
+        m,
+        k,
+        n,
+        alpha,
+        [(a, (rsa, csa)), (b, (rsb, csb))],
+        c,
+        rsc,
+        into,
+        threads,
+    );
+}
+
+/// `db[j] = sum_i dy[i, j]` of a contiguous `m x out` gradient, by a product with a row of
+/// ones (the order of its sums fixed by gemm), not counted as a product's operations.
+pub(crate) fn column_sums(dy: &[f32], m: usize, out: usize) -> Vec<f32> {
+    let ones = vec![1f32; m];
+    let mut db = vec![0f32; out];
+    let views = [(&ones[..], (m, 1)), (dy, (out, 1))];
+    uncounted_product(1, m, out, 1.0, views, &mut db, out, Product::Overwrite, 1);
+    db
+}
+
+#[allow(clippy::too_many_arguments)]
+fn uncounted_product(
     m: usize,
     k: usize,
     n: usize,
@@ -101,23 +150,45 @@ pub(crate) fn par_matmul(
     k: usize,
     n: usize,
     a: &[f32],
-    (rsa, csa): (usize, usize),
+    strides_a: (usize, usize),
     b: &[f32],
     strides_b: (usize, usize),
     c: &mut [f32],
 ) {
+    par_matmul_then(m, k, n, a, strides_a, b, strides_b, c, |_| {});
+}
+
+/// [`par_matmul`], then `then` on each block of whole output rows by the thread that
+/// computed it, while the block is in its cache (a bias added without a pass of its own
+/// and without another round of the worker threads).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn par_matmul_then(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    strides_b: (usize, usize),
+    c: &mut [f32],
+    then: impl Fn(&mut [f32]) + Sync,
+) {
     let threads = rayon::current_num_threads();
+    let c = &mut c[..m * n];
     if threads == 1 || m < 2 || m * k * n < 1 << 18 {
-        return matmul(m, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
+        matmul(m, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
+        return then(c);
     }
     // A few row blocks per thread, so that uneven blocks even out.
     let rows = m.div_ceil(2 * threads);
     if rows < 16 {
         let views = [(a, (rsa, csa)), (b, strides_b)];
-        return product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+        product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+        return then(c);
     }
     c.par_chunks_mut(rows * n).enumerate().for_each(|(i, c)| {
         let a = &a[i * rows * rsa..];
         matmul(c.len() / n, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
+        then(c);
     });
 }

@@ -6,6 +6,7 @@ use super::cpu::{
 };
 use super::dispatch::{route, Route};
 use super::reduce::{column_sums, sum_map};
+use super::wide::wide;
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -68,22 +69,10 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
         let d = gamma.len();
         let rows = dy.len() / d;
         let (dgamma, dbeta) = column_sums(dy, &s.xhat, rows, d);
-        // Per row: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma.
-        dy.par_chunks_mut(d)
-            .zip(s.xhat.par_chunks(d))
-            .zip(s.rstd.par_iter())
-            .for_each(|((dy, xh), &r)| {
-                let (mut sg, mut sgx) = (0f32, 0f32);
-                for i in 0..d {
-                    let g = dy[i] * gamma[i];
-                    sg += g;
-                    sgx += g * xh[i];
-                }
-                let (mg, mgx) = (sg / d as f32, sgx / d as f32);
-                for i in 0..d {
-                    dy[i] = r * (dy[i] * gamma[i] - mg - xh[i] * mgx);
-                }
-            });
+        dy.par_chunks_mut(ROWS * d)
+            .zip(s.xhat.par_chunks(ROWS * d))
+            .zip(s.rstd.par_chunks(ROWS))
+            .for_each(|((dy, xh), r)| wide(|| backward_block(dy, xh, r, gamma)));
         let [px, pg, pb] = ops.parents;
         if let Some(n) = px {
             grads.register::<CpuBackend>(n.id, dx);
@@ -130,18 +119,60 @@ fn normalise_rows(
     let mut y = vec![0f32; x.len()];
     let mut xhat = vec![0f32; x.len()];
     let mut rstd = vec![0f32; rows];
-    y.par_chunks_mut(d)
-        .zip(xhat.par_chunks_mut(d))
-        .zip(rstd.par_iter_mut())
-        .zip(x.par_chunks(d))
-        .for_each(|(((y, xh), r), x)| {
-            let mean = sum_map(x, |v| v) / d as f32;
-            let var = sum_map(x, |v| (v - mean) * (v - mean)) / d as f32;
-            *r = 1.0 / (var + eps as f32).sqrt();
-            for i in 0..d {
-                xh[i] = (x[i] - mean) * *r;
-                y[i] = xh[i] * gamma[i] + beta[i];
-            }
-        });
+    y.par_chunks_mut(ROWS * d)
+        .zip(xhat.par_chunks_mut(ROWS * d))
+        .zip(rstd.par_chunks_mut(ROWS))
+        .zip(x.par_chunks(ROWS * d))
+        .for_each(|(((y, xh), r), x)| wide(|| normalise_block(y, xh, r, x, gamma, beta, eps)));
     (y, xhat, rstd)
+}
+
+/// Rows per task: a row is too little work to hand to another thread.
+const ROWS: usize = 32;
+
+#[inline(always)]
+fn normalise_block(
+    y: &mut [f32],
+    xhat: &mut [f32],
+    rstd: &mut [f32],
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f64,
+) {
+    let d = gamma.len();
+    let rows = y
+        .chunks_exact_mut(d)
+        .zip(xhat.chunks_exact_mut(d))
+        .zip(rstd.iter_mut())
+        .zip(x.chunks_exact(d));
+    for (((y, xh), r), x) in rows {
+        let mean = sum_map(x, |v| v) / d as f32;
+        let var = sum_map(x, |v| (v - mean) * (v - mean)) / d as f32;
+        *r = 1.0 / (var + eps as f32).sqrt();
+        for i in 0..d {
+            xh[i] = (x[i] - mean) * *r;
+            y[i] = xh[i] * gamma[i] + beta[i];
+        }
+    }
+}
+
+/// Per row: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma, written
+/// over dy.
+#[inline(always)]
+fn backward_block(dy: &mut [f32], xhat: &[f32], rstd: &[f32], gamma: &[f32]) {
+    let d = gamma.len();
+    let rows = dy.chunks_exact_mut(d).zip(xhat.chunks_exact(d)).zip(rstd);
+    for ((dy, xh), &r) in rows {
+        let (mut sg, mut sgx) = (0f32, 0f32);
+        for i in 0..d {
+            let g = dy[i] * gamma[i];
+            sg += g;
+            sgx += g * xh[i];
+        }
+        let (mg, mgx) = (sg / d as f32, sgx / d as f32);
+        for i in 0..d {
+            dy[i] = r * (dy[i] * gamma[i] - mg - xh[i] * mgx);
+        }
+    }
 }

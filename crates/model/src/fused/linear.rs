@@ -4,7 +4,7 @@ use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref, Values,
 };
 use super::dispatch::{route, Route};
-use super::gemm::{matmul, par_matmul};
+use super::gemm::{column_sums, par_matmul, par_matmul_then};
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -12,7 +12,6 @@ use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::nn::Linear;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Shape, Tensor};
-use rayon::prelude::*;
 
 /// `l.forward(x)`: `x W + b` over the last axis; fused on the CPU backends (the three
 /// products of forward and backward as row-blocked sgemm over the worker threads, the
@@ -43,9 +42,12 @@ pub(crate) fn linear_forward(x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
     let d_in = w.len() / out;
     let m = x.len() / d_in;
     let mut y = vec![0f32; m * out];
-    par_matmul(m, d_in, out, x, (d_in, 1), w, (out, 1), &mut y);
-    y.par_chunks_mut(out)
-        .for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b));
+    let add_bias = |rows: &mut [f32]| {
+        for row in rows.chunks_exact_mut(out) {
+            row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+        }
+    };
+    par_matmul_then(m, d_in, out, x, (d_in, 1), w, (out, 1), &mut y, add_bias);
     y
 }
 
@@ -70,22 +72,34 @@ impl Backward<CpuBackend, 3> for LinearBackward {
         let m = s.x.len() / d_in;
         let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
         let [px, pw, pb] = ops.parents;
-        if let Some(node) = px {
-            // dx = dy W^T
-            let mut dx = vec![0f32; m * d_in];
-            par_matmul(m, out, d_in, &dy, (out, 1), &s.w, (1, out), &mut dx);
+        // dx and (dW, db) side by side: two products of the same size, so on two threads
+        // each runs whole on one (one packing of its operands, one round of the threads).
+        let (dx, (dw, db)) = rayon::join(
+            || {
+                px.is_some().then(|| {
+                    // dx = dy W^T
+                    let mut dx = vec![0f32; m * d_in];
+                    par_matmul(m, out, d_in, &dy, (out, 1), &s.w, (1, out), &mut dx);
+                    dx
+                })
+            },
+            || {
+                let dw = pw.is_some().then(|| {
+                    // dW = x^T dy
+                    let mut dw = vec![0f32; d_in * out];
+                    par_matmul(d_in, m, out, &s.x, (1, d_in), &dy, (out, 1), &mut dw);
+                    dw
+                });
+                (dw, pb.is_some().then(|| column_sums(&dy, m, out)))
+            },
+        );
+        if let (Some(node), Some(dx)) = (px, dx) {
             grads.register::<CpuBackend>(node.id, flex(dx, s.x_shape.clone()));
         }
-        if let Some(node) = pw {
-            // dW = x^T dy
-            let mut dw = vec![0f32; d_in * out];
-            par_matmul(d_in, m, out, &s.x, (1, d_in), &dy, (out, 1), &mut dw);
+        if let (Some(node), Some(dw)) = (pw, dw) {
             grads.register::<CpuBackend>(node.id, flex(dw, Shape::new([d_in, out])));
         }
-        if let Some(node) = pb {
-            let ones = vec![1f32; m];
-            let mut db = vec![0f32; out];
-            matmul(1, m, out, 1.0, &ones, (m, 1), &dy, (out, 1), &mut db, out);
+        if let (Some(node), Some(db)) = (pb, db) {
             grads.register::<CpuBackend>(node.id, flex(db, Shape::new([out])));
         }
     }

@@ -9,7 +9,7 @@
 //! result whichever thread ran what.
 //!
 //! One file a job: [`cpu`] (downcasts, buffers, the autodiff record), [`dispatch`] (which
-//! path a tensor takes), [`reduce`] (ordered sums), [`approx`] (vectorising exp and erf),
+//! path a tensor takes), [`reduce`] (ordered sums), [`approx`] (vectorising exp and erf), [`wide`] (8-lane loops on AVX2),
 //! [`gemm`] (products), then one file per kernel.
 
 mod approx;
@@ -23,11 +23,13 @@ mod gemm;
 mod layer_norm;
 mod linear;
 mod reduce;
+mod wide;
 
 pub use attention::attention;
 pub use batch_norm::{batch_norm, batch_norm_add_relu, batch_norm_relu};
 pub use conv::conv2d;
 pub use dispatch::with_burn_modules;
 pub use gelu::gelu;
+pub use gemm::product_flops;
 pub use layer_norm::layer_norm;
 pub use linear::linear;

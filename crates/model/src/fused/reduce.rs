@@ -6,7 +6,7 @@ use rayon::prelude::*;
 /// The sum of `f(x)` over `xs` in 16 interleaved partial sums, so that the additions
 /// vectorise (a single running sum waits on each addition); the order is fixed, so the
 /// result is too.
-#[inline]
+#[inline(always)]
 pub(crate) fn sum_map(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0f32; 16];
     let mut chunks = xs.chunks_exact(16);
@@ -20,7 +20,7 @@ pub(crate) fn sum_map(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
 }
 
 /// The sums of both parts of `f(a_i, b_i)`, as [`sum_map`] adds.
-#[inline]
+#[inline(always)]
 pub(crate) fn sum_pairs(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> (f32, f32)) -> (f32, f32) {
     assert_eq!(a.len(), b.len());
     let (mut s, mut t) = ([0f32; 16], [0f32; 16]);
