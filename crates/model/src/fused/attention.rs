@@ -37,9 +37,8 @@ pub fn attention<B: Backend>(
     }
 }
 
-pub(crate) fn softmax_rows(s: &mut [f32], n: usize) {
-    wide(|| softmax_rows_inline(s, n))
-}
+wide!(pub(crate) fn softmax_rows = softmax_rows_inline(s: &mut [f32], n: usize));
+wide!(fn softmax_backward_wide = softmax_backward(ds: &mut [f32], p: &[f32], n: usize));
 
 #[inline(always)]
 fn softmax_rows_inline(s: &mut [f32], n: usize) {
@@ -150,7 +149,7 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
                     );
                     // dP = dO V^T, then dS = P (dP - rowsum(dP P))
                     matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
-                    wide(|| softmax_backward(&mut ds, p, n));
+                    softmax_backward_wide(&mut ds, p, n);
                     // dQ = scale dS K, dK = scale dS^T Q
                     matmul(
                         n,

@@ -7,7 +7,6 @@ use super::cpu::{
 };
 use super::dispatch::{route, Route};
 use super::reduce::{sum_map, sum_pairs};
-use super::wide::wide;
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -124,22 +123,20 @@ fn batch_norm_inference(
     let eps = bn.epsilon as f32;
     let mut y = vec![0f32; xs.len()];
     y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
-        wide(|| {
-            let ch = plane % c;
-            let rstd = 1.0 / (var[ch] + eps).sqrt();
-            let (m, g, b) = (mean[ch], gamma[ch], beta[ch]);
-            let x = &xs[plane * hw..(plane + 1) * hw];
-            for (y, &x) in y.iter_mut().zip(x) {
-                *y = (x - m) * rstd * g + b;
-            }
-            if let Some(res) = &residual {
-                let res = &res[plane * hw..(plane + 1) * hw];
-                y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-            }
-            if relu {
-                y.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-        })
+        let ch = plane % c;
+        let rstd = 1.0 / (var[ch] + eps).sqrt();
+        let (m, g, b) = (mean[ch], gamma[ch], beta[ch]);
+        let x = &xs[plane * hw..(plane + 1) * hw];
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y = (x - m) * rstd * g + b;
+        }
+        if let Some(res) = &residual {
+            let res = &res[plane * hw..(plane + 1) * hw];
+            y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+        }
+        if relu {
+            y.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
     });
     cpu_tensor(y, Shape::new([n, c, h, w]))
 }
@@ -167,19 +164,17 @@ pub(crate) fn batch_norm_backward(
             let mut g = vec![0f32; dy.len()];
             let dy = &*dy;
             g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
-                wide(|| {
-                    let ch = plane % c;
-                    let o = plane * hw..(plane + 1) * hw;
-                    let (dy, x, r) = (&dy[o.clone()], &x[o.clone()], &r[o]);
-                    let (mean, rs, ga, be) = (s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]);
-                    for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
-                        *g = if (x - mean) * rs * ga + be + r > 0.0 {
-                            d
-                        } else {
-                            0.0
-                        };
-                    }
-                })
+                let ch = plane % c;
+                let o = plane * hw..(plane + 1) * hw;
+                let (dy, x, r) = (&dy[o.clone()], &x[o.clone()], &r[o]);
+                let (mean, rs, ga, be) = (s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]);
+                for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
+                    *g = if (x - mean) * rs * ga + be + r > 0.0 {
+                        d
+                    } else {
+                        0.0
+                    };
+                }
             });
             Some(g)
         }
@@ -200,46 +195,42 @@ pub(crate) fn batch_norm_backward(
     let sums: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            wide(|| {
-                let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
-                let (mut sd, mut sdx) = (0f32, 0f32);
-                for bi in 0..n {
-                    let o = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
-                    let (d, dx) = sum_pairs(&g[o.clone()], &x[o], |d, x| {
-                        let xh = (x - mean) * rs;
-                        let d = if xh * a + b > 0.0 { d } else { 0.0 };
-                        (d, d * xh)
-                    });
-                    sd += d;
-                    sdx += dx;
-                }
-                (sd, sdx)
-            })
+            let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
+            let (mut sd, mut sdx) = (0f32, 0f32);
+            for bi in 0..n {
+                let o = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
+                let (d, dx) = sum_pairs(&g[o.clone()], &x[o], |d, x| {
+                    let xh = (x - mean) * rs;
+                    let d = if xh * a + b > 0.0 { d } else { 0.0 };
+                    (d, d * xh)
+                });
+                sd += d;
+                sdx += dx;
+            }
+            (sd, sdx)
         })
         .collect();
     let masked_ref = masked.as_deref();
     dy.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
-        wide(|| {
-            let ch = plane % c;
-            let (sd, sdx) = sums[ch];
-            let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
-            let scale = gamma[ch] * rs;
-            let o = plane * hw..(plane + 1) * hw;
-            let x = &x[o.clone()];
-            let step = |d: f32, x: f32| {
-                let xh = (x - mean) * rs;
-                let d = if xh * a + b > 0.0 { d } else { 0.0 };
-                scale * (d - sd / m - xh * sdx / m)
-            };
-            match masked_ref {
-                Some(g) => dx
-                    .iter_mut()
-                    .zip(&g[o])
-                    .zip(x)
-                    .for_each(|((dx, &d), &x)| *dx = step(d, x)),
-                None => dx.iter_mut().zip(x).for_each(|(dx, &x)| *dx = step(*dx, x)),
-            }
-        })
+        let ch = plane % c;
+        let (sd, sdx) = sums[ch];
+        let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
+        let scale = gamma[ch] * rs;
+        let o = plane * hw..(plane + 1) * hw;
+        let x = &x[o.clone()];
+        let step = |d: f32, x: f32| {
+            let xh = (x - mean) * rs;
+            let d = if xh * a + b > 0.0 { d } else { 0.0 };
+            scale * (d - sd / m - xh * sdx / m)
+        };
+        match masked_ref {
+            Some(g) => dx
+                .iter_mut()
+                .zip(&g[o])
+                .zip(x)
+                .for_each(|((dx, &d), &x)| *dx = step(d, x)),
+            None => dx.iter_mut().zip(x).for_each(|(dx, &x)| *dx = step(*dx, x)),
+        }
     });
     let dgamma = sums.iter().map(|s| s.1).collect();
     let dbeta = sums.iter().map(|s| s.0).collect();
@@ -329,37 +320,33 @@ pub(crate) fn fused_batch_norm(
     let stats: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            wide(|| {
-                let plane = |bi: usize| &xv[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
-                let mean = (0..n).map(|bi| sum_map(plane(bi), |v| v)).sum::<f32>() / m;
-                let var = (0..n)
-                    .map(|bi| sum_map(plane(bi), |v| (v - mean) * (v - mean)))
-                    .sum::<f32>()
-                    / m;
-                (mean, var)
-            })
+            let plane = |bi: usize| &xv[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
+            let mean = (0..n).map(|bi| sum_map(plane(bi), |v| v)).sum::<f32>() / m;
+            let var = (0..n)
+                .map(|bi| sum_map(plane(bi), |v| (v - mean) * (v - mean)))
+                .sum::<f32>()
+                / m;
+            (mean, var)
         })
         .collect();
     let eps = bn.epsilon as f32;
     let rstd: Vec<f32> = stats.iter().map(|&(_, v)| 1.0 / (v + eps).sqrt()).collect();
     let mut y = vec![0f32; xs.len()];
     y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
-        wide(|| {
-            let ch = plane % c;
-            let (mean, r) = (stats[ch].0, rstd[ch]);
-            let x = &xv[plane * hw..(plane + 1) * hw];
-            let (g, b) = (gv[ch], bv[ch]);
-            for (y, &x) in y.iter_mut().zip(x) {
-                *y = (x - mean) * r * g + b;
-            }
-            if let Some(res) = rv {
-                let res = &res[plane * hw..(plane + 1) * hw];
-                y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-            }
-            if relu {
-                y.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-        })
+        let ch = plane % c;
+        let (mean, r) = (stats[ch].0, rstd[ch]);
+        let x = &xv[plane * hw..(plane + 1) * hw];
+        let (g, b) = (gv[ch], bv[ch]);
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y = (x - mean) * r * g + b;
+        }
+        if let Some(res) = rv {
+            let res = &res[plane * hw..(plane + 1) * hw];
+            y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+        }
+        if relu {
+            y.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
     });
     // Running statistics, as burn updates them (outside the graph).
     let mo = bn.momentum;

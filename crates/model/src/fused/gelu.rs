@@ -7,6 +7,10 @@ use super::cpu::{
 };
 use super::dispatch::{route, Route};
 use super::wide::wide;
+
+wide!(fn gelu_forward_wide = gelu_forward(y: &mut [f32], x: &[f32]));
+wide!(fn gelu_in_place_wide = gelu_in_place(x: &mut [f32]));
+wide!(fn gelu_backward_wide = gelu_backward(d: &mut [f32], x: &[f32], k: f32));
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -22,9 +26,7 @@ pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
         Route::Infer(x) => {
             let shape = x.shape();
             let mut v = cpu_values(x).to_vec();
-            v.par_chunks_mut(4096).for_each(|c| {
-                wide(|| c.iter_mut().for_each(|x| *x = gelu_value(*x)));
-            });
+            v.par_chunks_mut(4096).for_each(gelu_in_place_wide);
             cpu_tensor(v, shape)
         }
         Route::Burn(x) => burn::tensor::activation::gelu(x),
@@ -39,6 +41,11 @@ pub(crate) fn gelu_value(x: f32) -> f32 {
 #[inline(always)]
 fn gelu_forward(y: &mut [f32], x: &[f32]) {
     y.iter_mut().zip(x).for_each(|(y, &x)| *y = gelu_value(x));
+}
+
+#[inline(always)]
+fn gelu_in_place(x: &mut [f32]) {
+    x.iter_mut().for_each(|x| *x = gelu_value(*x));
 }
 
 /// `d *= GELU'(x)`, with `k` = phi's factor over sqrt 2.
@@ -64,7 +71,7 @@ impl Backward<CpuBackend, 1> for GeluBackward {
         let k = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
         dy.par_chunks_mut(4096)
             .zip(x.par_chunks(4096))
-            .for_each(|(d, x)| wide(|| gelu_backward(d, x, k)));
+            .for_each(|(d, x)| gelu_backward_wide(d, x, k));
         let [parent] = ops.parents;
         if let Some(node) = parent {
             debug_assert_eq!(dx.layout().shape(), &shape);
@@ -80,7 +87,7 @@ pub(crate) fn fused_gelu<const D: usize>(x: Tensor<Ad, D>) -> Tensor<Ad, D> {
     let mut y = vec![0f32; xs.len()];
     y.par_chunks_mut(4096)
         .zip(xs.par_chunks(4096))
-        .for_each(|(y, x)| wide(|| gelu_forward(y, x)));
+        .for_each(|(y, x)| gelu_forward_wide(y, x));
     let out = flex(y, shape.clone());
     record(GeluBackward, [&x], out, || (xs, shape))
 }
@@ -96,13 +103,19 @@ mod tests {
         let x: Vec<f32> = (0..1003).map(|i| (i as f32 - 501.0) * 0.013).collect();
         let (mut plain, mut wider) = (vec![0f32; x.len()], vec![0f32; x.len()]);
         gelu_forward(&mut plain, &x);
-        wide(|| gelu_forward(&mut wider, &x));
-        assert!(plain.iter().zip(&wider).all(|(a, b)| a.to_bits() == b.to_bits()));
+        gelu_forward_wide(&mut wider, &x);
+        assert!(plain
+            .iter()
+            .zip(&wider)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
         let k = 0.4;
         let (mut plain, mut wider) = (vec![1.5f32; x.len()], vec![1.5f32; x.len()]);
         gelu_backward(&mut plain, &x, k);
-        wide(|| gelu_backward(&mut wider, &x, k));
-        assert!(plain.iter().zip(&wider).all(|(a, b)| a.to_bits() == b.to_bits()));
+        gelu_backward_wide(&mut wider, &x, k);
+        assert!(plain
+            .iter()
+            .zip(&wider)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
         // Against the definition: x Phi(x) at x = 1 is 0.841345.
         assert!((gelu_value(1.0) - 0.841_344_7).abs() < 1e-6);
     }

@@ -7,6 +7,17 @@ use super::cpu::{
 use super::dispatch::{route, Route};
 use super::reduce::{column_sums, sum_map};
 use super::wide::wide;
+
+wide!(fn normalise_block_wide = normalise_block(
+    y: &mut [f32],
+    xhat: &mut [f32],
+    rstd: &mut [f32],
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f64,
+));
+wide!(fn backward_block_wide = backward_block(dy: &mut [f32], xhat: &[f32], rstd: &[f32], gamma: &[f32]));
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -72,7 +83,7 @@ impl Backward<CpuBackend, 3> for LayerNormBackward {
         dy.par_chunks_mut(ROWS * d)
             .zip(s.xhat.par_chunks(ROWS * d))
             .zip(s.rstd.par_chunks(ROWS))
-            .for_each(|((dy, xh), r)| wide(|| backward_block(dy, xh, r, gamma)));
+            .for_each(|((dy, xh), r)| backward_block_wide(dy, xh, r, gamma));
         let [px, pg, pb] = ops.parents;
         if let Some(n) = px {
             grads.register::<CpuBackend>(n.id, dx);
@@ -123,7 +134,7 @@ fn normalise_rows(
         .zip(xhat.par_chunks_mut(ROWS * d))
         .zip(rstd.par_chunks_mut(ROWS))
         .zip(x.par_chunks(ROWS * d))
-        .for_each(|(((y, xh), r), x)| wide(|| normalise_block(y, xh, r, x, gamma, beta, eps)));
+        .for_each(|(((y, xh), r), x)| normalise_block_wide(y, xh, r, x, gamma, beta, eps));
     (y, xhat, rstd)
 }
 
