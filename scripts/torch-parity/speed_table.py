@@ -10,7 +10,8 @@ PyTorch's FlopCounterMode counts its own (`flops` lines), which include recomput
 attention scores in the backward (liploc keeps them from the forward). The table gives
 both, checks that liploc's count and PyTorch's without the recompute agree within 2 %,
 and gives each side's share of the machine's limit as liploc's count / step time / the
-sgemm peak liploc's bench measured in the same run (the same work for both sides). The
+sgemm peak liploc's bench measured just before that config's steps (the same work for
+both sides; the machine's speed drifts within minutes). The
 last line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
 Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
 import re
@@ -22,6 +23,7 @@ INFER = re.compile(r"^(infer|pytorch-infer)\s+" + CONFIG + r"([\d.]+) s/batch")
 FLOPS = re.compile(r"^(flops|counted)\s+" + CONFIG + r"([\d.]+) GFLOP/step(?:, ([\d.]+) of them recomputing)?")
 AGREE = 0.02
 PEAK = re.compile(r"^sgemm peak: ([\d.]+) GFLOP/s")
+CONFIG_PEAK = re.compile(r"^peak\s+" + CONFIG + r"([\d.]+) GFLOP/s")
 
 
 def key_of(arch, ch, cw, lh, lw, batch):
@@ -30,8 +32,9 @@ def key_of(arch, ch, cw, lh, lw, batch):
 
 def flops_and_peak(path):
     """The step GFLOP per (counter, config) -- `flops` PyTorch's count less its recompute,
-    `counted` liploc's -- the recompute apart, and the best sgemm peak in the file."""
-    flops, recompute, peak = {}, {}, None
+    `counted` liploc's -- the recompute apart, and the best sgemm peak in the file: overall
+    (key None) and per config (measured just before its steps)."""
+    flops, recompute, peak = {}, {}, {}
     for line in open(path):
         line = line.strip()
         m = FLOPS.match(line)
@@ -42,7 +45,12 @@ def flops_and_peak(path):
             flops[(who, key)] = float(gflop) - recompute[key]
         m = PEAK.match(line)
         if m:
-            peak = max(peak or 0.0, float(m.group(1)))
+            peak[None] = max(peak.get(None, 0.0), float(m.group(1)))
+        m = CONFIG_PEAK.match(line)
+        if m:
+            *config, gflops = m.groups()
+            key = key_of(*config)
+            peak[key] = max(peak.get(key, 0.0), float(gflops))
     return flops, recompute, peak
 
 
@@ -68,8 +76,9 @@ theirs, _, theirs_other = timings(sys.argv[2], STEP)
 counted, _, peak = flops_and_peak(sys.argv[1])
 torch_flops, recompute, _ = flops_and_peak(sys.argv[2])
 print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) "
-      "| step GFLOP (liploc's count) | PyTorch's count (+ its recompute) | liploc % of sgemm peak | PyTorch % |")
-print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+      "| step GFLOP (liploc's count) | PyTorch's count (+ its recompute) | sgemm peak (GFLOP/s) "
+      "| liploc % of sgemm peak | PyTorch % |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 worst, disagree = 0.0, []
 for (who, key), sec in ours.items():
     if who != "cpu":
@@ -87,8 +96,9 @@ for (who, key), sec in ours.items():
     cells.append(f"{theirs_g:.2f} (+ {recompute[key]:.2f})" if theirs_g is not None else "-")
     if ours_g and theirs_g and abs(ours_g - theirs_g) > AGREE * theirs_g:
         disagree.append(f"{arch}: {ours_g:.2f} against {theirs_g:.2f}")
-    share = lambda t: f"{100 * ours_g / t / peak:.0f}" if t and ours_g and peak else "-"
-    cells += [share(sec), share(ref)]
+    limit = peak.get(key, peak.get(None))
+    share = lambda t: f"{100 * ours_g / t / limit:.0f}" if t and ours_g and limit else "-"
+    cells += [f"{limit:.0f}" if limit else "-", share(sec), share(ref)]
     print("| " + " | ".join(cells) + " |")
 for line in ours_other + theirs_other:
     print(f"\n{line}", end="")

@@ -15,14 +15,24 @@ use liploc_train::data::Batch;
 use liploc_train::{optimizers, step, TrainConfig};
 use std::time::Instant;
 
+/// Whether `arch` is timed: LIPLOC_BENCH_ONLY=a,b names the only ones (profiling one).
+fn selected(arch: &str) -> bool {
+    std::env::var("LIPLOC_BENCH_ONLY")
+        .ok()
+        .is_none_or(|only| only.split(',').any(|a| a == arch))
+}
+
 /// The CPU step with the fused kernels (liploc_model::fused), and, with
 /// LIPLOC_BENCH_UNFUSED=1, also without them (burn's modules) in the same run.
 fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps: usize) {
-    // LIPLOC_BENCH_ONLY=a,b: only these architectures (profiling one).
-    if let Ok(only) = std::env::var("LIPLOC_BENCH_ONLY") {
-        if !only.split(',').any(|a| a == arch) {
-            return;
-        }
+    if !selected(arch) {
+        return;
+    }
+    // The machine's speed drifts within minutes: the peak measured just before this
+    // config's steps is the one its share of the peak is taken from.
+    if std::env::var("LIPLOC_BENCH_ONLY").is_err() {
+        let peak = sgemm_peak(threads(), 3);
+        println!("peak  {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {peak:.1} GFLOP/s");
     }
     let unfused = std::env::var("LIPLOC_BENCH_UNFUSED").is_ok();
     for fused in [true, false] {
@@ -110,10 +120,8 @@ fn bench_on<B: AutodiffBackend>(
 /// median of `reps` batches; a frame is one image and one scan, both embedded.
 fn inference(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, reps: usize) {
     use liploc_model::CpuBackend;
-    if let Ok(only) = std::env::var("LIPLOC_BENCH_ONLY") {
-        if !only.split(',').any(|a| a == arch) {
-            return;
-        }
+    if !selected(arch) {
+        return;
     }
     let device = Default::default();
     let mut mc = ModelConfig::new(arch).expect("known arch");
@@ -189,16 +197,23 @@ fn gpu() {
     );
 }
 
+fn threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
 /// The machine's limit for the step's products: a large square sgemm through the gemm
-/// crate (the build the fused kernels use) on all threads, GFLOP/s of the best of 5.
-fn sgemm_peak(threads: usize) -> f64 {
+/// crate (the build the fused kernels use) on `threads` threads, GFLOP/s of the best of
+/// `reps`.
+fn sgemm_peak(threads: usize, reps: usize) -> f64 {
     const N: usize = 2048;
     let mut rng = Rng::new(3);
     let a: Vec<f32> = (0..N * N).map(|_| rng.normal() as f32).collect();
     let b: Vec<f32> = (0..N * N).map(|_| rng.normal() as f32).collect();
     let mut c = vec![0f32; N * N];
     let mut best = f64::INFINITY;
-    for _ in 0..5 {
+    for _ in 0..reps {
         let t = Instant::now();
         // SAFETY: three row-major N x N buffers, each N * N long; `c` is not aliased.
         unsafe {
@@ -246,18 +261,16 @@ fn main() {
     if let Ok(path) = std::env::var("LIPLOC_BENCH_FRAMES") {
         loader(&path);
     }
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
+    let threads = threads();
     println!("threads: {threads}");
     println!("cpu: {}", liploc_cli::cpu_name());
     // A profile of one architecture (LIPLOC_BENCH_ONLY) wants its steps alone.
     if std::env::var("LIPLOC_BENCH_ONLY").is_err() {
         println!(
             "sgemm peak: {:.1} GFLOP/s (gemm crate, 2048^3 f32, {threads} threads, best of 5)",
-            sgemm_peak(threads)
+            sgemm_peak(threads, 5)
         );
-        println!("sgemm one thread: {:.1} GFLOP/s", sgemm_peak(1));
+        println!("sgemm one thread: {:.1} GFLOP/s", sgemm_peak(1, 5));
     }
     let batch: usize = std::env::var("LIPLOC_BENCH_BATCH")
         .ok()

@@ -7,6 +7,15 @@ use super::cpu::{
 use super::dispatch::{route, Route};
 use super::reduce::{column_sums, sum_map};
 use super::wide::wide;
+use crate::{CpuBackend, CpuTrainBackend as Ad};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::nn::LayerNorm;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::Arc;
 
 wide!(fn normalise_block_wide = normalise_block(
     y: &mut [f32],
@@ -18,15 +27,6 @@ wide!(fn normalise_block_wide = normalise_block(
     eps: f64,
 ));
 wide!(fn backward_block_wide = backward_block(dy: &mut [f32], xhat: &[f32], rstd: &[f32], gamma: &[f32]));
-use crate::{CpuBackend, CpuTrainBackend as Ad};
-use burn::backend::autodiff::checkpoint::base::Checkpointer;
-use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops};
-use burn::nn::LayerNorm;
-use burn::tensor::backend::Backend;
-use burn::tensor::{Shape, Tensor};
-use rayon::prelude::*;
-use std::sync::Arc;
 
 /// `ln.forward(x)` (with `ln`'s epsilon, `eps`), fused on the CPU backends.
 pub fn layer_norm<B: Backend, const D: usize>(

@@ -72,8 +72,8 @@ impl Backward<CpuBackend, 3> for LinearBackward {
         let m = s.x.len() / d_in;
         let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
         let [px, pw, pb] = ops.parents;
-        // dx and (dW, db) side by side: two products of the same size, so on two threads
-        // each runs whole on one (one packing of its operands, one round of the threads).
+        // dx and (dW, db) in one fork: the threads take row blocks of both products, with
+        // no wait for the first before the second begins.
         let (dx, (dw, db)) = rayon::join(
             || {
                 px.is_some().then(|| {
