@@ -56,6 +56,16 @@ class Head(nn.Module):
         return self.layer_norm(self.dropout(self.fc(self.gelu(p))) + p)
 
 
+def median_seconds(f, reps):
+    """The median of `reps` timed calls of `f`, as the Rust bench reports its figures."""
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return sorted(times)[reps // 2]
+
+
 def bench(name, camera, lidar, dims, batch, steps):
     enc_c, enc_l = Encoder(camera, dims), Encoder(lidar, dims)
     head_c, head_l = Head(enc_c.features), Head(enc_l.features)
@@ -90,13 +100,7 @@ def bench(name, camera, lidar, dims, batch, steps):
     print(f"flops {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
           f"{counter.get_total_flops() / 1e9:.2f} GFLOP/step, "
           f"{recompute / 1e9:.2f} of them recomputing attention scores")
-    # The median step, as the Rust bench reports it.
-    times = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t)
-    per = sorted(times)[steps // 2]
+    per = median_seconds(step, steps)
     print(f"pytorch {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
           f"{per:7.3f} s/step, {batch / per:7.1f} pairs/s")
 
@@ -115,12 +119,7 @@ def infer(name, camera, lidar, dims, batch, reps):
             nn.functional.normalize(head_l(enc_l(xl)), dim=-1)
 
     run()
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t)
-    per = sorted(times)[reps // 2]
+    per = median_seconds(run, reps)
     print(f"pytorch-infer {name:<22} camera {list(camera)} lidar {list(lidar)} batch {batch:>2}: "
           f"{per:7.3f} s/batch, {batch / per:7.1f} frames/s")
 

@@ -203,8 +203,8 @@ fn threads() -> usize {
         .unwrap_or(1)
 }
 
-/// The machine's limit for the step's products: a large square sgemm through the gemm
-/// crate (the build the fused kernels use) on `threads` threads, GFLOP/s of the best of
+/// The machine's limit for the step's products: a large square sgemm by the fused
+/// kernels' product (the gemm crate) on `threads` threads, GFLOP/s of the best of
 /// `reps`.
 fn sgemm_peak(threads: usize, reps: usize) -> f64 {
     const N: usize = 2048;
@@ -215,34 +215,7 @@ fn sgemm_peak(threads: usize, reps: usize) -> f64 {
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
-        // SAFETY: three row-major N x N buffers, each N * N long; `c` is not aliased.
-        unsafe {
-            gemm::gemm(
-                N,
-                N,
-                N,
-                c.as_mut_ptr(),
-                1,
-                N as isize,
-                false,
-                a.as_ptr(),
-                1,
-                N as isize,
-                b.as_ptr(),
-                1,
-                N as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                if threads > 1 {
-                    gemm::Parallelism::Rayon(threads)
-                } else {
-                    gemm::Parallelism::None
-                },
-            );
-        }
+        liploc_model::fused::sgemm(N, N, N, &a, &b, &mut c, threads);
         best = best.min(t.elapsed().as_secs_f64());
     }
     assert!(c[N + 1].is_finite());

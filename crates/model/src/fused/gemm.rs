@@ -75,6 +75,14 @@ pub(crate) fn product(
     );
 }
 
+/// `C = A B` of contiguous row-major matrices (`a` m x k, `b` k x n, `c` m x n) on
+/// `threads` threads, by the path of the kernels' products: the step bench's measure of
+/// the machine's sgemm peak.
+pub fn sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32], threads: usize) {
+    let views = [(a, (k, 1)), (b, (n, 1))];
+    product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+}
+
 /// `db[j] = sum_i dy[i, j]` of a contiguous `m x out` gradient, by a product with a row of
 /// ones (the order of its sums fixed by gemm), not counted as a product's operations.
 pub(crate) fn column_sums(dy: &[f32], m: usize, out: usize) -> Vec<f32> {

@@ -30,6 +30,6 @@ pub use batch_norm::{batch_norm, batch_norm_add_relu, batch_norm_relu};
 pub use conv::conv2d;
 pub use dispatch::with_burn_modules;
 pub use gelu::gelu;
-pub use gemm::product_flops;
+pub use gemm::{product_flops, sgemm};
 pub use layer_norm::layer_norm;
 pub use linear::linear;
