@@ -12,7 +12,8 @@ pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.clamp(-87.0, 0.0);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let t = x * std::f32::consts::LOG2_E + ROUND;
+    let n = t - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let mut p = 1.0 / 5040.0;
     for c in [
@@ -26,7 +27,10 @@ pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     ] {
         p = p * r + c;
     }
-    f32::from_bits(((n as i32 + 127) << 23) as u32) * p
+    // 2^n from t's low mantissa bits, which hold n (t's ulp is 1): n + 127 in 1..=127
+    // lands in the exponent field. A float-to-int `as` would not vectorise (it saturates,
+    // one lane at a time).
+    f32::from_bits(t.to_bits().wrapping_add(127) << 23) * p
 }
 
 /// erf by a rational approximation in x^2 on [-4, 4] (erf is +-1 to f32 precision

@@ -1,7 +1,9 @@
 //! Multi-head self-attention from timm's fused qkv projection.
 
 use super::approx::exp_nonpositive;
-use super::cpu::{contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, Values};
+use super::cpu::{
+    contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, written_whole, Values,
+};
 use super::dispatch::{route, Route};
 use super::gemm::matmul;
 use super::reduce::sum_map;
@@ -59,37 +61,39 @@ pub(crate) fn attention_forward(
 ) -> (Vec<f32>, Vec<f32>) {
     let dh = c / heads;
     let scale = (dh as f32).powf(-0.5);
-    let mut out = vec![0f32; b * n * c];
-    // The probabilities of every head (the backward needs them; without `keep` they are
-    // only scratch).
-    let mut probs = vec![0f32; b * heads * n * n];
-    out.par_chunks_mut(n * c)
-        .zip(probs.par_chunks_mut(heads * n * n))
-        .enumerate()
-        .for_each(|(bi, (out, p))| {
-            let x = &qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
-            for h in 0..heads {
-                let s = &mut p[h * n * n..(h + 1) * n * n];
-                let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
-                matmul(n, dh, n, scale, q, (3 * c, 1), k, (1, 3 * c), s, n);
-                softmax_rows(s, n);
-                matmul(
-                    n,
-                    n,
-                    dh,
-                    1.0,
-                    s,
-                    (n, 1),
-                    v,
-                    (3 * c, 1),
-                    &mut out[h * dh..],
-                    c,
-                );
-            }
-        });
-    if !keep {
-        probs = Vec::new();
-    }
+    // One image's heads: the output's columns of every head, and the probabilities in
+    // `p`, one head after another (`keep`) or each over the last (scratch).
+    let image = |bi: usize, out: &mut [f32], p: &mut [f32]| {
+        let x = &qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+        for h in 0..heads {
+            let s = if keep {
+                &mut p[h * n * n..][..n * n]
+            } else {
+                &mut *p
+            };
+            let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+            matmul(n, dh, n, scale, q, (3 * c, 1), k, (1, 3 * c), s, n);
+            softmax_rows(s, n);
+            let o = &mut out[h * dh..];
+            matmul(n, n, dh, 1.0, s, (n, 1), v, (3 * c, 1), o, c);
+        }
+    };
+    // SAFETY: each image's heads write all of its output's columns (dh each) and, kept,
+    // every head's probabilities (a product, then the softmax over it).
+    let [out, probs] = unsafe {
+        written_whole(
+            [b * n * c, if keep { b * heads * n * n } else { 0 }],
+            |[out, probs]| {
+                let out = out.par_chunks_mut(n * c).enumerate();
+                if keep {
+                    out.zip(probs.par_chunks_mut(heads * n * n))
+                        .for_each(|((bi, out), p)| image(bi, out, p));
+                } else {
+                    out.for_each_init(|| vec![0f32; n * n], |s, (bi, out)| image(bi, out, s));
+                }
+            },
+        )
+    };
     (out, probs)
 }
 
@@ -123,60 +127,65 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
         let dh = c / heads;
         let scale = (dh as f32).powf(-0.5);
         let dout = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
-        let mut dqkv = vec![0f32; b * n * 3 * c];
-        dqkv.par_chunks_mut(n * 3 * c)
-            .enumerate()
-            .for_each(|(bi, dx)| {
-                let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
-                let go = &dout[bi * n * c..(bi + 1) * n * c];
-                let mut ds = vec![0f32; n * n];
-                for h in 0..heads {
-                    let p = &s.probs[(bi * heads + h) * n * n..(bi * heads + h + 1) * n * n];
-                    let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
-                    let g = &go[h * dh..];
-                    // dV = P^T dO
-                    matmul(
-                        n,
-                        n,
-                        dh,
-                        1.0,
-                        p,
-                        (1, n),
-                        g,
-                        (c, 1),
-                        &mut dx[2 * c + h * dh..],
-                        3 * c,
-                    );
-                    // dP = dO V^T, then dS = P (dP - rowsum(dP P))
-                    matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
-                    softmax_backward_wide(&mut ds, p, n);
-                    // dQ = scale dS K, dK = scale dS^T Q
-                    matmul(
-                        n,
-                        n,
-                        dh,
-                        scale,
-                        &ds,
-                        (n, 1),
-                        k,
-                        (3 * c, 1),
-                        &mut dx[h * dh..],
-                        3 * c,
-                    );
-                    matmul(
-                        n,
-                        n,
-                        dh,
-                        scale,
-                        &ds,
-                        (1, n),
-                        q,
-                        (3 * c, 1),
-                        &mut dx[c + h * dh..],
-                        3 * c,
-                    );
-                }
-            });
+        // SAFETY: each image's heads write all of its dQ, dK and dV columns (dh each).
+        let [dqkv] = unsafe {
+            written_whole([b * n * 3 * c], |[dqkv]| {
+                dqkv.par_chunks_mut(n * 3 * c)
+                    .enumerate()
+                    .for_each(|(bi, dx)| {
+                        let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+                        let go = &dout[bi * n * c..(bi + 1) * n * c];
+                        let mut ds = vec![0f32; n * n];
+                        for h in 0..heads {
+                            let p =
+                                &s.probs[(bi * heads + h) * n * n..(bi * heads + h + 1) * n * n];
+                            let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+                            let g = &go[h * dh..];
+                            // dV = P^T dO
+                            matmul(
+                                n,
+                                n,
+                                dh,
+                                1.0,
+                                p,
+                                (1, n),
+                                g,
+                                (c, 1),
+                                &mut dx[2 * c + h * dh..],
+                                3 * c,
+                            );
+                            // dP = dO V^T, then dS = P (dP - rowsum(dP P))
+                            matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
+                            softmax_backward_wide(&mut ds, p, n);
+                            // dQ = scale dS K, dK = scale dS^T Q
+                            matmul(
+                                n,
+                                n,
+                                dh,
+                                scale,
+                                &ds,
+                                (n, 1),
+                                k,
+                                (3 * c, 1),
+                                &mut dx[h * dh..],
+                                3 * c,
+                            );
+                            matmul(
+                                n,
+                                n,
+                                dh,
+                                scale,
+                                &ds,
+                                (1, n),
+                                q,
+                                (3 * c, 1),
+                                &mut dx[c + h * dh..],
+                                3 * c,
+                            );
+                        }
+                    })
+            })
+        };
         let [parent] = ops.parents;
         if let Some(node) = parent {
             grads.register::<CpuBackend>(node.id, flex(dqkv, Shape::new([b, n, 3 * c])));

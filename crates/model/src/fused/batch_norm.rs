@@ -3,7 +3,7 @@
 
 use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, overwritable, primitive, record, same, same_ref,
-    values_mut, Values,
+    values_mut, written_whole, Values,
 };
 use super::dispatch::{route, Route};
 use super::reduce::{sum_map, sum_pairs};
@@ -121,23 +121,27 @@ fn batch_norm_inference(
     };
     let xs = cpu_values(x);
     let eps = bn.epsilon as f32;
-    let mut y = vec![0f32; xs.len()];
-    y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
-        let ch = plane % c;
-        let rstd = 1.0 / (var[ch] + eps).sqrt();
-        let (m, g, b) = (mean[ch], gamma[ch], beta[ch]);
-        let x = &xs[plane * hw..(plane + 1) * hw];
-        for (y, &x) in y.iter_mut().zip(x) {
-            *y = (x - m) * rstd * g + b;
-        }
-        if let Some(res) = &residual {
-            let res = &res[plane * hw..(plane + 1) * hw];
-            y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-        }
-        if relu {
-            y.iter_mut().for_each(|v| *v = v.max(0.0));
-        }
-    });
+    // SAFETY: every plane of y is written from its plane of x.
+    let [y] = unsafe {
+        written_whole([xs.len()], |[y]| {
+            y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
+                let ch = plane % c;
+                let rstd = 1.0 / (var[ch] + eps).sqrt();
+                let (m, g, b) = (mean[ch], gamma[ch], beta[ch]);
+                let x = &xs[plane * hw..(plane + 1) * hw];
+                for (y, &x) in y.iter_mut().zip(x) {
+                    *y = (x - m) * rstd * g + b;
+                }
+                if let Some(res) = &residual {
+                    let res = &res[plane * hw..(plane + 1) * hw];
+                    y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+                }
+                if relu {
+                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            });
+        })
+    };
     cpu_tensor(y, Shape::new([n, c, h, w]))
 }
 
@@ -331,23 +335,27 @@ pub(crate) fn fused_batch_norm(
         .collect();
     let eps = bn.epsilon as f32;
     let rstd: Vec<f32> = stats.iter().map(|&(_, v)| 1.0 / (v + eps).sqrt()).collect();
-    let mut y = vec![0f32; xs.len()];
-    y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
-        let ch = plane % c;
-        let (mean, r) = (stats[ch].0, rstd[ch]);
-        let x = &xv[plane * hw..(plane + 1) * hw];
-        let (g, b) = (gv[ch], bv[ch]);
-        for (y, &x) in y.iter_mut().zip(x) {
-            *y = (x - mean) * r * g + b;
-        }
-        if let Some(res) = rv {
-            let res = &res[plane * hw..(plane + 1) * hw];
-            y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-        }
-        if relu {
-            y.iter_mut().for_each(|v| *v = v.max(0.0));
-        }
-    });
+    // SAFETY: every plane of y is written from its plane of x.
+    let [y] = unsafe {
+        written_whole([xs.len()], |[y]| {
+            y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
+                let ch = plane % c;
+                let (mean, r) = (stats[ch].0, rstd[ch]);
+                let x = &xv[plane * hw..(plane + 1) * hw];
+                let (g, b) = (gv[ch], bv[ch]);
+                for (y, &x) in y.iter_mut().zip(x) {
+                    *y = (x - mean) * r * g + b;
+                }
+                if let Some(res) = rv {
+                    let res = &res[plane * hw..(plane + 1) * hw];
+                    y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+                }
+                if relu {
+                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            });
+        })
+    };
     // Running statistics, as burn updates them (outside the graph).
     let mo = bn.momentum;
     let update = |running: &burn::module::RunningState<Tensor<Ad, 1>>, batch: Vec<f32>| {

@@ -105,3 +105,27 @@ pub fn values_mut(t: &mut FlexTensor) -> &mut [f32] {
 pub(crate) fn flex(data: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(data, shape))
 }
+
+/// Buffers of `lens` values that `fill` writes whole, without zeroing them first: the
+/// kernels overwrite their outputs, and a zeroing pass over memory as large as a
+/// product's output costs as much as a small model's element-wise work.
+///
+/// # Safety
+/// `fill` writes every value of every buffer and reads none before writing it.
+pub(crate) unsafe fn written_whole<const N: usize>(
+    lens: [usize; N],
+    fill: impl FnOnce([&mut [f32]; N]),
+) -> [Vec<f32>; N] {
+    let mut bufs = lens.map(Vec::<f32>::with_capacity);
+    // SAFETY: each allocation holds its `len` aligned f32 slots, and the caller's `fill`
+    // writes each before it is read.
+    let starts = bufs.each_mut().map(|v| v.as_mut_ptr());
+    fill(std::array::from_fn(|i| unsafe {
+        std::slice::from_raw_parts_mut(starts[i], lens[i])
+    }));
+    for (v, len) in bufs.iter_mut().zip(lens) {
+        // SAFETY: `fill` has written all `len` values (the caller's promise).
+        unsafe { v.set_len(len) };
+    }
+    bufs
+}

@@ -3,7 +3,7 @@
 use super::approx::{erf_fast, exp_nonpositive};
 use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, overwritable, primitive, record, same,
-    values_mut, Values,
+    values_mut, written_whole, Values,
 };
 use super::dispatch::{route, Route};
 use super::wide::wide;
@@ -84,10 +84,14 @@ pub(crate) fn fused_gelu<const D: usize>(x: Tensor<Ad, D>) -> Tensor<Ad, D> {
     let x = primitive(x);
     let shape = x.primitive.layout().shape().clone();
     let xs = contiguous_f32(&x.primitive);
-    let mut y = vec![0f32; xs.len()];
-    y.par_chunks_mut(4096)
-        .zip(xs.par_chunks(4096))
-        .for_each(|(y, x)| gelu_forward_wide(y, x));
+    // SAFETY: every chunk of y is written from its chunk of x.
+    let [y] = unsafe {
+        written_whole([xs.len()], |[y]| {
+            y.par_chunks_mut(4096)
+                .zip(xs.par_chunks(4096))
+                .for_each(|(y, x)| gelu_forward_wide(y, x))
+        })
+    };
     let out = flex(y, shape.clone());
     record(GeluBackward, [&x], out, || (xs, shape))
 }

@@ -2,7 +2,7 @@
 
 use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, overwritable, primitive, record, same, same_ref,
-    values_mut, Values,
+    values_mut, written_whole, Values,
 };
 use super::dispatch::{route, Route};
 use super::reduce::{column_sums, sum_map};
@@ -127,14 +127,16 @@ fn normalise_rows(
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let d = gamma.len();
     let rows = x.len() / d;
-    let mut y = vec![0f32; x.len()];
-    let mut xhat = vec![0f32; x.len()];
-    let mut rstd = vec![0f32; rows];
-    y.par_chunks_mut(ROWS * d)
-        .zip(xhat.par_chunks_mut(ROWS * d))
-        .zip(rstd.par_chunks_mut(ROWS))
-        .zip(x.par_chunks(ROWS * d))
-        .for_each(|(((y, xh), r), x)| normalise_block_wide(y, xh, r, x, gamma, beta, eps));
+    // SAFETY: each block of rows writes those rows' output, normalised rows and 1/std.
+    let [y, xhat, rstd] = unsafe {
+        written_whole([x.len(), x.len(), rows], |[y, xhat, rstd]| {
+            y.par_chunks_mut(ROWS * d)
+                .zip(xhat.par_chunks_mut(ROWS * d))
+                .zip(rstd.par_chunks_mut(ROWS))
+                .zip(x.par_chunks(ROWS * d))
+                .for_each(|(((y, xh), r), x)| normalise_block_wide(y, xh, r, x, gamma, beta, eps))
+        })
+    };
     (y, xhat, rstd)
 }
 

@@ -1,7 +1,8 @@
 //! Linear (`x W + b` over the last axis), forward and backward as row-blocked products.
 
 use super::cpu::{
-    contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref, Values,
+    contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref, written_whole,
+    Values,
 };
 use super::dispatch::{route, Route};
 use super::gemm::{column_sums, par_matmul, par_matmul_then};
@@ -41,13 +42,17 @@ pub(crate) fn linear_forward(x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
     let out = bias.len();
     let d_in = w.len() / out;
     let m = x.len() / d_in;
-    let mut y = vec![0f32; m * out];
     let add_bias = |rows: &mut [f32]| {
         for row in rows.chunks_exact_mut(out) {
             row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
         }
     };
-    par_matmul_then(m, d_in, out, x, (d_in, 1), w, (out, 1), &mut y, add_bias);
+    // SAFETY: the product writes all m x out values, then the bias is added to them.
+    let [y] = unsafe {
+        written_whole([m * out], |[y]| {
+            par_matmul_then(m, d_in, out, x, (d_in, 1), w, (out, 1), y, add_bias)
+        })
+    };
     y
 }
 
@@ -77,17 +82,23 @@ impl Backward<CpuBackend, 3> for LinearBackward {
         let (dx, (dw, db)) = rayon::join(
             || {
                 px.is_some().then(|| {
-                    // dx = dy W^T
-                    let mut dx = vec![0f32; m * d_in];
-                    par_matmul(m, out, d_in, &dy, (out, 1), &s.w, (1, out), &mut dx);
+                    // dx = dy W^T; SAFETY: the product writes all m x d_in values.
+                    let [dx] = unsafe {
+                        written_whole([m * d_in], |[dx]| {
+                            par_matmul(m, out, d_in, &dy, (out, 1), &s.w, (1, out), dx)
+                        })
+                    };
                     dx
                 })
             },
             || {
                 let dw = pw.is_some().then(|| {
-                    // dW = x^T dy
-                    let mut dw = vec![0f32; d_in * out];
-                    par_matmul(d_in, m, out, &s.x, (1, d_in), &dy, (out, 1), &mut dw);
+                    // dW = x^T dy; SAFETY: the product writes all d_in x out values.
+                    let [dw] = unsafe {
+                        written_whole([d_in * out], |[dw]| {
+                            par_matmul(d_in, m, out, &s.x, (1, d_in), &dy, (out, 1), dw)
+                        })
+                    };
                     dw
                 });
                 (dw, pb.is_some().then(|| column_sums(&dy, m, out)))

@@ -4,7 +4,9 @@
 mod backward;
 mod geometry;
 
-use super::cpu::{contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref};
+use super::cpu::{
+    contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref, written_whole,
+};
 use super::dispatch::{route, Route};
 use super::gemm::{matmul, par_matmul};
 use crate::{CpuBackend, CpuTrainBackend as Ad};
@@ -49,39 +51,44 @@ pub(crate) fn conv_forward(
     g: ConvGeometry,
 ) -> Vec<f32> {
     let (k, p, image) = (g.k(), g.p(), g.cin * g.h * g.w);
-    let mut y = vec![0f32; n * cout * p];
-    if g.batched(cout) {
-        let ld = n * p;
-        with_scratch([k * ld, cout * ld], |[cols, ys]| {
-            g.unfold_batch(x, n, cols);
-            par_matmul(cout, k, ld, w, (k, 1), cols, (ld, 1), ys);
+    // SAFETY: both paths write every image's cout x p outputs (a product per image, or
+    // rows copied from the batch's product).
+    let [y] = unsafe {
+        written_whole([n * cout * p], |[y]| {
+            if g.batched(cout) {
+                let ld = n * p;
+                with_scratch([k * ld, cout * ld], |[cols, ys]| {
+                    g.unfold_batch(x, n, cols);
+                    par_matmul(cout, k, ld, w, (k, 1), cols, (ld, 1), ys);
+                    y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
+                        for (co, row) in y.chunks_exact_mut(p).enumerate() {
+                            row.copy_from_slice(&ys[co * ld + b * p..][..p]);
+                            if let Some(bias) = bias {
+                                row.iter_mut().for_each(|v| *v += bias[co]);
+                            }
+                        }
+                    });
+                });
+                return;
+            }
             y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
-                for (co, row) in y.chunks_exact_mut(p).enumerate() {
-                    row.copy_from_slice(&ys[co * ld + b * p..][..p]);
-                    if let Some(bias) = bias {
-                        row.iter_mut().for_each(|v| *v += bias[co]);
+                let xb = &x[b * image..(b + 1) * image];
+                if g.is_pointwise() {
+                    matmul(cout, k, p, 1.0, w, (k, 1), xb, (p, 1), y, p);
+                } else {
+                    with_scratch([k * p, 0], |[cols, _]| {
+                        g.unfold(xb, cols, p, 0..g.cin);
+                        matmul(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
+                    });
+                }
+                if let Some(bias) = bias {
+                    for (row, &bv) in y.chunks_exact_mut(p).zip(bias) {
+                        row.iter_mut().for_each(|v| *v += bv);
                     }
                 }
             });
-        });
-        return y;
-    }
-    y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
-        let xb = &x[b * image..(b + 1) * image];
-        if g.is_pointwise() {
-            matmul(cout, k, p, 1.0, w, (k, 1), xb, (p, 1), y, p);
-        } else {
-            with_scratch([k * p, 0], |[cols, _]| {
-                g.unfold(xb, cols, p, 0..g.cin);
-                matmul(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
-            });
-        }
-        if let Some(bias) = bias {
-            for (row, &bv) in y.chunks_exact_mut(p).zip(bias) {
-                row.iter_mut().for_each(|v| *v += bv);
-            }
-        }
-    });
+        })
+    };
     y
 }
 
