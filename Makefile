@@ -105,23 +105,27 @@ torch-parity:
 # `worst liploc/PyTorch ratio: X.XX`. "without fused kernels" is burn's own modules, in
 # the same run. The data loader's figure comes from a small synthetic frames file.
 BENCH_VS_TORCH := $(WORK)/bench-vs-torch
-# Rounds of the two halves, alternating (burn's unfused modules in the first only): on a
-# shared (virtual) machine the speed drifts within minutes, so each side's figure is its
-# fastest round.
+# Rounds of the two sides, alternating config by config (burn's unfused modules in the
+# first round only): on a shared (virtual) machine the speed drifts by a third within
+# minutes, so the two sides of a ratio are measured a minute apart, not a whole bench
+# apart, and each side's figure is its fastest round.
 BENCH_ROUNDS ?= 2
+BENCH_ARCHS := resnet_micro resnet_nano vit_micro vit_nano $(if $(QUICK),,vit_small_patch16_224 resnet50)
 bench-vs-torch: build
 	mkdir -p $(BENCH_VS_TORCH)
 	[ -f $(BENCH_VS_TORCH)/frames.mcap ] || { $(BIN)/liploc-synth --out $(BENCH_VS_TORCH)/synth --layout kitti360 \
 	  --sequences 0 --frame-count 300 -q && $(BIN)/liploc-preprocess --dataset kitti360 --root $(BENCH_VS_TORCH)/synth \
 	  --sequence 0 --camera-size 160x64 --out $(BENCH_VS_TORCH)/frames.mcap -q && rm -rf $(BENCH_VS_TORCH)/synth; }
 	rm -f $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
-	for round in $$(seq $(BENCH_ROUNDS)); do \
-	  env $$([ $$round = 1 ] && echo LIPLOC_BENCH_UNFUSED=1) LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) \
-	    $(if $(QUICK),LIPLOC_BENCH_QUICK=1) $(CARGO) bench -p liploc-train --bench train_step >> $(BENCH_VS_TORCH)/liploc.txt \
+	LIPLOC_BENCH_ONLY=none LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) \
+	  $(CARGO) bench -p liploc-train --bench train_step >> $(BENCH_VS_TORCH)/liploc.txt
+	for round in $$(seq $(BENCH_ROUNDS)); do for arch in $(BENCH_ARCHS); do \
+	  env $$([ $$round = 1 ] && echo LIPLOC_BENCH_UNFUSED=1) LIPLOC_BENCH_ONLY=$$arch \
+	    $(CARGO) bench -p liploc-train --bench train_step >> $(BENCH_VS_TORCH)/liploc.txt \
 	    || { cat $(BENCH_VS_TORCH)/liploc.txt; exit 1; }; \
-	  $(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) $(if $(QUICK),quick) >> $(BENCH_VS_TORCH)/pytorch.txt \
+	  LIPLOC_BENCH_ONLY=$$arch $(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) >> $(BENCH_VS_TORCH)/pytorch.txt \
 	    || { cat $(BENCH_VS_TORCH)/pytorch.txt; exit 1; }; \
-	done
+	done; done
 	cat $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
 	@echo
 	@$(PYTHON) scripts/torch-parity/speed_table.py $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt \

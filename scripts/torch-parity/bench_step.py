@@ -2,7 +2,9 @@
 (both encoders forward, symmetric InfoNCE on L2-normalised embeddings with a learnable
 logit scale, backward, AdamW with the three parameter groups) on random inputs, with as
 many threads as the Rust bench uses. Usage: bench_step.py [THREADS [quick]] (quick: the
-small configs only, as LIPLOC_BENCH_QUICK=1 for the Rust bench)"""
+small configs only, as LIPLOC_BENCH_QUICK=1 for the Rust bench; LIPLOC_BENCH_ONLY=a,b
+times only those configs, as for the Rust bench)"""
+import os
 import sys
 import time
 
@@ -66,7 +68,14 @@ def median_seconds(f, reps):
     return sorted(times)[reps // 2]
 
 
+def selected(name):
+    only = os.environ.get("LIPLOC_BENCH_ONLY")
+    return only is None or name in only.split(",")
+
+
 def bench(name, camera, lidar, dims, batch, steps):
+    if not selected(name):
+        return
     enc_c, enc_l = Encoder(camera, dims), Encoder(lidar, dims)
     head_c, head_l = Head(enc_c.features), Head(enc_l.features)
     logit_scale = nn.Parameter(torch.tensor(1 / 0.07).log())
@@ -109,6 +118,8 @@ def infer(name, camera, lidar, dims, batch, reps):
     """Both encoders and heads forward under torch.no_grad() in eval mode (BatchNorm on
     its running statistics), normalised embeddings: the median of `reps` batches, a frame
     being one image and one scan, as the Rust bench's `infer` lines."""
+    if not selected(name):
+        return
     enc_c, enc_l = Encoder(camera, dims).eval(), Encoder(lidar, dims).eval()
     head_c, head_l = Head(enc_c.features).eval(), Head(enc_l.features).eval()
     xc, xl = torch.randn(batch, 3, *camera), torch.randn(batch, 3, *lidar)

@@ -3,7 +3,7 @@
 //! class-token output). Field names follow timm's `state_dict` keys.
 
 use crate::config::VitConfig;
-use crate::fused::{attention, conv2d, gelu, layer_norm, linear};
+use crate::fused::{attention, conv2d, gelu, layer_norm, linear, tokens};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -125,10 +125,8 @@ impl<B: Backend> Vit<B> {
     /// [B, 3, H, W] -> [B, width] (the class token after the final norm).
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
         let patches = conv2d(&self.patch_embed.proj, x); // [B, C, h, w]
-        let [b, c, ph, pw] = patches.dims();
-        let tokens = patches.reshape([b, c, ph * pw]).swap_dims(1, 2); // [B, N, C]
-        let cls = self.cls_token.val().expand([b, 1, c]);
-        let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
+        let [b, c, _, _] = patches.dims();
+        let mut x = tokens(patches, self.cls_token.val(), self.pos_embed.val()); // [B, N, C]
         for blk in &self.blocks {
             x = x.clone() + blk.attn.forward(layer_norm(&blk.norm1, x, LN_EPS));
             let hidden = linear(&blk.mlp.fc1, layer_norm(&blk.norm2, x.clone(), LN_EPS));

@@ -3,9 +3,11 @@
 //! steps, in s/step and pairs/s, with the step's FLOPs as the fused kernels count them;
 //! inference of both encoders as liploc-embed runs it (frames/s); the data loader alone;
 //! and the machine's sgemm peak. `cargo bench -p liploc-train` (ViT-S takes a while on 2
-//! cores; LIPLOC_BENCH_QUICK=1 skips it; LIPLOC_BENCH_ONLY=arch,.. and
-//! LIPLOC_BENCH_STEPS=n profile one, without the peak). Built with `--features cuda` and run with LIPLOC_BENCH_DEVICE=cuda, it times
-//! ViT-S @224 at batch 32 on the GPU in f32 and bf16 instead.
+//! cores; LIPLOC_BENCH_QUICK=1 skips it; LIPLOC_BENCH_ONLY=arch,.. times only those, as
+//! `make bench-vs-torch` runs each config beside PyTorch's; LIPLOC_BENCH_STEPS=n, n steps
+//! without the peak, for a profile). Built with `--features cuda` and run with
+//! LIPLOC_BENCH_DEVICE=cuda, it times ViT-S @224 at batch 32 on the GPU in f32 and bf16
+//! instead.
 
 use burn::tensor::backend::AutodiffBackend;
 use liploc_core::rng::Rng;
@@ -15,7 +17,7 @@ use liploc_train::data::Batch;
 use liploc_train::{optimizers, step, TrainConfig};
 use std::time::Instant;
 
-/// Whether `arch` is timed: LIPLOC_BENCH_ONLY=a,b names the only ones (profiling one).
+/// Whether `arch` is timed: LIPLOC_BENCH_ONLY=a,b names the only ones.
 fn selected(arch: &str) -> bool {
     std::env::var("LIPLOC_BENCH_ONLY")
         .ok()
@@ -29,8 +31,8 @@ fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps:
         return;
     }
     // The machine's speed drifts within minutes: the peak measured just before this
-    // config's steps is the one its share of the peak is taken from.
-    if std::env::var("LIPLOC_BENCH_ONLY").is_err() {
+    // config's steps is the one its share of the peak is taken from (not when profiling).
+    if std::env::var("LIPLOC_BENCH_STEPS").is_err() {
         let peak = sgemm_peak(threads(), 3);
         println!("peak  {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {peak:.1} GFLOP/s");
     }
@@ -237,7 +239,7 @@ fn main() {
     let threads = threads();
     println!("threads: {threads}");
     println!("cpu: {}", liploc_cli::cpu_name());
-    // A profile of one architecture (LIPLOC_BENCH_ONLY) wants its steps alone.
+    // A run of some architectures (LIPLOC_BENCH_ONLY) has the peak beside each config.
     if std::env::var("LIPLOC_BENCH_ONLY").is_err() {
         println!(
             "sgemm peak: {:.1} GFLOP/s (gemm crate, 2048^3 f32, {threads} threads, best of 5)",

@@ -1,5 +1,6 @@
 //! Fused CPU kernels: LayerNorm, BatchNorm (train mode, alone, with the ReLU after it, or
-//! with a ResNet block's residual and ReLU), attention, Linear, GELU and conv2d, forward
+//! with a ResNet block's residual and ReLU), attention, Linear, GELU, conv2d and a ViT's
+//! token assembly, forward
 //! and backward each in one pass over contiguous data, as autodiff operations of their
 //! own, their products by the `gemm` crate. burn builds the norms from about ten
 //! broadcasting element-wise operations whose backward walks strided views; on the CPU
@@ -23,6 +24,7 @@ mod gemm;
 mod layer_norm;
 mod linear;
 mod reduce;
+mod tokens;
 mod wide;
 
 pub use attention::attention;
@@ -33,3 +35,4 @@ pub use gelu::gelu;
 pub use gemm::{product_flops, sgemm};
 pub use layer_norm::layer_norm;
 pub use linear::linear;
+pub use tokens::{tokens, tokens_unfused};

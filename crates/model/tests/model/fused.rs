@@ -372,3 +372,54 @@ fn conv2d_matches_burn_in_values_and_gradients() {
         );
     }
 }
+
+#[test]
+fn token_assembly_matches_burn_in_values_and_gradients() {
+    use liploc_model::fused::{tokens, tokens_unfused};
+    let device = Default::default();
+    // (batch, width, patch grid): the second's position embedding (106 x 40) spans more
+    // than one of the backward's blocks of 4096 sums.
+    for (b, c, h, w) in [(2, 24, 3, 5), (3, 40, 7, 15), (1, 8, 1, 1)] {
+        let n = 1 + h * w;
+        let normal = |dims: [usize; 3]| {
+            Tensor::<Ad, 3>::random(dims, Distribution::Normal(0.0, 1.0), &device)
+        };
+        let p0 = Tensor::<Ad, 4>::random([b, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let (cls0, pos0, up) = (normal([1, 1, c]), normal([1, n, c]), normal([b, n, c]));
+        let run = |fused: bool| {
+            let p = p0.clone().detach().require_grad();
+            let cls = cls0.clone().detach().require_grad();
+            let pos = pos0.clone().detach().require_grad();
+            let y = if fused {
+                tokens(p.clone(), cls.clone(), pos.clone())
+            } else {
+                tokens_unfused(p.clone(), cls.clone(), pos.clone())
+            };
+            let grads = (y.clone() * up.clone()).sum().backward();
+            (
+                y.inner(),
+                p.grad(&grads).unwrap(),
+                cls.grad(&grads).unwrap(),
+                pos.grad(&grads).unwrap(),
+            )
+        };
+        let (a, r) = (run(true), run(false));
+        close(flat(a.0), flat(r.0), 1e-6, "tokens");
+        close(flat(a.1), flat(r.1), 1e-6, "d patches");
+        close(flat(a.2), flat(r.2), 1e-5, "d cls");
+        close(flat(a.3), flat(r.3), 1e-5, "d pos");
+        // Inference on the CPU takes the fused forward too.
+        let (pi, ci, qi) = (
+            p0.clone().inner(),
+            cls0.clone().inner(),
+            pos0.clone().inner(),
+        );
+        let yi = tokens(pi.clone(), ci.clone(), qi.clone());
+        close(
+            flat(yi),
+            flat(tokens_unfused(pi, ci, qi)),
+            1e-6,
+            "inference",
+        );
+    }
+}
