@@ -3,7 +3,7 @@
 //! 2048-d features.
 
 use crate::config::{Pooling, ResNetConfig};
-use crate::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, conv2d};
+use crate::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, conv2d, max_pool2d};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
@@ -123,9 +123,8 @@ impl<B: Backend> ResNet<B> {
 
     /// [B, 3, H, W] -> the last stage's feature map, [B, 32 * base_width, H / 32, W / 32].
     pub fn features(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let mut x = self
-            .maxpool
-            .forward(batch_norm_relu(&self.bn1, conv2d(&self.conv1, x)));
+        let stem = batch_norm_relu(&self.bn1, conv2d(&self.conv1, x));
+        let mut x = max_pool2d(&self.maxpool, stem);
         for layer in [&self.layer1, &self.layer2, &self.layer3, &self.layer4] {
             for b in layer {
                 x = b.forward(x);

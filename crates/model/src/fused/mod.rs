@@ -1,6 +1,6 @@
 //! Fused CPU kernels: LayerNorm, BatchNorm (train mode, alone, with the ReLU after it, or
-//! with a ResNet block's residual and ReLU), attention, Linear, GELU, conv2d and a ViT's
-//! token assembly, forward
+//! with a ResNet block's residual and ReLU), attention, Linear, GELU, conv2d, max pooling
+//! and a ViT's token assembly, forward
 //! and backward each in one pass over contiguous data, as autodiff operations of their
 //! own, their products by the `gemm` crate. burn builds the norms from about ten
 //! broadcasting element-wise operations whose backward walks strided views; on the CPU
@@ -23,6 +23,7 @@ mod gelu;
 mod gemm;
 mod layer_norm;
 mod linear;
+mod max_pool;
 mod reduce;
 mod tokens;
 mod wide;
@@ -35,4 +36,5 @@ pub use gelu::gelu;
 pub use gemm::{product_flops, sgemm};
 pub use layer_norm::layer_norm;
 pub use linear::linear;
+pub use max_pool::max_pool2d;
 pub use tokens::{tokens, tokens_unfused};

@@ -423,3 +423,56 @@ fn token_assembly_matches_burn_in_values_and_gradients() {
         );
     }
 }
+
+#[test]
+fn max_pooling_matches_burn_in_values_and_gradients() {
+    use burn::nn::pool::MaxPool2dConfig;
+    use burn::nn::PaddingConfig2d;
+    use liploc_model::fused::max_pool2d;
+    let device = Default::default();
+    // (input, kernel, stride, padding): a ResNet stem's pool on odd and even sizes, one
+    // without padding, one with windows that overlap more.
+    for (dims, k, s, p) in [
+        ([2, 3, 9, 12], 3, 2, 1),
+        ([1, 2, 8, 7], 3, 2, 1),
+        ([2, 2, 6, 10], 2, 2, 0),
+        ([1, 3, 7, 7], 3, 1, 1),
+    ] {
+        let pool = MaxPool2dConfig::new([k, k])
+            .with_strides([s, s])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .init();
+        let x0 = Tensor::<Ad, 4>::random(dims, Distribution::Normal(0.0, 1.0), &device);
+        let run = |fused: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fused {
+                max_pool2d(&pool, x.clone())
+            } else {
+                pool.forward(x.clone())
+            };
+            let up = Tensor::<Ad, 4>::random(y.dims(), Distribution::Normal(0.0, 1.0), &device);
+            let up = Tensor::from_data(up.into_data(), &device);
+            (y.clone(), x, up)
+        };
+        let (ya, xa, up) = run(true);
+        let (yb, xb, _) = run(false);
+        assert_eq!(ya.dims(), yb.dims(), "{dims:?}");
+        let ga = (ya.clone() * up.clone()).sum().backward();
+        let gb = (yb.clone() * up).sum().backward();
+        close(flat(ya.inner()), flat(yb.inner()), 0.0, "max pool");
+        close(
+            flat(xa.grad(&ga).unwrap()),
+            flat(xb.grad(&gb).unwrap()),
+            1e-6,
+            "dx",
+        );
+        // Inference on the CPU takes the fused forward too.
+        let xi = x0.clone().inner();
+        close(
+            flat(max_pool2d(&pool, xi.clone())),
+            flat(pool.forward(xi)),
+            0.0,
+            "inference",
+        );
+    }
+}

@@ -1,0 +1,170 @@
+//! 2-D max pooling (a ResNet's stem), forward with the index of each window's maximum
+//! and backward by those indices, one image plane to a task. burn's pooling runs as a
+//! 3-D pool over a reshaped view, its backward through a general scatter.
+
+use super::cpu::{
+    contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, written_whole,
+};
+use super::dispatch::{route, Route};
+use crate::{CpuBackend, CpuTrainBackend as Ad};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::nn::pool::MaxPool2d;
+use burn::nn::PaddingConfig2d;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Shape, Tensor};
+use rayon::prelude::*;
+
+/// `pool.forward(x)`; fused on the CPU backends for symmetric explicit padding, no
+/// dilation and floor rounding (a ResNet's stem), burn's module elsewhere.
+pub fn max_pool2d<B: Backend>(pool: &MaxPool2d, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    let Some(window) = Window::of(pool, x.dims()) else {
+        return pool.forward(x);
+    };
+    match route(x) {
+        Route::Train(x) => same(fused_max_pool(x, window)),
+        Route::Infer(x) => {
+            let (y, _) = pool_forward(&cpu_values(x), window, false);
+            cpu_tensor(y, window.output_shape())
+        }
+        Route::Burn(x) => pool.forward(x),
+    }
+}
+
+/// The pooling window over an input [N, C, H, W].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Window {
+    dims: [usize; 4],
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    pad: [usize; 2],
+    out: [usize; 2],
+}
+
+impl Window {
+    fn of(pool: &MaxPool2d, dims: [usize; 4]) -> Option<Window> {
+        let pad = match pool.padding {
+            PaddingConfig2d::Valid => [0, 0],
+            PaddingConfig2d::Explicit(top, left, bottom, right)
+                if top == bottom && left == right =>
+            {
+                [top, left]
+            }
+            _ => return None,
+        };
+        let (kernel, stride) = (pool.kernel_size, pool.stride);
+        if pool.dilation != [1, 1] || pool.ceil_mode || stride.contains(&0) {
+            return None;
+        }
+        let mut out = [0; 2];
+        for i in 0..2 {
+            let padded = dims[2 + i] + 2 * pad[i];
+            // A window must hold one input value (PyTorch's rule: padding at most half
+            // the kernel).
+            if padded < kernel[i] || 2 * pad[i] > kernel[i] {
+                return None;
+            }
+            out[i] = (padded - kernel[i]) / stride[i] + 1;
+        }
+        Some(Window {
+            dims,
+            kernel,
+            stride,
+            pad,
+            out,
+        })
+    }
+
+    fn output_shape(&self) -> Shape {
+        let [n, c, _, _] = self.dims;
+        Shape::new([n, c, self.out[0], self.out[1]])
+    }
+}
+
+/// The pooled planes and, when `with_indices`, each output's maximum as an index into
+/// its input plane (the first maximum in the window's row-major order; padding never
+/// wins).
+fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u32>) {
+    let [n, c, h, w] = win.dims;
+    let ([oh, ow], [kh, kw], [sh, sw], [ph, pw]) = (win.out, win.kernel, win.stride, win.pad);
+    let plane = |x: &[f32], y: &mut [f32], idx: Option<&mut [u32]>| {
+        let mut idx = idx;
+        for oy in 0..oh {
+            // The window's rows and columns inside the image.
+            let y0 = (oy * sh).saturating_sub(ph);
+            let y1 = (oy * sh + kh - ph).min(h);
+            for ox in 0..ow {
+                let x0 = (ox * sw).saturating_sub(pw);
+                let x1 = (ox * sw + kw - pw).min(w);
+                let (mut best, mut at) = (f32::NEG_INFINITY, y0 * w + x0);
+                for yy in y0..y1 {
+                    for xx in x0..x1 {
+                        let v = x[yy * w + xx];
+                        // As PyTorch: a NaN wins (and propagates).
+                        if v > best || v.is_nan() {
+                            (best, at) = (v, yy * w + xx);
+                        }
+                    }
+                }
+                y[oy * ow + ox] = best;
+                if let Some(idx) = idx.as_deref_mut() {
+                    idx[oy * ow + ox] = at as u32;
+                }
+            }
+        }
+    };
+    let (ip, op) = (h * w, oh * ow);
+    let planes = n * c;
+    let mut indices = vec![0u32; if with_indices { planes * op } else { 0 }];
+    // SAFETY: each plane writes all of its oh x ow outputs.
+    let [y] = unsafe {
+        written_whole([planes * op], |[y]| {
+            let tasks = y.par_chunks_mut(op).zip(x.par_chunks(ip));
+            if with_indices {
+                tasks
+                    .zip(indices.par_chunks_mut(op))
+                    .for_each(|((y, x), i)| plane(x, y, Some(i)));
+            } else {
+                tasks.for_each(|(y, x)| plane(x, y, None));
+            }
+        })
+    };
+    (y, indices)
+}
+
+#[derive(Debug)]
+pub(crate) struct MaxPoolBackward;
+
+impl Backward<CpuBackend, 1> for MaxPoolBackward {
+    type State = (Window, Vec<u32>);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (win, indices) = ops.state;
+        let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        let [n, c, h, w] = win.dims;
+        let (ip, op) = (h * w, win.out[0] * win.out[1]);
+        let mut dx = vec![0f32; n * c * ip];
+        // Each output's gradient to its maximum; the planes are apart, so each is one
+        // task's, summed in output order.
+        dx.par_chunks_mut(ip)
+            .zip(dy.par_chunks(op).zip(indices.par_chunks(op)))
+            .for_each(|(dx, (dy, idx))| {
+                for (&g, &i) in dy.iter().zip(idx) {
+                    dx[i as usize] += g;
+                }
+            });
+        let [parent] = ops.parents;
+        if let Some(node) = parent {
+            grads.register::<CpuBackend>(node.id, flex(dx, Shape::new(win.dims)));
+        }
+    }
+}
+
+fn fused_max_pool(x: Tensor<Ad, 4>, win: Window) -> Tensor<Ad, 4> {
+    let x = primitive(x);
+    let xs = contiguous_f32(&x.primitive);
+    let (y, indices) = pool_forward(&xs, win, true);
+    let out = flex(y, win.output_shape());
+    record(MaxPoolBackward, [&x], out, || (win, indices))
+}
