@@ -88,28 +88,39 @@ impl Window {
 fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u32>) {
     let [n, c, h, w] = win.dims;
     let ([oh, ow], [kh, kw], [sh, sw], [ph, pw]) = (win.out, win.kernel, win.stride, win.pad);
-    let plane = |x: &[f32], y: &mut [f32], idx: Option<&mut [u32]>| {
-        let mut idx = idx;
+    // One output row at a time, the window's taps in row-major order, each tap over the
+    // whole row: every output's running maximum is its own chain, so the row's outputs
+    // proceed side by side (one output's nine taps in a row wait on each other).
+    let plane = |x: &[f32], y: &mut [f32], idx: &mut [u32]| {
         for oy in 0..oh {
-            // The window's rows and columns inside the image.
-            let y0 = (oy * sh).saturating_sub(ph);
-            let y1 = (oy * sh + kh - ph).min(h);
-            for ox in 0..ow {
-                let x0 = (ox * sw).saturating_sub(pw);
-                let x1 = (ox * sw + kw - pw).min(w);
-                let (mut best, mut at) = (f32::NEG_INFINITY, y0 * w + x0);
-                for yy in y0..y1 {
-                    for xx in x0..x1 {
-                        let v = x[yy * w + xx];
-                        // As PyTorch: a NaN wins (and propagates).
-                        if v > best || v.is_nan() {
-                            (best, at) = (v, yy * w + xx);
+            let best = &mut y[oy * ow..(oy + 1) * ow];
+            let at = &mut idx[oy * ow..(oy + 1) * ow];
+            best.fill(f32::NEG_INFINITY);
+            // No tap yet: the first one an output sees is its maximum so far.
+            at.fill(u32::MAX);
+            for i in 0..kh {
+                let Some(yy) = (oy * sh + i).checked_sub(ph).filter(|&yy| yy < h) else {
+                    continue;
+                };
+                let row = &x[yy * w..(yy + 1) * w];
+                for j in 0..kw {
+                    // The outputs whose tap (i, j) lies inside the image's columns.
+                    let lo = pw.saturating_sub(j).div_ceil(sw).min(ow);
+                    let hi = if w + pw > j {
+                        ((w + pw - j - 1) / sw + 1).min(ow)
+                    } else {
+                        0
+                    };
+                    for ox in lo..hi.max(lo) {
+                        let xx = ox * sw + j - pw;
+                        let v = row[xx];
+                        // As PyTorch: the first maximum in the window's order; a NaN wins
+                        // (and propagates).
+                        let wins = (v > best[ox]) | v.is_nan() | (at[ox] == u32::MAX);
+                        if wins {
+                            (best[ox], at[ox]) = (v, (yy * w + xx) as u32);
                         }
                     }
-                }
-                y[oy * ow + ox] = best;
-                if let Some(idx) = idx.as_deref_mut() {
-                    idx[oy * ow + ox] = at as u32;
                 }
             }
         }
@@ -124,9 +135,10 @@ fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u3
             if with_indices {
                 tasks
                     .zip(indices.par_chunks_mut(op))
-                    .for_each(|((y, x), i)| plane(x, y, Some(i)));
+                    .for_each(|((y, x), i)| plane(x, y, i));
             } else {
-                tasks.for_each(|(y, x)| plane(x, y, None));
+                // The indices as scratch, one plane's per task.
+                tasks.for_each_init(|| vec![0u32; op], |i, (y, x)| plane(x, y, i));
             }
         })
     };
