@@ -127,63 +127,33 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
         let dh = c / heads;
         let scale = (dh as f32).powf(-0.5);
         let dout = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
+        // One image's dQ, dK and dV columns, head by head (`rows`: the strides of q, k,
+        // v and their gradients, inside rows of 3C).
+        let rows = (3 * c, 1);
+        let image = |bi: usize, dx: &mut [f32]| {
+            let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
+            let go = &dout[bi * n * c..(bi + 1) * n * c];
+            let mut ds = vec![0f32; n * n];
+            for h in 0..heads {
+                let p = &s.probs[(bi * heads + h) * n * n..][..n * n];
+                let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
+                let g = &go[h * dh..];
+                let (dq, dk, dv) = (h * dh, c + h * dh, 2 * c + h * dh);
+                // dV = P^T dO
+                matmul(n, n, dh, 1.0, p, (1, n), g, (c, 1), &mut dx[dv..], 3 * c);
+                // dP = dO V^T, then dS = P (dP - rowsum(dP P))
+                matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
+                softmax_backward_wide(&mut ds, p, n);
+                // dQ = scale dS K, dK = scale dS^T Q
+                matmul(n, n, dh, scale, &ds, (n, 1), k, rows, &mut dx[dq..], 3 * c);
+                matmul(n, n, dh, scale, &ds, (1, n), q, rows, &mut dx[dk..], 3 * c);
+            }
+        };
         // SAFETY: each image's heads write all of its dQ, dK and dV columns (dh each).
         let [dqkv] = unsafe {
             written_whole([b * n * 3 * c], |[dqkv]| {
-                dqkv.par_chunks_mut(n * 3 * c)
-                    .enumerate()
-                    .for_each(|(bi, dx)| {
-                        let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
-                        let go = &dout[bi * n * c..(bi + 1) * n * c];
-                        let mut ds = vec![0f32; n * n];
-                        for h in 0..heads {
-                            let p =
-                                &s.probs[(bi * heads + h) * n * n..(bi * heads + h + 1) * n * n];
-                            let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
-                            let g = &go[h * dh..];
-                            // dV = P^T dO
-                            matmul(
-                                n,
-                                n,
-                                dh,
-                                1.0,
-                                p,
-                                (1, n),
-                                g,
-                                (c, 1),
-                                &mut dx[2 * c + h * dh..],
-                                3 * c,
-                            );
-                            // dP = dO V^T, then dS = P (dP - rowsum(dP P))
-                            matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
-                            softmax_backward_wide(&mut ds, p, n);
-                            // dQ = scale dS K, dK = scale dS^T Q
-                            matmul(
-                                n,
-                                n,
-                                dh,
-                                scale,
-                                &ds,
-                                (n, 1),
-                                k,
-                                (3 * c, 1),
-                                &mut dx[h * dh..],
-                                3 * c,
-                            );
-                            matmul(
-                                n,
-                                n,
-                                dh,
-                                scale,
-                                &ds,
-                                (1, n),
-                                q,
-                                (3 * c, 1),
-                                &mut dx[c + h * dh..],
-                                3 * c,
-                            );
-                        }
-                    })
+                let images = dqkv.par_chunks_mut(n * 3 * c).enumerate();
+                images.for_each(|(bi, dx)| image(bi, dx))
             })
         };
         let [parent] = ops.parents;

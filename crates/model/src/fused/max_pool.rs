@@ -2,6 +2,7 @@
 //! and backward by those indices, one image plane to a task. burn's pooling runs as a
 //! 3-D pool over a reshaped view, its backward through a general scatter.
 
+use super::conv::geometry::inside;
 use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, written_whole,
 };
@@ -105,13 +106,7 @@ fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u3
                 let row = &x[yy * w..(yy + 1) * w];
                 for j in 0..kw {
                     // The outputs whose tap (i, j) lies inside the image's columns.
-                    let lo = pw.saturating_sub(j).div_ceil(sw).min(ow);
-                    let hi = if w + pw > j {
-                        ((w + pw - j - 1) / sw + 1).min(ow)
-                    } else {
-                        0
-                    };
-                    for ox in lo..hi.max(lo) {
+                    for ox in inside(w, ow, sw, pw, j) {
                         let xx = ox * sw + j - pw;
                         let v = row[xx];
                         // As PyTorch: the first maximum in the window's order; a NaN wins

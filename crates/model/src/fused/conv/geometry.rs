@@ -25,6 +25,25 @@ pub(crate) struct ConvGeometry {
     pub(crate) wo: usize,
 }
 
+/// The outputs `o` (of `outputs`) whose window tap `j` reads input `o * stride + j - pad`
+/// inside `0..len` (the others read the padding): one axis of a convolution's or a
+/// pool's window.
+pub(crate) fn inside(
+    len: usize,
+    outputs: usize,
+    stride: usize,
+    pad: usize,
+    j: usize,
+) -> Range<usize> {
+    let lo = pad.saturating_sub(j).div_ceil(stride).min(outputs);
+    let hi = if len + pad > j {
+        ((len + pad - j - 1) / stride + 1).min(outputs)
+    } else {
+        0
+    };
+    lo..hi.max(lo)
+}
+
 impl ConvGeometry {
     /// Rows of the unfolded input (`Cin * kh * kw`).
     pub(crate) fn k(&self) -> usize {
@@ -40,15 +59,8 @@ impl ConvGeometry {
 
     /// The output columns `ox` whose input column `ox * sw + j - pw` lies inside the
     /// image (the others read the padding).
-    pub(crate) fn inside(&self, j: usize) -> std::ops::Range<usize> {
-        let (sw, pw) = (self.stride[1], self.pad[1]);
-        let lo = pw.saturating_sub(j).div_ceil(sw).min(self.wo);
-        let hi = if self.w + pw > j {
-            ((self.w + pw - j - 1) / sw + 1).min(self.wo)
-        } else {
-            0
-        };
-        lo..hi.max(lo)
+    pub(crate) fn inside(&self, j: usize) -> Range<usize> {
+        inside(self.w, self.wo, self.stride[1], self.pad[1], j)
     }
 
     /// Whether all the batch's images go through one product, their columns side by

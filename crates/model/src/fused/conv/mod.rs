@@ -2,7 +2,7 @@
 //! side in one product; the backward in [`backward`], the geometry in [`geometry`].
 
 mod backward;
-mod geometry;
+pub(crate) mod geometry;
 
 use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, same_ref, written_whole,
