@@ -117,6 +117,7 @@ bench-vs-torch: build
 	  --sequences 0 --frame-count 300 -q && $(BIN)/liploc-preprocess --dataset kitti360 --root $(BENCH_VS_TORCH)/synth \
 	  --sequence 0 --camera-size 160x64 --out $(BENCH_VS_TORCH)/frames.mcap -q && rm -rf $(BENCH_VS_TORCH)/synth; }
 	rm -f $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
+	# The data loader alone first (no architecture is called `none`).
 	LIPLOC_BENCH_ONLY=none LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) \
 	  $(CARGO) bench -p liploc-train --bench train_step >> $(BENCH_VS_TORCH)/liploc.txt
 	for round in $$(seq $(BENCH_ROUNDS)); do for arch in $(BENCH_ARCHS); do \
