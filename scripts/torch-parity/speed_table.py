@@ -5,13 +5,16 @@ inference table (both encoders and heads forward, liploc's CPU inference backend
 torch.no_grad()). Where the outputs hold several rounds (the halves alternating), each
 side's figure is its fastest round.
 
-FLOPs: liploc counts its fused kernels' products as it runs a step (`counted` lines);
+FLOPs: liploc counts its fused kernels' products as it runs a step (`counted` lines),
+and a ViT's bench says what its last block leaves out (`skipped`: only the class token
+leaves the encoder, so that block computes the other tokens' keys and values alone);
 PyTorch's FlopCounterMode counts its own (`flops` lines), which include recomputing the
 attention scores in the backward (liploc keeps them from the forward). The table gives
-both, checks that liploc's count and PyTorch's without the recompute agree within 2 %,
-and gives each side's share of the machine's limit as liploc's count / step time / the
-sgemm peak liploc's bench measured just before that config's steps (the same work for
-both sides; the machine's speed drifts within minutes). The
+both, checks that liploc's count with what it skipped and PyTorch's without the
+recompute agree within 2 %, and gives each side's share of the machine's limit as the
+model's work (liploc's count with what it skipped) / step time / the sgemm peak
+liploc's bench measured just before that config's steps (the same work for both sides;
+the machine's speed drifts within minutes). The
 last line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
 Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
 import re
@@ -20,7 +23,7 @@ import sys
 CONFIG = r"(\S+)\s+camera \[(\d+), (\d+)\] lidar \[(\d+), (\d+)\] batch\s+(\d+):\s+"
 STEP = re.compile(r"^(cpu|burn|pytorch)\s+" + CONFIG + r"([\d.]+) s/step")
 INFER = re.compile(r"^(infer|pytorch-infer)\s+" + CONFIG + r"([\d.]+) s/batch")
-FLOPS = re.compile(r"^(flops|counted)\s+" + CONFIG + r"([\d.]+) GFLOP/step(?:, ([\d.]+) of them recomputing)?")
+FLOPS = re.compile(r"^(flops|counted|skipped)\s+" + CONFIG + r"([\d.]+) GFLOP/step(?:, ([\d.]+) of them recomputing)?")
 AGREE = 0.02
 PEAK = re.compile(r"^sgemm peak: ([\d.]+) GFLOP/s")
 CONFIG_PEAK = re.compile(r"^peak\s+" + CONFIG + r"([\d.]+) GFLOP/s")
@@ -32,7 +35,7 @@ def key_of(arch, ch, cw, lh, lw, batch):
 
 def flops_and_peak(path):
     """The step GFLOP per (counter, config) -- `flops` PyTorch's count less its recompute,
-    `counted` liploc's -- the recompute apart, and the best sgemm peak in the file: overall
+    `counted` liploc's, `skipped` what liploc left out -- the recompute apart, and the best sgemm peak in the file: overall
     (key None) and per config (measured just before its steps)."""
     flops, recompute, peak = {}, {}, {}
     for line in open(path):
@@ -41,6 +44,9 @@ def flops_and_peak(path):
         if m:
             who, *config, gflop, again = m.groups()
             key = key_of(*config)
+            if who == "skipped":
+                flops[(who, key)] = float(gflop)
+                continue
             recompute[key] = float(again or 0.0)
             flops[(who, key)] = float(gflop) - recompute[key]
         m = PEAK.match(line)
@@ -76,7 +82,7 @@ theirs, _, theirs_other = timings(sys.argv[2], STEP)
 counted, _, peak = flops_and_peak(sys.argv[1])
 torch_flops, recompute, _ = flops_and_peak(sys.argv[2])
 print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) "
-      "| step GFLOP (liploc's count) | PyTorch's count (+ its recompute) | sgemm peak (GFLOP/s) "
+      "| step GFLOP (liploc's count + what it skips) | PyTorch's count (+ its recompute) | sgemm peak (GFLOP/s) "
       "| liploc % of sgemm peak | PyTorch % |")
 print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 worst, disagree = 0.0, []
@@ -92,7 +98,10 @@ for (who, key), sec in ours.items():
     cells = [f"{arch}, {sizes}, batch {batch}", f"{sec:.3f}", f"{ref:.3f}" if ref else "-",
              f"{ratio:.2f}" if ratio else "-", f"{unfused:.3f}" if unfused else "-"]
     ours_g, theirs_g = counted.get(("counted", key)), torch_flops.get(("flops", key))
-    cells.append(f"{ours_g:.2f}" if ours_g else "-")
+    skipped = counted.get(("skipped", key), 0.0)
+    cells.append((f"{ours_g:.2f} + {skipped:.2f}" if skipped else f"{ours_g:.2f}") if ours_g else "-")
+    # The model's work: what liploc computed and what its shortcut made unnecessary.
+    ours_g = ours_g + skipped if ours_g else ours_g
     cells.append(f"{theirs_g:.2f} (+ {recompute[key]:.2f})" if theirs_g is not None else "-")
     if ours_g and theirs_g and abs(ours_g - theirs_g) > AGREE * theirs_g:
         disagree.append(f"{arch}: {ours_g:.2f} against {theirs_g:.2f}")
@@ -108,7 +117,7 @@ if rounds > 1:
 if disagree:
     print(f"FLOP counts apart by more than {100 * AGREE:.0f} %: " + "; ".join(disagree))
 else:
-    print(f"FLOP counts: liploc's and PyTorch's (less its recompute) within {100 * AGREE:.0f} % on every config")
+    print(f"FLOP counts: liploc's (with what it skips) and PyTorch's (less its recompute) within {100 * AGREE:.0f} % on every config")
 
 ours_inf, _, _ = timings(sys.argv[1], INFER)
 theirs_inf, _, _ = timings(sys.argv[2], INFER)

@@ -1,6 +1,8 @@
 //! Vision Transformer as timm's `VisionTransformer` (class token, learned position
 //! embedding, pre-norm blocks with fused qkv, exact GELU, LayerNorm eps 1e-6, final norm,
-//! class-token output). Field names follow timm's `state_dict` keys.
+//! class-token output). Field names follow timm's `state_dict` keys. Only the class token
+//! leaves the encoder, so the last block computes the other tokens' keys and values alone
+//! (the same output as timm's, without the work whose results it drops).
 
 use crate::config::VitConfig;
 use crate::fused::{attention, conv2d, gelu, layer_norm, linear, tokens};
@@ -57,27 +59,70 @@ fn norm<B: Backend>(width: usize, device: &B::Device) -> LayerNorm<B> {
 }
 
 impl<B: Backend> Attention<B> {
-    fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
+    /// `[B, N, C]` -> `[B, Q, C]`: the first `queries` tokens' outputs.
+    fn forward(&self, x: Tensor<B, 3>, queries: usize) -> Tensor<B, 3> {
         let h = self.heads;
-        let out = attention(linear(&self.qkv, x), h, |qkv| attention_unfused(qkv, h));
+        let out = attention(linear(&self.qkv, x), h, queries, |qkv| {
+            attention_unfused(qkv, h, queries)
+        });
         linear(&self.proj, out)
     }
 }
 
-/// Multi-head attention from `[B, N, 3C]` by burn's tensor operations (the reference the
-/// fused CPU kernel is tested against, and the path of every other backend).
-pub fn attention_unfused<B: Backend>(qkv: Tensor<B, 3>, h: usize) -> Tensor<B, 3> {
+impl<B: Backend> Block<B> {
+    /// `[B, N, C]` -> `[B, Q, C]`: the pre-norm block's output for the first `queries`
+    /// tokens (all N enter its attention as keys and values).
+    pub fn forward(&self, x: Tensor<B, 3>, queries: usize) -> Tensor<B, 3> {
+        let n = x.dims()[1];
+        let attended = self
+            .attn
+            .forward(layer_norm(&self.norm1, x.clone(), LN_EPS), queries);
+        let x = if queries < n {
+            x.narrow(1, 0, queries)
+        } else {
+            x
+        } + attended;
+        let hidden = linear(&self.mlp.fc1, layer_norm(&self.norm2, x.clone(), LN_EPS));
+        x + linear(&self.mlp.fc2, gelu(hidden))
+    }
+}
+
+/// Multi-head attention from `[B, N, 3C]` to `[B, Q, C]` (the first `queries` tokens
+/// attending) by burn's tensor operations (the reference the fused CPU kernel is tested
+/// against, and the path of every other backend).
+pub fn attention_unfused<B: Backend>(qkv: Tensor<B, 3>, h: usize, queries: usize) -> Tensor<B, 3> {
     let [b, n, c3] = qkv.dims();
     let c = c3 / 3;
     let dh = c / h;
     // [B, N, 3C] -> [3, B, H, N, Dh]
     let qkv = qkv.reshape([b, n, 3, h, dh]).permute([2, 0, 3, 1, 4]);
     let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
+    let q = q.narrow(2, 0, queries);
     let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
     let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
     let scale = (dh as f64).powf(-0.5);
     let attn = softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
-    attn.matmul(v).swap_dims(1, 2).reshape([b, n, c])
+    attn.matmul(v).swap_dims(1, 2).reshape([b, queries, c])
+}
+
+/// The product FLOPs (2 m k n each) of one image's training step, forward and both
+/// gradients, that the last block's class-token shortcut leaves out: what timm's last
+/// block computes for the other tokens past their keys and values (their attention rows,
+/// projection and MLP). The step benchmark adds them to its count to compare it with
+/// PyTorch's.
+pub fn class_token_savings(cfg: &VitConfig, input: [usize; 2]) -> u64 {
+    let n = 1 + (input[0] / cfg.patch) * (input[1] / cfg.patch);
+    let (others, c, hidden) = (
+        (n - 1) as u64,
+        cfg.width as u64,
+        (cfg.width * cfg.mlp_ratio) as u64,
+    );
+    // proj, fc1 and fc2: the forward product and both gradients' on each other token.
+    let linear = 3 * 2 * others * (c * c + 2 * c * hidden);
+    // Per head, two forward products (scores, weighted values) and four backward ones (dV,
+    // dP, dQ, dK), each 2 x others x n x Dh; over the heads, Dh sums to C.
+    let attention = 6 * 2 * others * n as u64 * c;
+    linear + attention
 }
 
 impl<B: Backend> Vit<B> {
@@ -127,10 +172,25 @@ impl<B: Backend> Vit<B> {
         let patches = conv2d(&self.patch_embed.proj, x); // [B, C, h, w]
         let [b, c, _, _] = patches.dims();
         let mut x = tokens(patches, self.cls_token.val(), self.pos_embed.val()); // [B, N, C]
+        let (last, others) = self.blocks.split_last().expect("a ViT has blocks");
+        for blk in others {
+            let n = x.dims()[1];
+            x = blk.forward(x, n);
+        }
+        // The class token alone past the last block's keys and values.
+        let x = last.forward(x, 1);
+        layer_norm(&self.norm, x, LN_EPS).reshape([b, c])
+    }
+
+    /// [`Vit::forward`] in timm's order: every token through every block and the final
+    /// norm, then the class token (the reference the shortcut is tested against).
+    pub fn forward_every_token(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
+        let patches = conv2d(&self.patch_embed.proj, x);
+        let [b, c, _, _] = patches.dims();
+        let mut x = tokens(patches, self.cls_token.val(), self.pos_embed.val());
         for blk in &self.blocks {
-            x = x.clone() + blk.attn.forward(layer_norm(&blk.norm1, x, LN_EPS));
-            let hidden = linear(&blk.mlp.fc1, layer_norm(&blk.norm2, x.clone(), LN_EPS));
-            x = x + linear(&blk.mlp.fc2, gelu(hidden));
+            let n = x.dims()[1];
+            x = blk.forward(x, n);
         }
         let x = layer_norm(&self.norm, x, LN_EPS);
         x.narrow(1, 0, 1).reshape([b, c])

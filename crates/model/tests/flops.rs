@@ -6,7 +6,8 @@ use burn::nn::conv::Conv2dConfig;
 use burn::nn::LinearConfig;
 use burn::tensor::{Distribution, Tensor};
 use liploc_model::fused::{conv2d, linear, product_flops};
-use liploc_model::CpuTrainBackend as Ad;
+use liploc_model::vit::{class_token_savings, Vit};
+use liploc_model::{Backbone, CpuTrainBackend as Ad, ModelConfig};
 
 /// The products `f` runs, as the counter sees them.
 fn counted(f: impl FnOnce()) -> u64 {
@@ -42,4 +43,24 @@ fn products_count_two_m_k_n_each_and_bias_gradients_nothing() {
         assert!(conv.weight.val().grad(&grads).is_some());
     });
     assert_eq!(patches, 2 * (2 * 8 * 48 * 12));
+    // A ViT's step with the last block on the class token alone does, per image, the
+    // shortcut's computed savings less than the same step over every token.
+    let Backbone::Vit(v) = ModelConfig::new("vit_demo").unwrap().backbone else {
+        unreachable!()
+    };
+    let vit = Vit::<Ad>::new(&v, [16, 24], &device);
+    let x = Tensor::<Ad, 4>::random([3, 3, 16, 24], Distribution::Normal(0.0, 1.0), &device);
+    let step = |shortcut: bool| {
+        counted(|| {
+            let y = if shortcut {
+                vit.forward(x.clone())
+            } else {
+                vit.forward_every_token(x.clone())
+            };
+            let grads = y.sum().backward();
+            assert!(vit.cls_token.val().grad(&grads).is_some());
+        })
+    };
+    let saved = step(false) - step(true);
+    assert_eq!(saved, 3 * class_token_savings(&v, [16, 24]));
 }

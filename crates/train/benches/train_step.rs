@@ -106,6 +106,13 @@ fn bench_on<B: AutodiffBackend>(
     if flops > 0 {
         println!("counted {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {:.2} GFLOP/step", flops as f64 / 1e9);
     }
+    // A ViT's last block leaves out work timm's does (both encoders are the same arch).
+    if let liploc_model::config::Backbone::Vit(v) = &mc.backbone {
+        let per_image = liploc_model::vit::class_token_savings(v, camera)
+            + liploc_model::vit::class_token_savings(v, lidar);
+        let skipped = (batch as u64 * per_image) as f64 / 1e9;
+        println!("skipped {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {skipped:.2} GFLOP/step");
+    }
     let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
         let t = Instant::now();

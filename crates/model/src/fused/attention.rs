@@ -1,4 +1,5 @@
-//! Multi-head self-attention from timm's fused qkv projection.
+//! Multi-head self-attention from timm's fused qkv projection, for every token or for the
+//! first few (the class token: their outputs alone, every token's keys and values).
 
 use super::approx::exp_nonpositive;
 use super::cpu::{
@@ -19,21 +20,34 @@ use std::sync::Arc;
 
 /// Multi-head self-attention from the fused qkv projection, in timm's layout: `qkv` is
 /// `[B, N, 3C]` holding q, k, v each as `H` heads of `C / H` (`reshape(B, N, 3, H, Dh)`),
-/// the result `[B, N, C]` with the heads side by side, `softmax(q k^T * Dh^-0.5) v`. On the
-/// CPU backends every head's products run on strided views of `qkv` (no permuted copies)
-/// and the backward is one pass per head; elsewhere `unfused` computes it.
+/// the result `[B, Q, C]` with the heads side by side, `softmax(q k^T * Dh^-0.5) v` for the
+/// first `queries` (Q) tokens' queries against all N keys. On the CPU backends every
+/// head's products run on strided views of `qkv` (no permuted copies) and the backward is
+/// one pass per head; elsewhere `unfused` computes it.
 pub fn attention<B: Backend>(
     qkv: Tensor<B, 3>,
     heads: usize,
+    queries: usize,
     unfused: impl FnOnce(Tensor<B, 3>) -> Tensor<B, 3>,
 ) -> Tensor<B, 3> {
+    let [b, n, c3] = qkv.dims();
+    assert!(
+        (1..=n).contains(&queries),
+        "{queries} queries of {n} tokens"
+    );
+    let dims = Dims {
+        b,
+        n,
+        c: c3 / 3,
+        heads,
+        queries,
+    };
     match route(qkv) {
-        Route::Train(t) => same(fused_attention(t, heads)),
+        Route::Train(t) => same(fused_attention(t, dims)),
         Route::Infer(t) => {
-            let [b, n, c3] = t.dims();
             let data = cpu_values(t);
-            let (out, _) = attention_forward(&data, [b, n, c3 / 3], heads, false);
-            cpu_tensor(out, Shape::new([b, n, c3 / 3]))
+            let (out, _) = attention_forward(&data, dims, false);
+            cpu_tensor(out, Shape::new([b, queries, dims.c]))
         }
         Route::Burn(t) => unfused(t),
     }
@@ -52,13 +66,26 @@ fn softmax_rows_inline(s: &mut [f32], n: usize) {
     }
 }
 
-/// The attention output `[B, N, C]` and, when `keep`, the probabilities `[B, H, N, N]`.
-pub(crate) fn attention_forward(
-    qkv: &[f32],
-    [b, n, c]: [usize; 3],
+/// An attention's shapes: `b` images of `n` tokens `c` wide in `heads` heads, the first
+/// `queries` tokens attending.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Dims {
+    b: usize,
+    n: usize,
+    c: usize,
     heads: usize,
-    keep: bool,
-) -> (Vec<f32>, Vec<f32>) {
+    queries: usize,
+}
+
+/// The attention output `[B, Q, C]` and, when `keep`, the probabilities `[B, H, Q, N]`.
+pub(crate) fn attention_forward(qkv: &[f32], d: Dims, keep: bool) -> (Vec<f32>, Vec<f32>) {
+    let Dims {
+        b,
+        n,
+        c,
+        heads,
+        queries: nq,
+    } = d;
     let dh = c / heads;
     let scale = (dh as f32).powf(-0.5);
     // One image's heads: the output's columns of every head, and the probabilities in
@@ -67,29 +94,29 @@ pub(crate) fn attention_forward(
         let x = &qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
         for h in 0..heads {
             let s = if keep {
-                &mut p[h * n * n..][..n * n]
+                &mut p[h * nq * n..][..nq * n]
             } else {
                 &mut *p
             };
             let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
-            matmul(n, dh, n, scale, q, (3 * c, 1), k, (1, 3 * c), s, n);
+            matmul(nq, dh, n, scale, q, (3 * c, 1), k, (1, 3 * c), s, n);
             softmax_rows(s, n);
             let o = &mut out[h * dh..];
-            matmul(n, n, dh, 1.0, s, (n, 1), v, (3 * c, 1), o, c);
+            matmul(nq, n, dh, 1.0, s, (n, 1), v, (3 * c, 1), o, c);
         }
     };
     // SAFETY: each image's heads write all of its output's columns (dh each) and, kept,
     // every head's probabilities (a product, then the softmax over it).
     let [out, probs] = unsafe {
         written_whole(
-            [b * n * c, if keep { b * heads * n * n } else { 0 }],
+            [b * nq * c, if keep { b * heads * nq * n } else { 0 }],
             |[out, probs]| {
-                let out = out.par_chunks_mut(n * c).enumerate();
+                let out = out.par_chunks_mut(nq * c).enumerate();
                 if keep {
-                    out.zip(probs.par_chunks_mut(heads * n * n))
+                    out.zip(probs.par_chunks_mut(heads * nq * n))
                         .for_each(|((bi, out), p)| image(bi, out, p));
                 } else {
-                    out.for_each_init(|| vec![0f32; n * n], |s, (bi, out)| image(bi, out, s));
+                    out.for_each_init(|| vec![0f32; nq * n], |s, (bi, out)| image(bi, out, s));
                 }
             },
         )
@@ -112,7 +139,7 @@ fn softmax_backward(ds: &mut [f32], p: &[f32], n: usize) {
 pub(crate) struct AttentionState {
     qkv: Values,
     probs: Arc<Vec<f32>>,
-    dims: [usize; 4],
+    dims: Dims,
 }
 
 #[derive(Debug)]
@@ -123,7 +150,13 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
 
     fn backward(self, ops: Ops<AttentionState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let s = ops.state;
-        let [b, n, c, heads] = s.dims;
+        let Dims {
+            b,
+            n,
+            c,
+            heads,
+            queries: nq,
+        } = s.dims;
         let dh = c / heads;
         let scale = (dh as f32).powf(-0.5);
         let dout = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
@@ -132,24 +165,29 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
         let rows = (3 * c, 1);
         let image = |bi: usize, dx: &mut [f32]| {
             let x = &s.qkv[bi * n * 3 * c..(bi + 1) * n * 3 * c];
-            let go = &dout[bi * n * c..(bi + 1) * n * c];
-            let mut ds = vec![0f32; n * n];
+            let go = &dout[bi * nq * c..(bi + 1) * nq * c];
+            let mut ds = vec![0f32; nq * n];
             for h in 0..heads {
-                let p = &s.probs[(bi * heads + h) * n * n..][..n * n];
+                let p = &s.probs[(bi * heads + h) * nq * n..][..nq * n];
                 let (q, k, v) = (&x[h * dh..], &x[c + h * dh..], &x[2 * c + h * dh..]);
                 let g = &go[h * dh..];
                 let (dq, dk, dv) = (h * dh, c + h * dh, 2 * c + h * dh);
                 // dV = P^T dO
-                matmul(n, n, dh, 1.0, p, (1, n), g, (c, 1), &mut dx[dv..], 3 * c);
+                matmul(n, nq, dh, 1.0, p, (1, n), g, (c, 1), &mut dx[dv..], 3 * c);
                 // dP = dO V^T, then dS = P (dP - rowsum(dP P))
-                matmul(n, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
+                matmul(nq, dh, n, 1.0, g, (c, 1), v, (1, 3 * c), &mut ds, n);
                 softmax_backward_wide(&mut ds, p, n);
-                // dQ = scale dS K, dK = scale dS^T Q
-                matmul(n, n, dh, scale, &ds, (n, 1), k, rows, &mut dx[dq..], 3 * c);
-                matmul(n, n, dh, scale, &ds, (1, n), q, rows, &mut dx[dk..], 3 * c);
+                // dQ = scale dS K (the attending tokens' rows), dK = scale dS^T Q
+                matmul(nq, n, dh, scale, &ds, (n, 1), k, rows, &mut dx[dq..], 3 * c);
+                matmul(n, nq, dh, scale, &ds, (1, n), q, rows, &mut dx[dk..], 3 * c);
+            }
+            // The queries of tokens that did not attend have no gradient.
+            for row in dx.chunks_exact_mut(3 * c).skip(nq) {
+                row[..c].fill(0.0);
             }
         };
-        // SAFETY: each image's heads write all of its dQ, dK and dV columns (dh each).
+        // SAFETY: each image's heads write all of its dK and dV columns and the attending
+        // tokens' dQ (dh columns each), the other tokens' dQ zeroed after.
         let [dqkv] = unsafe {
             written_whole([b * n * 3 * c], |[dqkv]| {
                 let images = dqkv.par_chunks_mut(n * 3 * c).enumerate();
@@ -163,17 +201,15 @@ impl Backward<CpuBackend, 1> for AttentionBackward {
     }
 }
 
-pub(crate) fn fused_attention(qkv: Tensor<Ad, 3>, heads: usize) -> Tensor<Ad, 3> {
-    let [b, n, c3] = qkv.dims();
-    let c = c3 / 3;
+pub(crate) fn fused_attention(qkv: Tensor<Ad, 3>, dims: Dims) -> Tensor<Ad, 3> {
     let qkv = primitive(qkv);
     let data = contiguous_f32(&qkv.primitive);
     // The probabilities are kept for the backward (training is the tracked case).
-    let (out, probs) = attention_forward(&data, [b, n, c], heads, true);
-    let out = flex(out, Shape::new([b, n, c]));
+    let (out, probs) = attention_forward(&data, dims, true);
+    let out = flex(out, Shape::new([dims.b, dims.queries, dims.c]));
     record(AttentionBackward, [&qkv], out, || AttentionState {
         qkv: data,
         probs: Arc::new(probs),
-        dims: [b, n, c, heads],
+        dims,
     })
 }

@@ -207,29 +207,39 @@ fn attention_matches_burn_in_values_and_gradients() {
     use liploc_model::fused::attention;
     use liploc_model::vit::attention_unfused;
     let device = Default::default();
-    // (batch, tokens, width, heads): ViT-like, odd token counts, one head.
+    // (batch, tokens, width, heads): ViT-like, odd token counts, one head; every token
+    // attending, the class token alone, and the first three.
     for (b, n, c, h) in [(2, 17, 24, 3), (3, 5, 16, 1), (1, 33, 32, 4)] {
-        let x0 = Tensor::<Ad, 3>::random([b, n, 3 * c], Distribution::Normal(0.0, 1.5), &device);
-        let up = Tensor::<Ad, 3>::random([b, n, c], Distribution::Normal(0.0, 1.0), &device);
-        let run = |fused: bool| {
-            let x = x0.clone().detach().require_grad();
-            let y = if fused {
-                attention(x.clone(), h, |_| {
-                    panic!("the CPU training backend is fused")
-                })
-            } else {
-                attention_unfused(x.clone(), h)
+        for q in [n, 1, 3] {
+            let x0 =
+                Tensor::<Ad, 3>::random([b, n, 3 * c], Distribution::Normal(0.0, 1.5), &device);
+            let up = Tensor::<Ad, 3>::random([b, q, c], Distribution::Normal(0.0, 1.0), &device);
+            let run = |fused: bool| {
+                let x = x0.clone().detach().require_grad();
+                let y = if fused {
+                    attention(x.clone(), h, q, |_| {
+                        panic!("the CPU training backend is fused")
+                    })
+                } else {
+                    attention_unfused(x.clone(), h, q)
+                };
+                let grads = (y.clone() * up.clone()).sum().backward();
+                (y.inner(), x.grad(&grads).unwrap())
             };
-            let grads = (y.clone() * up.clone()).sum().backward();
-            (y.inner(), x.grad(&grads).unwrap())
-        };
-        let (a, r) = (run(true), run(false));
-        close(flat(a.0), flat(r.0), 1e-5, "attention");
-        close(flat(a.1), flat(r.1), 1e-4, "d qkv");
-        // Inference on the CPU takes the fused forward too.
-        let xi = x0.clone().inner();
-        let yi = attention(xi.clone(), h, |_| panic!("the CPU backend is fused"));
-        close(flat(yi), flat(attention_unfused(xi, h)), 1e-5, "inference");
+            let (a, r) = (run(true), run(false));
+            assert_eq!(a.0.dims(), [b, q, c]);
+            close(flat(a.0), flat(r.0), 1e-5, "attention");
+            close(flat(a.1), flat(r.1), 1e-4, "d qkv");
+            // Inference on the CPU takes the fused forward too.
+            let xi = x0.clone().inner();
+            let yi = attention(xi.clone(), h, q, |_| panic!("the CPU backend is fused"));
+            close(
+                flat(yi),
+                flat(attention_unfused(xi, h, q)),
+                1e-5,
+                "inference",
+            );
+        }
     }
 }
 
@@ -474,5 +484,59 @@ fn max_pooling_matches_burn_in_values_and_gradients() {
             0.0,
             "inference",
         );
+    }
+}
+
+#[test]
+fn the_class_token_alone_through_the_last_block_changes_no_value_or_gradient() {
+    use liploc_model::config::Backbone;
+    use liploc_model::fused::with_burn_modules;
+    use liploc_model::vit::Vit;
+    let device = Default::default();
+    // Two blocks: one over every token, then the last one (4 heads, width 64).
+    let Backbone::Vit(v) = liploc_model::ModelConfig::new("vit_demo").unwrap().backbone else {
+        unreachable!()
+    };
+    assert_eq!(v.depth, 2);
+    let vit = Vit::<Ad>::new(&v, [16, 24], &device);
+    let x = Tensor::<Ad, 4>::random([3, 3, 16, 24], Distribution::Normal(0.0, 1.0), &device);
+    let up = Tensor::<Ad, 2>::random([3, v.width], Distribution::Normal(0.0, 1.0), &device);
+    let run = |shortcut: bool| {
+        let y = if shortcut {
+            vit.forward(x.clone())
+        } else {
+            vit.forward_every_token(x.clone())
+        };
+        let grads = (y.clone() * up.clone()).sum().backward();
+        let (first, last) = (&vit.blocks[0], &vit.blocks[1]);
+        let g = |p: &Param<Tensor<Ad, 2>>| flat(p.val().grad(&grads).unwrap());
+        let g1 = |p: &Param<Tensor<Ad, 1>>| flat(p.val().grad(&grads).unwrap());
+        let g3 = |p: &Param<Tensor<Ad, 3>>| flat(p.val().grad(&grads).unwrap());
+        let conv = flat(vit.patch_embed.proj.weight.val().grad(&grads).unwrap());
+        let named = vec![
+            ("cls token", g3(&vit.cls_token)),
+            ("position embedding", g3(&vit.pos_embed)),
+            ("patch embedding", conv),
+            ("first qkv", g(&first.attn.qkv.weight)),
+            ("first fc2", g(&first.mlp.fc2.weight)),
+            ("last qkv", g(&last.attn.qkv.weight)),
+            ("last qkv bias", g1(last.attn.qkv.bias.as_ref().unwrap())),
+            ("last proj", g(&last.attn.proj.weight)),
+            ("last fc1", g(&last.mlp.fc1.weight)),
+            ("last norm1", g1(&last.norm1.gamma)),
+            ("final norm", g1(&vit.norm.gamma)),
+        ];
+        (y.inner(), named)
+    };
+    for burn_modules in [false, true] {
+        let ((ys, gs), (yf, gf)) = if burn_modules {
+            with_burn_modules(|| (run(true), run(false)))
+        } else {
+            (run(true), run(false))
+        };
+        close(flat(ys), flat(yf), 1e-5, "embedding");
+        for ((what, a), (_, b)) in gs.into_iter().zip(gf) {
+            close(a, b, 1e-4, what);
+        }
     }
 }

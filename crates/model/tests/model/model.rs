@@ -344,6 +344,10 @@ fn timm_checkpoint_import_matches_an_independent_forward_and_round_trips() {
     let mut cfg = ModelConfig::new("vit_nano").unwrap();
     cfg.camera_input = [16, 24];
     cfg.lidar_input = [16, 24];
+    // Two blocks: one over every token, the last over the class token alone.
+    if let Backbone::Vit(v) = &mut cfg.backbone {
+        v.depth = 2;
+    }
     let Backbone::Vit(v) = cfg.backbone.clone() else {
         unreachable!()
     };
