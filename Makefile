@@ -110,13 +110,17 @@ BENCH_VS_TORCH := $(WORK)/bench-vs-torch
 # minutes, so the two sides of a ratio are measured a minute apart, not a whole bench
 # apart, and each side's figure is its fastest round.
 BENCH_ROUNDS ?= 2
+# BENCH_BASELINE=path: the train-step bench binary of earlier code (`cargo bench -p
+# liploc-train --bench train_step --no-run` there, the executable it names, copied), run
+# beside the other two in every round: the change as ratios measured in the same minutes.
+BENCH_BASELINE ?=
 BENCH_ARCHS := resnet_micro resnet_nano vit_micro vit_nano $(if $(QUICK),,vit_small_patch16_224 resnet50)
 bench-vs-torch: build
 	mkdir -p $(BENCH_VS_TORCH)
 	[ -f $(BENCH_VS_TORCH)/frames.mcap ] || { $(BIN)/liploc-synth --out $(BENCH_VS_TORCH)/synth --layout kitti360 \
 	  --sequences 0 --frame-count 300 -q && $(BIN)/liploc-preprocess --dataset kitti360 --root $(BENCH_VS_TORCH)/synth \
 	  --sequence 0 --camera-size 160x64 --out $(BENCH_VS_TORCH)/frames.mcap -q && rm -rf $(BENCH_VS_TORCH)/synth; }
-	rm -f $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
+	rm -f $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt $(BENCH_VS_TORCH)/baseline*
 	# The data loader alone first (no architecture is called `none`).
 	LIPLOC_BENCH_ONLY=none LIPLOC_BENCH_FRAMES=$(abspath $(BENCH_VS_TORCH)/frames.mcap) \
 	  $(CARGO) bench -p liploc-train --bench train_step >> $(BENCH_VS_TORCH)/liploc.txt
@@ -126,12 +130,17 @@ bench-vs-torch: build
 	    || { cat $(BENCH_VS_TORCH)/liploc.txt; exit 1; }; \
 	  LIPLOC_BENCH_ONLY=$$arch $(PYTHON) scripts/torch-parity/bench_step.py $$(nproc) >> $(BENCH_VS_TORCH)/pytorch.txt \
 	    || { cat $(BENCH_VS_TORCH)/pytorch.txt; exit 1; }; \
+	  if [ -n "$(BENCH_BASELINE)" ]; then LIPLOC_BENCH_ONLY=$$arch $(BENCH_BASELINE) --bench >> $(BENCH_VS_TORCH)/baseline.txt \
+	    || { cat $(BENCH_VS_TORCH)/baseline.txt; exit 1; }; fi; \
 	done; done
 	cat $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt
 	@echo
 	@$(PYTHON) scripts/torch-parity/speed_table.py $(BENCH_VS_TORCH)/liploc.txt $(BENCH_VS_TORCH)/pytorch.txt \
 	  > $(BENCH_VS_TORCH)/table.md
 	@cat $(BENCH_VS_TORCH)/table.md
+	@if [ -n "$(BENCH_BASELINE)" ]; then echo; echo "baseline ($(BENCH_BASELINE)) against the same PyTorch rounds:"; \
+	  $(PYTHON) scripts/torch-parity/speed_table.py $(BENCH_VS_TORCH)/baseline.txt $(BENCH_VS_TORCH)/pytorch.txt \
+	  > $(BENCH_VS_TORCH)/baseline-table.md; cat $(BENCH_VS_TORCH)/baseline-table.md; fi
 
 # The demo prints the build time and the pipeline time separately.
 demo:

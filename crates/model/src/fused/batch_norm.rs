@@ -165,21 +165,25 @@ pub(crate) fn batch_norm_backward(
             beta,
             residual: Some(r),
         }) => {
-            let mut g = vec![0f32; dy.len()];
             let dy = &*dy;
-            g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
-                let ch = plane % c;
-                let o = plane * hw..(plane + 1) * hw;
-                let (dy, x, r) = (&dy[o.clone()], &x[o.clone()], &r[o]);
-                let (mean, rs, ga, be) = (s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]);
-                for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
-                    *g = if (x - mean) * rs * ga + be + r > 0.0 {
-                        d
-                    } else {
-                        0.0
-                    };
-                }
-            });
+            // SAFETY: every plane of g is written from its plane of dy.
+            let [g] = unsafe {
+                written_whole([dy.len()], |[g]| {
+                    g.par_chunks_mut(hw).enumerate().for_each(|(plane, g)| {
+                        let ch = plane % c;
+                        let o = plane * hw..(plane + 1) * hw;
+                        let (dy, x, r) = (&dy[o.clone()], &x[o.clone()], &r[o]);
+                        let (mean, rs, ga, be) = (s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]);
+                        for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
+                            *g = if (x - mean) * rs * ga + be + r > 0.0 {
+                                d
+                            } else {
+                                0.0
+                            };
+                        }
+                    })
+                })
+            };
             Some(g)
         }
         _ => None,

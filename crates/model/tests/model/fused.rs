@@ -316,12 +316,15 @@ fn conv2d_matches_burn_in_values_and_gradients() {
     use burn::nn::PaddingConfig2d;
     use liploc_model::fused::conv2d;
     let device = Default::default();
-    // (cin, cout, kernel, stride, padding, bias, input h x w): ResNet's 3x3, strided 3x3,
+    // (cin, cout, kernel, stride, padding, bias, input h x w): ResNet's 3x3, a 5x5 and a
+    // one-column image at stride 1 (the output as large as the input), strided 3x3,
     // pointwise, strided pointwise, the 7x7 stem, and ViT's patch embedding, one image
     // per product; then a 3x3 and a strided pointwise with as many weights and as few
     // pixels as ResNet-50's last stage, which run the batch as one product.
     let cases = [
         (5, 7, 3, 1, 1, false, [9, 11]),
+        (2, 3, 5, 1, 2, true, [6, 7]),
+        (3, 2, 3, 1, 1, false, [4, 1]),
         (4, 6, 3, 2, 1, false, [10, 13]),
         (6, 8, 1, 1, 0, false, [7, 5]),
         (6, 8, 1, 2, 0, false, [7, 9]),
@@ -372,6 +375,18 @@ fn conv2d_matches_burn_in_values_and_gradients() {
         if let (Some(x), Some(y)) = (a.3, b.3) {
             close(x, y, 1e-4, &format!("db {what}"));
         }
+        // An input without a gradient (an encoder's first layer): the weight's alone.
+        let weight_only = |fused: bool| {
+            let y = if fused {
+                conv2d(&conv, x0.clone().detach())
+            } else {
+                conv.forward(x0.clone().detach())
+            };
+            let grads = (y * up.clone()).sum().backward();
+            conv.weight.val().grad(&grads).unwrap()
+        };
+        let dw = format!("dW without dx {what}");
+        close(flat(weight_only(true)), flat(weight_only(false)), 1e-4, &dw);
         let inference = conv.valid();
         let xi = x0.clone().inner();
         close(

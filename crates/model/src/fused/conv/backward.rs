@@ -40,16 +40,24 @@ impl ConvState {
         // with its own weight gradient, summed in group order: the sums do not depend on
         // which thread ran which group.
         let per_group = s.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
-        let mut dx = vec![0f32; s.n * image];
-        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
-            .par_chunks_mut(per_group * image)
+        // No input gradient (an encoder's first layer): no buffer for it, and each group
+        // of images gets an empty slice of one.
+        let mut dx = vec![0f32; if want_x { s.n * image } else { 0 }];
+        let groups: Vec<&mut [f32]> = if want_x {
+            dx.chunks_mut(per_group * image).collect()
+        } else {
+            (0..s.n.div_ceil(per_group)).map(|_| &mut [][..]).collect()
+        };
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = groups
+            .into_par_iter()
             .enumerate()
             .map(|(group, dxg)| {
                 let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
                 let unfolded = if g.is_pointwise() { 0 } else { k * p };
                 with_scratch([unfolded, unfolded], |[cols, dcols]| {
-                    for (i, dxb) in dxg.chunks_mut(image).enumerate() {
-                        let b = group * per_group + i;
+                    let images =
+                        (group * per_group..((group + 1) * per_group).min(s.n)).enumerate();
+                    for (i, b) in images {
                         let xb = &s.x[b * image..(b + 1) * image];
                         let dyb = &dy[b * cout * p..(b + 1) * cout * p];
                         let colsb: &[f32] = if g.is_pointwise() {
@@ -64,6 +72,7 @@ impl ConvState {
                             *d += sum_map(row, |v| v);
                         }
                         if want_x {
+                            let dxb = &mut dxg[i * image..(i + 1) * image];
                             if g.is_pointwise() {
                                 matmul(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
                             } else {

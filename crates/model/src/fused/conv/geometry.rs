@@ -76,6 +76,9 @@ impl ConvGeometry {
     /// the kernel reaches the padding): `cols` starts at the first of these rows, and
     /// rows lie `ld` apart.
     pub(crate) fn unfold(&self, x: &[f32], cols: &mut [f32], ld: usize, channels: Range<usize>) {
+        if self.keeps_size() {
+            return self.unfold_same(x, cols, ld, channels);
+        }
         let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
         for (c_row, c) in channels.enumerate() {
             for i in 0..self.kh {
@@ -96,10 +99,57 @@ impl ConvGeometry {
                         let out = &mut out[cols_in.clone()];
                         if sw == 1 {
                             out.copy_from_slice(&src[first..first + out.len()]);
+                        } else if sw == 2 {
+                            // Pairs, so that the loop vectorises; the last value alone.
+                            let (last, out) = out.split_last_mut().expect("inside outputs");
+                            let pairs = src[first..].chunks_exact(2);
+                            out.iter_mut().zip(pairs).for_each(|(o, v)| *o = v[0]);
+                            *last = src[first + 2 * out.len()];
                         } else {
                             let src = src[first..].iter().step_by(sw);
                             out.iter_mut().zip(src).for_each(|(o, &v)| *o = v);
                         }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Stride 1 with the output as large as the input (`2 pad = kernel - 1`): a tap's row
+    /// of `cols` is the channel's plane shifted by `(i - ph) w + (j - pw)`, copied as one
+    /// block, then the top and bottom rows and the columns that the shift wrapped round
+    /// from the neighbouring row (the padding) zeroed.
+    fn keeps_size(&self) -> bool {
+        self.stride == [1, 1] && self.ho == self.h && self.wo == self.w
+    }
+
+    fn unfold_same(&self, x: &[f32], cols: &mut [f32], ld: usize, channels: Range<usize>) {
+        let (h, w, [ph, pw]) = (self.h, self.w, self.pad);
+        let plane = h * w;
+        for (c_row, c) in channels.enumerate() {
+            let src = &x[c * plane..][..plane];
+            for i in 0..self.kh {
+                // Output rows whose input row lies inside the image.
+                let rows = inside(h, h, 1, ph, i);
+                for j in 0..self.kw {
+                    let row = &mut cols[((c_row * self.kh + i) * self.kw + j) * ld..][..plane];
+                    let cols_in = self.inside(j);
+                    let (lo, hi) = (rows.start * w, rows.end * w);
+                    row[..lo].fill(0.0);
+                    row[hi..].fill(0.0);
+                    if cols_in.is_empty() {
+                        row[lo..hi].fill(0.0);
+                        continue;
+                    }
+                    // Output o reads input o + shift; the block from the first inside
+                    // column of the first inside row to the last of the last.
+                    let (from, to) = (lo + cols_in.start, hi - (w - cols_in.end));
+                    let start = from + i * w + j - ph * w - pw;
+                    row[from..to].copy_from_slice(&src[start..start + (to - from)]);
+                    for oy in rows.clone() {
+                        let r = &mut row[oy * w..(oy + 1) * w];
+                        r[..cols_in.start].fill(0.0);
+                        r[cols_in.end..].fill(0.0);
                     }
                 }
             }
