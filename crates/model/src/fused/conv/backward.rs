@@ -1,7 +1,7 @@
 //! The convolution's backward: the weight gradient summed over images in fixed groups,
 //! the input gradient folded back.
 
-use super::super::cpu::{contiguous_f32, flex, Values};
+use super::super::cpu::{contiguous_f32, flex, written_whole, Values};
 use super::super::gemm::{matmul, par_matmul, product, Product};
 use super::super::reduce::{add_in_order, sum_map};
 use super::geometry::ConvGeometry;
@@ -40,51 +40,64 @@ impl ConvState {
         // with its own weight gradient, summed in group order: the sums do not depend on
         // which thread ran which group.
         let per_group = s.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
-        // No input gradient (an encoder's first layer): no buffer for it, and each group
-        // of images gets an empty slice of one.
-        let mut dx = vec![0f32; if want_x { s.n * image } else { 0 }];
-        let groups: Vec<&mut [f32]> = if want_x {
-            dx.chunks_mut(per_group * image).collect()
-        } else {
-            (0..s.n.div_ceil(per_group)).map(|_| &mut [][..]).collect()
-        };
-        let partials: Vec<(Vec<f32>, Vec<f32>)> = groups
-            .into_par_iter()
-            .enumerate()
-            .map(|(group, dxg)| {
-                let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
-                let unfolded = if g.is_pointwise() { 0 } else { k * p };
-                with_scratch([unfolded, unfolded], |[cols, dcols]| {
-                    let images =
-                        (group * per_group..((group + 1) * per_group).min(s.n)).enumerate();
-                    for (i, b) in images {
-                        let xb = &s.x[b * image..(b + 1) * image];
-                        let dyb = &dy[b * cout * p..(b + 1) * cout * p];
-                        let colsb: &[f32] = if g.is_pointwise() {
-                            xb
-                        } else {
-                            g.unfold(xb, cols, p, 0..g.cin);
-                            cols
-                        };
-                        let views = [(dyb, (p, 1)), (colsb, (1, p))];
-                        product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
-                        for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
-                            *d += sum_map(row, |v| v);
-                        }
-                        if want_x {
-                            let dxb = &mut dxg[i * image..(i + 1) * image];
-                            if g.is_pointwise() {
-                                matmul(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
+        let groups = |dx: &mut [f32]| -> Vec<(Vec<f32>, Vec<f32>)> {
+            // No input gradient (an encoder's first layer): each group of images gets an
+            // empty slice.
+            let slices: Vec<&mut [f32]> = if want_x {
+                dx.chunks_mut(per_group * image).collect()
+            } else {
+                (0..s.n.div_ceil(per_group)).map(|_| &mut [][..]).collect()
+            };
+            slices
+                .into_par_iter()
+                .enumerate()
+                .map(|(group, dxg)| {
+                    let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
+                    let unfolded = if g.is_pointwise() { 0 } else { k * p };
+                    with_scratch([unfolded, unfolded], |[cols, dcols]| {
+                        let images =
+                            (group * per_group..((group + 1) * per_group).min(s.n)).enumerate();
+                        for (i, b) in images {
+                            let xb = &s.x[b * image..(b + 1) * image];
+                            let dyb = &dy[b * cout * p..(b + 1) * cout * p];
+                            let colsb: &[f32] = if g.is_pointwise() {
+                                xb
                             } else {
-                                matmul(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dcols, p);
-                                g.fold(dcols, p, dxb);
+                                g.unfold(xb, cols, p, 0..g.cin);
+                                cols
+                            };
+                            let views = [(dyb, (p, 1)), (colsb, (1, p))];
+                            product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
+                            for (d, row) in db.iter_mut().zip(dyb.chunks_exact(p)) {
+                                *d += sum_map(row, |v| v);
+                            }
+                            if want_x {
+                                let dxb = &mut dxg[i * image..(i + 1) * image];
+                                if g.is_pointwise() {
+                                    matmul(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dxb, p);
+                                } else {
+                                    matmul(k, cout, p, 1.0, &s.w, (1, k), dyb, (p, 1), dcols, p);
+                                    g.fold(dcols, p, dxb);
+                                }
                             }
                         }
-                    }
-                });
-                (dw, db)
-            })
-            .collect();
+                    });
+                    (dw, db)
+                })
+                .collect()
+        };
+        let (dx, partials) = if want_x && g.is_pointwise() {
+            let mut partials = Vec::new();
+            // SAFETY: a pointwise convolution's product overwrites each image's whole
+            // input gradient (no fold adds into it).
+            let [dx] = unsafe { written_whole([s.n * image], |[dx]| partials = groups(dx)) };
+            (dx, partials)
+        } else {
+            // The fold adds into zeros; no buffer without an input gradient.
+            let mut dx = vec![0f32; if want_x { s.n * image } else { 0 }];
+            let partials = groups(&mut dx);
+            (dx, partials)
+        };
         let (dw, db) = add_in_order(partials, [cout * k, cout]);
         (dx, dw, db)
     }
