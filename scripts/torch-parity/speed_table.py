@@ -15,7 +15,9 @@ recompute agree within 2 %, and gives each side's share of the machine's limit a
 model's work (liploc's count with what it skipped) / step time / the sgemm peak
 liploc's bench measured just before that config's steps (the same work for both sides;
 the machine's speed drifts within minutes). The
-last line reads `worst liploc/PyTorch ratio: X.XX` for scripts.
+table also pairs the two sides round by round (a minute apart) and gives the median of
+those ratios per config. The last line reads `worst liploc/PyTorch ratio: X.XX` (of the
+fastest rounds) for scripts.
 Usage: speed_table.py LIPLOC_OUTPUT TORCH_OUTPUT"""
 import re
 import sys
@@ -61,7 +63,8 @@ def flops_and_peak(path):
 
 
 def timings(path, pattern):
-    """The fastest round's figure per (side, config), the rounds, and the context lines."""
+    """The fastest round's figure per (side, config), the rounds, and the context lines;
+    `each[key]` holds every round's figure in order."""
     found, rounds, other = {}, {}, []
     for line in open(path):
         m = pattern.match(line.strip())
@@ -70,6 +73,7 @@ def timings(path, pattern):
             key = (who, key_of(*config))
             found[key] = min(float(sec), found.get(key, float("inf")))
             rounds[key] = rounds.get(key, 0) + 1
+            each.setdefault(path, {}).setdefault(key, []).append(float(sec))
         elif line.startswith(("data loader", "torch ", "threads", "cpu:", "sgemm peak")):
             # The first round's line of each kind.
             if not any(o.split(":")[0] == line.strip().split(":")[0] for o in other):
@@ -77,15 +81,16 @@ def timings(path, pattern):
     return found, max(rounds.values(), default=0), other
 
 
+each = {}
 ours, rounds, ours_other = timings(sys.argv[1], STEP)
 theirs, _, theirs_other = timings(sys.argv[2], STEP)
 counted, _, peak = flops_and_peak(sys.argv[1])
 torch_flops, recompute, _ = flops_and_peak(sys.argv[2])
 print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) "
       "| step GFLOP (liploc's count + what it skips) | PyTorch's count (+ its recompute) | sgemm peak (GFLOP/s) "
-      "| liploc % of sgemm peak | PyTorch % |")
-print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-worst, disagree = 0.0, []
+      "| liploc % of sgemm peak | PyTorch % | liploc / PyTorch per round (the two a minute apart) |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+worst, worst_median, disagree = 0.0, 0.0, []
 for (who, key), sec in ours.items():
     if who != "cpu":
         continue
@@ -108,6 +113,15 @@ for (who, key), sec in ours.items():
     limit = peak.get(key, peak.get(None))
     share = lambda t: f"{100 * ours_g / t / limit:.0f}" if t and ours_g and limit else "-"
     cells += [f"{limit:.0f}" if limit else "-", share(sec), share(ref)]
+    # Round by round: the same rounds of both files, in order.
+    paired = [a / b for a, b in zip(each[sys.argv[1]][(who, key)],
+                                    each[sys.argv[2]].get(("pytorch", key), []))]
+    if paired:
+        median = sorted(paired)[len(paired) // 2]
+        worst_median = max(worst_median, median)
+        cells.append(", ".join(f"{r:.2f}" for r in paired) + f" (median {median:.2f})")
+    else:
+        cells.append("-")
     print("| " + " | ".join(cells) + " |")
 for line in ours_other + theirs_other:
     print(f"\n{line}", end="")
@@ -131,4 +145,5 @@ if ours_inf:
         ref = theirs_inf.get(("pytorch-infer", key))
         print(f"| {arch}, {sizes}, batch {batch} | {batch / sec:.1f} | "
               + (f"{batch / ref:.1f} | {sec / ref:.2f} |" if ref else "- | - |"))
+print(f"worst median of the per-round ratios: {worst_median:.2f}")
 print(f"worst liploc/PyTorch ratio: {worst:.2f}")

@@ -115,14 +115,15 @@ impl ConvGeometry {
         }
     }
 
-    /// Stride 1 with the output as large as the input (`2 pad = kernel - 1`): a tap's row
-    /// of `cols` is the channel's plane shifted by `(i - ph) w + (j - pw)`, copied as one
-    /// block, then the top and bottom rows and the columns that the shift wrapped round
-    /// from the neighbouring row (the padding) zeroed.
+    /// Stride 1 with the output as large as the input (`2 pad = kernel - 1`).
     fn keeps_size(&self) -> bool {
         self.stride == [1, 1] && self.ho == self.h && self.wo == self.w
     }
 
+    /// [`ConvGeometry::unfold`] where the output keeps the input's size: a tap's row of
+    /// `cols` is the channel's plane shifted by `(i - ph) w + (j - pw)`, copied as one
+    /// block, then the top and bottom rows and the columns that the shift wrapped round
+    /// from the neighbouring row (the padding) zeroed.
     fn unfold_same(&self, x: &[f32], cols: &mut [f32], ld: usize, channels: Range<usize>) {
         let (h, w, [ph, pw]) = (self.h, self.w, self.pad);
         let plane = h * w;
