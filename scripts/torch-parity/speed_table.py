@@ -117,7 +117,8 @@ for (who, key), sec in ours.items():
     paired = [a / b for a, b in zip(each[sys.argv[1]][(who, key)],
                                     each[sys.argv[2]].get(("pytorch", key), []))]
     if paired:
-        median = sorted(paired)[len(paired) // 2]
+        ranked, mid = sorted(paired), len(paired) // 2
+        median = ranked[mid] if len(paired) % 2 else (ranked[mid - 1] + ranked[mid]) / 2
         worst_median = max(worst_median, median)
         cells.append(", ".join(f"{r:.2f}" for r in paired) + f" (median {median:.2f})")
     else:

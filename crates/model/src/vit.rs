@@ -167,11 +167,16 @@ impl<B: Backend> Vit<B> {
         }
     }
 
+    /// [B, 3, H, W] -> [B, N, C]: the class token and the patches, position embedded.
+    fn tokens(&self, x: Tensor<B, 4>) -> Tensor<B, 3> {
+        let patches = conv2d(&self.patch_embed.proj, x); // [B, C, h, w]
+        tokens(patches, self.cls_token.val(), self.pos_embed.val())
+    }
+
     /// [B, 3, H, W] -> [B, width] (the class token after the final norm).
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
-        let patches = conv2d(&self.patch_embed.proj, x); // [B, C, h, w]
-        let [b, c, _, _] = patches.dims();
-        let mut x = tokens(patches, self.cls_token.val(), self.pos_embed.val()); // [B, N, C]
+        let mut x = self.tokens(x);
+        let [b, _, c] = x.dims();
         let (last, others) = self.blocks.split_last().expect("a ViT has blocks");
         for blk in others {
             let n = x.dims()[1];
@@ -185,9 +190,8 @@ impl<B: Backend> Vit<B> {
     /// [`Vit::forward`] in timm's order: every token through every block and the final
     /// norm, then the class token (the reference the shortcut is tested against).
     pub fn forward_every_token(&self, x: Tensor<B, 4>) -> Tensor<B, 2> {
-        let patches = conv2d(&self.patch_embed.proj, x);
-        let [b, c, _, _] = patches.dims();
-        let mut x = tokens(patches, self.cls_token.val(), self.pos_embed.val());
+        let mut x = self.tokens(x);
+        let [b, _, c] = x.dims();
         for blk in &self.blocks {
             let n = x.dims()[1];
             x = blk.forward(x, n);
