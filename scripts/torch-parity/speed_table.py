@@ -63,27 +63,24 @@ def flops_and_peak(path):
 
 
 def timings(path, pattern):
-    """The fastest round's figure per (side, config), the rounds, and the context lines;
-    `each[key]` holds every round's figure in order."""
-    found, rounds, other = {}, {}, []
+    """Every round's figure per (side, config), in order, the fastest round's, the number
+    of rounds, and the context lines."""
+    each, other = {}, []
     for line in open(path):
         m = pattern.match(line.strip())
         if m:
             who, *config, sec = m.groups()
-            key = (who, key_of(*config))
-            found[key] = min(float(sec), found.get(key, float("inf")))
-            rounds[key] = rounds.get(key, 0) + 1
-            each.setdefault(path, {}).setdefault(key, []).append(float(sec))
+            each.setdefault((who, key_of(*config)), []).append(float(sec))
         elif line.startswith(("data loader", "torch ", "threads", "cpu:", "sgemm peak")):
             # The first round's line of each kind.
             if not any(o.split(":")[0] == line.strip().split(":")[0] for o in other):
                 other.append(line.strip())
-    return found, max(rounds.values(), default=0), other
+    fastest = {key: min(secs) for key, secs in each.items()}
+    return each, fastest, max(map(len, each.values()), default=0), other
 
 
-each = {}
-ours, rounds, ours_other = timings(sys.argv[1], STEP)
-theirs, _, theirs_other = timings(sys.argv[2], STEP)
+ours_each, ours, rounds, ours_other = timings(sys.argv[1], STEP)
+theirs_each, theirs, _, theirs_other = timings(sys.argv[2], STEP)
 counted, _, peak = flops_and_peak(sys.argv[1])
 torch_flops, recompute, _ = flops_and_peak(sys.argv[2])
 print("| config | liploc (s/step) | PyTorch (s/step) | liploc / PyTorch | without fused kernels (s/step) "
@@ -114,8 +111,7 @@ for (who, key), sec in ours.items():
     share = lambda t: f"{100 * ours_g / t / limit:.0f}" if t and ours_g and limit else "-"
     cells += [f"{limit:.0f}" if limit else "-", share(sec), share(ref)]
     # Round by round: the same rounds of both files, in order.
-    paired = [a / b for a, b in zip(each[sys.argv[1]][(who, key)],
-                                    each[sys.argv[2]].get(("pytorch", key), []))]
+    paired = [a / b for a, b in zip(ours_each[(who, key)], theirs_each.get(("pytorch", key), []))]
     if paired:
         ranked, mid = sorted(paired), len(paired) // 2
         median = ranked[mid] if len(paired) % 2 else (ranked[mid - 1] + ranked[mid]) / 2
@@ -134,8 +130,8 @@ if disagree:
 else:
     print(f"FLOP counts: liploc's (with what it skips) and PyTorch's (less its recompute) within {100 * AGREE:.0f} % on every config")
 
-ours_inf, _, _ = timings(sys.argv[1], INFER)
-theirs_inf, _, _ = timings(sys.argv[2], INFER)
+_, ours_inf, _, _ = timings(sys.argv[1], INFER)
+_, theirs_inf, _, _ = timings(sys.argv[2], INFER)
 if ours_inf:
     print()
     print("| inference (both encoders and heads, a frame = an image and a scan) "
