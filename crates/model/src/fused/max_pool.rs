@@ -2,11 +2,12 @@
 //! and backward by those indices, one image plane to a task. burn's pooling runs as a
 //! 3-D pool over a reshaped view, its backward through a general scatter.
 
-use super::conv::geometry::inside;
+use super::conv::geometry::{inside, Phases};
 use super::cpu::{
     contiguous_f32, cpu_tensor, cpu_values, flex, primitive, record, same, written_whole,
 };
 use super::dispatch::{route, Route};
+use super::wide::wide;
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -91,8 +92,12 @@ fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u3
     let ([oh, ow], [kh, kw], [sh, sw], [ph, pw]) = (win.out, win.kernel, win.stride, win.pad);
     // One output row at a time, the window's taps in row-major order, each tap over the
     // whole row: every output's running maximum is its own chain, so the row's outputs
-    // proceed side by side (one output's nine taps in a row wait on each other).
-    let plane = |x: &[f32], y: &mut [f32], idx: &mut [u32]| {
+    // proceed side by side (one output's nine taps in a row wait on each other). A
+    // strided plane is split by phase first, so that a tap reads a contiguous run.
+    let plane = |phases: &mut Phases, x: &[f32], y: &mut [f32], idx: &mut [u32]| {
+        if sw > 1 {
+            phases.split(x);
+        }
         for oy in 0..oh {
             let best = &mut y[oy * ow..(oy + 1) * ow];
             let at = &mut idx[oy * ow..(oy + 1) * ow];
@@ -103,19 +108,20 @@ fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u3
                 let Some(yy) = (oy * sh + i).checked_sub(ph).filter(|&yy| yy < h) else {
                     continue;
                 };
-                let row = &x[yy * w..(yy + 1) * w];
                 for j in 0..kw {
                     // The outputs whose tap (i, j) lies inside the image's columns.
-                    for ox in inside(w, ow, sw, pw, j) {
-                        let xx = ox * sw + j - pw;
-                        let v = row[xx];
-                        // As PyTorch: the first maximum in the window's order; a NaN wins
-                        // (and propagates).
-                        let wins = (v > best[ox]) | v.is_nan() | (at[ox] == u32::MAX);
-                        if wins {
-                            (best[ox], at[ox]) = (v, (yy * w + xx) as u32);
-                        }
+                    let outs = inside(w, ow, sw, pw, j);
+                    if outs.is_empty() {
+                        continue;
                     }
+                    let first = outs.start * sw + j - pw;
+                    let values = if sw > 1 {
+                        phases.run(yy, phases.offset(first), outs.len())
+                    } else {
+                        &x[yy * w + first..][..outs.len()]
+                    };
+                    let (at, first) = (&mut at[outs.clone()], (yy * w + first) as u32);
+                    max_tap(&mut best[outs], at, values, first, sw as u32);
                 }
             }
         }
@@ -123,6 +129,7 @@ fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u3
     let (ip, op) = (h * w, oh * ow);
     let planes = n * c;
     let mut indices = vec![0u32; if with_indices { planes * op } else { 0 }];
+    let phases = || Phases::new(w, sw);
     // SAFETY: each plane writes all of its oh x ow outputs.
     let [y] = unsafe {
         written_whole([planes * op], |[y]| {
@@ -130,14 +137,31 @@ fn pool_forward(x: &[f32], win: Window, with_indices: bool) -> (Vec<f32>, Vec<u3
             if with_indices {
                 tasks
                     .zip(indices.par_chunks_mut(op))
-                    .for_each(|((y, x), i)| plane(x, y, i));
+                    .for_each_init(phases, |p, ((y, x), i)| plane(p, x, y, i));
             } else {
                 // The indices as scratch, one plane's per task.
-                tasks.for_each_init(|| vec![0u32; op], |i, (y, x)| plane(x, y, i));
+                let init = || (phases(), vec![0u32; op]);
+                tasks.for_each_init(init, |(p, i), (y, x)| plane(p, x, y, i));
             }
         })
     };
     (y, indices)
+}
+
+wide!(fn max_tap = max_tap_body(best: &mut [f32], at: &mut [u32], values: &[f32], first: u32, step: u32));
+
+/// One tap over a run of outputs: output `o` sees `values[o]`, input index `first + o
+/// step`. As PyTorch: the first maximum in the window's order wins, a NaN wins (and
+/// propagates); selects rather than branches, so that the loop vectorises.
+#[inline(always)]
+fn max_tap_body(best: &mut [f32], at: &mut [u32], values: &[f32], first: u32, step: u32) {
+    let mut index = first;
+    for ((b, a), &v) in best.iter_mut().zip(at.iter_mut()).zip(values) {
+        let wins = (v > *b) | v.is_nan() | (*a == u32::MAX);
+        *b = if wins { v } else { *b };
+        *a = if wins { index } else { *a };
+        index = index.wrapping_add(step);
+    }
 }
 
 #[derive(Debug)]

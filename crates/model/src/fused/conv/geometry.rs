@@ -80,11 +80,21 @@ impl ConvGeometry {
             return self.unfold_same(x, cols, ld, channels);
         }
         let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
+        // A strided row read by several taps is split by phase first, so that each tap
+        // copies a contiguous run (a 7x7 stem reads every input value 12 times).
+        let split = sw > 1 && self.kw > 1;
+        let mut phases = Phases::new(self.w, sw);
         for (c_row, c) in channels.enumerate() {
+            let plane = &x[c * self.h * self.w..][..self.h * self.w];
+            if split {
+                phases.split(plane);
+            }
             for i in 0..self.kh {
                 for j in 0..self.kw {
                     let row = &mut cols[((c_row * self.kh + i) * self.kw + j) * ld..][..p];
                     let cols_in = self.inside(j);
+                    let first = (cols_in.start * sw + j).saturating_sub(pw);
+                    let offset = phases.offset(first);
                     for oy in 0..self.ho {
                         let y = (oy * sh + i) as isize - ph as isize;
                         let out = &mut row[oy * self.wo..(oy + 1) * self.wo];
@@ -92,21 +102,16 @@ impl ConvGeometry {
                             out.fill(0.0);
                             continue;
                         }
-                        let src = &x[(c * self.h + y as usize) * self.w..][..self.w];
+                        let y = y as usize;
                         out[..cols_in.start].fill(0.0);
                         out[cols_in.end..].fill(0.0);
-                        let first = cols_in.start * sw + j - pw;
                         let out = &mut out[cols_in.clone()];
                         if sw == 1 {
-                            out.copy_from_slice(&src[first..first + out.len()]);
-                        } else if sw == 2 {
-                            // Pairs, so that the loop vectorises; the last value alone.
-                            let (last, out) = out.split_last_mut().expect("inside outputs");
-                            let pairs = src[first..].chunks_exact(2);
-                            out.iter_mut().zip(pairs).for_each(|(o, v)| *o = v[0]);
-                            *last = src[first + 2 * out.len()];
+                            out.copy_from_slice(&plane[y * self.w + first..][..out.len()]);
+                        } else if split {
+                            out.copy_from_slice(phases.run(y, offset, out.len()));
                         } else {
-                            let src = src[first..].iter().step_by(sw);
+                            let src = plane[y * self.w + first..].iter().step_by(sw);
                             out.iter_mut().zip(src).for_each(|(o, &v)| *o = v);
                         }
                     }
@@ -205,6 +210,66 @@ impl ConvGeometry {
     }
 }
 
+/// An image plane's rows split by phase for a stride `s`: phase `r` of row `y` holds the
+/// row's values `s u + r`, so the values a strided tap reads, `first, first + s, ..`, lie
+/// side by side.
+pub(crate) struct Phases {
+    w: usize,
+    s: usize,
+    /// Values per phase (the first phase's count; the others are padded to it).
+    len: usize,
+    values: Vec<f32>,
+}
+
+impl Phases {
+    pub(crate) fn new(w: usize, s: usize) -> Phases {
+        let len = w.div_ceil(s.max(1));
+        Phases {
+            w,
+            s,
+            len,
+            values: Vec::new(),
+        }
+    }
+
+    /// Splits every row of `plane` (rows of `w` values).
+    pub(crate) fn split(&mut self, plane: &[f32]) {
+        let (w, s, len) = (self.w, self.s, self.len);
+        self.values.resize(plane.len() / w * s * len, 0.0);
+        for (row, out) in plane
+            .chunks_exact(w)
+            .zip(self.values.chunks_exact_mut(s * len))
+        {
+            if s == 2 {
+                // Pairs, so that the loop vectorises; an odd row's last value alone.
+                let (even, odd) = out.split_at_mut(len);
+                let pairs = row.chunks_exact(2);
+                if let [last] = pairs.remainder() {
+                    even[len - 1] = *last;
+                }
+                for ((e, o), v) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
+                    (*e, *o) = (v[0], v[1]);
+                }
+                continue;
+            }
+            for (r, phase) in out.chunks_exact_mut(len).enumerate() {
+                let values = row[r.min(w)..].iter().step_by(s);
+                phase.iter_mut().zip(values).for_each(|(o, &v)| *o = v);
+            }
+        }
+    }
+
+    /// Where a row's values `first, first + s, ..` start within the row's phases.
+    pub(crate) fn offset(&self, first: usize) -> usize {
+        first % self.s * self.len + first / self.s
+    }
+
+    /// Row `y`'s `n` values from `offset` (of [`Phases::offset`]), inside the row.
+    pub(crate) fn run(&self, y: usize, offset: usize, n: usize) -> &[f32] {
+        &self.values[y * self.s * self.len + offset..][..n]
+    }
+}
+
 /// The geometry of `conv` on an input of `dims`, when the fused kernel covers it.
 pub(crate) fn conv_geometry<B: Backend>(
     conv: &Conv2d<B>,
@@ -231,4 +296,27 @@ pub(crate) fn conv_geometry<B: Backend>(
         ho: (h + 2 * pad[0] - kh) / sh + 1,
         wo: (w + 2 * pad[1] - kw) / sw + 1,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Phases;
+
+    #[test]
+    fn a_strided_tap_reads_its_values_side_by_side() {
+        // Two rows of 5 at stride 2: evens 0 2 4, odds 1 3 (padded to 3).
+        let plane: Vec<f32> = (0..10).map(|v| v as f32).collect();
+        let mut phases = Phases::new(5, 2);
+        phases.split(&plane);
+        assert_eq!(phases.run(0, phases.offset(0), 3), [0.0, 2.0, 4.0]);
+        assert_eq!(phases.run(0, phases.offset(1), 2), [1.0, 3.0]);
+        assert_eq!(phases.run(1, phases.offset(3), 1), [8.0]);
+        assert_eq!(phases.run(1, phases.offset(2), 2), [7.0, 9.0]);
+        // Stride 3 on a row of 7: 0 3 6 | 1 4 | 2 5.
+        let mut phases = Phases::new(7, 3);
+        phases.split(&plane[..7]);
+        assert_eq!(phases.run(0, phases.offset(1), 2), [1.0, 4.0]);
+        assert_eq!(phases.run(0, phases.offset(5), 1), [5.0]);
+        assert_eq!(phases.run(0, phases.offset(3), 2), [3.0, 6.0]);
+    }
 }
