@@ -7,6 +7,7 @@ use super::cpu::{
 };
 use super::dispatch::{route, Route};
 use super::reduce::{sum_map, sum_pairs};
+use super::wide::wide;
 use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -127,18 +128,10 @@ fn batch_norm_inference(
             y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
                 let ch = plane % c;
                 let rstd = 1.0 / (var[ch] + eps).sqrt();
-                let (m, g, b) = (mean[ch], gamma[ch], beta[ch]);
-                let x = &xs[plane * hw..(plane + 1) * hw];
-                for (y, &x) in y.iter_mut().zip(x) {
-                    *y = (x - m) * rstd * g + b;
-                }
-                if let Some(res) = &residual {
-                    let res = &res[plane * hw..(plane + 1) * hw];
-                    y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-                }
-                if relu {
-                    y.iter_mut().for_each(|v| *v = v.max(0.0));
-                }
+                let o = plane * hw..(plane + 1) * hw;
+                let res = residual.as_deref().map(|r| &r[o.clone()]);
+                let affine = [mean[ch], rstd, gamma[ch], beta[ch]];
+                normalise_plane(y, &xs[o], res, affine, relu);
             });
         })
     };
@@ -173,14 +166,8 @@ pub(crate) fn batch_norm_backward(
                         let ch = plane % c;
                         let o = plane * hw..(plane + 1) * hw;
                         let (dy, x, r) = (&dy[o.clone()], &x[o.clone()], &r[o]);
-                        let (mean, rs, ga, be) = (s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]);
-                        for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
-                            *g = if (x - mean) * rs * ga + be + r > 0.0 {
-                                d
-                            } else {
-                                0.0
-                            };
-                        }
+                        let affine = [s.mean[ch], s.rstd[ch], gamma[ch], beta[ch]];
+                        mask_after_residual(g, dy, x, r, affine);
                     })
                 })
             };
@@ -203,42 +190,29 @@ pub(crate) fn batch_norm_backward(
     let sums: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
-            let (mut sd, mut sdx) = (0f32, 0f32);
-            for bi in 0..n {
-                let o = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
-                let (d, dx) = sum_pairs(&g[o.clone()], &x[o], |d, x| {
-                    let xh = (x - mean) * rs;
-                    let d = if xh * a + b > 0.0 { d } else { 0.0 };
-                    (d, d * xh)
-                });
-                sd += d;
-                sdx += dx;
-            }
-            (sd, sdx)
+            let (a, b) = mask(ch);
+            // Not through wide!: for AVX2 the compiler branches on each lane's mask.
+            gradient_sums(g, x, [n, c, hw, ch], [s.mean[ch], s.rstd[ch], a, b])
         })
         .collect();
     let masked_ref = masked.as_deref();
     dy.par_chunks_mut(hw).enumerate().for_each(|(plane, dx)| {
         let ch = plane % c;
         let (sd, sdx) = sums[ch];
-        let (mean, rs, (a, b)) = (s.mean[ch], s.rstd[ch], mask(ch));
-        let scale = gamma[ch] * rs;
+        let (a, b) = mask(ch);
         let o = plane * hw..(plane + 1) * hw;
-        let x = &x[o.clone()];
-        let step = |d: f32, x: f32| {
-            let xh = (x - mean) * rs;
-            let d = if xh * a + b > 0.0 { d } else { 0.0 };
-            scale * (d - sd / m - xh * sdx / m)
-        };
-        match masked_ref {
-            Some(g) => dx
-                .iter_mut()
-                .zip(&g[o])
-                .zip(x)
-                .for_each(|((dx, &d), &x)| *dx = step(d, x)),
-            None => dx.iter_mut().zip(x).for_each(|(dx, &x)| *dx = step(*dx, x)),
-        }
+        let g = masked_ref.map(|g| &g[o.clone()]);
+        let k = [
+            s.mean[ch],
+            s.rstd[ch],
+            a,
+            b,
+            gamma[ch] * s.rstd[ch],
+            sd,
+            sdx,
+            m,
+        ];
+        input_gradient(dx, g, &x[o], k);
     });
     let dgamma = sums.iter().map(|s| s.1).collect();
     let dbeta = sums.iter().map(|s| s.0).collect();
@@ -304,7 +278,6 @@ pub(crate) fn fused_batch_norm(
     let device = x.device();
     let [n, c, h, w] = x.dims();
     let hw = h * w;
-    let m = (n * hw) as f32;
     let (x, gamma, beta) = (
         primitive(x),
         primitive(bn.gamma.val()),
@@ -327,15 +300,7 @@ pub(crate) fn fused_batch_norm(
     let rv = rs.as_deref();
     let stats: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
-        .map(|ch| {
-            let plane = |bi: usize| &xv[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
-            let mean = (0..n).map(|bi| sum_map(plane(bi), |v| v)).sum::<f32>() / m;
-            let var = (0..n)
-                .map(|bi| sum_map(plane(bi), |v| (v - mean) * (v - mean)))
-                .sum::<f32>()
-                / m;
-            (mean, var)
-        })
+        .map(|ch| channel_statistics(xv, [n, c, hw, ch]))
         .collect();
     let eps = bn.epsilon as f32;
     let rstd: Vec<f32> = stats.iter().map(|&(_, v)| 1.0 / (v + eps).sqrt()).collect();
@@ -344,19 +309,10 @@ pub(crate) fn fused_batch_norm(
         written_whole([xs.len()], |[y]| {
             y.par_chunks_mut(hw).enumerate().for_each(|(plane, y)| {
                 let ch = plane % c;
-                let (mean, r) = (stats[ch].0, rstd[ch]);
-                let x = &xv[plane * hw..(plane + 1) * hw];
-                let (g, b) = (gv[ch], bv[ch]);
-                for (y, &x) in y.iter_mut().zip(x) {
-                    *y = (x - mean) * r * g + b;
-                }
-                if let Some(res) = rv {
-                    let res = &res[plane * hw..(plane + 1) * hw];
-                    y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
-                }
-                if relu {
-                    y.iter_mut().for_each(|v| *v = v.max(0.0));
-                }
+                let o = plane * hw..(plane + 1) * hw;
+                let res = rv.map(|r| &r[o.clone()]);
+                let affine = [stats[ch].0, rstd[ch], gv[ch], bv[ch]];
+                normalise_plane(y, &xv[o], res, affine, relu);
             });
         })
     };
@@ -395,4 +351,111 @@ pub(crate) fn fused_batch_norm(
         Some(r) => record(BatchNormAddReluBackward, [&x, &gamma, &beta, r], out, state),
         None => record(BatchNormBackward, [&x, &gamma, &beta], out, state),
     }
+}
+
+wide!(fn normalise_plane = normalise_plane_body(y: &mut [f32], x: &[f32], residual: Option<&[f32]>, affine: [f32; 4], relu: bool));
+wide!(fn channel_statistics = channel_statistics_body(x: &[f32], dims: [usize; 4]) -> (f32, f32));
+wide!(fn mask_after_residual = mask_after_residual_body(g: &mut [f32], dy: &[f32], x: &[f32], r: &[f32], affine: [f32; 4]));
+wide!(fn input_gradient = input_gradient_body(dx: &mut [f32], g: Option<&[f32]>, x: &[f32], k: [f32; 8]));
+
+/// One plane: `y = (x - mean) rstd gamma + beta`, plus the residual, then the ReLU.
+#[inline(always)]
+fn normalise_plane_body(
+    y: &mut [f32],
+    x: &[f32],
+    residual: Option<&[f32]>,
+    [mean, rstd, gamma, beta]: [f32; 4],
+    relu: bool,
+) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y = (x - mean) * rstd * gamma + beta;
+    }
+    if let Some(res) = residual {
+        y.iter_mut().zip(res).for_each(|(y, r)| *y += r);
+    }
+    if relu {
+        y.iter_mut().for_each(|v| *v = v.max(0.0));
+    }
+}
+
+/// Channel `ch` of `[n, c, hw]` values: the batch mean, then the biased variance about it.
+#[inline(always)]
+fn channel_statistics_body(x: &[f32], [n, c, hw, ch]: [usize; 4]) -> (f32, f32) {
+    let m = (n * hw) as f32;
+    let plane = |bi: usize| &x[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
+    let mean = (0..n).map(|bi| sum_map(plane(bi), |v| v)).sum::<f32>() / m;
+    let var = (0..n)
+        .map(|bi| sum_map(plane(bi), |v| (v - mean) * (v - mean)))
+        .sum::<f32>()
+        / m;
+    (mean, var)
+}
+
+/// The gradient through a ReLU after a residual: `dy` where `xhat gamma + beta + r > 0`.
+#[inline(always)]
+fn mask_after_residual_body(
+    g: &mut [f32],
+    dy: &[f32],
+    x: &[f32],
+    r: &[f32],
+    [mean, rs, gamma, beta]: [f32; 4],
+) {
+    for (((g, &d), &x), &r) in g.iter_mut().zip(dy).zip(x).zip(r) {
+        *g = passed(d, (x - mean) * rs * gamma + beta + r > 0.0);
+    }
+}
+
+/// Channel `ch` of `[n, c, hw]`: the sums of the gradient `g` and of `g xhat`, `g` passed
+/// where `xhat a + b > 0`.
+#[inline(always)]
+fn gradient_sums(
+    g: &[f32],
+    x: &[f32],
+    [n, c, hw, ch]: [usize; 4],
+    [mean, rs, a, b]: [f32; 4],
+) -> (f32, f32) {
+    let (mut sd, mut sdx) = (0f32, 0f32);
+    for bi in 0..n {
+        let o = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
+        let (d, dx) = sum_pairs(&g[o.clone()], &x[o], |d, x| {
+            let xh = (x - mean) * rs;
+            let d = passed(d, xh * a + b > 0.0);
+            (d, d * xh)
+        });
+        sd += d;
+        sdx += dx;
+    }
+    (sd, sdx)
+}
+
+/// One plane's input gradient, written over `dx` (which holds the incoming gradient
+/// unless `g` is given): `scale (d - sum d / m - xhat sum (d xhat) / m)`, `d` passed where
+/// `xhat a + b > 0`.
+#[inline(always)]
+fn input_gradient_body(
+    dx: &mut [f32],
+    g: Option<&[f32]>,
+    x: &[f32],
+    [mean, rs, a, b, scale, sd, sdx, m]: [f32; 8],
+) {
+    let step = |d: f32, x: f32| {
+        let xh = (x - mean) * rs;
+        let d = passed(d, xh * a + b > 0.0);
+        scale * (d - sd / m - xh * sdx / m)
+    };
+    match g {
+        Some(g) => dx
+            .iter_mut()
+            .zip(g)
+            .zip(x)
+            .for_each(|((dx, &d), &x)| *dx = step(d, x)),
+        None => dx.iter_mut().zip(x).for_each(|(dx, &x)| *dx = step(*dx, x)),
+    }
+}
+
+/// `d` where `keep`, else `+0.0`, as a bit mask: the compiler keeps a select of 16
+/// interleaved sums as branches per lane, a mask it vectorises.
+#[inline(always)]
+fn passed(d: f32, keep: bool) -> f32 {
+    f32::from_bits(d.to_bits() & (keep as u32).wrapping_neg())
 }
