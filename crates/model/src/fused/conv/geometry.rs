@@ -80,9 +80,10 @@ impl ConvGeometry {
             return self.unfold_same(x, cols, ld, channels);
         }
         let (p, [sh, sw], [ph, pw]) = (self.p(), self.stride, self.pad);
-        // A strided row read by several taps is split by phase first, so that each tap
-        // copies a contiguous run (a 7x7 stem reads every input value 12 times).
-        let split = sw > 1 && self.kw > 1;
+        // A strided row whose values several taps read (windows wider than the stride) is
+        // split by phase first, so that each tap copies a contiguous run (a 7x7 stem reads
+        // every input value 12 times); a patch embedding reads each value once.
+        let split = sw > 1 && self.kw > sw;
         let mut phases = Phases::new(self.w, sw);
         for (c_row, c) in channels.enumerate() {
             let plane = &x[c * self.h * self.w..][..self.h * self.w];
