@@ -15,19 +15,11 @@ use rayon::prelude::*;
 
 #[derive(Debug, Clone)]
 pub(crate) struct ConvState {
-    pub(crate) input: Input,
+    pub(crate) x: Values,
     pub(crate) w: Values,
     pub(crate) n: usize,
     pub(crate) cout: usize,
     pub(crate) geometry: ConvGeometry,
-}
-
-/// What the weight gradient reads: the input, or, for an input without a gradient, its
-/// unfolded columns kept by the forward (`[N, K, P]`).
-#[derive(Debug, Clone)]
-pub(crate) enum Input {
-    Image(Values),
-    Unfolded(Values),
 }
 
 /// The backward of a convolution with `N` parents: input, weight, and bias where `N` is 3.
@@ -62,24 +54,17 @@ impl ConvState {
                 .map(|(group, dxg)| {
                     let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
                     let unfolded = if g.is_pointwise() { 0 } else { k * p };
-                    let scratch = match s.input {
-                        Input::Image(_) => unfolded,
-                        Input::Unfolded(_) => 0,
-                    };
-                    with_scratch([scratch, unfolded], |[cols, dcols]| {
+                    with_scratch([unfolded, unfolded], |[cols, dcols]| {
                         let images =
                             (group * per_group..((group + 1) * per_group).min(s.n)).enumerate();
                         for (i, b) in images {
+                            let xb = &s.x[b * image..(b + 1) * image];
                             let dyb = &dy[b * cout * p..(b + 1) * cout * p];
-                            let colsb: &[f32] = match &s.input {
-                                Input::Unfolded(kept) => &kept[b * k * p..(b + 1) * k * p],
-                                Input::Image(x) if g.is_pointwise() => {
-                                    &x[b * image..(b + 1) * image]
-                                }
-                                Input::Image(x) => {
-                                    g.unfold(&x[b * image..(b + 1) * image], cols, p, 0..g.cin);
-                                    cols
-                                }
+                            let colsb: &[f32] = if g.is_pointwise() {
+                                xb
+                            } else {
+                                g.unfold(xb, cols, p, 0..g.cin);
+                                cols
                             };
                             let views = [(dyb, (p, 1)), (colsb, (1, p))];
                             product(cout, p, k, 1.0, views, &mut dw, k, Product::Add, 1);
@@ -123,9 +108,6 @@ impl ConvState {
     fn gradients_batched(&self, dy: &[f32], want_x: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let (s, g) = (self, self.geometry);
         let (k, p, cout, image, n) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w, s.n);
-        let Input::Image(x) = &s.input else {
-            unreachable!("a batched convolution keeps its input (see keeps_columns)")
-        };
         let ld = n * p;
         let mut dx = vec![0f32; if want_x { n * image } else { 0 }];
         let mut dw = vec![0f32; cout * k];
@@ -140,7 +122,7 @@ impl ConvState {
                     sum_map(row, |v| v)
                 })
                 .collect();
-            g.unfold_batch(x, n, cols);
+            g.unfold_batch(&s.x, n, cols);
             par_matmul(cout, ld, k, dys, (ld, 1), cols, (1, ld), &mut dw);
             if want_x {
                 par_matmul(k, cout, ld, &s.w, (1, k), dys, (ld, 1), cols);

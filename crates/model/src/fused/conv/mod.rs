@@ -10,7 +10,7 @@ use super::cpu::{
 use super::dispatch::{route, Route};
 use super::gemm::{matmul, par_matmul};
 use crate::{CpuBackend, CpuTrainBackend as Ad};
-use backward::{ConvBackward, ConvState, Input};
+use backward::{ConvBackward, ConvState};
 use burn::nn::conv::Conv2d;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Shape, Tensor};
@@ -35,16 +35,13 @@ pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
             let ws = cpu_values(conv.weight.val());
             let bias = conv.bias.as_ref().map(|b| cpu_values(b.val()));
             let cout = ws.len() / g.k();
-            let (y, _) = conv_forward(&xs, &ws, bias.as_deref(), n, cout, g, false);
+            let y = conv_forward(&xs, &ws, bias.as_deref(), n, cout, g);
             cpu_tensor(y, Shape::new([n, cout, g.ho, g.wo]))
         }
         Route::Burn(x) => conv.forward(x),
     }
 }
 
-/// The convolution's output and, when `keep_columns` and the input goes through an
-/// unfold per image, the unfolded columns of every image (`[n, K, P]`).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn conv_forward(
     x: &[f32],
     w: &[f32],
@@ -52,13 +49,10 @@ pub(crate) fn conv_forward(
     n: usize,
     cout: usize,
     g: ConvGeometry,
-    keep_columns: bool,
-) -> (Vec<f32>, Option<Vec<f32>>) {
+) -> Vec<f32> {
     let (k, p, image) = (g.k(), g.p(), g.cin * g.h * g.w);
-    let keep = keep_columns && keeps_columns(g, cout);
-    let mut kept = None;
     // SAFETY: both paths write every image's cout x p outputs (a product per image, or
-    // rows copied from the batch's product); each image unfolds its whole k x p columns.
+    // rows copied from the batch's product).
     let [y] = unsafe {
         written_whole([n * cout * p], |[y]| {
             if g.batched(cout) {
@@ -77,46 +71,25 @@ pub(crate) fn conv_forward(
                 });
                 return;
             }
-            let image_out = |b: usize, y: &mut [f32], cols: &mut [f32]| {
+            y.par_chunks_mut(cout * p).enumerate().for_each(|(b, y)| {
                 let xb = &x[b * image..(b + 1) * image];
                 if g.is_pointwise() {
                     matmul(cout, k, p, 1.0, w, (k, 1), xb, (p, 1), y, p);
                 } else {
-                    g.unfold(xb, cols, p, 0..g.cin);
-                    matmul(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
+                    with_scratch([k * p, 0], |[cols, _]| {
+                        g.unfold(xb, cols, p, 0..g.cin);
+                        matmul(cout, k, p, 1.0, w, (k, 1), cols, (p, 1), y, p);
+                    });
                 }
                 if let Some(bias) = bias {
                     for (row, &bv) in y.chunks_exact_mut(p).zip(bias) {
                         row.iter_mut().for_each(|v| *v += bv);
                     }
                 }
-            };
-            let outputs = y.par_chunks_mut(cout * p).enumerate();
-            if keep {
-                let [columns] = written_whole([n * k * p], |[columns]| {
-                    let columns = columns.par_chunks_mut(k * p);
-                    outputs
-                        .zip(columns)
-                        .for_each(|((b, y), cols)| image_out(b, y, cols));
-                });
-                kept = Some(columns);
-            } else {
-                let unfolded = if g.is_pointwise() { 0 } else { k * p };
-                outputs.for_each(|(b, y)| {
-                    with_scratch([unfolded, 0], |[cols, _]| image_out(b, y, cols))
-                });
-            }
+            });
         })
     };
-    (y, kept)
-}
-
-/// Whether a convolution whose input wants no gradient keeps its unfolded columns for
-/// the weight gradient, in place of its input: when it unfolds per image (the columns
-/// of a 7x7 stem are 12 times its input, but the backward would otherwise unfold them
-/// again; a patch embedding's are as large as its input).
-pub(crate) fn keeps_columns(g: ConvGeometry, cout: usize) -> bool {
-    !g.is_pointwise() && !g.batched(cout)
+    y
 }
 
 thread_local! {
@@ -151,19 +124,10 @@ pub(crate) fn fused_conv2d(conv: &Conv2d<Ad>, x: Tensor<Ad, 4>, g: ConvGeometry)
     let ws = contiguous_f32(&w.primitive);
     let bs = bias.as_ref().map(|b| contiguous_f32(&b.primitive));
     let cout = ws.len() / g.k();
-    // An input without a gradient (an encoder's first layer) is needed again only
-    // unfolded, for the weight gradient.
-    let input_untracked = x.node.requirement.is_none();
-    let (y, columns) = conv_forward(&xs, &ws, bs.as_deref(), n, cout, g, input_untracked);
+    let y = conv_forward(&xs, &ws, bs.as_deref(), n, cout, g);
     let out = flex(y, Shape::new([n, cout, g.ho, g.wo]));
     let state = || ConvState {
-        input: match columns {
-            Some(cols) => {
-                let len = Shape::new([cols.len()]);
-                Input::Unfolded(contiguous_f32(&flex(cols, len)))
-            }
-            None => Input::Image(xs),
-        },
+        x: xs,
         w: ws,
         n,
         cout,
