@@ -453,8 +453,8 @@ fn input_gradient_body(
     }
 }
 
-/// `d` where `keep`, else `+0.0`, as a bit mask: the compiler keeps a select of 16
-/// interleaved sums as branches per lane, a mask it vectorises.
+/// `d` where `keep`, else `+0.0` (a ReLU's gradient mask; an infinite or NaN `d` is
+/// masked too, as PyTorch's threshold backward does).
 #[inline(always)]
 fn passed(d: f32, keep: bool) -> f32 {
     f32::from_bits(d.to_bits() & (keep as u32).wrapping_neg())

@@ -199,3 +199,37 @@ fn fused_max_pool(x: Tensor<Ad, 4>, win: Window) -> Tensor<Ad, 4> {
     let out = flex(y, win.output_shape());
     record(MaxPoolBackward, [&x], out, || (win, indices))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{pool_forward, Window};
+
+    #[test]
+    fn the_first_maximum_in_window_order_wins_and_a_nan_wins() {
+        // 3x3 windows at stride 2 with padding 1 over a 4x4 plane (hand-computed):
+        // (0,0) sees 1 5 / 2 0 -> 5 at 1; (0,1) sees 5 5 0 / 0 0 0 / .. -> the first 5, at
+        // 1; (1,0) sees 2 0 / 0 0 / 7 7 -> the first 7, at 12; (1,1) holds the NaN at 10.
+        let rows = [
+            [1.0, 5.0, 5.0, 0.0],
+            [2.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, f32::NAN, 0.0],
+            [7.0, 7.0, 0.0, 0.0],
+        ];
+        let x = rows.concat();
+        let win = Window {
+            dims: [1, 1, 4, 4],
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad: [1, 1],
+            out: [2, 2],
+        };
+        let (y, at) = pool_forward(&x, win, true);
+        assert_eq!(&y[..3], [5.0, 5.0, 7.0]);
+        assert!(y[3].is_nan(), "{y:?}");
+        assert_eq!(at, [1, 1, 12, 10]);
+        // Without indices (inference), the same values.
+        let (y, at) = pool_forward(&x, win, false);
+        assert_eq!(&y[..3], [5.0, 5.0, 7.0]);
+        assert!(y[3].is_nan() && at.is_empty());
+    }
+}
