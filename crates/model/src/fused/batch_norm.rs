@@ -202,17 +202,15 @@ pub(crate) fn batch_norm_backward(
         let (a, b) = mask(ch);
         let o = plane * hw..(plane + 1) * hw;
         let g = masked_ref.map(|g| &g[o.clone()]);
-        let k = [
-            s.mean[ch],
-            s.rstd[ch],
-            a,
-            b,
-            gamma[ch] * s.rstd[ch],
-            sd,
-            sdx,
-            m,
-        ];
-        input_gradient(dx, g, &x[o], k);
+        let plane = PlaneGradient {
+            mean: s.mean[ch],
+            rstd: s.rstd[ch],
+            mask: (a, b),
+            scale: gamma[ch] * s.rstd[ch],
+            sums: (sd, sdx),
+            count: m,
+        };
+        input_gradient(dx, g, &x[o], plane);
     });
     let dgamma = sums.iter().map(|s| s.1).collect();
     let dbeta = sums.iter().map(|s| s.0).collect();
@@ -356,7 +354,7 @@ pub(crate) fn fused_batch_norm(
 wide!(fn normalise_plane = normalise_plane_body(y: &mut [f32], x: &[f32], residual: Option<&[f32]>, affine: [f32; 4], relu: bool));
 wide!(fn channel_statistics = channel_statistics_body(x: &[f32], dims: [usize; 4]) -> (f32, f32));
 wide!(fn mask_after_residual = mask_after_residual_body(g: &mut [f32], dy: &[f32], x: &[f32], r: &[f32], affine: [f32; 4]));
-wide!(fn input_gradient = input_gradient_body(dx: &mut [f32], g: Option<&[f32]>, x: &[f32], k: [f32; 8]));
+wide!(fn input_gradient = input_gradient_body(dx: &mut [f32], g: Option<&[f32]>, x: &[f32], plane: PlaneGradient));
 
 /// One plane: `y = (x - mean) rstd gamma + beta`, plus the residual, then the ReLU.
 #[inline(always)]
@@ -428,16 +426,34 @@ fn gradient_sums(
     (sd, sdx)
 }
 
+/// What one plane's input gradient needs of its channel.
+#[derive(Clone, Copy)]
+struct PlaneGradient {
+    mean: f32,
+    rstd: f32,
+    /// `(a, b)`: the gradient passes where `xhat a + b > 0`.
+    mask: (f32, f32),
+    /// `gamma rstd`.
+    scale: f32,
+    /// The channel's sums of the (masked) gradient `d` and of `d xhat`.
+    sums: (f32, f32),
+    /// Values per channel, `N H W`.
+    count: f32,
+}
+
 /// One plane's input gradient, written over `dx` (which holds the incoming gradient
 /// unless `g` is given): `scale (d - sum d / m - xhat sum (d xhat) / m)`, `d` passed where
 /// `xhat a + b > 0`.
 #[inline(always)]
-fn input_gradient_body(
-    dx: &mut [f32],
-    g: Option<&[f32]>,
-    x: &[f32],
-    [mean, rs, a, b, scale, sd, sdx, m]: [f32; 8],
-) {
+fn input_gradient_body(dx: &mut [f32], g: Option<&[f32]>, x: &[f32], plane: PlaneGradient) {
+    let PlaneGradient {
+        mean,
+        rstd: rs,
+        mask: (a, b),
+        scale,
+        sums: (sd, sdx),
+        count: m,
+    } = plane;
     let step = |d: f32, x: f32| {
         let xh = (x - mean) * rs;
         let d = passed(d, xh * a + b > 0.0);
