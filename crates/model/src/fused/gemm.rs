@@ -109,49 +109,89 @@ fn uncounted_product(
     assert!(m == 0 || k == 0 || (m - 1) * rsa + (k - 1) * csa < a.len());
     assert!(k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len());
     assert!(m == 0 || n == 0 || (m - 1) * rsc + n - 1 < c.len());
+    let views = [(a.as_ptr(), (rsa, csa)), (b.as_ptr(), (rsb, csb))];
+    // SAFETY: the assertions above keep every element read or written inside the slices;
+    // `c` is borrowed mutably, so nothing else aliases it.
+    unsafe { product_at(m, k, n, alpha, views, c.as_mut_ptr(), rsc, into, threads) }
+}
+
+/// The `gemm` call behind every product, on raw views.
+///
+/// # Safety
+/// Every element the views reach (`(m - 1) rs + (k - 1) cs` past `a`, likewise `b`, and
+/// `(m - 1) rsc + n - 1` past `c`) lies in an allocation, and no other thread reads or
+/// writes the elements of `c` it reaches while it runs.
+#[allow(clippy::too_many_arguments)]
+unsafe fn product_at(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    [(a, (rsa, csa)), (b, (rsb, csb))]: [(*const f32, (usize, usize)); 2],
+    c: *mut f32,
+    rsc: usize,
+    into: Product,
+    threads: usize,
+) {
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
         if into == Product::Overwrite {
-            c.chunks_mut(rsc).take(m).for_each(|r| r[..n].fill(0.0));
+            (0..m).for_each(|i| std::ptr::write_bytes(c.add(i * rsc), 0, n));
         }
         return;
     }
-    // SAFETY: the assertions above keep every element gemm reads or writes inside the
-    // slices; `c` is borrowed mutably, so nothing else aliases it.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            rsc as isize,
-            into == Product::Add,
-            a.as_ptr(),
-            csa as isize,
-            rsa as isize,
-            b.as_ptr(),
-            csb as isize,
-            rsb as isize,
-            1.0,
-            alpha,
-            false,
-            false,
-            false,
-            if threads > 1 {
-                gemm::Parallelism::Rayon(threads)
-            } else {
-                gemm::Parallelism::None
-            },
-        );
+    gemm::gemm(
+        m,
+        n,
+        k,
+        c,
+        1,
+        rsc as isize,
+        into == Product::Add,
+        a,
+        csa as isize,
+        rsa as isize,
+        b,
+        csb as isize,
+        rsb as isize,
+        1.0,
+        alpha,
+        false,
+        false,
+        false,
+        if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        },
+    );
+}
+
+/// A pointer that worker threads may share: each writes its own columns through it.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+
+impl SharedOut {
+    /// The element `offset` past the start (a method, so that closures take the whole
+    /// shareable wrapper rather than its raw pointer).
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
     }
 }
 
-/// [`matmul`] into a contiguous `m x n` output on all the worker threads: its rows split
-/// across them where there are enough (on these shapes faster than gemm's own threading),
-/// else gemm's own threading. Either way each output element is summed by one thread.
+// SAFETY: the column blocks written through it are disjoint (see `par_matmul`).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+/// [`matmul`] into a contiguous `m x n` output on all the worker threads: split in
+/// blocks of its rows, or of its columns where it has as many columns as rows, so that
+/// the operand each block reads whole (and packs again) is the smaller one (a weight
+/// gradient `x^T dy` with more outputs than inputs packed `dy` once per row block: 21 %
+/// of its time outside the microkernel split by rows, 12 % by columns, for ViT-S's fc1);
+/// too few rows or columns for that, gemm's own threading. Either way each output element
+/// is summed by one thread.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn par_matmul(
     m: usize,
@@ -160,10 +200,49 @@ pub(crate) fn par_matmul(
     a: &[f32],
     strides_a: (usize, usize),
     b: &[f32],
-    strides_b: (usize, usize),
+    (rsb, csb): (usize, usize),
     c: &mut [f32],
 ) {
-    par_matmul_then(m, k, n, a, strides_a, b, strides_b, c, |_| {});
+    let threads = rayon::current_num_threads();
+    let c = &mut c[..m * n];
+    if n < m || threads == 1 || m * k * n < 1 << 18 {
+        return par_matmul_then(m, k, n, a, strides_a, b, (rsb, csb), c, |_| {});
+    }
+    // A few column blocks per thread, whole vectors of the microkernel wide.
+    let cols = n.div_ceil(2 * threads).next_multiple_of(16);
+    if cols >= n {
+        let views = [(a, strides_a), (b, (rsb, csb))];
+        return product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+    }
+    // The same checks as `uncounted_product`'s, once for all the blocks.
+    assert!(k == 0 || (m - 1) * strides_a.0 + (k - 1) * strides_a.1 < a.len());
+    assert!(k == 0 || (k - 1) * rsb + (n - 1) * csb < b.len());
+    PRODUCT_FLOPS.fetch_add(2 * (m * k * n) as u64, Ordering::Relaxed);
+    let out = SharedOut(c.as_mut_ptr());
+    (0..n.div_ceil(cols)).into_par_iter().for_each(|block| {
+        let first = block * cols;
+        let width = cols.min(n - first);
+        let views = [
+            (a.as_ptr(), strides_a),
+            (b[first * csb..].as_ptr(), (rsb, csb)),
+        ];
+        // SAFETY: this block writes the columns `first..first + width` of the m rows of
+        // `c` (which holds m x n values), no other block's; `b`'s view of those columns
+        // starts at column `first`, inside `b` by the assertion above.
+        unsafe {
+            product_at(
+                m,
+                k,
+                width,
+                1.0,
+                views,
+                out.at(first),
+                n,
+                Product::Overwrite,
+                1,
+            )
+        }
+    });
 }
 
 /// [`par_matmul`], then `then` on each block of whole output rows by the thread that
@@ -199,4 +278,58 @@ pub(crate) fn par_matmul_then(
         matmul(c.len() / n, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
         then(c);
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `A B` summed in f64 from views given by (row, column) strides.
+    fn reference(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: (&[f32], (usize, usize)),
+        b: (&[f32], (usize, usize)),
+    ) -> Vec<f64> {
+        let at = |i: usize, p: usize| a.0[i * a.1 .0 + p * a.1 .1] as f64;
+        let bt = |p: usize, j: usize| b.0[p * b.1 .0 + j * b.1 .1] as f64;
+        (0..m * n)
+            .map(|e| (0..k).map(|p| at(e / n, p) * bt(p, e % n)).sum())
+            .collect()
+    }
+
+    #[test]
+    fn a_product_split_by_rows_or_by_columns_equals_its_sums() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let values = |len: usize, seed: usize| -> Vec<f32> {
+            (0..len)
+                .map(|i| (((i * 37 + seed * 11) % 23) as f32 - 11.0) / 8.0)
+                .collect()
+        };
+        // More columns than rows (split by columns, the last block narrower), more rows
+        // than columns (by rows), and a weight gradient's view of a transposed input.
+        for (m, k, n, transposed) in [
+            (40, 70, 150, false),
+            (150, 70, 40, false),
+            (48, 90, 200, true),
+        ] {
+            let a = values(m * k, 1);
+            let b = values(k * n, 2);
+            let strides_a = if transposed { (1, m) } else { (k, 1) };
+            let mut c = vec![f32::NAN; m * n];
+            pool.install(|| par_matmul(m, k, n, &a, strides_a, &b, (n, 1), &mut c));
+            let expected = reference(m, k, n, (&a, strides_a), (&b, (n, 1)));
+            for (e, (got, want)) in c.iter().zip(&expected).enumerate() {
+                let (i, j) = (e / n, e % n);
+                assert!(
+                    (*got as f64 - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                    "{m}x{k}x{n} at ({i}, {j}): {got} against {want}"
+                );
+            }
+        }
+    }
 }
