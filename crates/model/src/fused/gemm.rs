@@ -115,6 +115,14 @@ fn uncounted_product(
     unsafe { product_at(m, k, n, alpha, views, c.as_mut_ptr(), rsc, into, threads) }
 }
 
+/// Set once, before the first product: gemm packs the operand its microkernel broadcasts
+/// from (for a row-major output, the left one: a linear layer's input, an attention's
+/// queries) whenever the product has more than one microkernel's rows (gemm's default,
+/// only past 2048 rows, read it in place with a stride per broadcast). The packing copies
+/// values, so the same bits; a ViT-S step took 0.94 of the time (median of 9 alternating
+/// pairs of runs, docs/results/train-speed.md). The setting is gemm's, process-wide.
+static PACK_EVERY_OPERAND: std::sync::Once = std::sync::Once::new();
+
 /// The `gemm` call behind every product, on raw views.
 ///
 /// # Safety
@@ -142,6 +150,7 @@ unsafe fn product_at(
         }
         return;
     }
+    PACK_EVERY_OPERAND.call_once(|| gemm::set_rhs_packing_threshold(1));
     gemm::gemm(
         m,
         n,
@@ -297,6 +306,25 @@ mod tests {
         (0..m * n)
             .map(|e| (0..k).map(|p| at(e / n, p) * bt(p, e % n)).sum())
             .collect()
+    }
+
+    #[test]
+    fn products_have_gemm_pack_the_operand_it_broadcasts_from() {
+        let mut c = [0f32; 4];
+        matmul(
+            2,
+            2,
+            2,
+            1.0,
+            &[1.0; 4],
+            (2, 1),
+            &[1.0; 4],
+            (2, 1),
+            &mut c,
+            2,
+        );
+        assert_eq!(c, [2.0; 4]);
+        assert_eq!(gemm::get_rhs_packing_threshold(), 1);
     }
 
     #[test]
