@@ -117,10 +117,11 @@ fn uncounted_product(
 
 /// Set once, before the first product: gemm packs the operand its microkernel broadcasts
 /// from (for a row-major output, the left one: a linear layer's input, an attention's
-/// queries) whenever the product has more than one microkernel's rows (gemm's default,
-/// only past 2048 rows, read it in place with a stride per broadcast). The packing copies
-/// values, so the same bits; a ViT-S step took 0.94 of the time (median of 9 alternating
-/// pairs of runs, docs/results/train-speed.md). The setting is gemm's, process-wide.
+/// queries) in every product of more than 16 output columns. By default it packed it
+/// only past 2048 columns and otherwise broadcast each value from its own row, a stride
+/// apart. The packing copies values, so the same bits; a ViT-S step took 0.94 of the time
+/// (median of 9 alternating pairs of runs; ResNet-50 unchanged, docs/results/train-speed.md).
+/// The setting is gemm's, so it holds for the whole process.
 static PACK_EVERY_OPERAND: std::sync::Once = std::sync::Once::new();
 
 /// The `gemm` call behind every product, on raw views.
