@@ -8,6 +8,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 /// Floating-point operations of every product since the process began (2 m k n each).
 static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
 
+/// Adds a product's `2 m k n` to [`product_flops`].
+fn count_product(m: usize, k: usize, n: usize) {
+    PRODUCT_FLOPS.fetch_add(2 * (m * k * n) as u64, Ordering::Relaxed);
+}
+
 /// The floating-point operations of the fused kernels' products so far (2 m k n per
 /// product, as PyTorch's FlopCounterMode counts matmuls and convolutions; a bias's
 /// gradient, a sum, is not counted): the step bench's count of a step, read before and
@@ -60,8 +65,7 @@ pub(crate) fn product(
     into: Product,
     threads: usize,
 ) {
-    let flops = 2 * (m * k * n) as u64;
-    PRODUCT_FLOPS.fetch_add(flops, Ordering::Relaxed);
+    count_product(m, k, n);
     uncounted_product(
         m,
         k,
@@ -224,10 +228,11 @@ pub(crate) fn par_matmul(
         let views = [(a, strides_a), (b, (rsb, csb))];
         return product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
     }
-    // The same checks as `uncounted_product`'s, once for all the blocks.
-    assert!(k == 0 || (m - 1) * strides_a.0 + (k - 1) * strides_a.1 < a.len());
-    assert!(k == 0 || (k - 1) * rsb + (n - 1) * csb < b.len());
-    PRODUCT_FLOPS.fetch_add(2 * (m * k * n) as u64, Ordering::Relaxed);
+    // The same checks as `uncounted_product`'s, once for all the blocks (m, k and n are
+    // at least 1 here, and `c` holds m x n values).
+    assert!((m - 1) * strides_a.0 + (k - 1) * strides_a.1 < a.len());
+    assert!((k - 1) * rsb + (n - 1) * csb < b.len());
+    count_product(m, k, n);
     let out = SharedOut(c.as_mut_ptr());
     (0..n.div_ceil(cols)).into_par_iter().for_each(|block| {
         let first = block * cols;
