@@ -1,6 +1,8 @@
-//! Matrix products through the `gemm` crate on strided row-major views: one thread
-//! ([`matmul`]) or the worker threads ([`par_matmul`]); each output element is summed by
-//! one thread, so a result does not depend on the threads' timing.
+//! Matrix products on strided row-major views: one thread ([`matmul`], the `gemm` crate)
+//! or the worker threads ([`par_matmul`]: the large products through [`super::panels`]
+//! where the CPU has AVX2 and FMA, the others in blocks for gemm); each output element is
+//! summed by one thread at a time in a fixed order, so a result does not depend on the
+//! threads' timing.
 
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -80,11 +82,20 @@ pub(crate) fn product(
 }
 
 /// `C = A B` of contiguous row-major matrices (`a` m x k, `b` k x n, `c` m x n) on
-/// `threads` threads, by the path of the kernels' products: the step bench's measure of
-/// the machine's sgemm peak.
+/// `threads` threads, by the path of the kernels' products (one thread: gemm; more: the
+/// split of [`par_matmul`] on a pool of that many): the step bench's measure of the
+/// machine's sgemm peak.
 pub fn sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32], threads: usize) {
-    let views = [(a, (k, 1)), (b, (n, 1))];
-    product(m, k, n, 1.0, views, c, n, Product::Overwrite, threads);
+    if threads <= 1 {
+        let views = [(a, (k, 1)), (b, (n, 1))];
+        return product(m, k, n, 1.0, views, c, n, Product::Overwrite, 1);
+    }
+    if threads == rayon::current_num_threads() {
+        return par_matmul(m, k, n, a, (k, 1), b, (n, 1), c);
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build();
+    let pool = pool.expect("a thread pool for the product");
+    pool.install(|| par_matmul(m, k, n, a, (k, 1), b, (n, 1), c));
 }
 
 /// `db[j] = sum_i dy[i, j]` of a contiguous `m x out` gradient, by a product with a row of
@@ -183,6 +194,61 @@ unsafe fn product_at(
     );
 }
 
+/// Products of at least this many multiply-adds on more than one thread go through
+/// [`super::panels`]: `B` packed once for all threads, blocks of rows dealt out. Smaller
+/// ones (a small ViT's, about 8 million) ran 7 to 10 % slower that way than split in
+/// blocks for gemm, two parallel rounds per panel costing more than they save.
+const PANELS_FROM: usize = 1 << 25;
+
+/// Whether a product goes through [`super::panels`] (x86-64 with AVX2 and FMA).
+fn by_panels(m: usize, k: usize, n: usize, threads: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return threads > 1 && m * k * n >= PANELS_FROM && super::panels::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// [`par_matmul_then`] through [`super::panels`]: `m`, `k` and `n` are at least 1 and `c`
+/// holds m x n values.
+#[allow(clippy::too_many_arguments)]
+#[cfg(target_arch = "x86_64")]
+fn panel_product(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    c: &mut [f32],
+    then: impl Fn(&mut [f32]) + Sync,
+) {
+    use super::panels::{par_product, View};
+    assert!((m - 1) * rsa + (k - 1) * csa < a.len());
+    assert!((k - 1) * rsb + (n - 1) * csb < b.len());
+    assert!(m * n <= c.len());
+    count_product(m, k, n);
+    let out = SharedOut(c.as_mut_ptr());
+    let rows_done = |first: usize, rows: usize| {
+        // SAFETY: `par_product` hands each block of rows on once, after its last write,
+        // and no other thread touches them then.
+        then(unsafe { std::slice::from_raw_parts_mut(out.at(first * n), rows * n) })
+    };
+    let a = View {
+        at: a.as_ptr(),
+        rs: rsa,
+        cs: csa,
+    };
+    let b = View {
+        at: b.as_ptr(),
+        rs: rsb,
+        cs: csb,
+    };
+    // SAFETY: this CPU has AVX2 and FMA (`by_panels`); the views' last elements lie in `a`
+    // and `b` by the assertions above; `c` is borrowed mutably and holds m x n values.
+    unsafe { par_product(m, k, n, a, b, c.as_mut_ptr(), &rows_done) }
+}
+
 /// A pointer that worker threads may share: each writes its own columns through it.
 #[derive(Clone, Copy)]
 struct SharedOut(*mut f32);
@@ -219,6 +285,9 @@ pub(crate) fn par_matmul(
 ) {
     let threads = rayon::current_num_threads();
     let c = &mut c[..m * n];
+    if by_panels(m, k, n, threads) {
+        return par_matmul_then(m, k, n, a, strides_a, b, (rsb, csb), c, |_| {});
+    }
     if n < m || threads == 1 || m * k * n < 1 << 18 {
         return par_matmul_then(m, k, n, a, strides_a, b, (rsb, csb), c, |_| {});
     }
@@ -277,6 +346,10 @@ pub(crate) fn par_matmul_then(
 ) {
     let threads = rayon::current_num_threads();
     let c = &mut c[..m * n];
+    #[cfg(target_arch = "x86_64")]
+    if by_panels(m, k, n, threads) {
+        return panel_product(m, k, n, a, (rsa, csa), b, strides_b, c, then);
+    }
     if threads == 1 || m < 2 || m * k * n < 1 << 18 {
         matmul(m, k, n, 1.0, a, (rsa, csa), b, strides_b, c, n);
         return then(c);
@@ -365,5 +438,50 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn a_large_product_is_the_same_on_two_or_three_threads_and_hands_each_row_on() {
+        assert!(
+            super::super::panels::available(),
+            "this test needs AVX2 and FMA"
+        );
+        // 2^25 multiply-adds, the smallest product that goes through the panels; a
+        // transposed input, as a weight gradient's; the rows end mid-tile and mid-block.
+        let (m, k, n) = (1 << 8, 1 << 9, 1 << 8);
+        assert!(by_panels(m, k, n, 2) && !by_panels(m, k, n / 2, 2) && !by_panels(m, k, n, 1));
+        let (m, n) = (m + 5, n - 3);
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
+            .collect();
+        let b: Vec<f32> = (0..k * n)
+            .map(|i| ((i * 53 % 97) as f32 - 48.0) / 24.0)
+            .collect();
+        let want = reference(m, k, n, (&a, (1, m)), (&b, (n, 1)));
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut c = vec![f32::NAN; m * n];
+            // `then` adds one to each element of the rows it is given.
+            let add_one = |rows: &mut [f32]| rows.iter_mut().for_each(|x| *x += 1.0);
+            pool.install(|| par_matmul_then(m, k, n, &a, (1, m), &b, (n, 1), &mut c, add_one));
+            c
+        };
+        let two = run(2);
+        for (e, (got, want)) in two.iter().zip(&want).enumerate() {
+            assert!(
+                (*got as f64 - 1.0 - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                "at ({}, {}): {got} against {want} + 1",
+                e / n,
+                e % n
+            );
+        }
+        assert!(two
+            .iter()
+            .zip(run(3))
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
     }
 }

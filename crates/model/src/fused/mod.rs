@@ -24,6 +24,8 @@ mod gemm;
 mod layer_norm;
 mod linear;
 mod max_pool;
+#[cfg(target_arch = "x86_64")]
+mod panels;
 mod reduce;
 mod tokens;
 mod wide;
