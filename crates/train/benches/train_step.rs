@@ -213,7 +213,8 @@ fn threads() -> usize {
 }
 
 /// The machine's limit for the step's products: a large square sgemm by the fused
-/// kernels' product (the gemm crate) on `threads` threads, GFLOP/s of the best of
+/// kernels' path for it (`fused::panels` on several threads, gemm on one) on `threads`
+/// threads, GFLOP/s of the best of
 /// `reps`.
 fn sgemm_peak(threads: usize, reps: usize) -> f64 {
     const N: usize = 2048;
@@ -249,7 +250,7 @@ fn main() {
     // A run of some architectures (LIPLOC_BENCH_ONLY) has the peak beside each config.
     if std::env::var("LIPLOC_BENCH_ONLY").is_err() {
         println!(
-            "sgemm peak: {:.1} GFLOP/s (gemm crate, 2048^3 f32, {threads} threads, best of 5)",
+            "sgemm peak: {:.1} GFLOP/s (the fused kernels' product, 2048^3 f32, {threads} threads, best of 5)",
             sgemm_peak(threads, 5)
         );
         println!("sgemm one thread: {:.1} GFLOP/s", sgemm_peak(1, 5));

@@ -447,11 +447,10 @@ mod tests {
             super::super::panels::available(),
             "this test needs AVX2 and FMA"
         );
-        // 2^25 multiply-adds, the smallest product that goes through the panels; a
+        // Just over 2^25 multiply-adds, the least that goes through the panels; a
         // transposed input, as a weight gradient's; the rows end mid-tile and mid-block.
-        let (m, k, n) = (1 << 8, 1 << 9, 1 << 8);
-        assert!(by_panels(m, k, n, 2) && !by_panels(m, k, n / 2, 2) && !by_panels(m, k, n, 1));
-        let (m, n) = (m + 5, n - 3);
+        let (m, k, n) = (261, 512, 253);
+        assert!(by_panels(m, k, n, 2) && !by_panels(m, k, n, 1) && !by_panels(256, 512, 255, 2));
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
             .collect();

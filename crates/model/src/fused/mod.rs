@@ -2,7 +2,8 @@
 //! with a ResNet block's residual and ReLU), attention, Linear, GELU, conv2d, max pooling
 //! and a ViT's token assembly, forward
 //! and backward each in one pass over contiguous data, as autodiff operations of their
-//! own, their products by the `gemm` crate. burn builds the norms from about ten
+//! own, their products by the `gemm` crate (the large ones on all threads by our own,
+//! [`panels`]). burn builds the norms from about ten
 //! broadcasting element-wise operations whose backward walks strided views; on the CPU
 //! backends these kernels replace them. Every other backend (CUDA, f16) takes burn's
 //! modules unchanged: [`dispatch`] makes the choice at run time by the backend's type, so
@@ -11,7 +12,7 @@
 //!
 //! One file a job: [`cpu`] (downcasts, buffers, the autodiff record), [`dispatch`] (which
 //! path a tensor takes), [`reduce`] (ordered sums), [`approx`] (vectorising exp and erf), [`wide`] (8-lane loops on AVX2),
-//! [`gemm`] (products), then one file per kernel.
+//! [`gemm`] (products), [`panels`] (the large ones), then one file per kernel.
 
 mod approx;
 mod attention;
