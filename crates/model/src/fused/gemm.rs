@@ -369,11 +369,11 @@ pub(crate) fn par_matmul_then(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// `A B` summed in f64 from views given by (row, column) strides.
-    fn reference(
+    pub(crate) fn reference(
         m: usize,
         k: usize,
         n: usize,
@@ -384,6 +384,13 @@ mod tests {
         let bt = |p: usize, j: usize| b.0[p * b.1 .0 + j * b.1 .1] as f64;
         (0..m * n)
             .map(|e| (0..k).map(|p| at(e / n, p) * bt(p, e % n)).sum())
+            .collect()
+    }
+
+    /// `len` values between -1.4 and 1.5, a different run for each `seed`.
+    pub(crate) fn values(len: usize, seed: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| (((i * 37 + seed * 11) % 23) as f32 - 11.0) / 8.0)
             .collect()
     }
 
@@ -412,11 +419,6 @@ mod tests {
             .num_threads(3)
             .build()
             .unwrap();
-        let values = |len: usize, seed: usize| -> Vec<f32> {
-            (0..len)
-                .map(|i| (((i * 37 + seed * 11) % 23) as f32 - 11.0) / 8.0)
-                .collect()
-        };
         // More columns than rows (split by columns, the last block narrower), more rows
         // than columns (by rows), and a weight gradient's view of a transposed input.
         for (m, k, n, transposed) in [
@@ -451,12 +453,7 @@ mod tests {
         // transposed input, as a weight gradient's; the rows end mid-tile and mid-block.
         let (m, k, n) = (261, 512, 253);
         assert!(by_panels(m, k, n, 2) && !by_panels(m, k, n, 1) && !by_panels(256, 512, 255, 2));
-        let a: Vec<f32> = (0..m * k)
-            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
-            .collect();
-        let b: Vec<f32> = (0..k * n)
-            .map(|i| ((i * 53 % 97) as f32 - 48.0) / 24.0)
-            .collect();
+        let (a, b) = (values(m * k, 1), values(k * n, 2));
         let want = reference(m, k, n, (&a, (1, m)), (&b, (n, 1)));
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()

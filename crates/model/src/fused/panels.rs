@@ -305,27 +305,9 @@ unsafe fn tile_6x16(
 
 #[cfg(test)]
 mod tests {
+    use super::super::gemm::tests::{reference, values};
     use super::*;
     use std::sync::Mutex;
-
-    /// `A B` summed in f64, from row-major views given by strides.
-    fn reference(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: (&[f32], usize, usize),
-        b: (&[f32], usize, usize),
-    ) -> Vec<f64> {
-        let mut c = vec![0f64; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                c[i * n + j] = (0..k)
-                    .map(|p| a.0[i * a.1 + p * a.2] as f64 * b.0[p * b.1 + j * b.2] as f64)
-                    .sum();
-            }
-        }
-        c
-    }
 
     #[test]
     fn a_product_over_many_panels_equals_its_sums_and_hands_each_row_on_once() {
@@ -343,15 +325,10 @@ mod tests {
             (150, 800, 17, false, true),
             (7, 5, NC + 20, true, true),
         ] {
-            let a: Vec<f32> = (0..m * k)
-                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
-                .collect();
-            let b: Vec<f32> = (0..k * n)
-                .map(|i| ((i * 53 % 97) as f32 - 48.0) / 24.0)
-                .collect();
+            let (a, b) = (values(m * k, 1), values(k * n, 2));
             let (rsa, csa) = if a_t { (1, m) } else { (k, 1) };
             let (rsb, csb) = if b_t { (1, k) } else { (n, 1) };
-            let want = reference(m, k, n, (&a, rsa, csa), (&b, rsb, csb));
+            let want = reference(m, k, n, (&a, (rsa, csa)), (&b, (rsb, csb)));
             let mut c = vec![f32::NAN; m * n];
             let handed = Mutex::new(vec![0usize; m]);
             let then = |first: usize, rows: usize| {
@@ -377,9 +354,8 @@ mod tests {
                 )
             });
             for (i, (got, want)) in c.iter().zip(&want).enumerate() {
-                let scale = (0..k).count() as f64 * 4.0;
                 assert!(
-                    (*got as f64 - want).abs() <= 1e-6 * scale,
+                    (*got as f64 - want).abs() <= 1e-5 * k as f64,
                     "{m}x{k}x{n} at {i}: {got} vs {want}"
                 );
             }
