@@ -285,10 +285,8 @@ pub(crate) fn par_matmul(
 ) {
     let threads = rayon::current_num_threads();
     let c = &mut c[..m * n];
-    if by_panels(m, k, n, threads) {
-        return par_matmul_then(m, k, n, a, strides_a, b, (rsb, csb), c, |_| {});
-    }
-    if n < m || threads == 1 || m * k * n < 1 << 18 {
+    // The large products go through the panels, which `par_matmul_then` chooses.
+    if by_panels(m, k, n, threads) || n < m || threads == 1 || m * k * n < 1 << 18 {
         return par_matmul_then(m, k, n, a, strides_a, b, (rsb, csb), c, |_| {});
     }
     // A few column blocks per thread, whole vectors of the microkernel wide.
