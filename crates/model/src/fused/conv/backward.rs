@@ -27,12 +27,13 @@ pub(crate) struct ConvState {
 pub(crate) struct ConvBackward<const N: usize>;
 
 impl ConvState {
-    /// The gradients of input (when `want_x`; else empty), weight and bias from the
-    /// output's, `dy`.
-    fn gradients(&self, dy: &[f32], want_x: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    /// The gradients of input (when `want_x`; else empty), weight and bias (when `want_b`;
+    /// else empty: ResNet's convolutions have none, and its sums are a pass over `dy`)
+    /// from the output's, `dy`.
+    fn gradients(&self, dy: &[f32], want_x: bool, want_b: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let (s, g) = (self, self.geometry);
         if g.batched(s.cout) {
-            return s.gradients_batched(dy, want_x);
+            return s.gradients_batched(dy, want_x, want_b);
         }
         let (k, p, cout, image) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w);
         // Per image: dW += dy_b cols_b^T, dcols = W^T dy_b folded into dx_b (only when the
@@ -52,7 +53,8 @@ impl ConvState {
                 .into_par_iter()
                 .enumerate()
                 .map(|(group, dxg)| {
-                    let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; cout]);
+                    let bias_len = if want_b { cout } else { 0 };
+                    let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; bias_len]);
                     let unfolded = if g.is_pointwise() { 0 } else { k * p };
                     with_scratch([unfolded, unfolded], |[cols, dcols]| {
                         let images =
@@ -98,30 +100,41 @@ impl ConvState {
             let partials = groups(&mut dx);
             (dx, partials)
         };
-        let (dw, db) = add_in_order(partials, [cout * k, cout]);
+        let (dw, db) = add_in_order(partials, [cout * k, if want_b { cout } else { 0 }]);
         (dx, dw, db)
     }
 
     /// [`ConvState::gradients`] with all the images in one product each: `dy` and the
     /// unfolded input with the images side by side, `dW = dy cols^T`, `dcols = W^T dy`
     /// (in the columns' buffer, which `dW` no longer needs) folded back per image.
-    fn gradients_batched(&self, dy: &[f32], want_x: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    fn gradients_batched(
+        &self,
+        dy: &[f32],
+        want_x: bool,
+        want_b: bool,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let (s, g) = (self, self.geometry);
         let (k, p, cout, image, n) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w, s.n);
         let ld = n * p;
         let mut dx = vec![0f32; if want_x { n * image } else { 0 }];
         let mut dw = vec![0f32; cout * k];
         let db = with_scratch([cout * ld, k * ld], |[dys, cols]| {
-            let db: Vec<f32> = dys
+            let sums: Vec<f32> = dys
                 .par_chunks_mut(ld)
                 .enumerate()
                 .map(|(co, row)| {
                     for (b, seg) in row.chunks_exact_mut(p).enumerate() {
                         seg.copy_from_slice(&dy[(b * cout + co) * p..][..p]);
                     }
-                    sum_map(row, |v| v)
+                    // The bias's gradient while the row is in cache.
+                    if want_b {
+                        sum_map(row, |v| v)
+                    } else {
+                        0.0
+                    }
                 })
                 .collect();
+            let db = if want_b { sums } else { Vec::new() };
             g.unfold_batch(&s.x, n, cols);
             par_matmul(cout, ld, k, dys, (ld, 1), cols, (1, ld), &mut dw);
             if want_x {
@@ -146,7 +159,7 @@ impl<const N: usize> Backward<CpuBackend, N> for ConvBackward<N> {
         let dy = contiguous_f32(&grads.consume::<CpuBackend>(&ops.node));
         let parent = |i: usize| ops.parents.get(i).and_then(|p| p.as_ref().map(|n| n.id));
         let (px, pw, pb) = (parent(0), parent(1), parent(2));
-        let (dx, dw, db) = s.gradients(&dy, px.is_some());
+        let (dx, dw, db) = s.gradients(&dy, px.is_some(), pb.is_some());
         if let Some(id) = px {
             grads.register::<CpuBackend>(id, flex(dx, Shape::new([s.n, g.cin, g.h, g.w])));
         }
