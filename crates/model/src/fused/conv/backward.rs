@@ -36,6 +36,7 @@ impl ConvState {
             return s.gradients_batched(dy, want_x, want_b);
         }
         let (k, p, cout, image) = (g.k(), g.p(), s.cout, g.cin * g.h * g.w);
+        let bias_len = if want_b { cout } else { 0 };
         // Per image: dW += dy_b cols_b^T, dcols = W^T dy_b folded into dx_b (only when the
         // input wants a gradient). The images go in fixed groups, one per thread, each
         // with its own weight gradient, summed in group order: the sums do not depend on
@@ -53,7 +54,6 @@ impl ConvState {
                 .into_par_iter()
                 .enumerate()
                 .map(|(group, dxg)| {
-                    let bias_len = if want_b { cout } else { 0 };
                     let (mut dw, mut db) = (vec![0f32; cout * k], vec![0f32; bias_len]);
                     let unfolded = if g.is_pointwise() { 0 } else { k * p };
                     with_scratch([unfolded, unfolded], |[cols, dcols]| {
@@ -100,7 +100,7 @@ impl ConvState {
             let partials = groups(&mut dx);
             (dx, partials)
         };
-        let (dw, db) = add_in_order(partials, [cout * k, if want_b { cout } else { 0 }]);
+        let (dw, db) = add_in_order(partials, [cout * k, bias_len]);
         (dx, dw, db)
     }
 
