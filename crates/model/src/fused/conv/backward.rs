@@ -28,7 +28,8 @@ pub(crate) struct ConvBackward<const N: usize>;
 
 impl ConvState {
     /// The gradients of input (when `want_x`; else empty), weight and bias (when `want_b`;
-    /// else empty: ResNet's convolutions have none, and its sums are a pass over `dy`)
+    /// else empty: ResNet's convolutions have none, and the bias's sums are a pass over
+    /// `dy`)
     /// from the output's, `dy`.
     fn gradients(&self, dy: &[f32], want_x: bool, want_b: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let (s, g) = (self, self.geometry);
