@@ -42,6 +42,9 @@ pub enum DatasetKind {
     #[serde(rename = "kitti360")]
     Kitti360,
     KittiRaw,
+    /// A robot's recording (ROS 2 MCAP bag), read by liploc-preprocess through
+    /// liploc-rosbag rather than listed as files here.
+    Rosbag,
 }
 
 liploc_core::named!(
@@ -51,6 +54,7 @@ liploc_core::named!(
     SemanticKitti => "semantickitti",
     Kitti360 => "kitti360",
     KittiRaw => "kitti-raw",
+    Rosbag => "rosbag",
 );
 
 /// One frame of a sequence on disk, before loading.
@@ -275,6 +279,9 @@ pub fn open_sequence(kind: DatasetKind, root: &Path, sequence: &str) -> Result<S
         DatasetKind::Kitti | DatasetKind::SemanticKitti => kitti::open(kind, root, sequence),
         DatasetKind::Kitti360 => kitti360::open(root, sequence),
         DatasetKind::KittiRaw => kitti_raw::open(root, sequence),
+        DatasetKind::Rosbag => Err(Error::Usage(
+            "a ROS bag is not a folder of files: liploc-preprocess --dataset rosbag --bag PATH reads it".into(),
+        )),
     }
 }
 

@@ -20,6 +20,8 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
+pub mod rosbag;
+
 pub const TOOL: &str = "liploc-preprocess";
 
 /// How the frames' camera image is made from `camera`, in words (recorded with them).

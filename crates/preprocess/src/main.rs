@@ -8,6 +8,7 @@ use liploc_core::frames::FramesReader;
 use liploc_core::names::Named;
 use liploc_datasets::{open_fisheye, open_sequence, DatasetKind, MissingFisheye};
 use liploc_lidar::{render_u8, EmptyPixel, ProjectionParams};
+use liploc_preprocess::rosbag::{run_bag, BagOptions, LidarModel};
 use liploc_preprocess::{run, CameraInput, CameraResize, PreprocessParams, Selection};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -25,15 +26,43 @@ semantickitti = the same with sequences/XX/poses.txt; kitti360 = data_3d_raw, da
 kitti-raw = <date>/<date>_drive_NNNN_sync/{velodyne_points,image_02,oxts}."
 )]
 struct Args {
-    /// Dataset layout of --root.
+    /// Dataset layout of --root, or rosbag for a robot's recording (--bag).
     #[arg(long, value_parser = one_of::<DatasetKind>())]
     dataset: DatasetKind,
-    /// Dataset root folder.
-    #[arg(long, value_name = "DIR")]
-    root: PathBuf,
+    /// Dataset root folder (the KITTI layouts).
+    #[arg(long, value_name = "DIR", required_unless_present = "bag")]
+    root: Option<PathBuf>,
     /// Sequence: 08 (KITTI), 0000 (KITTI-360), 2011_09_26_drive_0001 (KITTI raw).
-    #[arg(long)]
-    sequence: String,
+    #[arg(long, required_unless_present = "bag")]
+    sequence: Option<String>,
+    /// --dataset rosbag: the recording, a ROS 2 bag in MCAP storage (a .mcap file, or a
+    /// rosbag2 folder with metadata.yaml and its .mcap files).
+    #[arg(long, value_name = "PATH", conflicts_with_all = ["root", "sequence"])]
+    bag: Option<PathBuf>,
+    /// --dataset rosbag: the sensor_msgs/PointCloud2 topic (default: the only one).
+    #[arg(long, value_name = "TOPIC", requires = "bag")]
+    lidar_topic: Option<String>,
+    /// --dataset rosbag: the sensor_msgs/Image or CompressedImage topic (default: the
+    /// only one); its CameraInfo is the camera_info topic beside it.
+    #[arg(long, value_name = "TOPIC", requires = "bag")]
+    camera_topic: Option<String>,
+    /// --dataset rosbag: poses from a nav_msgs/Odometry, geometry_msgs/PoseStamped or
+    /// PoseWithCovarianceStamped, tf2_msgs/TFMessage (/tf, to --map-frame) or
+    /// sensor_msgs/NavSatFix topic (default: the only one; none for no poses).
+    #[arg(long, value_name = "TOPIC", requires = "bag")]
+    pose_topic: Option<String>,
+    /// --dataset rosbag with poses from /tf: the fixed frame the LiDAR's pose is taken in
+    /// (default: the root of the LiDAR frame's tree).
+    #[arg(long, value_name = "FRAME", requires = "bag")]
+    map_frame: Option<String>,
+    /// --dataset rosbag: a scan is paired with the camera image nearest in time when it is
+    /// at most this many milliseconds away; other scans are dropped and counted.
+    #[arg(long, value_name = "MS", default_value_t = 50.0, requires = "bag")]
+    max_dt: f64,
+    /// --dataset rosbag: the LiDAR, for the range image's rows and vertical field of view
+    /// (hdl64e is KITTI's sensor and the release's projection).
+    #[arg(long, default_value = "hdl64e", value_parser = one_of::<LidarModel>(), requires = "bag")]
+    lidar_model: LidarModel,
     /// Output frames file (.mcap); written atomically.
     #[arg(long, value_name = "FILE")]
     out: PathBuf,
@@ -126,18 +155,35 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
         }
     }
     let camera = args.camera;
-    if camera.is_fisheye() && args.dataset != DatasetKind::Kitti360 {
+    if camera.is_fisheye() && ![DatasetKind::Kitti360, DatasetKind::Rosbag].contains(&args.dataset)
+    {
         return Err(usage(format!(
             "--camera {} is KITTI-360's fisheye pair; --dataset {} has none",
             camera.name(),
             args.dataset.name()
         )));
     }
+    if (args.dataset == DatasetKind::Rosbag) != args.bag.is_some() {
+        return Err(usage(
+            "--bag PATH goes with --dataset rosbag, and --dataset rosbag needs --bag (the other datasets take --root and --sequence)",
+        ));
+    }
+    if args.bag.is_some() {
+        return main_bag(args);
+    }
+    let (root, sequence) = (
+        args.root
+            .clone()
+            .expect("clap requires --root without --bag"),
+        args.sequence
+            .clone()
+            .expect("clap requires --sequence without --bag"),
+    );
     let started = Instant::now();
     let seq = if camera.is_fisheye() {
-        open_fisheye(&args.root, &args.sequence, args.missing_fisheye)
+        open_fisheye(&root, &sequence, args.missing_fisheye)
     } else {
-        open_sequence(args.dataset, &args.root, &args.sequence)
+        open_sequence(args.dataset, &root, &sequence)
     }
     .context("--root")?;
     if args.strict {
@@ -170,26 +216,8 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
             );
         }
     }
-    let projection = ProjectionParams {
-        distance_threshold_m: args.distance_threshold,
-        crop: if args.no_crop {
-            None
-        } else {
-            ProjectionParams::default().crop
-        },
-        ..ProjectionParams::default()
-    };
-    let params = PreprocessParams {
-        projection,
-        camera_width: args.camera_size.width as u32,
-        camera_height: args.camera_size.height as u32,
-        camera_resize: args.camera_resize,
-        camera,
-    };
-    let selection = Selection {
-        frames: args.frame_range,
-        shard: args.shard.map(Shard::pair),
-    };
+    let params = params_of(&args, ProjectionParams::default());
+    let selection = selection_of(&args);
     let total = selection.apply(&seq).len() as u64;
     let bar = progress_bar(
         Some(total),
@@ -200,6 +228,112 @@ fn main_inner(args: Args) -> anyhow::Result<()> {
         bar.set_position(done as u64)
     })?;
     bar.finish_and_clear();
+    report(&args, &outcome, started)
+}
+
+/// The frames' parameters from the flags, over the sensor's `projection`.
+fn params_of(args: &Args, projection: ProjectionParams) -> PreprocessParams {
+    let projection = ProjectionParams {
+        distance_threshold_m: args.distance_threshold,
+        crop: if args.no_crop { None } else { projection.crop },
+        ..projection
+    };
+    PreprocessParams {
+        projection,
+        camera_width: args.camera_size.width as u32,
+        camera_height: args.camera_size.height as u32,
+        camera_resize: args.camera_resize,
+        camera: args.camera,
+    }
+}
+
+fn selection_of(args: &Args) -> Selection {
+    Selection {
+        frames: args.frame_range,
+        shard: args.shard.map(Shard::pair),
+    }
+}
+
+/// `--dataset rosbag`: a recording -> frames.
+fn main_bag(args: Args) -> anyhow::Result<()> {
+    if args.camera.is_fisheye() {
+        return Err(usage(
+            "--camera fisheye-* is KITTI-360's fisheye pair; a bag's camera is --camera-topic",
+        ));
+    }
+    if !(args.max_dt.is_finite() && args.max_dt >= 0.0) {
+        return Err(usage(format!(
+            "--max-dt must be a non-negative number of milliseconds, got {}",
+            args.max_dt
+        )));
+    }
+    let started = Instant::now();
+    let options = BagOptions {
+        bag: args.bag.clone().expect("checked"),
+        lidar_topic: args.lidar_topic.clone(),
+        camera_topic: args.camera_topic.clone(),
+        pose_topic: args.pose_topic.clone(),
+        map_frame: args.map_frame.clone(),
+        max_dt_ns: (args.max_dt * 1e6).round() as i64,
+    };
+    let params = params_of(&args, args.lidar_model.projection());
+    let bar = std::cell::OnceCell::new();
+    let quiet = args.quiet.quiet;
+    if !quiet {
+        eprintln!(
+            "liploc-preprocess: reading {} (stamps and poses, then scans and images)",
+            options.bag.display()
+        );
+    }
+    let result = run_bag(
+        &options,
+        &params,
+        &selection_of(&args),
+        &args.out,
+        |n| {
+            let _ = bar.set(progress_bar(
+                Some(n as u64),
+                quiet,
+                "{bar:40} {pos}/{len} frames {per_sec} eta {eta}",
+            ));
+        },
+        |done| {
+            if let Some(b) = bar.get() {
+                b.set_position(done as u64)
+            }
+        },
+    )
+    .with_context(|| format!("--bag {}", options.bag.display()))?;
+    if let Some(b) = bar.get() {
+        b.finish_and_clear();
+    }
+    let p = &result.pairing;
+    if !quiet {
+        eprintln!(
+            "liploc-preprocess: {} scans on {}, {} images on {}, poses from {}: {} paired within {} ms \
+             (offsets: median {:.1} ms, max {:.1} ms), {} scans without an image dropped, {} frames without a pose",
+            p.scans,
+            result.lidar_topic,
+            p.images,
+            result.camera_topic,
+            result.pose_topic.as_deref().unwrap_or("no topic"),
+            p.paired,
+            args.max_dt,
+            p.median_abs_offset_ms,
+            p.max_abs_offset_ms,
+            p.scans_without_image,
+            p.frames_without_pose
+        );
+    }
+    report(&args, &result.outcome, started)
+}
+
+/// The closing summary, and `--dump-png`.
+fn report(
+    args: &Args,
+    outcome: &liploc_preprocess::Outcome,
+    started: Instant,
+) -> anyhow::Result<()> {
     let secs = started.elapsed().as_secs_f64();
     let m = &outcome.meta;
     let s = &outcome.stats;

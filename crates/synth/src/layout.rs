@@ -12,13 +12,16 @@ use std::path::{Path, PathBuf};
 pub enum Layout {
     Kitti,
     Kitti360,
+    /// One ROS 2 bag (MCAP) per sequence, `<out>/<sequence>.mcap` (crate::rosbag).
+    Rosbag,
 }
 
 liploc_core::named!(
     Layout,
     "layout",
-    Kitti => "kitti",
-    Kitti360 => "kitti360",
+    Kitti => "kitti": "sequences/XX/{velodyne,image_2,calib.txt,times.txt} + poses/XX.txt",
+    Kitti360 => "kitti360": "data_3d_raw, data_2d_raw, data_poses, calibration",
+    Rosbag => "rosbag": "<out>/<sequence>.mcap: a ROS 2 bag (MCAP) with PointCloud2, Image, CameraInfo, odometry and tf, as a car records it",
 );
 
 /// C's `%e` with 9 decimals (`1.234567890e+01`), as the KITTI files are written.
@@ -58,7 +61,8 @@ pub fn kitti360_drive(seq: &str) -> String {
 /// Where one frame's files go.
 pub fn frame_paths(layout: Layout, root: &Path, seq: &str, index: u64) -> (PathBuf, PathBuf) {
     match layout {
-        Layout::Kitti => {
+        // A bag's frames are staged in the KITTI layout first.
+        Layout::Kitti | Layout::Rosbag => {
             let dir = root.join("sequences").join(seq);
             (
                 dir.join(format!("velodyne/{index:06}.bin")),
@@ -142,7 +146,7 @@ pub fn write_sequence_files(f: &SequenceFiles) -> Result<()> {
     let tr = t_cam0_from_velo();
     let velo_from_cam0 = tr.try_inverse().expect("rigid");
     match f.layout {
-        Layout::Kitti => {
+        Layout::Kitti | Layout::Rosbag => {
             let dir = f.root.join("sequences").join(f.seq);
             let k = f.intrinsics;
             let p = |b: [f64; 3]| row_line(&k.projection(b));

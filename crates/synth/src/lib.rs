@@ -17,6 +17,7 @@ pub mod drive;
 pub mod geometry;
 pub mod layout;
 pub mod rng;
+pub mod rosbag;
 pub mod sensors;
 pub mod town;
 pub mod world;
@@ -65,6 +66,9 @@ pub struct SynthConfig {
     /// 1400 x 1400 images (`None`: no fisheye images).
     #[serde(default)]
     pub fisheye_scale: Option<f64>,
+    /// Rosbag layout: how the camera images travel.
+    #[serde(default)]
+    pub bag_camera: rosbag::BagCamera,
 }
 
 impl SynthConfig {
@@ -101,6 +105,7 @@ impl SynthConfig {
             scan_dropout: 0.0,
             image_dropout: 0.0,
             fisheye_scale: None,
+            bag_camera: rosbag::BagCamera::Raw,
         }
     }
 
@@ -111,7 +116,7 @@ impl SynthConfig {
 
     pub fn intrinsics(&self) -> Intrinsics {
         match self.layout {
-            Layout::Kitti => Intrinsics::kitti(self.image_scale),
+            Layout::Kitti | Layout::Rosbag => Intrinsics::kitti(self.image_scale),
             Layout::Kitti360 => Intrinsics::kitti360(self.image_scale),
         }
     }
@@ -119,7 +124,7 @@ impl SynthConfig {
     /// Camera offset from camera 0 of the camera whose images are written.
     pub fn camera_offset(&self) -> [f64; 3] {
         match self.layout {
-            Layout::Kitti => CAM2_OFFSET_M,
+            Layout::Kitti | Layout::Rosbag => CAM2_OFFSET_M,
             Layout::Kitti360 => [0.0; 3],
         }
     }
@@ -262,6 +267,9 @@ pub struct Summary {
 /// Generate every sequence of `config`; `progress` is called once per finished frame.
 pub fn generate(config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Summary> {
     config.validate()?;
+    if config.layout == Layout::Rosbag {
+        return generate_bags(config, progress);
+    }
     let town = Town::generate(config.town);
     let world = town.world(config.parked_cars_seed);
     let mut summary = Summary {
@@ -311,6 +319,49 @@ pub fn generate(config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Su
             fisheyes: config.fisheyes(),
         })?;
     }
+    write_synth_json(config)?;
+    Ok(summary)
+}
+
+/// The rosbag layout: each sequence rendered into a staging KITTI layout, then written
+/// as `<out>/<sequence>.mcap` from it (crate::rosbag), and the staging removed.
+fn generate_bags(config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Summary> {
+    if config.scan_dropout > 0.0 || config.image_dropout > 0.0 {
+        return Err(Error::Usage(
+            "--scan-dropout / --image-dropout: a bag's gaps come from its clocks (liploc-preprocess --max-dt); use the kitti layout for missing files".into(),
+        ));
+    }
+    let staging = config.out.join(".kitti-staging");
+    let kitti = SynthConfig {
+        out: staging.clone(),
+        layout: Layout::Kitti,
+        ..config.clone()
+    };
+    let summary = generate(&kitti, progress)?;
+    let town = Town::generate(config.town);
+    for (seq_no, seq) in config.sequences.iter().enumerate() {
+        let rigs = sequence_rigs(config, &town, seq_no);
+        let indices: Vec<u64> = (0..config.frames as u64)
+            .map(|i| config.start_frame + i)
+            .collect();
+        let timestamps_s: Vec<f64> = (0..indices.len())
+            .map(|i| i as f64 * 0.1 * config.drive.step_m)
+            .collect();
+        let world_from_velo: Vec<_> = rigs.iter().map(|r| r.world_from_velo).collect();
+        rosbag::write_bag(
+            &rosbag::BagDrive {
+                kitti_root: &staging,
+                seq,
+                indices: &indices,
+                timestamps_s: &timestamps_s,
+                world_from_velo: &world_from_velo,
+                intrinsics: config.intrinsics(),
+                camera: config.bag_camera,
+            },
+            &config.out.join(format!("{seq}.mcap")),
+        )?;
+    }
+    std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
     write_synth_json(config)?;
     Ok(summary)
 }

@@ -5,6 +5,7 @@ use liploc_cli::{one_of, progress_bar, QuietArg, ThreadsArg};
 use liploc_core::names::Named;
 use liploc_synth::drive::DriveParams;
 use liploc_synth::layout::Layout;
+use liploc_synth::rosbag::BagCamera;
 use liploc_synth::sensors::{LidarParams, Lighting};
 use liploc_synth::town::{Palette, Style, TownParams};
 use liploc_synth::{generate, SynthConfig};
@@ -15,7 +16,7 @@ use std::time::Instant;
 #[command(
     name = "liploc-synth",
     version,
-    about = "Generate a synthetic town and drives through it, written in the KITTI or KITTI-360 layout",
+    about = "Generate a synthetic town and drives through it, written in the KITTI or KITTI-360 layout or as ROS 2 bags",
     after_help = "Examples:\n  \
 # a mapping drive at noon, and a later drive 1.5 m to the side in the evening with parked cars changed\n  \
 liploc-synth --out data/synth --sequences 00 --frames 800 --town 7 --route-seed 3\n  \
@@ -28,7 +29,7 @@ struct Args {
     /// Dataset root to write (the chosen layout under it).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// kitti (sequences/XX + poses/XX.txt) or kitti360 (data_3d_raw, data_2d_raw, data_poses).
+    /// kitti (sequences/XX + poses/XX.txt), kitti360 (data_3d_raw, data_2d_raw, data_poses) or rosbag (a ROS 2 bag per sequence, <out>/<sequence>.mcap).
     #[arg(long, default_value = "kitti", value_parser = one_of::<Layout>())]
     layout: Layout,
     /// Comma-separated sequence names.
@@ -101,6 +102,9 @@ struct Args {
     /// Fisheye image scale (1.0 = KITTI-360's 1400 x 1400).
     #[arg(long, default_value_t = 0.25, value_name = "S")]
     fisheye_scale: f64,
+    /// --layout rosbag: how the camera images travel in the bag.
+    #[arg(long, default_value = "raw", value_parser = one_of::<BagCamera>())]
+    bag_camera: BagCamera,
     #[command(flatten)]
     threads: ThreadsArg,
     #[command(flatten)]
@@ -143,6 +147,7 @@ fn run(a: Args) -> anyhow::Result<()> {
         scan_dropout: a.scan_dropout,
         image_dropout: a.image_dropout,
         fisheye_scale: a.fisheye.then_some(a.fisheye_scale),
+        bag_camera: a.bag_camera,
     };
     let total = (config.frames * config.sequences.len()) as u64;
     let bar = progress_bar(

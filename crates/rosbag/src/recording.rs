@@ -1,0 +1,231 @@
+//! A recording on disk: a ROS 2 bag in MCAP storage (one `.mcap` file, or a rosbag2
+//! folder with `metadata.yaml` and its `.mcap` files). Messages are streamed from a
+//! memory map, one chunk at a time, so memory does not grow with the recording.
+
+use crate::wire::{normalise_type, Encoding};
+use liploc_core::{Error, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One topic of a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Topic {
+    pub name: String,
+    /// Normalised (`sensor_msgs/PointCloud2`).
+    pub msg_type: String,
+    pub count: u64,
+    /// `None` for an encoding liploc cannot decode (named in [`Topic::encoding_name`]).
+    pub encoding: Option<Encoding>,
+    pub encoding_name: String,
+}
+
+/// One message as stored: its topic, the recorder's log time and the encoded bytes.
+pub struct RawMessage<'a> {
+    pub topic: &'a str,
+    pub msg_type: &'a str,
+    pub encoding: Encoding,
+    pub log_time_ns: u64,
+    pub data: &'a [u8],
+    /// The file it came from (rosbag2 folders hold several).
+    pub file: &'a Path,
+}
+
+pub struct Recording {
+    pub path: PathBuf,
+    /// The MCAP files, in recording order.
+    pub files: Vec<PathBuf>,
+    /// By topic name.
+    pub topics: BTreeMap<String, Topic>,
+}
+
+/// Which kind of recording a path is, from its name and content.
+fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if path.is_dir() {
+        let metadata = path.join("metadata.yaml");
+        let entries = std::fs::read_dir(path).map_err(|e| Error::io(path, e))?;
+        let mut files: Vec<PathBuf> = Vec::new();
+        let mut db3 = false;
+        for entry in entries {
+            let p = entry.map_err(|e| Error::io(path, e))?.path();
+            match p.extension().and_then(|e| e.to_str()) {
+                Some("mcap") => files.push(p),
+                Some("db3") => db3 = true,
+                _ => {}
+            }
+        }
+        if files.is_empty() {
+            let what = if db3 {
+                "a rosbag2 folder in sqlite3 storage (.db3); liploc reads MCAP storage: convert it with `ros2 bag convert` (storage_id: mcap)".to_string()
+            } else if metadata.exists() {
+                "a rosbag2 folder without .mcap files".to_string()
+            } else {
+                "no .mcap file in this folder (and no metadata.yaml)".to_string()
+            };
+            return Err(Error::invalid(path, what));
+        }
+        // rosbag2 numbers its split files `<name>_0.mcap`, `<name>_1.mcap`, ...: in
+        // number order, not name order (`_10` after `_9`).
+        files.sort_by_key(|p| {
+            let stem = p
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("")
+                .to_string();
+            let n = stem
+                .rsplit('_')
+                .next()
+                .and_then(|n| n.parse::<u64>().ok())
+                .unwrap_or(0);
+            (n, stem)
+        });
+        return Ok(files);
+    }
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("mcap") => Ok(vec![path.to_path_buf()]),
+        Some("db3") => Err(Error::invalid(
+            path,
+            "rosbag2 sqlite3 storage; liploc reads MCAP storage: convert it with `ros2 bag convert` (storage_id: mcap)",
+        )),
+        Some("bag") => Err(Error::invalid(
+            path,
+            "a ROS 1 bag; this build reads ROS 2 bags in MCAP storage (convert with `rosbags-convert` or `mcap convert`)",
+        )),
+        _ if !path.exists() => Err(Error::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),
+        )),
+        _ => Err(Error::invalid(
+            path,
+            "not a recording liploc reads: expected a .mcap file or a rosbag2 folder",
+        )),
+    }
+}
+
+/// A read-only memory map of `path` that starts with the MCAP magic.
+fn map(path: &Path) -> Result<memmap2::Mmap> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    // SAFETY: the map is read only; a recording changed underneath a reader is outside
+    // what any bag reader can guard against, and shows as a decode error at worst.
+    let data = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
+    if data.len() < 8 || &data[..8] != mcap::MAGIC {
+        return Err(Error::invalid(
+            path,
+            "not an MCAP file (no MCAP magic at the start)",
+        ));
+    }
+    Ok(data)
+}
+
+pub fn mcap_error(path: &Path, e: mcap::McapError) -> Error {
+    match e {
+        mcap::McapError::Io(io) => Error::io(path, io),
+        mcap::McapError::UnexpectedEof | mcap::McapError::UnexpectedEoc => Error::invalid(
+            path,
+            "MCAP ends in the middle of a record: the recording is truncated (a recorder killed before it closed the file?)",
+        ),
+        e => Error::invalid(path, format!("MCAP: {e}")),
+    }
+}
+
+impl Recording {
+    /// Open a recording and list its topics: from the summary section where the file
+    /// has one, else by reading it once.
+    pub fn open(path: &Path) -> Result<Self> {
+        let files = mcap_files(path)?;
+        let mut topics: BTreeMap<String, Topic> = BTreeMap::new();
+        for file in &files {
+            let data = map(file)?;
+            let summary = mcap::Summary::read(&data).ok().flatten();
+            match summary.filter(|s| s.stats.is_some()) {
+                Some(s) => {
+                    let counts = s.stats.as_ref().map(|st| &st.channel_message_counts);
+                    for (id, ch) in &s.channels {
+                        let count = counts.and_then(|c| c.get(id)).copied().unwrap_or(0);
+                        add_topic(&mut topics, ch, count);
+                    }
+                }
+                None => {
+                    for m in mcap::MessageStream::new(&data).map_err(|e| mcap_error(file, e))? {
+                        let m = m.map_err(|e| mcap_error(file, e))?;
+                        add_topic(&mut topics, &m.channel, 1);
+                    }
+                }
+            }
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            files,
+            topics,
+        })
+    }
+
+    /// Topics of one of `types`, by name.
+    pub fn topics_of(&self, types: &[&str]) -> Vec<&Topic> {
+        self.topics
+            .values()
+            .filter(|t| types.contains(&t.msg_type.as_str()))
+            .collect()
+    }
+
+    /// Stream every message of `topics` in file order, calling `f` for each.
+    pub fn for_each(
+        &self,
+        topics: &[&str],
+        mut f: impl FnMut(RawMessage<'_>) -> Result<()>,
+    ) -> Result<()> {
+        for file in &self.files {
+            let data = map(file)?;
+            for m in mcap::MessageStream::new(&data).map_err(|e| mcap_error(file, e))? {
+                let m = m.map_err(|e| mcap_error(file, e))?;
+                let topic = m.channel.topic.as_str();
+                if !topics.contains(&topic) {
+                    continue;
+                }
+                let t = &self.topics[topic];
+                let encoding = t.encoding.ok_or_else(|| {
+                    Error::invalid(
+                        file,
+                        format!(
+                            "topic {topic} is encoded as {:?}; liploc decodes cdr (ROS 2)",
+                            t.encoding_name
+                        ),
+                    )
+                })?;
+                f(RawMessage {
+                    topic,
+                    msg_type: &t.msg_type,
+                    encoding,
+                    log_time_ns: m.log_time,
+                    data: &m.data,
+                    file,
+                })?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The topics as a user reads them: one per line, with type and count.
+    pub fn describe_topics(topics: &[&Topic]) -> String {
+        topics
+            .iter()
+            .map(|t| format!("  {} ({}, {} messages)", t.name, t.msg_type, t.count))
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+}
+
+fn add_topic(topics: &mut BTreeMap<String, Topic>, ch: &mcap::Channel<'_>, count: u64) {
+    let msg_type = ch
+        .schema
+        .as_ref()
+        .map(|s| normalise_type(&s.name))
+        .unwrap_or_default();
+    let entry = topics.entry(ch.topic.clone()).or_insert_with(|| Topic {
+        name: ch.topic.clone(),
+        msg_type,
+        count: 0,
+        encoding: Encoding::of_mcap(&ch.message_encoding),
+        encoding_name: ch.message_encoding.clone(),
+    });
+    entry.count += count;
+}
