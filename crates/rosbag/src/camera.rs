@@ -1,8 +1,8 @@
 //! `sensor_msgs/Image` (rgb8, bgr8, rgba8, bgra8, mono8, mono16) and
 //! `sensor_msgs/CompressedImage` (JPEG, PNG) to RGB8, and `sensor_msgs/CameraInfo`.
 
-use crate::msg::{self, Header, Header2};
-use crate::wire::{cdr, Encoding};
+use crate::msg::{self, CameraInfo, CompressedImage, Header, Image};
+use crate::wire::Encoding;
 use liploc_core::frames::RgbImage;
 
 /// A camera message, decoded but not yet converted.
@@ -69,12 +69,23 @@ pub fn decode_camera(
     encoding: Encoding,
     bytes: &[u8],
 ) -> Result<CameraImage, String> {
-    match (msg_type, encoding) {
-        (IMAGE, Encoding::Cdr) => cdr::<msg::Image<Header2>>(bytes).map(CameraImage::from),
-        (COMPRESSED_IMAGE, Encoding::Cdr) => {
-            cdr::<msg::CompressedImage<Header2>>(bytes).map(CameraImage::from)
-        }
+    match msg_type {
+        IMAGE => crate::decode_stamped!(Image, encoding, bytes),
+        COMPRESSED_IMAGE => crate::decode_stamped!(CompressedImage, encoding, bytes),
         _ => Err(format!("{msg_type} is not a camera image type")),
+    }
+}
+
+impl<H: Header> From<CameraInfo<H>> for (String, Intrinsics) {
+    fn from(m: CameraInfo<H>) -> Self {
+        (
+            m.header.frame_id().to_string(),
+            Intrinsics {
+                width: m.width,
+                height: m.height,
+                k: m.k,
+            },
+        )
     }
 }
 
@@ -90,17 +101,7 @@ pub fn decode_camera_info(
     encoding: Encoding,
     bytes: &[u8],
 ) -> Result<(String, Intrinsics), String> {
-    let m: msg::CameraInfo<Header2> = match encoding {
-        Encoding::Cdr => cdr(bytes)?,
-    };
-    Ok((
-        m.header.frame_id,
-        Intrinsics {
-            width: m.width,
-            height: m.height,
-            k: m.k,
-        },
-    ))
+    crate::decode_stamped!(CameraInfo, encoding, bytes)
 }
 
 impl CameraImage {

@@ -3,8 +3,8 @@
 //! row), either byte order, organised (height > 1) or not; points with a NaN or
 //! infinite coordinate are dropped and counted, as the KITTI reader does.
 
-use crate::msg::{Header, Header2, PointCloud2, PointField};
-use crate::wire::{cdr, Encoding};
+use crate::msg::{Header, PointCloud2, PointField};
+use crate::wire::Encoding;
 
 /// A decoded cloud, before its points are read out.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,9 +45,7 @@ impl<H: Header> From<PointCloud2<H>> for Cloud {
 }
 
 pub fn decode_cloud(encoding: Encoding, bytes: &[u8]) -> Result<Cloud, String> {
-    match encoding {
-        Encoding::Cdr => cdr::<PointCloud2<Header2>>(bytes).map(Cloud::from),
-    }
+    crate::decode_stamped!(PointCloud2, encoding, bytes)
 }
 
 /// The byte size of a `PointField` datatype.

@@ -3,10 +3,11 @@
 //! `sensor_msgs/NavSatFix` to a local east-north-up frame; interpolated at a scan's stamp
 //! (position linear, rotation slerp, as tf2 interpolates).
 
-use crate::msg::{self, Header, Header2};
-use crate::wire::{cdr, Encoding};
+use crate::msg::{self, Header, Header1, Header2};
+use crate::wire::{decode, Encoding};
 use liploc_core::Pose;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use serde::de::DeserializeOwned;
 use std::collections::BTreeMap;
 
 pub const ODOMETRY: &str = "nav_msgs/Odometry";
@@ -76,22 +77,32 @@ pub fn decode_pose(
     encoding: Encoding,
     bytes: &[u8],
 ) -> Result<PoseMessage, String> {
-    let Encoding::Cdr = encoding;
+    match encoding {
+        Encoding::Cdr => decode_pose_as::<Header2>(msg_type, encoding, bytes),
+        Encoding::Ros1 => decode_pose_as::<Header1>(msg_type, encoding, bytes),
+    }
+}
+
+fn decode_pose_as<H: Header + DeserializeOwned>(
+    msg_type: &str,
+    e: Encoding,
+    bytes: &[u8],
+) -> Result<PoseMessage, String> {
     Ok(match msg_type {
         ODOMETRY => {
-            let m: msg::Odometry<Header2> = cdr(bytes)?;
+            let m: msg::Odometry<H> = decode(e, bytes)?;
             PoseMessage::Poses(vec![stamped(&m.header, &m.child_frame_id, &m.pose.pose)])
         }
         POSE_STAMPED => {
-            let m: msg::PoseStamped<Header2> = cdr(bytes)?;
+            let m: msg::PoseStamped<H> = decode(e, bytes)?;
             PoseMessage::Poses(vec![stamped(&m.header, "", &m.pose)])
         }
         POSE_WITH_COVARIANCE_STAMPED => {
-            let m: msg::PoseWithCovarianceStamped<Header2> = cdr(bytes)?;
+            let m: msg::PoseWithCovarianceStamped<H> = decode(e, bytes)?;
             PoseMessage::Poses(vec![stamped(&m.header, "", &m.pose.pose)])
         }
         TF_MESSAGE => {
-            let m: msg::TfMessage<Header2> = cdr(bytes)?;
+            let m: msg::TfMessage<H> = decode(e, bytes)?;
             PoseMessage::Poses(
                 m.transforms
                     .iter()
@@ -100,7 +111,7 @@ pub fn decode_pose(
             )
         }
         NAV_SAT_FIX => {
-            let m: msg::NavSatFix<Header2> = cdr(bytes)?;
+            let m: msg::NavSatFix<H> = decode(e, bytes)?;
             PoseMessage::Fix(Fix {
                 stamp_ns: m.header.stamp_ns(),
                 latitude_deg: m.latitude,

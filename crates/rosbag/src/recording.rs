@@ -1,7 +1,9 @@
 //! A recording on disk: a ROS 2 bag in MCAP storage (one `.mcap` file, or a rosbag2
-//! folder with `metadata.yaml` and its `.mcap` files). Messages are streamed from a
-//! memory map, one chunk at a time, so memory does not grow with the recording.
+//! folder with `metadata.yaml` and its `.mcap` files), or a ROS 1 `.bag` (format 2.0).
+//! Messages are streamed from a memory map, one chunk at a time, so memory does not grow
+//! with the recording.
 
+use crate::ros1;
 use crate::wire::{normalise_type, Encoding};
 use liploc_core::{Error, Result};
 use std::collections::BTreeMap;
@@ -32,13 +34,31 @@ pub struct RawMessage<'a> {
 
 pub struct Recording {
     pub path: PathBuf,
-    /// The MCAP files, in recording order.
+    /// The files, in recording order (several for a split rosbag2 folder).
     pub files: Vec<PathBuf>,
+    pub storage: Storage,
     /// By topic name.
     pub topics: BTreeMap<String, Topic>,
 }
 
-/// Which kind of recording a path is, from its name and content.
+/// How a recording is stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Storage {
+    /// ROS 2's MCAP storage (or any MCAP of cdr or ros1 messages).
+    Mcap,
+    /// A ROS 1 bag, format 2.0.
+    Ros1Bag,
+}
+
+/// The files of a recording and how they are stored, from the path's name.
+fn files_of(path: &Path) -> Result<(Vec<PathBuf>, Storage)> {
+    if path.extension().and_then(|e| e.to_str()) == Some("bag") && path.is_file() {
+        return Ok((vec![path.to_path_buf()], Storage::Ros1Bag));
+    }
+    Ok((mcap_files(path)?, Storage::Mcap))
+}
+
+/// The `.mcap` files a path names.
 fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
     if path.is_dir() {
         let metadata = path.join("metadata.yaml");
@@ -86,17 +106,13 @@ fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
             path,
             "rosbag2 sqlite3 storage; liploc reads MCAP storage: convert it with `ros2 bag convert` (storage_id: mcap)",
         )),
-        Some("bag") => Err(Error::invalid(
-            path,
-            "a ROS 1 bag; this build reads ROS 2 bags in MCAP storage (convert with `rosbags-convert` or `mcap convert`)",
-        )),
         _ if !path.exists() => Err(Error::io(
             path,
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),
         )),
         _ => Err(Error::invalid(
             path,
-            "not a recording liploc reads: expected a .mcap file or a rosbag2 folder",
+            "not a recording liploc reads: expected a .mcap file, a rosbag2 folder or a ROS 1 .bag",
         )),
     }
 }
@@ -131,9 +147,12 @@ impl Recording {
     /// Open a recording and list its topics: from the summary section where the file
     /// has one, else by reading it once.
     pub fn open(path: &Path) -> Result<Self> {
-        let files = mcap_files(path)?;
+        let (files, storage) = files_of(path)?;
         let mut topics: BTreeMap<String, Topic> = BTreeMap::new();
-        for file in &files {
+        if storage == Storage::Ros1Bag {
+            ros1::topics(&files[0], &mut topics)?;
+        }
+        for file in files.iter().filter(|_| storage == Storage::Mcap) {
             let data = map(file)?;
             let summary = mcap::Summary::read(&data).ok().flatten();
             match summary.filter(|s| s.stats.is_some()) {
@@ -155,6 +174,7 @@ impl Recording {
         Ok(Self {
             path: path.to_path_buf(),
             files,
+            storage,
             topics,
         })
     }
@@ -173,6 +193,9 @@ impl Recording {
         topics: &[&str],
         mut f: impl FnMut(RawMessage<'_>) -> Result<()>,
     ) -> Result<()> {
+        if self.storage == Storage::Ros1Bag {
+            return ros1::for_each(&self.files[0], &self.topics, topics, f);
+        }
         for file in &self.files {
             let data = map(file)?;
             for m in mcap::MessageStream::new(&data).map_err(|e| mcap_error(file, e))? {
@@ -186,7 +209,7 @@ impl Recording {
                     Error::invalid(
                         file,
                         format!(
-                            "topic {topic} is encoded as {:?}; liploc decodes cdr (ROS 2)",
+                            "topic {topic} is encoded as {:?}; liploc decodes cdr (ROS 2) and ros1",
                             t.encoding_name
                         ),
                     )
