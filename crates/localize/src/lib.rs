@@ -11,8 +11,8 @@ pub mod output;
 mod queries;
 
 pub use queries::{
-    camera_input, embed_frames, embed_images, image_files, read_image, CameraPrep, Queries, Query,
-    QuerySource, IMAGE_PERIOD_NS,
+    bag_camera_topic, camera_input, embed_bag, embed_frames, embed_images, image_files, read_image,
+    CameraPrep, Queries, Query, QuerySource, IMAGE_PERIOD_NS,
 };
 
 use liploc_checkpoint::Checkpoint;

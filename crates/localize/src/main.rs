@@ -14,8 +14,8 @@ use liploc_localize::output::{
     write_outputs, LocalizationRecord, Timing, LOCALIZATION_FORMAT, RECORD_FILE,
 };
 use liploc_localize::{
-    camera_input, check_map, embed_frames, embed_images, image_files, ivf_of_map, CameraPrep,
-    MapIndex, Queries, SearchParams,
+    bag_camera_topic, camera_input, check_map, embed_bag, embed_frames, embed_images, image_files,
+    ivf_of_map, CameraPrep, MapIndex, Queries, SearchParams,
 };
 use liploc_model::device::{check_cuda, on_backend, BackendTask};
 use liploc_search::{IvfIndex, Similarity};
@@ -49,11 +49,19 @@ struct Args {
     #[arg(long, value_name = "FILE")]
     map: PathBuf,
     /// Query images: PNG/JPEG files and folders of them, in sequence order.
-    #[arg(long, num_args = 1.., value_name = "PATH", required_unless_present = "frames", conflicts_with = "frames")]
+    #[arg(long, num_args = 1.., value_name = "PATH", required_unless_present_any = ["frames", "bag"], conflicts_with_all = ["frames", "bag"])]
     images: Vec<PathBuf>,
     /// Query frames file (liploc.frames MCAP): its camera images, with ground truth.
-    #[arg(long, value_name = "FILE")]
+    #[arg(long, value_name = "FILE", conflicts_with = "bag")]
     frames: Option<PathBuf>,
+    /// Query images straight from a recording (ROS 2 bag in MCAP storage, or ROS 1
+    /// .bag): its camera topic's images, stamped with their header stamps, so that
+    /// localization.mcap plays beside the recording in Foxglove.
+    #[arg(long, value_name = "PATH")]
+    bag: Option<PathBuf>,
+    /// --bag: the sensor_msgs/Image or CompressedImage topic (default: the only one).
+    #[arg(long, value_name = "TOPIC", requires = "bag")]
+    camera_topic: Option<String>,
     /// Output directory: new, or a previous liploc-localize output (replaced whole).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -166,7 +174,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     let camera = camera_input(&ck.config.preprocessing, &config)?;
     if a.frames.is_none() && camera.is_fisheye() {
         return Err(usage(format!(
-            "{} was trained on KITTI-360's {} fisheye pair; --images takes single \
+            "{} was trained on KITTI-360's {} fisheye pair; --images and --bag take single \
              perspective images: give --frames made by liploc-preprocess --camera {}",
             a.checkpoint.display(),
             camera.name(),
@@ -177,9 +185,19 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         Some(_) => Vec::new(),
         None => image_files(&a.images)?,
     };
-    let total = match &a.frames {
-        Some(f) => liploc_core::frames::FramesReader::open(f)?.len(),
-        None => files.len(),
+    let recording = match &a.bag {
+        Some(b) => {
+            let rec = liploc_rosbag::Recording::open(b)
+                .with_context(|| format!("--bag {}", b.display()))?;
+            let topic = bag_camera_topic(&rec, a.camera_topic.as_deref())?;
+            Some((rec, topic))
+        }
+        None => None,
+    };
+    let total = match (&a.frames, &recording) {
+        (Some(f), _) => liploc_core::frames::FramesReader::open(f)?.len(),
+        (None, Some((_, topic))) => topic.count as usize,
+        (None, None) => files.len(),
     };
     let bar = progress_bar(
         Some(total as u64),
@@ -189,9 +207,10 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     let progress = |n: usize| bar.set_position(n as u64);
     let batch = a.batch as usize;
     let embed_started = Instant::now();
-    let queries: Queries = match &a.frames {
-        Some(f) => embed_frames(&ck, f, camera, prep, batch, device, progress)?,
-        None => embed_images(&ck, &files, prep, batch, device, progress)?,
+    let queries: Queries = match (&a.frames, &recording) {
+        (Some(f), _) => embed_frames(&ck, f, camera, prep, batch, device, progress)?,
+        (None, Some((rec, topic))) => embed_bag(&ck, rec, topic, prep, batch, device, progress)?,
+        (None, None) => embed_images(&ck, &files, prep, batch, device, progress)?,
     };
     let embed_s = embed_started.elapsed().as_secs_f64();
     bar.finish_and_clear();
@@ -239,6 +258,8 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         map_drives: map.drives.clone(),
         queries_from: if a.frames.is_some() {
             "frames"
+        } else if a.bag.is_some() {
+            "bag"
         } else {
             "images"
         }

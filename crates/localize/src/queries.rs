@@ -7,10 +7,13 @@ use liploc_core::error::read_file;
 use liploc_core::frames::{FramesReader, RgbImage};
 use liploc_core::names::{parse_named, Named};
 use liploc_core::pose::Pose;
-use liploc_core::provenance::{hash_bytes, hash_file, InputHash};
+use liploc_core::provenance::{hash_bytes, hash_file, CombinedHash, InputHash};
 use liploc_core::{Error, Result};
 use liploc_datasets::CameraInput;
 use liploc_resize::{resize_rgb8, CameraResize};
+use liploc_rosbag::camera;
+use liploc_rosbag::wire::header_of;
+use liploc_rosbag::{RawMessage, Recording, Topic};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -166,6 +169,8 @@ pub enum QuerySource {
     Image(PathBuf),
     /// A frame (by frame number) of the frames file the queries were read from.
     Frame(u64),
+    /// A message (by its position on the camera topic) of the recording read from.
+    BagMessage(u64),
 }
 
 /// One query: its name, time and, from a frames file, its ground-truth pose.
@@ -186,6 +191,8 @@ pub struct Queries {
     pub vectors: Vec<f32>,
     /// The frames file, when the queries are its frames.
     pub frames_path: Option<PathBuf>,
+    /// The recording and camera topic, when the queries are its images.
+    pub bag: Option<(PathBuf, String)>,
     /// Every input read, with its blake3.
     pub inputs: Vec<InputHash>,
 }
@@ -201,6 +208,14 @@ impl Queries {
     /// Each query's camera image as given (the file read again, or the frame's camera
     /// image), in order: for the output MCAP.
     pub fn for_each_image(&self, mut f: impl FnMut(usize, RgbImage) -> Result<()>) -> Result<()> {
+        if let Some((bag, topic)) = &self.bag {
+            let mut i = 0;
+            return Recording::open(bag)?.for_each(&[topic], |m| {
+                let img = decode_bag_image(&m)?;
+                i += 1;
+                f(i - 1, img)
+            });
+        }
         match &self.frames_path {
             Some(path) => {
                 for (i, frame) in FramesReader::open(path)?.iter().enumerate() {
@@ -233,6 +248,7 @@ pub fn embed_images<B: Backend>(
         list: Vec::with_capacity(files.len()),
         vectors: Vec::new(),
         frames_path: None,
+        bag: None,
         inputs: Vec::with_capacity(files.len()),
     };
     for chunk in files.chunks(batch.max(1)) {
@@ -314,6 +330,7 @@ pub fn embed_frames<B: Backend>(
         list: Vec::with_capacity(reader.len()),
         vectors: Vec::new(),
         frames_path: Some(path.to_path_buf()),
+        bag: None,
         inputs: vec![InputHash {
             path: path.display().to_string(),
             blake3: hash_file(path)?,
@@ -340,6 +357,127 @@ pub fn embed_frames<B: Backend>(
     if out.is_empty() {
         return Err(Error::invalid(path, "no frames: nothing to localize"));
     }
+    Ok(out)
+}
+
+/// The camera topic of a recording: the one named, or the only image topic there is.
+pub fn bag_camera_topic(rec: &Recording, named: Option<&str>) -> Result<Topic> {
+    let types = [camera::IMAGE, camera::COMPRESSED_IMAGE];
+    let candidates = rec.topics_of(&types);
+    let listing = |c: &[&Topic]| Recording::describe_topics(c);
+    let t = match named {
+        Some(n) => rec.topics.get(n).ok_or_else(|| {
+            Error::Usage(format!(
+                "{}: no topic {n} (--camera-topic); image topics:\n{}",
+                rec.path.display(),
+                listing(&candidates)
+            ))
+        })?,
+        None => match candidates.as_slice() {
+            [one] => *one,
+            _ => {
+                return Err(Error::Usage(format!(
+                    "{}: {} image topics; name one with --camera-topic:\n{}",
+                    rec.path.display(),
+                    if candidates.is_empty() {
+                        "no"
+                    } else {
+                        "several"
+                    },
+                    listing(&rec.topics.values().collect::<Vec<_>>())
+                )))
+            }
+        },
+    };
+    if !types.contains(&t.msg_type.as_str()) {
+        return Err(Error::Usage(format!(
+            "{}: --camera-topic {} is a {}, not an image",
+            rec.path.display(),
+            t.name,
+            t.msg_type
+        )));
+    }
+    Ok(t.clone())
+}
+
+fn decode_bag_image(m: &RawMessage<'_>) -> Result<RgbImage> {
+    let at = |e: String| {
+        Error::invalid(
+            m.file,
+            format!(
+                "topic {}, message logged at {} s: {e}",
+                m.topic,
+                m.log_time_ns as f64 * 1e-9
+            ),
+        )
+    };
+    camera::decode_camera(m.msg_type, m.encoding, m.data)
+        .and_then(|c| c.to_rgb())
+        .map_err(at)
+}
+
+/// Embed the images of a recording's camera topic, streaming; each query is stamped
+/// with its image's header stamp, so the output plays beside the recording.
+pub fn embed_bag<B: Backend>(
+    ck: &Checkpoint<B>,
+    rec: &Recording,
+    topic: &Topic,
+    prep: CameraPrep,
+    batch: usize,
+    device: &B::Device,
+    mut progress: impl FnMut(usize),
+) -> Result<Queries> {
+    let mut out = Queries {
+        list: Vec::new(),
+        vectors: Vec::new(),
+        frames_path: None,
+        bag: Some((rec.path.clone(), topic.name.clone())),
+        inputs: Vec::new(),
+    };
+    let mut combined = CombinedHash::default();
+    let mut pending: Vec<(RgbImage, i64)> = Vec::new();
+    let mut flush = |pending: &mut Vec<(RgbImage, i64)>, out: &mut Queries| {
+        let images: Vec<&RgbImage> = pending.iter().map(|(i, _)| i).collect();
+        out.vectors.extend(ck.encode_cameras(&images, device));
+        for (_, stamp) in pending.drain(..) {
+            let n = out.list.len() as u64;
+            out.list.push(Query {
+                name: format!("{} #{n}", topic.name),
+                source: QuerySource::BagMessage(n),
+                timestamp_ns: stamp.max(0) as u64,
+                ground_truth: None,
+            });
+        }
+        progress(out.list.len());
+    };
+    rec.for_each(&[&topic.name], |m| {
+        let (stamp, _) = header_of(m.encoding, m.data).map_err(|e| Error::invalid(m.file, e))?;
+        let img = decode_bag_image(&m)?;
+        combined.add(&format!("{}@{stamp}", m.topic), &hash_bytes(m.data));
+        pending.push((prep.apply(&img), stamp));
+        if pending.len() == batch.max(1) {
+            flush(&mut pending, &mut out);
+        }
+        Ok(())
+    })?;
+    if !pending.is_empty() {
+        flush(&mut pending, &mut out);
+    }
+    if out.is_empty() {
+        return Err(Error::invalid(
+            &rec.path,
+            format!("no message on {}: nothing to localize", topic.name),
+        ));
+    }
+    out.inputs.push(InputHash {
+        path: format!(
+            "{} ({}, {} images)",
+            rec.path.display(),
+            topic.name,
+            out.len()
+        ),
+        blake3: combined.finish(),
+    });
     Ok(out)
 }
 

@@ -55,6 +55,11 @@ struct Args {
     /// (default: the root of the LiDAR frame's tree).
     #[arg(long, value_name = "FRAME", requires = "bag")]
     map_frame: Option<String>,
+    /// --dataset rosbag with NavSatFix poses: the east-north-up origin, LAT,LON,ALT in
+    /// degrees and metres (default: the first fix; give two drives the same one to
+    /// compare them, as the first drive's frames file records it).
+    #[arg(long, value_name = "LAT,LON,ALT", value_parser = parse_origin, requires = "bag")]
+    enu_origin: Option<[f64; 3]>,
     /// --dataset rosbag: a scan is paired with the camera image nearest in time when it is
     /// at most this many milliseconds away; other scans are dropped and counted.
     #[arg(long, value_name = "MS", default_value_t = 50.0, requires = "bag")]
@@ -108,6 +113,25 @@ struct Args {
     dump_png: Option<PathBuf>,
     #[command(flatten)]
     quiet: QuietArg,
+}
+
+fn parse_origin(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| {
+            x.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("bad number {x:?} in {s}"))
+        })
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        &[lat, lon, alt] if lat.abs() <= 90.0 && lon.abs() <= 180.0 && alt.is_finite() => {
+            Ok([lat, lon, alt])
+        }
+        _ => Err(format!(
+            "expected LAT,LON,ALT (degrees, degrees, metres), got {s}"
+        )),
+    }
 }
 
 fn parse_range(s: &str) -> Result<(u64, u64), String> {
@@ -275,6 +299,7 @@ fn main_bag(args: Args) -> anyhow::Result<()> {
         pose_topic: args.pose_topic.clone(),
         map_frame: args.map_frame.clone(),
         max_dt_ns: (args.max_dt * 1e6).round() as i64,
+        enu_origin: args.enu_origin,
     };
     let params = params_of(&args, args.lidar_model.projection());
     let bar = std::cell::OnceCell::new();

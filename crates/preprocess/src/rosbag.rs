@@ -88,6 +88,9 @@ pub struct BagOptions {
     pub map_frame: Option<String>,
     /// A scan's image must lie within this many nanoseconds of it.
     pub max_dt_ns: i64,
+    /// NavSatFix poses: the east-north-up origin (latitude, longitude in degrees,
+    /// altitude in metres); default the first fix. Drives to be compared need one origin.
+    pub enu_origin: Option<[f64; 3]>,
 }
 
 /// The topic of one of `types` that `chosen` names, or the only one there is.
@@ -300,7 +303,15 @@ fn first_pass(rec: &Recording, t: &Topics<'_>, o: &BagOptions) -> Result<Index> 
                 tree: TfTree::default(),
             },
             Some(poses::NAV_SAT_FIX) => PoseSource::Fix {
-                origin: None,
+                origin: o.enu_origin.map(|[lat, lon, alt]| {
+                    Enu::at(&poses::Fix {
+                        stamp_ns: 0,
+                        latitude_deg: lat,
+                        longitude_deg: lon,
+                        altitude_m: alt,
+                        has_fix: true,
+                    })
+                }),
                 track: Track::default(),
             },
             Some(_) => PoseSource::Track {
@@ -492,9 +503,10 @@ impl Index {
                 "{lidar_frame} (the LiDAR) in {} through /tf, {rep}",
                 Self::tf_root(map_frame.as_deref(), tree, lidar_frame).unwrap_or_default()
             ),
-            PoseSource::Fix { .. } => {
-                "the GNSS antenna in east-north-up metres from the first fix (positions only, rotation identity)".into()
-            }
+            PoseSource::Fix { origin, .. } => format!(
+                "the GNSS antenna in east-north-up metres from latitude, longitude, altitude {} (positions only, rotation identity)",
+                origin.map(|o| { let [a, b, c] = o.origin(); format!("{a:.9}, {b:.9}, {c:.3}") }).unwrap_or_default()
+            ),
         }
     }
 }

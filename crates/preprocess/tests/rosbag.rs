@@ -28,6 +28,7 @@ fn options(bag: &Path, pose_topic: &str) -> BagOptions {
         pose_topic: Some(pose_topic.into()),
         map_frame: None,
         max_dt_ns: 50_000_000,
+        enu_origin: None,
     }
 }
 
@@ -190,4 +191,258 @@ fn ros1_bag_of_another_writer() {
     for (frame, scan) in check_frames(&bag, "/odom", want, &dir.path().join("odom.mcap")) {
         assert_pose(&frame, &scan["pose_odom"]);
     }
+}
+
+/// A small ROS 2 bag of our own making, with knobs for what can go wrong.
+struct Knobs {
+    scan_stamps_ms: Vec<i64>,
+    info_size: (u32, u32),
+    empty_camera: bool,
+    encoding: &'static str,
+}
+
+impl Default for Knobs {
+    fn default() -> Self {
+        Self {
+            scan_stamps_ms: vec![0, 100, 200],
+            info_size: (2, 2),
+            empty_camera: false,
+            encoding: "cdr",
+        }
+    }
+}
+
+fn small_bag(path: &Path, k: &Knobs) {
+    use liploc_rosbag::msg::*;
+    use liploc_rosbag::write::BagWriter;
+    let h = |ms: i64, frame: &str| Header2 {
+        stamp: Time::from_ns(1_000_000_000_000 + ms * 1_000_000),
+        frame_id: frame.into(),
+    };
+    let mut bag = BagWriter::create(path).unwrap();
+    bag.topic("/points", "sensor_msgs/msg/PointCloud2").unwrap();
+    bag.topic("/image", "sensor_msgs/msg/Image").unwrap();
+    bag.topic("/camera_info", "sensor_msgs/msg/CameraInfo")
+        .unwrap();
+    bag.topic("/tf", "tf2_msgs/msg/TFMessage").unwrap();
+    let field = |name: &str, offset| PointField {
+        name: name.into(),
+        offset,
+        datatype: 7,
+        count: 1,
+    };
+    for (i, &ms) in k.scan_stamps_ms.iter().enumerate() {
+        let mut data = Vec::new();
+        for v in [5.0f32, 0.5, 0.1] {
+            data.extend(v.to_le_bytes());
+        }
+        let cloud = PointCloud2 {
+            header: h(ms, "lidar"),
+            height: 1,
+            width: 1,
+            fields: vec![field("x", 0), field("y", 4), field("z", 8)],
+            is_bigendian: false,
+            point_step: 12,
+            row_step: 12,
+            data,
+            is_dense: true,
+        };
+        let t = (1_000_000_000_000 + i as i64 * 100_000_000) as u64;
+        bag.write("/points", t, &cloud).unwrap();
+        if !k.empty_camera {
+            let image = Image {
+                header: h(ms + 5, "camera"),
+                height: 2,
+                width: 2,
+                encoding: "rgb8".into(),
+                is_bigendian: 0,
+                step: 6,
+                data: vec![9; 12],
+            };
+            bag.write("/image", t + 1, &image).unwrap();
+        }
+        let info = CameraInfo {
+            header: h(ms + 5, "camera"),
+            height: k.info_size.1,
+            width: k.info_size.0,
+            distortion_model: String::new(),
+            d: vec![],
+            k: [0.0; 9],
+            r: [0.0; 9],
+            p: [0.0; 12],
+            binning_x: 0,
+            binning_y: 0,
+            roi: RegionOfInterest::default(),
+        };
+        bag.write("/camera_info", t + 1, &info).unwrap();
+        let tf = TfMessage {
+            transforms: vec![TransformStamped {
+                header: h(ms, "odom"),
+                child_frame_id: "lidar".into(),
+                transform: Pose::default(),
+            }],
+        };
+        bag.write("/tf", t, &tf).unwrap();
+    }
+    bag.finish().unwrap();
+    if k.encoding != "cdr" {
+        // The same file with another message encoding named on its channels.
+        let mut bytes = std::fs::read(path).unwrap();
+        let from = b"\x03\x00\x00\x00cdr";
+        let to = b"\x03\x00\x00\x00xdr";
+        let mut i = 0;
+        while i + from.len() <= bytes.len() {
+            if &bytes[i..i + from.len()] == from {
+                bytes[i..i + from.len()].copy_from_slice(to);
+            }
+            i += 1;
+        }
+        std::fs::write(path, bytes).unwrap();
+    }
+}
+
+fn error_of(bag: &Path, o: impl FnOnce(&mut BagOptions), out: &Path) -> liploc_core::Error {
+    let mut opts = options(bag, "/tf");
+    o(&mut opts);
+    let e = run_bag(
+        &opts,
+        &params((2, 2)),
+        &Selection::default(),
+        out,
+        |_| {},
+        |_| {},
+    )
+    .err()
+    .expect("refused");
+    assert!(!out.exists(), "no output after: {e}");
+    e
+}
+
+#[test]
+fn bad_bags_name_the_file_topic_and_time_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("frames.mcap");
+    let good = dir.path().join("good.mcap");
+    small_bag(&good, &Knobs::default());
+    let r = run_bag(
+        &options(&good, "/tf"),
+        &params((2, 2)),
+        &Selection::default(),
+        &out,
+        |_| {},
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(r.pairing.paired, 3);
+    std::fs::remove_file(&out).unwrap();
+    let msg = |e: liploc_core::Error| e.to_string();
+
+    // Truncated: the recorder died mid-write.
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let e = msg(error_of(&cut, |_| {}, &out));
+    assert!(e.contains("cut.mcap") && e.contains("truncated"), "{e}");
+    let ros1 = dir.path().join("cut.bag");
+    let b1 = std::fs::read(data().join("velodyne_ros1.bag")).unwrap();
+    std::fs::write(&ros1, &b1[..b1.len() / 2]).unwrap();
+    let e = msg(error_of(
+        &ros1,
+        |o| o.pose_topic = Some("/odom".into()),
+        &out,
+    ));
+    assert!(e.contains("cut.bag") && e.contains("reindex"), "{e}");
+
+    // A topic that is not there: a usage error listing what there is, with types and counts.
+    let e = error_of(&good, |o| o.lidar_topic = Some("/velodyne".into()), &out);
+    assert!(matches!(e, liploc_core::Error::Usage(_)));
+    let e = msg(e);
+    assert!(
+        e.contains("/velodyne") && e.contains("/points (sensor_msgs/PointCloud2, 3 messages)"),
+        "{e}"
+    );
+    // The wrong type on a named topic.
+    let e = msg(error_of(
+        &good,
+        |o| o.camera_topic = Some("/points".into()),
+        &out,
+    ));
+    assert!(e.contains("/points is a sensor_msgs/PointCloud2"), "{e}");
+
+    // A named topic with no messages.
+    let empty = dir.path().join("empty.mcap");
+    small_bag(
+        &empty,
+        &Knobs {
+            empty_camera: true,
+            ..Knobs::default()
+        },
+    );
+    let e = msg(error_of(
+        &empty,
+        |o| o.camera_topic = Some("/image".into()),
+        &out,
+    ));
+    assert!(
+        e.contains("empty.mcap") && e.contains("/image") && e.contains("no messages"),
+        "{e}"
+    );
+
+    // No path in the tf tree between the two frames.
+    let e = msg(error_of(&good, |o| o.map_frame = Some("map".into()), &out));
+    assert!(
+        e.contains("lidar") && e.contains("map") && e.contains("frames: lidar, odom"),
+        "{e}"
+    );
+
+    // A clock that jumps backwards.
+    let back = dir.path().join("back.mcap");
+    small_bag(
+        &back,
+        &Knobs {
+            scan_stamps_ms: vec![0, 100, 50],
+            ..Knobs::default()
+        },
+    );
+    let e = msg(error_of(&back, |_| {}, &out));
+    assert!(
+        e.contains("back.mcap")
+            && e.contains("/points")
+            && e.contains("1000.050000000 s")
+            && e.contains("backwards"),
+        "{e}"
+    );
+
+    // An image whose size is not its CameraInfo's.
+    let info = dir.path().join("info.mcap");
+    small_bag(
+        &info,
+        &Knobs {
+            info_size: (640, 480),
+            ..Knobs::default()
+        },
+    );
+    let e = msg(error_of(&info, |_| {}, &out));
+    assert!(
+        e.contains("2x2") && e.contains("640x480") && e.contains("/image"),
+        "{e}"
+    );
+
+    // An encoding liploc does not decode.
+    let xdr = dir.path().join("xdr.mcap");
+    small_bag(
+        &xdr,
+        &Knobs {
+            encoding: "xdr",
+            ..Knobs::default()
+        },
+    );
+    let e = msg(error_of(&xdr, |_| {}, &out));
+    assert!(e.contains("xdr.mcap") && e.contains("\"xdr\""), "{e}");
+
+    // Not a bag at all.
+    let text = dir.path().join("notes.mcap");
+    std::fs::write(&text, "hello").unwrap();
+    let e = msg(error_of(&text, |_| {}, &out));
+    assert!(e.contains("notes.mcap") && e.contains("not an MCAP"), "{e}");
 }

@@ -329,6 +329,7 @@ pub struct Enu {
     origin_ecef: Vector3<f64>,
     lat: f64,
     lon: f64,
+    alt: f64,
 }
 
 fn ecef(lat_deg: f64, lon_deg: f64, alt: f64) -> Vector3<f64> {
@@ -350,7 +351,13 @@ impl Enu {
             origin_ecef: ecef(fix.latitude_deg, fix.longitude_deg, fix.altitude_m),
             lat: fix.latitude_deg.to_radians(),
             lon: fix.longitude_deg.to_radians(),
+            alt: fix.altitude_m,
         }
+    }
+
+    /// The origin: latitude and longitude in degrees, altitude in metres.
+    pub fn origin(&self) -> [f64; 3] {
+        [self.lat.to_degrees(), self.lon.to_degrees(), self.alt]
     }
 
     /// East, north, up metres of a fix from the origin.

@@ -8,8 +8,9 @@
 //!   (`CompressedImage`, PNG or JPEG) in frame `camera`, 7 ms after each scan (the two
 //!   sensors' clocks are not in step), with `/camera/camera_info`;
 //! - `/odom` `nav_msgs/Odometry` of `base_link` in `odom` and the same on `/tf`, at 50 Hz;
-//! - `/tf_static`: `base_link -> velodyne` (1.73 m up, KITTI's mounting height) and
-//!   `velodyne -> camera` (KITTI's extrinsic).
+//! - `/tf_static`: `map -> odom` (where the drive started in the town: a prior map's
+//!   frame, shared by every drive of the town), `base_link -> velodyne` (1.73 m up,
+//!   KITTI's mounting height) and `velodyne -> camera` (KITTI's extrinsic).
 //!
 //! The scans and images are those of the KITTI layout of the same drive, frame for frame
 //! (written first to a staging folder and read back), so the two layouts can be compared.
@@ -228,8 +229,10 @@ pub fn write_bag(d: &BagDrive<'_>, out: &Path) -> Result<()> {
     let start = ns_of(d.timestamps_s[0]);
     let base_from_velo = Isometry3::translation(0.0, 0.0, VELODYNE_HEIGHT_M);
     let velo_from_camera = isometry(&t_cam0_from_velo().try_inverse().expect("rigid"));
+    let map_from_odom = isometry(&d.world_from_velo[0]) * base_from_velo.inverse();
     let statics = TfMessage {
         transforms: vec![
+            transform(start, "map", "odom", &map_from_odom),
             transform(start, "base_link", "velodyne", &base_from_velo),
             transform(start, "velodyne", "camera", &velo_from_camera),
         ],
@@ -237,9 +240,9 @@ pub fn write_bag(d: &BagDrive<'_>, out: &Path) -> Result<()> {
     bag.write("/tf_static", start as u64, &statics)?;
 
     // The odom frame is the base at the first frame; base_link = velodyne lowered.
-    let first = isometry(&d.world_from_velo[0]).inverse();
+    let odom_from_map = map_from_odom.inverse();
     let odom_from_base =
-        |k: usize| first * isometry(&d.world_from_velo[k]) * base_from_velo.inverse();
+        |k: usize| odom_from_map * isometry(&d.world_from_velo[k]) * base_from_velo.inverse();
     let k = d.intrinsics;
     for (pos, &index) in d.indices.iter().enumerate() {
         let ns = ns_of(d.timestamps_s[pos]);

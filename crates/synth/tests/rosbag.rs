@@ -9,7 +9,8 @@ use liploc_preprocess::rosbag::{run_bag, BagOptions, LidarModel};
 use liploc_preprocess::{PreprocessParams, Selection};
 use liploc_synth::layout::Layout;
 use liploc_synth::rosbag::{BagCamera, EPOCH_S, VELODYNE_HEIGHT_M};
-use liploc_synth::{generate, SynthConfig};
+use liploc_synth::town::Town;
+use liploc_synth::{generate, sequence_rigs, SynthConfig};
 use nalgebra::{Matrix4, Vector4};
 use std::path::{Path, PathBuf};
 
@@ -41,14 +42,15 @@ fn params() -> PreprocessParams {
     }
 }
 
-fn bag_frames(bag: &Path, pose_topic: &str, out: &Path) -> Vec<Frame> {
+fn bag_frames(bag: &Path, pose_topic: &str, map_frame: Option<&str>, out: &Path) -> Vec<Frame> {
     let options = BagOptions {
         bag: bag.to_path_buf(),
         lidar_topic: None,
         camera_topic: None,
         pose_topic: Some(pose_topic.into()),
-        map_frame: None,
+        map_frame: map_frame.map(String::from),
         max_dt_ns: 50_000_000,
+        enu_origin: None,
     };
     let r = run_bag(
         &options,
@@ -107,8 +109,24 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
         let root = dir.path().join(format!("bag-{camera:?}"));
         generate(&config(root.clone(), Layout::Rosbag, camera), &|| {}).unwrap();
         let bag = root.join("00.mcap");
-        let tf = bag_frames(&bag, "/tf", &dir.path().join("tf.mcap"));
-        let odom = bag_frames(&bag, "/odom", &dir.path().join("odom.mcap"));
+        let tf = bag_frames(&bag, "/tf", Some("odom"), &dir.path().join("tf.mcap"));
+        let odom = bag_frames(&bag, "/odom", None, &dir.path().join("odom.mcap"));
+        // The tree's root is the town's map frame: the poses the renderer drove.
+        let town = bag_frames(&bag, "/tf", None, &dir.path().join("town.mcap"));
+        let c = config(root.clone(), Layout::Rosbag, camera);
+        let rigs = sequence_rigs(&c, &Town::generate(c.town), 0);
+        for (f, rig) in town.iter().zip(&rigs) {
+            let d = (f.pose.unwrap().matrix4() - rig.world_from_velo)
+                .abs()
+                .max();
+            assert!(
+                d < 1e-6,
+                "frame {}: {d}\n{}\n{}",
+                f.index,
+                f.pose.unwrap().matrix4(),
+                rig.world_from_velo
+            );
+        }
         assert_eq!(tf.len(), want.len());
         for ((k, b), o) in want.iter().zip(&tf).zip(&odom) {
             assert_eq!(b.index, k.index);
@@ -139,9 +157,12 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
                 }
             }
             // KITTI's pose is camera 0 in the first camera-0 frame; the bag's is the
-            // LiDAR in odom (the first LiDAR pose): Tr^-1 P Tr.
+            // LiDAR in odom, the base at the first frame (the first LiDAR pose lowered
+            // by the mounting height): B Tr^-1 P Tr.
             let p = k.pose.unwrap().matrix4();
-            let velo = tr_inv * p * tr;
+            let mut lift = Matrix4::identity();
+            lift[(2, 3)] = VELODYNE_HEIGHT_M;
+            let velo = lift * tr_inv * p * tr;
             let got = b.pose.unwrap().matrix4();
             assert!(
                 (got - velo).abs().max() < 1e-3,

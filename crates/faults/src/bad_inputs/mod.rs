@@ -12,6 +12,7 @@ mod full_disk;
 mod localize;
 mod preprocess;
 mod retrieve;
+mod rosbag;
 mod train;
 mod writers;
 
@@ -90,6 +91,7 @@ fn cases(p: &Pipeline, dir: &Path) -> Result<Vec<(Case, Setup)>> {
     let mut cases = Vec::new();
     for stage in [
         preprocess::cases,
+        rosbag::cases,
         train::cases,
         embed::cases,
         retrieve::cases,
