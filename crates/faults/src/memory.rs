@@ -225,6 +225,45 @@ pub fn measure(
     Ok(peaks)
 }
 
+/// `liploc-preprocess --dataset rosbag` on synthetic ROS 2 bags of each size (frames;
+/// about 2.3 MB a frame with raw camera images): the bag is streamed, so its peak should
+/// not grow with the bag. Returns the peaks and each bag's size in bytes.
+pub fn measure_bags(bin: &Path, sizes: &[usize], work: &Path) -> Result<(Vec<Peak>, Vec<u64>)> {
+    std::fs::create_dir_all(work)?;
+    let (mut peaks, mut bytes) = (Vec::new(), Vec::new());
+    for &n in sizes {
+        let root = work.join(format!("bag-{n}"));
+        let _ = std::fs::remove_dir_all(&root);
+        let o = Command::new(bin.join("liploc-synth"))
+            .args(["--layout", "rosbag", "--sequences", "drive", "-q", "--frame-count"])
+            .arg(n.to_string())
+            .arg("--out")
+            .arg(&root)
+            .output()?;
+        if !o.status.success() {
+            bail!("liploc-synth: {}", String::from_utf8_lossy(&o.stderr));
+        }
+        let bag = root.join("drive.mcap");
+        bytes.push(std::fs::metadata(&bag)?.len());
+        let out = work.join(format!("bag-frames-{n}.mcap"));
+        let mut c = Command::new(bin.join("liploc-preprocess"));
+        c.args(["--dataset", "rosbag", "--pose-topic", "/tf", "-q", "--bag"])
+            .arg(&bag)
+            .arg("--out")
+            .arg(&out);
+        let (peak_mib, seconds) = peak_of(c).with_context(|| format!("preprocess of a {n}-frame bag"))?;
+        peaks.push(Peak {
+            stage: "preprocess (rosbag)".into(),
+            frames: n,
+            peak_mib,
+            seconds,
+        });
+        std::fs::remove_dir_all(&root)?;
+        std::fs::remove_file(&out)?;
+    }
+    Ok((peaks, bytes))
+}
+
 /// The table: one row per stage, one column per size, with the ratio to the smallest.
 pub fn markdown(peaks: &[Peak], sizes: &[usize]) -> String {
     let mut stages: Vec<&str> = Vec::new();

@@ -117,19 +117,88 @@ fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
     }
 }
 
-/// A read-only memory map of `path` that starts with the MCAP magic.
-fn map(path: &Path) -> Result<memmap2::Mmap> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    // SAFETY: the map is read only; a recording changed underneath a reader is outside
-    // what any bag reader can guard against, and shows as a decode error at worst.
-    let data = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
-    if data.len() < 8 || &data[..8] != mcap::MAGIC {
+/// An MCAP record as the stream gives it.
+enum Item<'a> {
+    /// A channel: id, topic, message encoding, schema name (empty without a schema).
+    Channel(u16, String, String, String),
+    Message {
+        channel: u16,
+        log_time: u64,
+        data: &'a [u8],
+    },
+}
+
+/// Read `path` front to back through a small buffer (chunks decompressed one at a
+/// time), calling `f` for each channel and message: memory holds one chunk, not the
+/// file. A file without a summary section reads the same.
+fn stream_mcap(path: &Path, mut f: impl FnMut(Item<'_>) -> Result<()>) -> Result<()> {
+    use mcap::records::Record;
+    use mcap::sans_io::{LinearReadEvent, LinearReader};
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut magic = [0u8; 8];
+    let n = file.read(&mut magic).map_err(|e| Error::io(path, e))?;
+    if n < 8 || &magic != mcap::MAGIC {
         return Err(Error::invalid(
             path,
             "not an MCAP file (no MCAP magic at the start)",
         ));
     }
-    Ok(data)
+    let mut file = std::io::Cursor::new(magic).chain(file);
+    let mut reader = LinearReader::new();
+    let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| mcap_error(path, e))? {
+            LinearReadEvent::ReadRequest(n) => {
+                let read = file
+                    .read(reader.insert(n))
+                    .map_err(|e| Error::io(path, e))?;
+                reader.notify_read(read);
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                match mcap::parse_record(opcode, data).map_err(|e| mcap_error(path, e))? {
+                    Record::Schema { header, .. } => {
+                        schemas.insert(header.id, header.name);
+                    }
+                    Record::Channel(c) => {
+                        let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                        f(Item::Channel(c.id, c.topic, c.message_encoding, schema))?;
+                    }
+                    Record::Message { header, data } => f(Item::Message {
+                        channel: header.channel_id,
+                        log_time: header.log_time,
+                        data: &data,
+                    })?,
+                    _ => {}
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The topics from the summary section (statistics included) without reading the data.
+fn summary_topics(path: &Path, topics: &mut BTreeMap<String, Topic>) -> Result<bool> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    // SAFETY: a read-only map for the summary section at the end of the file; only the
+    // pages it reads become resident.
+    let data = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
+    let Some(summary) = mcap::Summary::read(&data).ok().flatten() else {
+        return Ok(false);
+    };
+    let Some(stats) = summary.stats.as_ref() else {
+        return Ok(false);
+    };
+    for (id, ch) in &summary.channels {
+        let schema = ch
+            .schema
+            .as_ref()
+            .map(|s| s.name.clone())
+            .unwrap_or_default();
+        let count = stats.channel_message_counts.get(id).copied().unwrap_or(0);
+        add_topic(topics, &ch.topic, &ch.message_encoding, &schema, count);
+    }
+    Ok(true)
 }
 
 pub fn mcap_error(path: &Path, e: mcap::McapError) -> Error {
@@ -153,23 +222,25 @@ impl Recording {
             ros1::topics(&files[0], &mut topics)?;
         }
         for file in files.iter().filter(|_| storage == Storage::Mcap) {
-            let data = map(file)?;
-            let summary = mcap::Summary::read(&data).ok().flatten();
-            match summary.filter(|s| s.stats.is_some()) {
-                Some(s) => {
-                    let counts = s.stats.as_ref().map(|st| &st.channel_message_counts);
-                    for (id, ch) in &s.channels {
-                        let count = counts.and_then(|c| c.get(id)).copied().unwrap_or(0);
-                        add_topic(&mut topics, ch, count);
-                    }
-                }
-                None => {
-                    for m in mcap::MessageStream::new(&data).map_err(|e| mcap_error(file, e))? {
-                        let m = m.map_err(|e| mcap_error(file, e))?;
-                        add_topic(&mut topics, &m.channel, 1);
-                    }
-                }
+            if summary_topics(file, &mut topics)? {
+                continue;
             }
+            // No summary (a recorder killed before it wrote one): count by reading.
+            let mut channels: BTreeMap<u16, String> = BTreeMap::new();
+            stream_mcap(file, |item| {
+                match item {
+                    Item::Channel(id, topic, encoding, schema) => {
+                        add_topic(&mut topics, &topic, &encoding, &schema, 0);
+                        channels.insert(id, topic);
+                    }
+                    Item::Message { channel, .. } => {
+                        if let Some(t) = channels.get(&channel).and_then(|n| topics.get_mut(n)) {
+                            t.count += 1;
+                        }
+                    }
+                }
+                Ok(())
+            })?;
         }
         Ok(Self {
             path: path.to_path_buf(),
@@ -197,12 +268,27 @@ impl Recording {
             return ros1::for_each(&self.files[0], &self.topics, topics, f);
         }
         for file in &self.files {
-            let data = map(file)?;
-            for m in mcap::MessageStream::new(&data).map_err(|e| mcap_error(file, e))? {
-                let m = m.map_err(|e| mcap_error(file, e))?;
-                let topic = m.channel.topic.as_str();
+            let mut channels: BTreeMap<u16, String> = BTreeMap::new();
+            stream_mcap(file, |item| {
+                let (channel, log_time, data) = match item {
+                    Item::Channel(id, topic, ..) => {
+                        channels.insert(id, topic);
+                        return Ok(());
+                    }
+                    Item::Message {
+                        channel,
+                        log_time,
+                        data,
+                    } => (channel, log_time, data),
+                };
+                let Some(topic) = channels.get(&channel).map(String::as_str) else {
+                    return Err(Error::invalid(
+                        file,
+                        format!("a message of channel {channel} before its channel record"),
+                    ));
+                };
                 if !topics.contains(&topic) {
-                    continue;
+                    return Ok(());
                 }
                 let t = &self.topics[topic];
                 let encoding = t.encoding.ok_or_else(|| {
@@ -218,11 +304,11 @@ impl Recording {
                     topic,
                     msg_type: &t.msg_type,
                     encoding,
-                    log_time_ns: m.log_time,
-                    data: &m.data,
+                    log_time_ns: log_time,
+                    data,
                     file,
-                })?;
-            }
+                })
+            })?;
         }
         Ok(())
     }
@@ -237,18 +323,19 @@ impl Recording {
     }
 }
 
-fn add_topic(topics: &mut BTreeMap<String, Topic>, ch: &mcap::Channel<'_>, count: u64) {
-    let msg_type = ch
-        .schema
-        .as_ref()
-        .map(|s| normalise_type(&s.name))
-        .unwrap_or_default();
-    let entry = topics.entry(ch.topic.clone()).or_insert_with(|| Topic {
-        name: ch.topic.clone(),
-        msg_type,
+fn add_topic(
+    topics: &mut BTreeMap<String, Topic>,
+    topic: &str,
+    encoding: &str,
+    schema: &str,
+    count: u64,
+) {
+    let entry = topics.entry(topic.to_string()).or_insert_with(|| Topic {
+        name: topic.to_string(),
+        msg_type: normalise_type(schema),
         count: 0,
-        encoding: Encoding::of_mcap(&ch.message_encoding),
-        encoding_name: ch.message_encoding.clone(),
+        encoding: Encoding::of_mcap(encoding),
+        encoding_name: encoding.to_string(),
     });
     entry.count += count;
 }

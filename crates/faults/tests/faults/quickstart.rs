@@ -136,3 +136,160 @@ fn the_kitti_quickstart_runs_on_a_synthetic_world_in_the_kitti_layout() {
     assert!(first["error_m"].is_number(), "{first}");
     assert!(work.join("localization/08/localization.mcap").is_file());
 }
+
+#[test]
+fn the_rosbag_quickstart_runs_on_two_synthetic_bags() {
+    assert_fresh(&liploc_faults::STAGE_BINARIES);
+    let doc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/quickstart-rosbag.md");
+    let blocks = sh_blocks(&std::fs::read_to_string(&doc).unwrap());
+    assert!(blocks.len() >= 5, "{} sh blocks", blocks.len());
+
+    let dir = tempfile::tempdir().unwrap();
+    let (bags, work) = (dir.path().join("bags"), dir.path().join("work"));
+    let frames = 40;
+    // A mapping drive and a later one along the same route, 1.5 m to the side, with
+    // other parked cars: the demo's drives, as bags.
+    for (name, extra) in [
+        ("mapping", &[][..]),
+        (
+            "later",
+            &[
+                "--lane-offset",
+                "1.5",
+                "--parked-cars-seed",
+                "5",
+                "--seed",
+                "2",
+            ][..],
+        ),
+    ] {
+        let synth = Command::new(bin_dir().join("liploc-synth"))
+            .args([
+                "--layout",
+                "rosbag",
+                "--sequences",
+                name,
+                "--town",
+                "3",
+                "--route-seed",
+                "4",
+                "-q",
+            ])
+            .args(["--frame-count", &frames.to_string(), "--blocks", "2"])
+            .args(extra)
+            .arg("--out")
+            .arg(&bags)
+            .output()
+            .unwrap();
+        assert!(
+            synth.status.success(),
+            "{}",
+            String::from_utf8_lossy(&synth.stderr)
+        );
+    }
+    let settings = [
+        ("MAP_BAG", bags.join("mapping.mcap").display().to_string()),
+        ("QUERY_BAG", bags.join("later.mcap").display().to_string()),
+        ("WORK", work.display().to_string()),
+        ("LIDAR_MODEL", "hdl64e".into()),
+        ("POSE_TOPIC", "/tf".into()),
+        ("MAP_FRAME", "map".into()),
+        ("CAMERA_SIZE", "64x32".into()),
+        ("MODEL", "resnet_nano".into()),
+        ("CAMERA_INPUT", "64x32".into()),
+        ("LIDAR_INPUT", "64x32".into()),
+        ("EPOCHS", "2".into()),
+    ];
+    for line in blocks[0].lines().filter(|l| !l.trim().is_empty()) {
+        let name = line.split('=').next().unwrap().trim();
+        assert!(
+            settings.iter().any(|(n, _)| *n == name),
+            "the settings block defines {name}, which this test does not set"
+        );
+    }
+    let mut script = String::from("set -euo pipefail\n");
+    for (name, value) in &settings {
+        script += &format!("{name}='{value}'\n");
+    }
+    script += &blocks[1..].concat();
+    let path = format!(
+        "{}:{}",
+        bin_dir().display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let run = Command::new("bash")
+        .arg("-c")
+        .arg(&script)
+        .env("PATH", path)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "the quickstart's commands failed:\n{stderr}"
+    );
+    assert!(
+        stderr.contains(&format!("{frames} paired within 50 ms")),
+        "{stderr}"
+    );
+
+    for f in [
+        "frames/map.mcap",
+        "frames/query.mcap",
+        "run/model.safetensors",
+        "maps/map.map.safetensors",
+    ] {
+        assert!(work.join(f).is_file(), "{f} missing");
+    }
+    // One line per image of the later bag, at its stamps (the camera 7 ms after each
+    // 10 Hz scan, from the synthetic bags' epoch).
+    let poses = std::fs::read_to_string(work.join("localization/query/poses.jsonl")).unwrap();
+    assert_eq!(poses.lines().count(), frames);
+    for (k, line) in poses.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let stamp = 1_700_000_000_000_000_000u64 + k as u64 * 100_000_000 + 7_000_000;
+        assert_eq!(v["timestamp_ns"], stamp, "{line}");
+        assert!(v["estimate"].is_object(), "{line}");
+    }
+    // The layout for playing the output beside the recording reads topics of the two.
+    let loc = work.join("localization/query/localization.mcap");
+    let mut held: Vec<String> = Vec::new();
+    for file in [loc.clone(), bags.join("later.mcap")] {
+        held.extend(
+            liploc_rosbag::Recording::open(&file)
+                .unwrap()
+                .topics
+                .into_keys(),
+        );
+    }
+    let layout = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../docs/foxglove/localization-beside-bag.json");
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(layout).unwrap()).unwrap();
+    let mut read = Vec::new();
+    for panel in layout["configById"].as_object().unwrap().values() {
+        read.extend(panel["imageMode"]["imageTopic"].as_str().map(String::from));
+        read.extend(
+            panel["topics"]
+                .as_object()
+                .into_iter()
+                .flat_map(|t| t.keys().cloned()),
+        );
+    }
+    assert!(read.len() >= 4, "{read:?}");
+    for topic in read {
+        assert!(
+            held.contains(&topic),
+            "the layout reads {topic}; the files hold {held:?}"
+        );
+    }
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(work.join("reports/2d3d/report.json")).unwrap())
+            .unwrap();
+    let d = &r["directions"][0];
+    assert_eq!(d["recall"]["queries_evaluated"], frames);
+    // Both drives' poses are in the town's map frame: every query has map frames
+    // within 20 m (a chance level below 1, and a positive one).
+    let chance = d["recall"]["chance"][0].as_f64().unwrap();
+    assert!(chance > 0.0 && chance < 1.0, "{d}");
+}
