@@ -22,6 +22,7 @@ mod kitti;
 mod kitti360;
 mod kitti_raw;
 pub mod poses;
+pub mod preprocessing;
 mod scan;
 pub mod timestamps;
 

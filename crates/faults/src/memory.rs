@@ -235,7 +235,14 @@ pub fn measure_bags(bin: &Path, sizes: &[usize], work: &Path) -> Result<(Vec<Pea
         let root = work.join(format!("bag-{n}"));
         let _ = std::fs::remove_dir_all(&root);
         let o = Command::new(bin.join("liploc-synth"))
-            .args(["--layout", "rosbag", "--sequences", "drive", "-q", "--frame-count"])
+            .args([
+                "--layout",
+                "rosbag",
+                "--sequences",
+                "drive",
+                "-q",
+                "--frame-count",
+            ])
             .arg(n.to_string())
             .arg("--out")
             .arg(&root)
@@ -251,7 +258,8 @@ pub fn measure_bags(bin: &Path, sizes: &[usize], work: &Path) -> Result<(Vec<Pea
             .arg(&bag)
             .arg("--out")
             .arg(&out);
-        let (peak_mib, seconds) = peak_of(c).with_context(|| format!("preprocess of a {n}-frame bag"))?;
+        let (peak_mib, seconds) =
+            peak_of(c).with_context(|| format!("preprocess of a {n}-frame bag"))?;
         peaks.push(Peak {
             stage: "preprocess (rosbag)".into(),
             frames: n,

@@ -304,7 +304,8 @@ fn main_bag(args: Args) -> anyhow::Result<()> {
     let params = params_of(&args, args.lidar_model.projection());
     let bar = std::cell::OnceCell::new();
     let quiet = args.quiet.quiet;
-    if !quiet {
+    // The first pass has no bar (the frame count is not known yet): say what runs.
+    if !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         eprintln!(
             "liploc-preprocess: reading {} (stamps and poses, then scans and images)",
             options.bag.display()

@@ -6,8 +6,9 @@ use liploc_repo_checks::{crate_graph, reachable, CrateNode};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-const STAGES: [&str; 8] = [
+const STAGES: [&str; 9] = [
     "liploc-preprocess",
+    "liploc-import",
     "liploc-train",
     "liploc-export",
     "liploc-embed",
@@ -42,6 +43,7 @@ fn no_stage_depends_on_another_stage() {
     for reader in [
         "liploc-embed",
         "liploc-export",
+        "liploc-import",
         "liploc-checkpoint",
         "liploc-localize",
     ] {

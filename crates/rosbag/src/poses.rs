@@ -452,10 +452,10 @@ mod tests {
         };
         let origin = fix(49.0, 8.4, 110.0);
         let enu = Enu::at(&origin);
-        // 0.001 degree of latitude at 49 N is 111.2 m of meridian arc (WGS-84: M =
-        // a (1 - e^2) / (1 - e^2 sin^2 phi)^1.5 = 6 372 851 m; M x 1e-3 x pi / 180).
+        // 0.001 degree of latitude at 49 N is 111.21 m of meridian arc (WGS-84: M =
+        // a (1 - e^2) / (1 - e^2 sin^2 phi)^1.5 = 6 371 849 m; M x 1e-3 x pi / 180).
         let north = enu.position(&fix(49.001, 8.4, 110.0));
-        assert!((north.y - 111.227).abs() < 0.01, "{north}");
+        assert!((north.y - 111.210).abs() < 0.01, "{north}");
         assert!(north.x.abs() < 1e-6 && north.z.abs() < 0.01, "{north}");
         // 0.001 degree of longitude: N cos(phi) x 1e-3 x pi / 180 = 73.17 m.
         let east = enu.position(&fix(49.0, 8.401, 110.0));

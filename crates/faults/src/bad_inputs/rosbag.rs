@@ -72,7 +72,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<Case>> {
             "00.mcap",
             "velodyne",
             "world",
-            "frames: base_link, camera, odom, velodyne",
+            "frames: base_link, camera, map, odom, velodyne",
         ],
         &["--pose-topic", "/tf", "--map-frame", "world"],
         false,

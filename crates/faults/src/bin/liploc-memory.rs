@@ -60,7 +60,10 @@ fn main() -> Result<()> {
     if !a.bag_frames.is_empty() {
         let (peaks, bytes) = memory::measure_bags(&a.bin, &a.bag_frames, &work)?;
         for (n, b) in a.bag_frames.iter().zip(bytes) {
-            println!("bag of {n} frames: {:.2} GiB", b as f64 / (1u64 << 30) as f64);
+            println!(
+                "bag of {n} frames: {:.2} GiB",
+                b as f64 / (1u64 << 30) as f64
+            );
         }
         print!("{}", memory::markdown(&peaks, &a.bag_frames));
         return Ok(());
