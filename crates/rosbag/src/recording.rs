@@ -138,7 +138,7 @@ fn stream_mcap(path: &Path, mut f: impl FnMut(Item<'_>) -> Result<()>) -> Result
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut magic = [0u8; 8];
     let n = file.read(&mut magic).map_err(|e| Error::io(path, e))?;
-    if n < 8 || &magic != mcap::MAGIC {
+    if n < 8 || magic != mcap::MAGIC {
         return Err(Error::invalid(
             path,
             "not an MCAP file (no MCAP magic at the start)",
