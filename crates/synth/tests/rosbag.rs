@@ -199,3 +199,290 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
         }
     }
 }
+
+/// A ROS 1 bag (format 2.0) of the records the format defines, written here: the bag
+/// header, one uncompressed chunk of connection and message records, its index data,
+/// then the connections and the chunk info. md5sums are zeros: liploc reads the type
+/// names, ROS 1 tools would refuse them.
+mod ros1 {
+    use std::collections::BTreeMap;
+
+    fn field(name: &str, value: &[u8]) -> Vec<u8> {
+        let mut f = ((name.len() + 1 + value.len()) as u32)
+            .to_le_bytes()
+            .to_vec();
+        f.extend(name.as_bytes());
+        f.push(b'=');
+        f.extend(value);
+        f
+    }
+
+    fn record(fields: &[Vec<u8>], data: &[u8]) -> Vec<u8> {
+        let header: Vec<u8> = fields.concat();
+        let mut r = (header.len() as u32).to_le_bytes().to_vec();
+        r.extend(header);
+        r.extend((data.len() as u32).to_le_bytes());
+        r.extend(data);
+        r
+    }
+
+    fn time(ns: u64) -> [u8; 8] {
+        let mut t = [0u8; 8];
+        t[..4].copy_from_slice(&((ns / 1_000_000_000) as u32).to_le_bytes());
+        t[4..].copy_from_slice(&((ns % 1_000_000_000) as u32).to_le_bytes());
+        t
+    }
+
+    #[derive(Default)]
+    pub struct Writer {
+        topics: Vec<(String, String)>,
+        chunk: Vec<u8>,
+        /// Per connection: (time, offset in the chunk) of each message.
+        index: BTreeMap<u32, Vec<(u64, u32)>>,
+    }
+
+    impl Writer {
+        fn connection(&self, id: u32) -> Vec<u8> {
+            let (topic, ty) = &self.topics[id as usize];
+            let data = [
+                field("topic", topic.as_bytes()),
+                field("type", ty.as_bytes()),
+                field("md5sum", &[b'0'; 32]),
+                field("message_definition", b""),
+            ]
+            .concat();
+            record(
+                &[
+                    field("op", &[0x07]),
+                    field("topic", topic.as_bytes()),
+                    field("conn", &id.to_le_bytes()),
+                ],
+                &data,
+            )
+        }
+
+        pub fn write(&mut self, topic: &str, ty: &str, log_time_ns: u64, data: &[u8]) {
+            let id = match self.topics.iter().position(|(t, _)| t == topic) {
+                Some(i) => i as u32,
+                None => {
+                    self.topics.push((topic.into(), ty.into()));
+                    let id = self.topics.len() as u32 - 1;
+                    let c = self.connection(id);
+                    self.chunk.extend(c);
+                    id
+                }
+            };
+            let offset = self.chunk.len() as u32;
+            self.index
+                .entry(id)
+                .or_default()
+                .push((log_time_ns, offset));
+            let r = record(
+                &[
+                    field("op", &[0x02]),
+                    field("conn", &id.to_le_bytes()),
+                    field("time", &time(log_time_ns)),
+                ],
+                data,
+            );
+            self.chunk.extend(r);
+        }
+
+        pub fn finish(self) -> Vec<u8> {
+            let header = |index_pos: u64| {
+                let mut r = record(
+                    &[
+                        field("op", &[0x03]),
+                        field("index_pos", &index_pos.to_le_bytes()),
+                        field("conn_count", &(self.topics.len() as u32).to_le_bytes()),
+                        field("chunk_count", &1u32.to_le_bytes()),
+                    ],
+                    &[],
+                );
+                // Padded to 4096 bytes, as rosbag writes it (room to rewrite it in place).
+                let pad = 4096 - r.len();
+                r.truncate(r.len() - 4);
+                r.extend((pad as u32).to_le_bytes());
+                r.extend(vec![b' '; pad]);
+                r
+            };
+            let mut out = b"#ROSBAG V2.0\n".to_vec();
+            out.extend(header(0));
+            let chunk_pos = out.len() as u64;
+            out.extend(record(
+                &[
+                    field("op", &[0x05]),
+                    field("compression", b"none"),
+                    field("size", &(self.chunk.len() as u32).to_le_bytes()),
+                ],
+                &self.chunk,
+            ));
+            let (mut start, mut end) = (u64::MAX, 0);
+            for (id, entries) in &self.index {
+                let mut data = Vec::new();
+                for &(t, offset) in entries {
+                    data.extend(time(t));
+                    data.extend(offset.to_le_bytes());
+                    (start, end) = (start.min(t), end.max(t));
+                }
+                out.extend(record(
+                    &[
+                        field("op", &[0x04]),
+                        field("ver", &1u32.to_le_bytes()),
+                        field("conn", &id.to_le_bytes()),
+                        field("count", &(entries.len() as u32).to_le_bytes()),
+                    ],
+                    &data,
+                ));
+            }
+            let index_pos = out.len() as u64;
+            for id in 0..self.topics.len() as u32 {
+                out.extend(self.connection(id));
+            }
+            let mut counts = Vec::new();
+            for (id, entries) in &self.index {
+                counts.extend(id.to_le_bytes());
+                counts.extend((entries.len() as u32).to_le_bytes());
+            }
+            out.extend(record(
+                &[
+                    field("op", &[0x06]),
+                    field("ver", &1u32.to_le_bytes()),
+                    field("chunk_pos", &chunk_pos.to_le_bytes()),
+                    field("start_time", &time(start)),
+                    field("end_time", &time(end)),
+                    field("count", &(self.index.len() as u32).to_le_bytes()),
+                ],
+                &counts,
+            ));
+            let h = header(index_pos);
+            out[13..13 + h.len()].copy_from_slice(&h);
+            out
+        }
+    }
+}
+
+/// The synthetic drive's ROS 2 bag rewritten as a ROS 1 bag: every message decoded from
+/// CDR and serialised as ROS 1 does, with ROS 1's header (`seq`, `time`).
+fn ros2_to_ros1(bag: &Path, out: &Path) {
+    use liploc_rosbag::msg::*;
+    use liploc_rosbag::wire::{decode, to_ros1, Encoding};
+    fn h1(h: Header2) -> Header1 {
+        Header1 {
+            seq: 0,
+            secs: h.stamp.sec as u32,
+            nsecs: h.stamp.nanosec,
+            frame_id: h.frame_id,
+        }
+    }
+    let rec = liploc_rosbag::Recording::open(bag).unwrap();
+    let names: Vec<&str> = rec.topics.keys().map(String::as_str).collect();
+    let mut w = ros1::Writer::default();
+    rec.for_each(&names, |m| {
+        let e = Encoding::Cdr;
+        let bytes = match m.msg_type {
+            "sensor_msgs/PointCloud2" => {
+                let c: PointCloud2<Header2> = decode(e, m.data).unwrap();
+                to_ros1(&PointCloud2 {
+                    header: h1(c.header),
+                    height: c.height,
+                    width: c.width,
+                    fields: c.fields,
+                    is_bigendian: c.is_bigendian,
+                    point_step: c.point_step,
+                    row_step: c.row_step,
+                    data: c.data,
+                    is_dense: c.is_dense,
+                })
+            }
+            "sensor_msgs/Image" => {
+                let i: Image<Header2> = decode(e, m.data).unwrap();
+                to_ros1(&Image {
+                    header: h1(i.header),
+                    height: i.height,
+                    width: i.width,
+                    encoding: i.encoding,
+                    is_bigendian: i.is_bigendian,
+                    step: i.step,
+                    data: i.data,
+                })
+            }
+            "sensor_msgs/CameraInfo" => {
+                let c: CameraInfo<Header2> = decode(e, m.data).unwrap();
+                to_ros1(&CameraInfo {
+                    header: h1(c.header),
+                    height: c.height,
+                    width: c.width,
+                    distortion_model: c.distortion_model,
+                    d: c.d,
+                    k: c.k,
+                    r: c.r,
+                    p: c.p,
+                    binning_x: c.binning_x,
+                    binning_y: c.binning_y,
+                    roi: c.roi,
+                })
+            }
+            "nav_msgs/Odometry" => {
+                let o: Odometry<Header2> = decode(e, m.data).unwrap();
+                to_ros1(&Odometry {
+                    header: h1(o.header),
+                    child_frame_id: o.child_frame_id,
+                    pose: o.pose,
+                    twist: o.twist,
+                })
+            }
+            "tf2_msgs/TFMessage" => {
+                let t: TfMessage<Header2> = decode(e, m.data).unwrap();
+                to_ros1(&TfMessage {
+                    transforms: t
+                        .transforms
+                        .into_iter()
+                        .map(|t| TransformStamped {
+                            header: h1(t.header),
+                            child_frame_id: t.child_frame_id,
+                            transform: t.transform,
+                        })
+                        .collect(),
+                })
+            }
+            other => panic!("{other}"),
+        };
+        w.write(m.topic, m.msg_type, m.log_time_ns, &bytes);
+        Ok(())
+    })
+    .unwrap();
+    std::fs::write(out, w.finish()).unwrap();
+}
+
+#[test]
+fn a_ros1_bag_of_the_drive_gives_the_same_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("bag");
+    generate(
+        &config(root.clone(), Layout::Rosbag, BagCamera::Raw),
+        &|| {},
+    )
+    .unwrap();
+    let bag1 = dir.path().join("drive.bag");
+    ros2_to_ros1(&root.join("00.mcap"), &bag1);
+    let rec = liploc_rosbag::Recording::open(&bag1).unwrap();
+    assert_eq!(rec.storage, liploc_rosbag::Storage::Ros1Bag);
+    assert_eq!(rec.topics["/velodyne_points"].count, 8);
+    for (topic, map) in [("/tf", Some("map")), ("/odom", None)] {
+        let want = bag_frames(
+            &root.join("00.mcap"),
+            topic,
+            map,
+            &dir.path().join("ros2.mcap"),
+        );
+        let got = bag_frames(&bag1, topic, map, &dir.path().join("ros1.mcap"));
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!((g.index, g.timestamp_ns), (w.index, w.timestamp_ns));
+            assert_eq!(g.range, w.range);
+            assert_eq!(g.camera, w.camera);
+            assert_eq!(g.pose, w.pose, "{topic} frame {}", g.index);
+        }
+    }
+}
