@@ -446,3 +446,131 @@ fn bad_bags_name_the_file_topic_and_time_and_write_nothing() {
     let e = msg(error_of(&text, |_| {}, &out));
     assert!(e.contains("notes.mcap") && e.contains("not an MCAP"), "{e}");
 }
+
+/// Real KITTI raw frames (the fixture's three scans of drive 0001, frame 5 without an
+/// OXTS pose) recorded as a bag the way kitti2bag-style converters write them (x, y, z,
+/// intensity float32; rgb8 images; odometry): the same frames as the KITTI raw path.
+#[test]
+fn real_kitti_scans_through_a_bag_give_the_kitti_path_frames() {
+    use liploc_datasets::{open_sequence, read_image, read_scan, DatasetKind};
+    use liploc_rosbag::msg::*;
+    use liploc_rosbag::write::BagWriter;
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/kitti-raw-mini");
+    let seq = open_sequence(DatasetKind::KittiRaw, &root, "2011_09_26_drive_0001").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let kitti_out = dir.path().join("kitti.mcap");
+    let params = PreprocessParams::default();
+    liploc_preprocess::run(&seq, &params, &Selection::default(), &kitti_out, |_| {}).unwrap();
+    let want = read(&kitti_out);
+    assert_eq!(want.len(), 3);
+
+    let bag = dir.path().join("kitti_raw.mcap");
+    let mut w = BagWriter::create(&bag).unwrap();
+    w.topic("/kitti/velo/pointcloud", "sensor_msgs/msg/PointCloud2")
+        .unwrap();
+    w.topic(
+        "/kitti/camera_color_left/image_raw",
+        "sensor_msgs/msg/Image",
+    )
+    .unwrap();
+    w.topic("/kitti/oxts/odom", "nav_msgs/msg/Odometry")
+        .unwrap();
+    let header = |ns: u64, frame: &str| Header2 {
+        stamp: Time::from_ns(ns as i64),
+        frame_id: frame.into(),
+    };
+    let f = |name: &str, offset| PointField {
+        name: name.into(),
+        offset,
+        datatype: 7,
+        count: 1,
+    };
+    for src in &seq.frames {
+        let t = src.timestamp_ns;
+        if let Some(p) = src.pose {
+            let [x, y, z] = p.translation();
+            let [qx, qy, qz, qw] = p.quaternion_xyzw();
+            let odom = Odometry {
+                header: header(t, "world"),
+                child_frame_id: "imu_link".into(),
+                pose: PoseWithCovariance {
+                    pose: Pose {
+                        position: Vector3 { x, y, z },
+                        orientation: Quaternion {
+                            x: qx,
+                            y: qy,
+                            z: qz,
+                            w: qw,
+                        },
+                    },
+                    covariance: [[0.0; 6]; 6],
+                },
+                twist: TwistWithCovariance::default(),
+            };
+            w.write("/kitti/oxts/odom", t, &odom).unwrap();
+        }
+        let scan = read_scan(&src.scan_path).unwrap();
+        let data: Vec<u8> = scan
+            .points
+            .iter()
+            .flatten()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let cloud = PointCloud2 {
+            header: header(t, "velo_link"),
+            height: 1,
+            width: scan.points.len() as u32,
+            fields: vec![f("x", 0), f("y", 4), f("z", 8), f("intensity", 12)],
+            is_bigendian: false,
+            point_step: 16,
+            row_step: 16 * scan.points.len() as u32,
+            data,
+            is_dense: true,
+        };
+        w.write("/kitti/velo/pointcloud", t, &cloud).unwrap();
+        let img = read_image(&src.image_path).unwrap();
+        let image = Image {
+            header: header(t + 3_000_000, "camera_color_left"),
+            height: img.height,
+            width: img.width,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: img.width * 3,
+            data: img.data,
+        };
+        w.write("/kitti/camera_color_left/image_raw", t + 3_000_000, &image)
+            .unwrap();
+    }
+    w.finish().unwrap();
+    let got = {
+        let out = dir.path().join("bag.mcap");
+        let r = run_bag(
+            &options(&bag, "/kitti/oxts/odom"),
+            &params,
+            &Selection::default(),
+            &out,
+            |_| {},
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(r.pairing.paired, 3);
+        read(&out)
+    };
+    for (g, k) in got.iter().zip(&want) {
+        assert_eq!(g.timestamp_ns, k.timestamp_ns);
+        assert_eq!(g.range, k.range, "frame {}", k.index);
+        assert_eq!(g.camera, k.camera, "frame {}", k.index);
+        match (g.pose, k.pose) {
+            (Some(a), Some(b)) => {
+                let d = (a.matrix4() - b.matrix4()).abs().max();
+                assert!(d < 1e-9, "frame {}: {d}", k.index);
+            }
+            (None, None) => {}
+            other => panic!("frame {}: {other:?}", k.index),
+        }
+    }
+    assert!(
+        got.last().unwrap().pose.is_none(),
+        "frame 5 has no OXTS record"
+    );
+}
