@@ -55,6 +55,12 @@ struct Args {
     /// (default: the root of the LiDAR frame's tree).
     #[arg(long, value_name = "FRAME", requires = "bag")]
     map_frame: Option<String>,
+    /// --dataset rosbag: crop the range image to what the camera sees (camera, from its
+    /// CameraInfo and the LiDAR -> camera transform on /tf_static: any mounting) or as the
+    /// release crops KITTI's (release: the upper half of the rows, the 120 degrees about
+    /// the LiDAR's x axis).
+    #[arg(long, default_value = "release", value_parser = ["release", "camera"], requires = "bag", conflicts_with = "no_crop")]
+    crop: String,
     /// --dataset rosbag with NavSatFix poses: the east-north-up origin, LAT,LON,ALT in
     /// degrees and metres (default: the first fix; give two drives the same one to
     /// compare them, as the first drive's frames file records it).
@@ -300,6 +306,7 @@ fn main_bag(args: Args) -> anyhow::Result<()> {
         map_frame: args.map_frame.clone(),
         max_dt_ns: (args.max_dt * 1e6).round() as i64,
         enu_origin: args.enu_origin,
+        crop_to_camera: args.crop == "camera",
     };
     let params = params_of(&args, args.lidar_model.projection());
     let bar = std::cell::OnceCell::new();

@@ -88,6 +88,9 @@ pub struct BagOptions {
     pub map_frame: Option<String>,
     /// A scan's image must lie within this many nanoseconds of it.
     pub max_dt_ns: i64,
+    /// Crop the range image to the camera's field of view, from its CameraInfo and the
+    /// LiDAR -> camera transform on /tf_static, instead of the release's fixed crop.
+    pub crop_to_camera: bool,
     /// NavSatFix poses: the east-north-up origin (latitude, longitude in degrees,
     /// altitude in metres); default the first fix. Drives to be compared need one origin.
     pub enu_origin: Option<[f64; 3]>,
@@ -511,6 +514,74 @@ impl Index {
     }
 }
 
+/// The crop of the range image that the camera sees: the image's border (K's rays from
+/// its edge pixels) turned into the LiDAR frame and projected as the range image
+/// projects points, the bounding box of those pixels, clamped to the image. A camera
+/// whose view crosses the range image's left/right seam (behind the LiDAR's x axis) or
+/// lies outside its vertical field of view is refused.
+pub fn camera_crop(
+    p: &ProjectionParams,
+    k: &[f64; 9],
+    (w, h): (u32, u32),
+    lidar_from_camera: &Isometry3<f64>,
+) -> std::result::Result<liploc_lidar::Crop, String> {
+    let (fx, cx, fy, cy) = (k[0], k[2], k[4], k[5]);
+    if !(fx > 0.0 && fy > 0.0) || w == 0 || h == 0 {
+        return Err(format!(
+            "the camera's intrinsics (K {k:?}, {w}x{h}) have no focal length"
+        ));
+    }
+    let (fov_up, fov_down) = (
+        f64::from(p.fov_up_deg).to_radians(),
+        f64::from(p.fov_down_deg).to_radians(),
+    );
+    let fov = fov_up.abs() + fov_down.abs();
+    let pixel = |px: f64, py: f64| {
+        let ray = lidar_from_camera.rotation
+            * nalgebra::Vector3::new((px - cx) / fx, (py - cy) / fy, 1.0);
+        let yaw = -ray.y.atan2(ray.x);
+        let pitch = (ray.z / ray.norm()).asin();
+        (yaw, pitch)
+    };
+    let (axis_yaw, _) = pixel(cx, cy);
+    let (mut u0, mut u1, mut v0, mut v1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    let steps = 64;
+    for i in 0..=steps {
+        let t = i as f64 / steps as f64;
+        let (x, y) = (t * f64::from(w), t * f64::from(h));
+        for (px, py) in [(x, 0.0), (x, f64::from(h)), (0.0, y), (f64::from(w), y)] {
+            let (yaw, pitch) = pixel(px, py);
+            // Yaw relative to the optical axis, so a view across the seam is seen whole.
+            let rel = (yaw - axis_yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            let yaw = axis_yaw + rel;
+            if yaw.abs() > std::f64::consts::PI {
+                return Err(format!(
+                    "the camera looks across the range image's seam (its view spans yaw {:.0} deg about the LiDAR's -x axis): the crop would not be one piece",
+                    yaw.to_degrees()
+                ));
+            }
+            let u = 0.5 * (yaw / std::f64::consts::PI + 1.0) * f64::from(p.width);
+            let v = (1.0 - (pitch + fov_down.abs()) / fov) * f64::from(p.height);
+            (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
+        }
+    }
+    let clamp = |x: f64, n: u32| x.clamp(0.0, f64::from(n)) as u32;
+    let crop = liploc_lidar::Crop {
+        row_start: clamp(v0.floor(), p.height),
+        row_end: clamp(v1.ceil(), p.height),
+        col_start: clamp(u0.floor(), p.width),
+        col_end: clamp(u1.ceil(), p.width),
+    };
+    if crop.row_start >= crop.row_end || crop.col_start >= crop.col_end {
+        return Err(format!(
+            "the camera's view misses the LiDAR's field of view ({} to {} deg) entirely",
+            p.fov_up_deg, p.fov_down_deg
+        ));
+    }
+    Ok(crop)
+}
+
 /// How the pairing went, for the summary and the frames file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct PairingStats {
@@ -627,6 +698,34 @@ pub fn run_bag(
     let rec = Recording::open(&o.bag)?;
     let topics = pick_topics(&rec, o)?;
     let index = first_pass(&rec, &topics, o)?;
+    let lidar_frame = index.scans[0].1.trim_start_matches('/').to_string();
+    let mut params = *params;
+    if o.crop_to_camera {
+        let (_, k) = index.intrinsics.clone().ok_or_else(|| {
+            Error::Usage(format!(
+                "--crop camera needs the camera's CameraInfo; {} has none beside {}",
+                rec.path.display(),
+                topics.camera.name
+            ))
+        })?;
+        let extrinsic = lidar_to_camera(&index, &lidar_frame).ok_or_else(|| {
+            Error::Usage(format!(
+                "--crop camera needs the LiDAR -> camera transform: /tf_static of {} links no {} to {}",
+                rec.path.display(),
+                lidar_frame,
+                index.camera_frame.as_deref().unwrap_or("(no camera frame)")
+            ))
+        })?;
+        let m = Pose::from_rows(extrinsic.try_into().expect("3 x 4")).matrix4();
+        let iso = Isometry3::from_parts(
+            Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+            UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned()),
+        );
+        let crop = camera_crop(&params.projection, &k.k, (k.width, k.height), &iso)
+            .map_err(|e| Error::invalid(&rec.path, format!("--crop camera: {e}")))?;
+        params.projection.crop = Some(crop);
+    }
+    let params = &params;
     let pairs = pair(&index.scans, &index.images, o.max_dt_ns);
     // The frame number is the scan's position on its topic.
     let selected: Vec<usize> = (0..index.scans.len())
@@ -641,7 +740,6 @@ pub fn run_bag(
                 .is_none_or(|(i, n)| k as u64 % u64::from(n) == u64::from(i))
         })
         .collect();
-    let lidar_frame = index.scans[0].1.trim_start_matches('/').to_string();
     let poses: Vec<Option<Pose>> = selected
         .iter()
         .map(|&k| index.pose_at(index.scans[k].0, &lidar_frame))
@@ -926,6 +1024,48 @@ mod tests {
             vec![Some(0), Some(1), Some(3), None]
         );
         assert_eq!(pair(&scans, &[], 20), vec![None; 4]);
+    }
+
+    /// KITTI's rig (the synthetic one: the camera 0.27 m ahead of the LiDAR, looking
+    /// along its x axis; K of KITTI's left camera at half size), by hand: the horizontal
+    /// half-angles atan(310.3 / 359.4) = 40.8 deg either side of the axis give columns
+    /// 450 -+ 40.8 / 360 x 900 = 348 .. 552; the vertical ones, atan(92.6 / 359.4) = 14.4
+    /// deg up (above the sensor's +3: row 0) and atan(95.4 / 359.4) = 14.9 deg down, row
+    /// (1 - (25 - 14.9) / 28) x 64 = 40.9.
+    #[test]
+    fn camera_crop_of_a_kitti_like_rig() {
+        let k = [359.428, 0.0, 310.3, 0.0, 359.428, 92.6, 0.0, 0.0, 1.0];
+        // Camera axes: z forward = LiDAR x, x right = LiDAR -y, y down = LiDAR -z.
+        let r = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let lidar_from_camera = |yaw: f64| {
+            Isometry3::from_parts(
+                Translation3::new(0.27, 0.0, -0.08),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, yaw) * UnitQuaternion::from_matrix(&r),
+            )
+        };
+        let p = ProjectionParams::uncropped();
+        let c = camera_crop(&p, &k, (620, 188), &lidar_from_camera(0.0)).unwrap();
+        assert_eq!((c.row_start, c.row_end), (0, 41), "{c:?}");
+        assert!(
+            (347..=349).contains(&c.col_start) && (551..=553).contains(&c.col_end),
+            "{c:?}"
+        );
+        // The camera turned 90 deg to the LiDAR's left (+y): yaw -90 deg, columns about 225.
+        let c = camera_crop(
+            &p,
+            &k,
+            (620, 188),
+            &lidar_from_camera(std::f64::consts::FRAC_PI_2),
+        )
+        .unwrap();
+        assert!(
+            (122..=124).contains(&c.col_start) && (326..=328).contains(&c.col_end),
+            "{c:?}"
+        );
+        // Looking backwards: across the seam, refused.
+        let e =
+            camera_crop(&p, &k, (620, 188), &lidar_from_camera(std::f64::consts::PI)).unwrap_err();
+        assert!(e.contains("seam"), "{e}");
     }
 
     #[test]

@@ -29,6 +29,7 @@ fn options(bag: &Path, pose_topic: &str) -> BagOptions {
         map_frame: None,
         max_dt_ns: 50_000_000,
         enu_origin: None,
+        crop_to_camera: false,
     }
 }
 

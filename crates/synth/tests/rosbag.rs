@@ -51,6 +51,7 @@ fn bag_frames(bag: &Path, pose_topic: &str, map_frame: Option<&str>, out: &Path)
         map_frame: map_frame.map(String::from),
         max_dt_ns: 50_000_000,
         enu_origin: None,
+        crop_to_camera: false,
     };
     let r = run_bag(
         &options,
@@ -180,6 +181,39 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
             );
             assert!((base.column(3) - lidar_origin).norm() > 1.7);
         }
+        // Cropped to the camera's view (its CameraInfo, /tf_static): KITTI's camera looks
+        // along the LiDAR's x axis, 81.6 deg wide: columns about 450 -+ 102.
+        let o = BagOptions {
+            bag: bag.clone(),
+            lidar_topic: None,
+            camera_topic: None,
+            pose_topic: Some("/odom".into()),
+            map_frame: None,
+            max_dt_ns: 50_000_000,
+            enu_origin: None,
+            crop_to_camera: true,
+        };
+        let cropped = dir.path().join("cropped.mcap");
+        let r = run_bag(
+            &o,
+            &params(),
+            &Selection::default(),
+            &cropped,
+            |_| {},
+            |_| {},
+        )
+        .unwrap();
+        let crop = &r.outcome.meta.preprocessing["projection"]["crop"];
+        let (c0, c1) = (
+            crop["col_start"].as_u64().unwrap(),
+            crop["col_end"].as_u64().unwrap(),
+        );
+        assert!(
+            (345..=351).contains(&c0) && (549..=555).contains(&c1),
+            "{crop}"
+        );
+        assert_eq!(frames(&cropped)[0].range.width as u64, c1 - c0);
+        std::fs::remove_file(&cropped).unwrap();
         let meta = FramesReader::open(&dir.path().join("tf.mcap"))
             .unwrap()
             .meta()
