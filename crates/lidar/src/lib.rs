@@ -127,12 +127,19 @@ pub fn pixel_of(p: &ProjectionParams, x: f32, y: f32, z: f32, r: f32) -> (u32, u
 /// Project a scan of (x, y, z, reflectance) points in the LiDAR frame into a range image
 /// (metres, 0 where empty), then crop. Non-finite points must be removed by the reader.
 pub fn project(points: &[[f32; 4]], p: &ProjectionParams) -> RangeImage {
+    project_rows(points, None, p)
+}
+
+/// As [`project`], with each point's row given (a sensor's ring, or beam, index turned
+/// into a row, row 0 the highest beam) instead of computed from its elevation; the
+/// column still comes from its azimuth. `rows[i]` must be below `p.height`.
+pub fn project_rows(points: &[[f32; 4]], rows: Option<&[u32]>, p: &ProjectionParams) -> RangeImage {
     let mut full = RangeImage::zeros(p.width, p.height);
     let limit = match p.distance_threshold_m {
         Some(t) => t.min(p.max_range_m),
         None => p.max_range_m,
     };
-    for pt in points {
+    for (i, pt) in points.iter().enumerate() {
         let (x, y, z) = (pt[0], pt[1], pt[2]);
         let r = (x * x + y * y + z * z).sqrt();
         // Both the threshold (r < t) and the 50 m cap (r >= max dropped) exclude the bound.
@@ -140,6 +147,7 @@ pub fn project(points: &[[f32; 4]], p: &ProjectionParams) -> RangeImage {
             continue;
         }
         let (row, col) = pixel_of(p, x, y, z, r);
+        let row = rows.map_or(row, |rows| rows[i]);
         let cell = &mut full.range_m[(row * p.width + col) as usize];
         // The release sorts by range and writes farthest first; keeping the minimum by
         // comparison gives the same image without a sort.
@@ -221,6 +229,23 @@ mod tests {
         assert_eq!(set.len(), 1, "expected exactly one pixel set");
         let (i, &r) = set[0];
         (i as u32 / img.width, i as u32 % img.width, r)
+    }
+
+    #[test]
+    fn given_rows_replace_the_elevations_rows() {
+        let p = ProjectionParams::uncropped();
+        // Straight ahead (elevation row 6) and 45 deg left (column 450 - 112.5), put in rows 40
+        // and 2; a nearer point given the same pixel wins.
+        let pts = [
+            [10.0, 0.0, 0.0, 0.0],
+            [5.0, 5.0, 0.0, 0.0],
+            [4.0, 0.0, 1.0, 0.0],
+        ];
+        let img = project_rows(&pts, Some(&[40, 2, 40]), &p);
+        assert_eq!(img.at(40, 450), (17.0f32).sqrt());
+        assert_eq!(img.at(2, 337), 50.0f32.sqrt());
+        assert_eq!(img.range_m.iter().filter(|&&r| r > 0.0).count(), 2);
+        assert_eq!(project_rows(&pts[..1], None, &p), project(&pts[..1], &p));
     }
 
     #[test]

@@ -61,6 +61,10 @@ struct Args {
     /// the LiDAR's x axis).
     #[arg(long, default_value = "release", value_parser = ["release", "camera"], requires = "bag", conflicts_with = "no_crop")]
     crop: String,
+    /// --dataset rosbag: a point's row from its elevation angle (elevation, the paper's
+    /// projection) or from the ring (beam) field the driver wrote (ring).
+    #[arg(long, default_value = "elevation", value_parser = ["elevation", "ring"], requires = "bag")]
+    rows_from: String,
     /// --dataset rosbag with NavSatFix poses: the east-north-up origin, LAT,LON,ALT in
     /// degrees and metres (default: the first fix; give two drives the same one to
     /// compare them, as the first drive's frames file records it).
@@ -307,6 +311,7 @@ fn main_bag(args: Args) -> anyhow::Result<()> {
         max_dt_ns: (args.max_dt * 1e6).round() as i64,
         enu_origin: args.enu_origin,
         crop_to_camera: args.crop == "camera",
+        rows_from_ring: args.rows_from == "ring",
     };
     let params = params_of(&args, args.lidar_model.projection());
     let bar = std::cell::OnceCell::new();

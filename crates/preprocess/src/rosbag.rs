@@ -88,6 +88,9 @@ pub struct BagOptions {
     pub map_frame: Option<String>,
     /// A scan's image must lie within this many nanoseconds of it.
     pub max_dt_ns: i64,
+    /// Rows from each point's ring field (the beam that measured it) instead of its
+    /// elevation angle (the paper's projection).
+    pub rows_from_ring: bool,
     /// Crop the range image to the camera's field of view, from its CameraInfo and the
     /// LiDAR -> camera transform on /tf_static, instead of the release's fixed crop.
     pub crop_to_camera: bool,
@@ -629,9 +632,44 @@ struct Job {
     pose: Option<Pose>,
 }
 
+/// Rows of the range image from ring numbers: row 0 is the highest beam, whichever way
+/// the driver numbers them (Velodyne's ring 0 is the lowest beam, Ouster's the highest),
+/// told by the mean elevation of the lowest and highest ring numbers in the scan.
+pub fn rows_of_rings(
+    points: &[[f32; 4]],
+    rings: &[u32],
+    height: u32,
+) -> std::result::Result<Vec<u32>, String> {
+    let Some(&max) = rings.iter().max() else {
+        return Ok(Vec::new());
+    };
+    if max >= height {
+        return Err(format!(
+            "ring {max} does not fit the range image's {height} rows (--lidar-model): the sensor has more beams"
+        ));
+    }
+    let min = *rings.iter().min().expect("non-empty");
+    let mean_elevation = |ring: u32| {
+        let (sum, n) = points.iter().zip(rings).filter(|(_, &r)| r == ring).fold(
+            (0.0f64, 0usize),
+            |(s, n), (p, _)| {
+                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-6);
+                (s + f64::from(p[2] / r), n + 1)
+            },
+        );
+        sum / n.max(1) as f64
+    };
+    let lowest_first = mean_elevation(min) <= mean_elevation(max);
+    Ok(rings
+        .iter()
+        .map(|&r| if lowest_first { height - 1 - r } else { r })
+        .collect())
+}
+
 fn process(
     job: &Job,
     params: &PreprocessParams,
+    rows_from_ring: bool,
     file: &Path,
     topics: (&str, &str),
 ) -> Result<(Frame, FrameStats)> {
@@ -650,7 +688,23 @@ fn process(
     let rgb = image
         .to_rgb()
         .map_err(|e| bad(topics.1, image.stamp_ns, e))?;
-    let range = project(&pts.points, &params.projection);
+    let range = if rows_from_ring {
+        let rings = pts.rings.as_deref().ok_or_else(|| {
+            bad(
+                topics.0,
+                job.stamp,
+                format!(
+                    "--rows-from ring: the cloud has no ring field (fields: {})",
+                    job.cloud.field_names().join(", ")
+                ),
+            )
+        })?;
+        let rows = rows_of_rings(&pts.points, rings, params.projection.height)
+            .map_err(|e| bad(topics.0, job.stamp, e))?;
+        liploc_lidar::project_rows(&pts.points, Some(&rows), &params.projection)
+    } else {
+        project(&pts.points, &params.projection)
+    };
     let stats = FrameStats {
         points: (pts.points.len() + pts.non_finite_dropped) as u64,
         non_finite_dropped: pts.non_finite_dropped as u64,
@@ -829,7 +883,10 @@ pub fn run_bag(
                 .collect();
             let results: Vec<Result<(Frame, FrameStats)>> = jobs
                 .par_iter()
-                .map(|j| process(j, params, &file_of_first, (&lidar_name, &camera_name)))
+                .map(|j| {
+                    let names = (lidar_name.as_str(), camera_name.as_str());
+                    process(j, params, o.rows_from_ring, &file_of_first, names)
+                })
                 .collect();
             for (job, r) in jobs.iter().zip(results) {
                 let (frame, stats) = r?;
@@ -921,11 +978,19 @@ pub fn run_bag(
         ));
     }
 
+    // Rows from rings make other range images: recorded where later stages compare.
+    let preprocessing = {
+        let mut v = params.to_json();
+        if o.rows_from_ring {
+            v["rows_from"] = "ring".into();
+        }
+        v
+    };
     let mut provenance = Provenance::new(
         TOOL,
         env!("CARGO_PKG_VERSION"),
         serde_json::json!({
-            "preprocessing": params.to_json(),
+            "preprocessing": preprocessing,
             "frames": selection.frames,
             "shard": selection.shard,
             "rosbag": {
@@ -941,6 +1006,7 @@ pub fn run_bag(
                 "pose_type": topics.pose.map(|t| &t.msg_type),
                 "lidar_to_camera": lidar_to_camera(&index, &lidar_frame),
                 "max_dt_ms": o.max_dt_ns as f64 * 1e-6,
+                "rows_from": if o.rows_from_ring { "ring" } else { "elevation" },
                 "pairing": pairing,
                 // Scans (by position on the LiDAR topic) without an image within --max-dt.
                 "scans_without_image": selected.iter().filter(|&&k| pairs[k].is_none()).collect::<Vec<_>>(),
@@ -971,7 +1037,7 @@ pub fn run_bag(
         frames_without_pose: 0,
         frame_indices: Vec::new(),
         timestamps_ns: Vec::new(),
-        preprocessing: params.to_json(),
+        preprocessing,
         ground_axes: [0, 1],
         pose_frame: index.pose_frame(&lidar_frame),
         shard: selection.shard.map(|(i, n)| [i, n]),
@@ -1066,6 +1132,39 @@ mod tests {
         let e =
             camera_crop(&p, &k, (620, 188), &lidar_from_camera(std::f64::consts::PI)).unwrap_err();
         assert!(e.contains("seam"), "{e}");
+    }
+
+    /// A VLP-16 (16 rows over +15 to -15 deg): points at +10, 0 and -10 deg elevation on
+    /// rings 15, 8 and 0 (Velodyne's order, ring 0 the lowest beam) go to rows 0, 7, 15,
+    /// where their elevations would give rows 2, 8, 13 ((1 - (el + 15) / 30) x 16,
+    /// floored); numbered the other way (Ouster's, ring 0 the highest) the same rows.
+    #[test]
+    fn rows_from_rings_in_either_numbering() {
+        let at = |el: f32| {
+            [
+                10.0 * el.to_radians().cos(),
+                0.0,
+                10.0 * el.to_radians().sin(),
+                0.0,
+            ]
+        };
+        let pts = [at(10.0), at(0.0), at(-10.0)];
+        assert_eq!(
+            rows_of_rings(&pts, &[15, 8, 0], 16).unwrap(),
+            vec![0, 7, 15]
+        );
+        assert_eq!(
+            rows_of_rings(&pts, &[0, 7, 15], 16).unwrap(),
+            vec![0, 7, 15]
+        );
+        let p = LidarModel::Vlp16.projection();
+        let by_elevation: Vec<u32> = pts
+            .iter()
+            .map(|q| liploc_lidar::pixel_of(&p, q[0], q[1], q[2], 10.0).0)
+            .collect();
+        assert_eq!(by_elevation, vec![2, 8, 13]);
+        let e = rows_of_rings(&pts, &[0, 8, 16], 16).unwrap_err();
+        assert!(e.contains("ring 16") && e.contains("16 rows"), "{e}");
     }
 
     #[test]

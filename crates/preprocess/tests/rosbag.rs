@@ -30,6 +30,7 @@ fn options(bag: &Path, pose_topic: &str) -> BagOptions {
         max_dt_ns: 50_000_000,
         enu_origin: None,
         crop_to_camera: false,
+        rows_from_ring: false,
     }
 }
 

@@ -26,6 +26,9 @@ pub struct Cloud {
 pub struct Points {
     pub points: Vec<[f32; 4]>,
     pub non_finite_dropped: usize,
+    /// Each kept point's ring (beam) number, when the cloud has a `ring` field (Velodyne,
+    /// Ouster, Hesai drivers; `channel` or `laser_id` in some).
+    pub rings: Option<Vec<u32>>,
 }
 
 impl<H: Header> From<PointCloud2<H>> for Cloud {
@@ -132,6 +135,7 @@ impl Cloud {
         };
         let (x, y, z) = (coord("x")?, coord("y")?, coord("z")?);
         let intensity = self.field(&["intensity", "reflectivity", "i"])?;
+        let ring = self.field(&["ring", "channel", "laser_id"])?;
         let (step, row_step) = (self.point_step as usize, self.row_step as usize);
         let (width, height) = (self.width as usize, self.height as usize);
         if step == 0 {
@@ -154,6 +158,7 @@ impl Cloud {
             ));
         }
         let mut points = Vec::with_capacity(width * height);
+        let mut rings = ring.map(|_| Vec::with_capacity(width * height));
         let mut dropped = 0;
         for row in 0..height {
             let row_data = &self.data[row * row_step..];
@@ -163,6 +168,9 @@ impl Cloud {
                 if px.is_finite() && py.is_finite() && pz.is_finite() {
                     let i = intensity.map_or(0.0, |f| f.read(p) as f32);
                     points.push([px, py, pz, i]);
+                    if let (Some(rings), Some(f)) = (rings.as_mut(), ring) {
+                        rings.push(f.read(p).max(0.0) as u32);
+                    }
                 } else {
                     dropped += 1;
                 }
@@ -171,6 +179,7 @@ impl Cloud {
         Ok(Points {
             points,
             non_finite_dropped: dropped,
+            rings,
         })
     }
 }

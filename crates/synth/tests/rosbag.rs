@@ -52,6 +52,7 @@ fn bag_frames(bag: &Path, pose_topic: &str, map_frame: Option<&str>, out: &Path)
         max_dt_ns: 50_000_000,
         enu_origin: None,
         crop_to_camera: false,
+        rows_from_ring: false,
     };
     let r = run_bag(
         &options,
@@ -192,6 +193,7 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
             max_dt_ns: 50_000_000,
             enu_origin: None,
             crop_to_camera: true,
+            rows_from_ring: false,
         };
         let cropped = dir.path().join("cropped.mcap");
         let r = run_bag(
