@@ -112,10 +112,16 @@ pub fn check_output(p: &Pipeline, s: &StageRun) -> Result<()> {
         return Ok(());
     }
     match s.stage {
-        "synth" => {
+        // A bag is written whole or not at all, beside the staging frames it is made of.
+        "synth" | "synth (rosbag)" => {
             for (rel, bytes) in snapshot(out)? {
                 if is_temporary(&rel) {
                     continue;
+                }
+                if rel.ends_with(".mcap") {
+                    let rec = liploc_rosbag::Recording::open(&out.join(&rel))?;
+                    let topics: Vec<&str> = rec.topics.keys().map(String::as_str).collect();
+                    rec.for_each(&topics, |_| Ok(()))?;
                 }
                 if rel.ends_with(".bin") && (bytes.is_empty() || bytes.len() % 16 != 0) {
                     bail!("{rel}: partial scan ({} bytes)", bytes.len());
@@ -129,7 +135,7 @@ pub fn check_output(p: &Pipeline, s: &StageRun) -> Result<()> {
                 }
             }
         }
-        "preprocess" => {
+        "preprocess" | "preprocess (rosbag)" => {
             let r = liploc_core::frames::FramesReader::open(out)?;
             for f in r.iter() {
                 f?;
