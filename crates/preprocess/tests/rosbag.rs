@@ -201,6 +201,9 @@ struct Knobs {
     info_size: (u32, u32),
     empty_camera: bool,
     encoding: &'static str,
+    /// Poses (/tf) for this many scans from the first.
+    poses: usize,
+    summary: bool,
 }
 
 impl Default for Knobs {
@@ -210,6 +213,8 @@ impl Default for Knobs {
             info_size: (2, 2),
             empty_camera: false,
             encoding: "cdr",
+            poses: usize::MAX,
+            summary: true,
         }
     }
 }
@@ -221,7 +226,11 @@ fn small_bag(path: &Path, k: &Knobs) {
         stamp: Time::from_ns(1_000_000_000_000 + ms * 1_000_000),
         frame_id: frame.into(),
     };
-    let mut bag = BagWriter::create(path).unwrap();
+    let mut bag = if k.summary {
+        BagWriter::create(path).unwrap()
+    } else {
+        BagWriter::create_without_summary(path).unwrap()
+    };
     bag.topic("/points", "sensor_msgs/msg/PointCloud2").unwrap();
     bag.topic("/image", "sensor_msgs/msg/Image").unwrap();
     bag.topic("/camera_info", "sensor_msgs/msg/CameraInfo")
@@ -284,7 +293,9 @@ fn small_bag(path: &Path, k: &Knobs) {
                 transform: Pose::default(),
             }],
         };
-        bag.write("/tf", t, &tf).unwrap();
+        if i < k.poses {
+            bag.write("/tf", t, &tf).unwrap();
+        }
     }
     bag.finish().unwrap();
     if k.encoding != "cdr" {
@@ -338,6 +349,52 @@ fn bad_bags_name_the_file_topic_and_time_and_write_nothing() {
     assert_eq!(r.pairing.paired, 3);
     std::fs::remove_file(&out).unwrap();
     let msg = |e: liploc_core::Error| e.to_string();
+
+    // Without a summary section: read by scanning, the same frames.
+    let streamed = dir.path().join("streamed.mcap");
+    small_bag(
+        &streamed,
+        &Knobs {
+            summary: false,
+            ..Knobs::default()
+        },
+    );
+    assert!(std::fs::metadata(&streamed).unwrap().len() < std::fs::metadata(&good).unwrap().len());
+    let r = run_bag(
+        &options(&streamed, "/tf"),
+        &params((2, 2)),
+        &Selection::default(),
+        &out,
+        |_| {},
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(
+        (r.pairing.paired, r.outcome.meta.frames_without_pose),
+        (3, 0)
+    );
+    std::fs::remove_file(&out).unwrap();
+    // Poses that stop before the last scan: it is kept without a pose, and counted.
+    let short = dir.path().join("short.mcap");
+    small_bag(
+        &short,
+        &Knobs {
+            poses: 2,
+            ..Knobs::default()
+        },
+    );
+    let r = run_bag(
+        &options(&short, "/tf"),
+        &params((2, 2)),
+        &Selection::default(),
+        &out,
+        |_| {},
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!((r.pairing.paired, r.pairing.frames_without_pose), (3, 1));
+    assert_eq!(read(&out)[2].pose, None);
+    std::fs::remove_file(&out).unwrap();
 
     // Truncated: the recorder died mid-write.
     let bytes = std::fs::read(&good).unwrap();

@@ -464,3 +464,72 @@ mod tests {
         assert!((up.z - 5.0).abs() < 1e-6 && up.x.abs() < 1e-6, "{up}");
     }
 }
+
+#[cfg(test)]
+mod wire_tests {
+    use super::*;
+
+    /// A `geometry_msgs/PoseStamped` laid out byte by byte as the CDR specification (XCDR1)
+    /// and the message definition give it: the 4-byte encapsulation (CDR little-endian),
+    /// `int32 sec`, `uint32 nanosec`, `string frame_id` (uint32 length with its NUL, the
+    /// bytes, the NUL), padding to the next 8-byte boundary (counted from after the
+    /// encapsulation), then seven float64.
+    #[test]
+    fn pose_stamped_from_bytes_built_by_hand() {
+        let mut b = vec![0x00, 0x01, 0x00, 0x00];
+        b.extend(1_650_000_000i32.to_le_bytes());
+        b.extend(250_000_000u32.to_le_bytes());
+        b.extend(4u32.to_le_bytes());
+        b.extend(b"map\0");
+        // 16 bytes so far after the encapsulation: already 8-aligned, no padding.
+        for v in [
+            1.5f64,
+            -2.0,
+            0.25,
+            0.0,
+            0.0,
+            0.7071067811865476,
+            0.7071067811865476,
+        ] {
+            b.extend(v.to_le_bytes());
+        }
+        let PoseMessage::Poses(p) = decode_pose(POSE_STAMPED, Encoding::Cdr, &b).unwrap() else {
+            panic!("a pose")
+        };
+        assert_eq!(p[0].stamp_ns, 1_650_000_000_250_000_000);
+        assert_eq!(p[0].parent, "map");
+        assert_eq!(p[0].pose.translation.vector, Vector3::new(1.5, -2.0, 0.25));
+        assert!((p[0].pose.rotation.angle() - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        // frame_id "odom" (5 bytes with its NUL) ends at 17: 7 bytes of padding to 24.
+        let mut b = vec![0x00, 0x01, 0x00, 0x00];
+        b.extend(0i32.to_le_bytes());
+        b.extend(0u32.to_le_bytes());
+        b.extend(5u32.to_le_bytes());
+        b.extend(b"odom\0");
+        b.extend([0u8; 7]);
+        for v in [3.0f64, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] {
+            b.extend(v.to_le_bytes());
+        }
+        let PoseMessage::Poses(p) = decode_pose(POSE_STAMPED, Encoding::Cdr, &b).unwrap() else {
+            panic!("a pose")
+        };
+        assert_eq!(
+            (p[0].parent.as_str(), p[0].pose.translation.x),
+            ("odom", 3.0)
+        );
+        // The same message in ROS 1's serialisation: seq, secs, nsecs, the string
+        // without NUL, no padding.
+        let mut r = 7u32.to_le_bytes().to_vec();
+        r.extend(0u32.to_le_bytes());
+        r.extend(0u32.to_le_bytes());
+        r.extend(4u32.to_le_bytes());
+        r.extend(b"odom");
+        for v in [3.0f64, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] {
+            r.extend(v.to_le_bytes());
+        }
+        let PoseMessage::Poses(q) = decode_pose(POSE_STAMPED, Encoding::Ros1, &r).unwrap() else {
+            panic!("a pose")
+        };
+        assert_eq!(q[0], p[0]);
+    }
+}

@@ -106,11 +106,26 @@ fn err(path: &Path, e: mcap::McapError) -> Error {
 
 impl BagWriter {
     pub fn create(path: &Path) -> Result<Self> {
+        Self::create_with(path, true)
+    }
+
+    /// A bag without a summary section (no statistics, indexes or summary offsets), as a
+    /// writer that streams to a pipe leaves it: readers must find everything by reading.
+    pub fn create_without_summary(path: &Path) -> Result<Self> {
+        Self::create_with(path, false)
+    }
+
+    fn create_with(path: &Path, summary: bool) -> Result<Self> {
         let file = AtomicFile::create(path)?;
         let mcap = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("ros2")
             .library(format!("liploc-rosbag {}", env!("CARGO_PKG_VERSION")))
+            .emit_summary_records(summary)
+            .emit_summary_offsets(summary)
+            .emit_statistics(summary)
+            .emit_chunk_indexes(summary)
+            .emit_message_indexes(summary)
             .create(file)
             .map_err(|e| err(path, e))?;
         Ok(Self {
