@@ -61,6 +61,11 @@ struct Args {
     /// the LiDAR's x axis).
     #[arg(long, default_value = "release", value_parser = ["release", "camera"], requires = "bag", conflicts_with = "no_crop")]
     crop: String,
+    /// --dataset rosbag with --crop camera: the camera's pose in the LiDAR frame,
+    /// X,Y,Z,QX,QY,QZ,QW (metres, unit quaternion; static_transform_publisher's order,
+    /// the LiDAR the parent), where the bag's /tf_static does not link the two.
+    #[arg(long, value_name = "X,Y,Z,QX,QY,QZ,QW", value_parser = parse_extrinsic, requires = "bag")]
+    lidar_to_camera: Option<[f64; 7]>,
     /// --dataset rosbag: a point's row from its elevation angle (elevation, the paper's
     /// projection) or from the ring (beam) field the driver wrote (ring).
     #[arg(long, default_value = "elevation", value_parser = ["elevation", "ring"], requires = "bag")]
@@ -142,6 +147,21 @@ fn parse_origin(s: &str) -> Result<[f64; 3], String> {
             "expected LAT,LON,ALT (degrees, degrees, metres), got {s}"
         )),
     }
+}
+
+fn parse_extrinsic(s: &str) -> Result<[f64; 7], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|_| format!("bad number {x:?} in {s}")))
+        .collect::<Result<_, _>>()?;
+    let v: [f64; 7] = v
+        .try_into()
+        .map_err(|_| format!("expected X,Y,Z,QX,QY,QZ,QW (7 numbers), got {s}"))?;
+    let norm = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
+    if !v.iter().all(|x| x.is_finite()) || (norm - 1.0).abs() > 1e-3 {
+        return Err(format!("the quaternion of {s} is not a unit quaternion (norm {norm})"));
+    }
+    Ok(v)
 }
 
 fn parse_range(s: &str) -> Result<(u64, u64), String> {
@@ -311,6 +331,7 @@ fn main_bag(args: Args) -> anyhow::Result<()> {
         max_dt_ns: (args.max_dt * 1e6).round() as i64,
         enu_origin: args.enu_origin,
         crop_to_camera: args.crop == "camera",
+        lidar_to_camera: args.lidar_to_camera,
         rows_from_ring: args.rows_from == "ring",
     };
     let params = params_of(&args, args.lidar_model.projection());

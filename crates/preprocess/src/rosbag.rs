@@ -88,6 +88,9 @@ pub struct BagOptions {
     pub map_frame: Option<String>,
     /// A scan's image must lie within this many nanoseconds of it.
     pub max_dt_ns: i64,
+    /// The camera's pose in the LiDAR frame, `[x, y, z, qx, qy, qz, qw]` (as
+    /// `static_transform_publisher` takes it, LiDAR the parent), where /tf_static lacks it.
+    pub lidar_to_camera: Option<[f64; 7]>,
     /// Rows from each point's ring field (the beam that measured it) instead of its
     /// elevation angle (the paper's projection).
     pub rows_from_ring: bool,
@@ -762,19 +765,27 @@ pub fn run_bag(
                 topics.camera.name
             ))
         })?;
-        let extrinsic = lidar_to_camera(&index, &lidar_frame).ok_or_else(|| {
-            Error::Usage(format!(
-                "--crop camera needs the LiDAR -> camera transform: /tf_static of {} links no {} to {}",
-                rec.path.display(),
-                lidar_frame,
-                index.camera_frame.as_deref().unwrap_or("(no camera frame)")
-            ))
-        })?;
-        let m = Pose::from_rows(extrinsic.try_into().expect("3 x 4")).matrix4();
-        let iso = Isometry3::from_parts(
-            Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-            UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned()),
-        );
+        let iso = match (o.lidar_to_camera, lidar_to_camera(&index, &lidar_frame)) {
+            (Some([x, y, z, qx, qy, qz, qw]), _) => Isometry3::from_parts(
+                Translation3::new(x, y, z),
+                UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qw, qx, qy, qz)),
+            ),
+            (None, Some(rows)) => {
+                let m = Pose::from_rows(rows.try_into().expect("3 x 4")).matrix4();
+                Isometry3::from_parts(
+                    Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+                    UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned()),
+                )
+            }
+            (None, None) => {
+                return Err(Error::Usage(format!(
+                    "--crop camera needs the LiDAR -> camera transform: /tf_static of {} links no {} to {}; give it with --lidar-to-camera",
+                    rec.path.display(),
+                    lidar_frame,
+                    index.camera_frame.as_deref().unwrap_or("(no camera frame)")
+                )))
+            }
+        };
         let crop = camera_crop(&params.projection, &k.k, (k.width, k.height), &iso)
             .map_err(|e| Error::invalid(&rec.path, format!("--crop camera: {e}")))?;
         params.projection.crop = Some(crop);
@@ -1005,6 +1016,7 @@ pub fn run_bag(
                 "pose_topic": topics.pose.map(|t| &t.name),
                 "pose_type": topics.pose.map(|t| &t.msg_type),
                 "lidar_to_camera": lidar_to_camera(&index, &lidar_frame),
+                "lidar_to_camera_flag": o.lidar_to_camera,
                 "max_dt_ms": o.max_dt_ns as f64 * 1e-6,
                 "rows_from": if o.rows_from_ring { "ring" } else { "elevation" },
                 "pairing": pairing,

@@ -31,6 +31,7 @@ fn options(bag: &Path, pose_topic: &str) -> BagOptions {
         enu_origin: None,
         crop_to_camera: false,
         rows_from_ring: false,
+        lidar_to_camera: None,
     }
 }
 
@@ -395,6 +396,17 @@ fn bad_bags_name_the_file_topic_and_time_and_write_nothing() {
     assert_eq!((r.pairing.paired, r.pairing.frames_without_pose), (3, 1));
     assert_eq!(read(&out)[2].pose, None);
     std::fs::remove_file(&out).unwrap();
+
+    // --crop camera without the transform on /tf_static: asked for, then given by flag.
+    let e = error_of(&good, |o| o.crop_to_camera = true, &out);
+    assert!(matches!(e, liploc_core::Error::Usage(_)) && e.to_string().contains("--lidar-to-camera"), "{e}");
+    let mut o = options(&good, "/tf");
+    o.crop_to_camera = true;
+    // The camera looking along the LiDAR's x axis (z forward, x right, y down).
+    o.lidar_to_camera = Some([0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]);
+    let e = run_bag(&o, &params((2, 2)), &Selection::default(), &out, |_| {}, |_| {}).err().unwrap().to_string();
+    // The small bag's CameraInfo has no focal length: refused with the reason.
+    assert!(e.contains("focal length"), "{e}");
 
     // Truncated: the recorder died mid-write.
     let bytes = std::fs::read(&good).unwrap();

@@ -53,6 +53,7 @@ fn bag_frames(bag: &Path, pose_topic: &str, map_frame: Option<&str>, out: &Path)
         enu_origin: None,
         crop_to_camera: false,
         rows_from_ring: false,
+        lidar_to_camera: None,
     };
     let r = run_bag(
         &options,
@@ -194,6 +195,7 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
             enu_origin: None,
             crop_to_camera: true,
             rows_from_ring: false,
+        lidar_to_camera: None,
         };
         let cropped = dir.path().join("cropped.mcap");
         let r = run_bag(
