@@ -152,14 +152,20 @@ fn parse_origin(s: &str) -> Result<[f64; 3], String> {
 fn parse_extrinsic(s: &str) -> Result<[f64; 7], String> {
     let v: Vec<f64> = s
         .split(',')
-        .map(|x| x.trim().parse::<f64>().map_err(|_| format!("bad number {x:?} in {s}")))
+        .map(|x| {
+            x.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("bad number {x:?} in {s}"))
+        })
         .collect::<Result<_, _>>()?;
     let v: [f64; 7] = v
         .try_into()
         .map_err(|_| format!("expected X,Y,Z,QX,QY,QZ,QW (7 numbers), got {s}"))?;
     let norm = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
     if !v.iter().all(|x| x.is_finite()) || (norm - 1.0).abs() > 1e-3 {
-        return Err(format!("the quaternion of {s} is not a unit quaternion (norm {norm})"));
+        return Err(format!(
+            "the quaternion of {s} is not a unit quaternion (norm {norm})"
+        ));
     }
     Ok(v)
 }

@@ -399,12 +399,25 @@ fn bad_bags_name_the_file_topic_and_time_and_write_nothing() {
 
     // --crop camera without the transform on /tf_static: asked for, then given by flag.
     let e = error_of(&good, |o| o.crop_to_camera = true, &out);
-    assert!(matches!(e, liploc_core::Error::Usage(_)) && e.to_string().contains("--lidar-to-camera"), "{e}");
+    assert!(
+        matches!(e, liploc_core::Error::Usage(_)) && e.to_string().contains("--lidar-to-camera"),
+        "{e}"
+    );
     let mut o = options(&good, "/tf");
     o.crop_to_camera = true;
     // The camera looking along the LiDAR's x axis (z forward, x right, y down).
     o.lidar_to_camera = Some([0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]);
-    let e = run_bag(&o, &params((2, 2)), &Selection::default(), &out, |_| {}, |_| {}).err().unwrap().to_string();
+    let e = run_bag(
+        &o,
+        &params((2, 2)),
+        &Selection::default(),
+        &out,
+        |_| {},
+        |_| {},
+    )
+    .err()
+    .unwrap()
+    .to_string();
     // The small bag's CameraInfo has no focal length: refused with the reason.
     assert!(e.contains("focal length"), "{e}");
 

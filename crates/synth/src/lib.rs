@@ -245,13 +245,18 @@ fn write_frame(
     Ok(points.len())
 }
 
-/// The rigs of a sequence's frames.
-pub fn sequence_rigs(config: &SynthConfig, town: &Town, seq_no: usize) -> Vec<Rig> {
+/// The vehicle's poses at a sequence's frames.
+fn trajectory_of(config: &SynthConfig, town: &Town, seq_no: usize) -> Vec<drive::VehiclePose> {
     let drive = DriveParams {
         route_seed: config.drive.route_seed.wrapping_add(seq_no as u64),
         ..config.drive
     };
     trajectory(&town.ground, &drive, config.frames)
+}
+
+/// The rigs of a sequence's frames.
+pub fn sequence_rigs(config: &SynthConfig, town: &Town, seq_no: usize) -> Vec<Rig> {
+    trajectory_of(config, town, seq_no)
         .iter()
         .map(|p| Rig::at(p.x, p.y, p.yaw))
         .collect()
@@ -348,6 +353,26 @@ fn generate_bags(config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<S
             .map(|i| i as f64 * 0.1 * config.drive.step_m)
             .collect();
         let world_from_velo: Vec<_> = rigs.iter().map(|r| r.world_from_velo).collect();
+        let world = town.world(config.parked_cars_seed);
+        let path = trajectory_of(config, &town, seq_no);
+        let render_between = |pos: usize| -> Result<Vec<u8>> {
+            let (a, b) = (&path[pos], &path[pos + 1]);
+            let yaw = a.yaw
+                + 0.5 * (b.yaw - a.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - 0.5 * std::f64::consts::PI;
+            let rig = Rig::at(0.5 * (a.x + b.x), 0.5 * (a.y + b.y), yaw);
+            // Noise drawn apart from the frames' own images.
+            let mut rng = Rng::from_parts(&[config.seed, seq_no as u64, indices[pos], 0xb7e3]);
+            Ok(render_camera(
+                &world,
+                &rig,
+                &config.intrinsics(),
+                config.camera_offset(),
+                &config.lighting,
+                &mut rng,
+                None,
+            ))
+        };
         rosbag::write_bag(
             &rosbag::BagDrive {
                 kitti_root: &staging,
@@ -357,6 +382,7 @@ fn generate_bags(config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<S
                 world_from_velo: &world_from_velo,
                 intrinsics: config.intrinsics(),
                 camera: config.bag_camera,
+                render_between: &render_between,
             },
             &config.out.join(format!("{seq}.mcap")),
         )?;

@@ -5,8 +5,9 @@
 //!   layout of velodyne_pointcloud's XYZIRT points (x, y, z, intensity float32, ring
 //!   uint16, time float32; 32-byte points with padding);
 //! - `/camera/image_raw` (`sensor_msgs/Image`, bgr8) or `/camera/image_raw/compressed`
-//!   (`CompressedImage`, PNG or JPEG) in frame `camera`, 7 ms after each scan (the two
-//!   sensors' clocks are not in step), with `/camera/camera_info`;
+//!   (`CompressedImage`, PNG or JPEG) in frame `camera` at 20 Hz, twice the LiDAR's rate:
+//!   7 ms after each scan (the two sensors' clocks are not in step) and half way to the
+//!   next, with `/camera/camera_info`;
 //! - `/odom` `nav_msgs/Odometry` of `base_link` in `odom` and the same on `/tf`, at 50 Hz;
 //! - `/tf_static`: `map -> odom` (where the drive started in the town: a prior map's
 //!   frame, shared by every drive of the town), `base_link -> velodyne` (1.73 m up,
@@ -160,6 +161,8 @@ pub struct BagDrive<'a> {
     pub world_from_velo: &'a [Matrix4<f64>],
     pub intrinsics: Intrinsics,
     pub camera: BagCamera,
+    /// The camera image (RGB8) half way between frame `pos` and the next.
+    pub render_between: &'a (dyn Fn(usize) -> Result<Vec<u8>> + 'a),
 }
 
 fn decode_png(path: &Path) -> Result<image::RgbImage> {
@@ -288,28 +291,25 @@ pub fn write_bag(d: &BagDrive<'_>, out: &Path) -> Result<()> {
         ));
         let img = decode_png(&image_path)?;
         let cam_ns = ns + CAMERA_OFFSET_NS;
-        let (topic, bytes) = camera_message(&img, cam_ns, d.camera)?;
-        messages.push((cam_ns + 1_000_000, topic, bytes));
-        let info = CameraInfo {
-            header: header(cam_ns, "camera"),
-            height: k.height,
-            width: k.width,
-            distortion_model: "plumb_bob".into(),
-            d: vec![0.0; 5],
-            k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
-            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [
-                k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-            ],
-            binning_x: 0,
-            binning_y: 0,
-            roi: RegionOfInterest::default(),
-        };
-        messages.push((
-            cam_ns + 1_000_000,
-            INFO_TOPIC,
-            liploc_rosbag::wire::to_cdr(&info),
-        ));
+        let mut images = vec![(cam_ns, img)];
+        // The camera runs at twice the LiDAR's rate: another image half way to the next
+        // scan, from the rig half way there.
+        if let Some((t1, _)) = next {
+            let rgb = (d.render_between)(pos)?;
+            let between = image::RgbImage::from_raw(k.width, k.height, rgb)
+                .expect("the renderer's image size");
+            images.push(((ns + t1) / 2 + CAMERA_OFFSET_NS, between));
+        }
+        for (cam_ns, img) in images {
+            let (topic, bytes) = camera_message(&img, cam_ns, d.camera)?;
+            messages.push((cam_ns + 1_000_000, topic, bytes));
+            let info = camera_info(&k, cam_ns);
+            messages.push((
+                cam_ns + 1_000_000,
+                INFO_TOPIC,
+                liploc_rosbag::wire::to_cdr(&info),
+            ));
+        }
         // A recorder logs in arrival order.
         messages.sort_by_key(|m| m.0);
         for (t, topic, bytes) in messages {
@@ -317,4 +317,22 @@ pub fn write_bag(d: &BagDrive<'_>, out: &Path) -> Result<()> {
         }
     }
     bag.finish()
+}
+
+fn camera_info(k: &Intrinsics, cam_ns: i64) -> CameraInfo<Header2> {
+    CameraInfo {
+        header: header(cam_ns, "camera"),
+        height: k.height,
+        width: k.width,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: [
+            k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+        binning_x: 0,
+        binning_y: 0,
+        roi: RegionOfInterest::default(),
+    }
 }

@@ -195,7 +195,7 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
             enu_origin: None,
             crop_to_camera: true,
             rows_from_ring: false,
-        lidar_to_camera: None,
+            lidar_to_camera: None,
         };
         let cropped = dir.path().join("cropped.mcap");
         let r = run_bag(
@@ -507,6 +507,8 @@ fn a_ros1_bag_of_the_drive_gives_the_same_frames() {
     let rec = liploc_rosbag::Recording::open(&bag1).unwrap();
     assert_eq!(rec.storage, liploc_rosbag::Storage::Ros1Bag);
     assert_eq!(rec.topics["/velodyne_points"].count, 8);
+    // The camera at twice the LiDAR's rate: every scan still takes its own image.
+    assert_eq!(rec.topics["/camera/image_raw"].count, 15);
     for (topic, map) in [("/tf", Some("map")), ("/odom", None)] {
         let want = bag_frames(
             &root.join("00.mcap"),

@@ -241,13 +241,13 @@ fn the_rosbag_quickstart_runs_on_two_synthetic_bags() {
     ] {
         assert!(work.join(f).is_file(), "{f} missing");
     }
-    // One line per image of the later bag, at its stamps (the camera 7 ms after each
-    // 10 Hz scan, from the synthetic bags' epoch).
+    // One line per image of the later bag, at its stamps (a 20 Hz camera, 7 ms behind
+    // the 10 Hz LiDAR's clock, from the synthetic bags' epoch).
     let poses = std::fs::read_to_string(work.join("localization/query/poses.jsonl")).unwrap();
-    assert_eq!(poses.lines().count(), frames);
+    assert_eq!(poses.lines().count(), 2 * frames - 1);
     for (k, line) in poses.lines().enumerate() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
-        let stamp = 1_700_000_000_000_000_000u64 + k as u64 * 100_000_000 + 7_000_000;
+        let stamp = 1_700_000_000_000_000_000u64 + k as u64 * 50_000_000 + 7_000_000;
         assert_eq!(v["timestamp_ns"], stamp, "{line}");
         assert!(v["estimate"].is_object(), "{line}");
     }
