@@ -482,15 +482,8 @@ mod wire_tests {
         b.extend(4u32.to_le_bytes());
         b.extend(b"map\0");
         // 16 bytes so far after the encapsulation: already 8-aligned, no padding.
-        for v in [
-            1.5f64,
-            -2.0,
-            0.25,
-            0.0,
-            0.0,
-            0.7071067811865476,
-            0.7071067811865476,
-        ] {
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        for v in [1.5f64, -2.0, 0.25, 0.0, 0.0, h, h] {
             b.extend(v.to_le_bytes());
         }
         let PoseMessage::Poses(p) = decode_pose(POSE_STAMPED, Encoding::Cdr, &b).unwrap() else {
