@@ -110,7 +110,12 @@ fn pick<'a>(
     types: &[&str],
     chosen: Option<&str>,
 ) -> Result<&'a Topic> {
-    let candidates = rec.topics_of(types);
+    // /tf_static holds the fixed transforms, never a pose stream of its own.
+    let candidates: Vec<&Topic> = rec
+        .topics_of(types)
+        .into_iter()
+        .filter(|t| t.name != "/tf_static")
+        .collect();
     let describe = |c: &[&Topic]| {
         if c.is_empty() {
             format!(

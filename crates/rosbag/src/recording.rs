@@ -317,7 +317,10 @@ impl Recording {
     pub fn describe_topics(topics: &[&Topic]) -> String {
         topics
             .iter()
-            .map(|t| format!("  {} ({}, {} messages)", t.name, t.msg_type, t.count))
+            .map(|t| {
+                let s = if t.count == 1 { "" } else { "s" };
+                format!("  {} ({}, {} message{s})", t.name, t.msg_type, t.count)
+            })
             .collect::<Vec<_>>()
             .join("\n")
     }

@@ -197,6 +197,29 @@ fn a_bag_of_the_drive_preprocesses_to_the_kitti_layouts_frames() {
             rows_from_ring: false,
             lidar_to_camera: None,
         };
+        // Two pose streams and no choice: refused, listing them; /tf_static is none.
+        let unnamed = BagOptions {
+            pose_topic: None,
+            crop_to_camera: false,
+            ..o.clone()
+        };
+        let e = run_bag(
+            &unnamed,
+            &params(),
+            &Selection::default(),
+            &dir.path().join("x.mcap"),
+            |_| {},
+            |_| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            e.contains("/odom (nav_msgs/Odometry, 36 messages)")
+                && e.contains("/tf (tf2_msgs/TFMessage"),
+            "{e}"
+        );
+        assert!(!e.contains("/tf_static"), "{e}");
         let cropped = dir.path().join("cropped.mcap");
         let r = run_bag(
             &o,
