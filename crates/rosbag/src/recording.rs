@@ -128,12 +128,77 @@ enum Item<'a> {
     },
 }
 
-/// Read `path` front to back through a small buffer (chunks decompressed one at a
-/// time), calling `f` for each channel and message: memory holds one chunk, not the
-/// file. A file without a summary section reads the same.
+/// A chunk's records, decompressed (zstd, lz4 or none).
+fn decompress(path: &Path, header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let size = usize::try_from(header.uncompressed_size).unwrap_or(usize::MAX);
+    let bad = |e: String| {
+        Error::invalid(
+            path,
+            format!("MCAP chunk ({} compression): {e}", header.compression),
+        )
+    };
+    let out = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, size).map_err(|e| bad(e.to_string()))?,
+        "lz4" => {
+            let mut out = Vec::with_capacity(size);
+            lz4::Decoder::new(data)
+                .and_then(|mut d| d.read_to_end(&mut out))
+                .map_err(|e| bad(e.to_string()))?;
+            out
+        }
+        other => {
+            return Err(bad(format!(
+                "compression {other:?} is not one MCAP defines (zstd, lz4)"
+            )))
+        }
+    };
+    if out.len() != size {
+        return Err(bad(format!(
+            "{} bytes decompressed, the chunk says {size}: corrupt",
+            out.len()
+        )));
+    }
+    Ok(out)
+}
+
+/// The records of a decompressed chunk, in order: (opcode, body).
+fn chunk_records<'a>(
+    path: &'a Path,
+    mut data: &'a [u8],
+) -> impl Iterator<Item = Result<(u8, &'a [u8])>> + 'a {
+    std::iter::from_fn(move || {
+        if data.is_empty() {
+            return None;
+        }
+        if data.len() < 9 {
+            return Some(Err(Error::invalid(
+                path,
+                "MCAP chunk ends inside a record header: corrupt",
+            )));
+        }
+        let opcode = data[0];
+        let len = u64::from_le_bytes(data[1..9].try_into().expect("8 bytes"));
+        let Some(body) = usize::try_from(len).ok().and_then(|l| data.get(9..9 + l)) else {
+            return Some(Err(Error::invalid(
+                path,
+                "MCAP chunk ends inside a record: corrupt",
+            )));
+        };
+        data = &data[9 + body.len()..];
+        Some(Ok((opcode, body)))
+    })
+}
+
+/// Read `path` front to back through a small buffer, calling `f` for each channel and
+/// message. Chunks are gathered a few at a time and decompressed on all cores (zstd is
+/// most of a bag's reading time), then read in order: memory holds those few chunks, not
+/// the file. A file without a summary section reads the same.
 fn stream_mcap(path: &Path, mut f: impl FnMut(Item<'_>) -> Result<()>) -> Result<()> {
-    use mcap::records::Record;
-    use mcap::sans_io::{LinearReadEvent, LinearReader};
+    use mcap::records::{op, Record};
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    use rayon::prelude::*;
     use std::io::Read;
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut magic = [0u8; 8];
@@ -145,8 +210,46 @@ fn stream_mcap(path: &Path, mut f: impl FnMut(Item<'_>) -> Result<()>) -> Result
         ));
     }
     let mut file = std::io::Cursor::new(magic).chain(file);
-    let mut reader = LinearReader::new();
+    let mut reader =
+        LinearReader::new_with_options(LinearReaderOptions::default().with_emit_chunks(true));
     let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+    let mut on_record = |opcode: u8, body: &[u8]| -> Result<()> {
+        match mcap::parse_record(opcode, body).map_err(|e| mcap_error(path, e))? {
+            Record::Schema { header, .. } => {
+                schemas.insert(header.id, header.name);
+            }
+            Record::Channel(c) => {
+                let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                f(Item::Channel(c.id, c.topic, c.message_encoding, schema))?;
+            }
+            Record::Message { header, data } => f(Item::Message {
+                channel: header.channel_id,
+                log_time: header.log_time,
+                data: &data,
+            })?,
+            _ => {}
+        }
+        Ok(())
+    };
+    let batch = 2 * rayon::current_num_threads();
+    let mut pending: Vec<(mcap::records::ChunkHeader, Vec<u8>)> = Vec::new();
+    let flush = |pending: &mut Vec<(mcap::records::ChunkHeader, Vec<u8>)>,
+                 on_record: &mut dyn FnMut(u8, &[u8]) -> Result<()>|
+     -> Result<()> {
+        let chunks: Vec<Result<Vec<u8>>> = pending
+            .par_iter()
+            .map(|(header, data)| decompress(path, header, data))
+            .collect();
+        pending.clear();
+        for chunk in chunks {
+            let chunk = chunk?;
+            for record in chunk_records(path, &chunk) {
+                let (opcode, body) = record?;
+                on_record(opcode, body)?;
+            }
+        }
+        Ok(())
+    };
     while let Some(event) = reader.next_event() {
         match event.map_err(|e| mcap_error(path, e))? {
             LinearReadEvent::ReadRequest(n) => {
@@ -155,26 +258,26 @@ fn stream_mcap(path: &Path, mut f: impl FnMut(Item<'_>) -> Result<()>) -> Result
                     .map_err(|e| Error::io(path, e))?;
                 reader.notify_read(read);
             }
-            LinearReadEvent::Record { data, opcode } => {
+            LinearReadEvent::Record { data, opcode } if opcode == op::CHUNK => {
                 match mcap::parse_record(opcode, data).map_err(|e| mcap_error(path, e))? {
-                    Record::Schema { header, .. } => {
-                        schemas.insert(header.id, header.name);
-                    }
-                    Record::Channel(c) => {
-                        let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                        f(Item::Channel(c.id, c.topic, c.message_encoding, schema))?;
-                    }
-                    Record::Message { header, data } => f(Item::Message {
-                        channel: header.channel_id,
-                        log_time: header.log_time,
-                        data: &data,
-                    })?,
-                    _ => {}
+                    Record::Chunk { header, data } => pending.push((header, data.into_owned())),
+                    _ => unreachable!("a chunk's opcode parses as a chunk"),
                 }
+                if pending.len() == batch {
+                    flush(&mut pending, &mut on_record)?;
+                }
+            }
+            // Message indexes follow every chunk: nothing to read there, and no reason to
+            // stop gathering chunks.
+            LinearReadEvent::Record { opcode, .. } if opcode == op::MESSAGE_INDEX => {}
+            LinearReadEvent::Record { data, opcode } => {
+                // Records between chunks come after the chunks before them.
+                flush(&mut pending, &mut on_record)?;
+                on_record(opcode, data)?;
             }
         }
     }
-    Ok(())
+    flush(&mut pending, &mut on_record)
 }
 
 /// The topics from the summary section (statistics included) without reading the data.
