@@ -1,7 +1,8 @@
 //! A recording on disk: a ROS 2 bag in MCAP storage (one `.mcap` file, or a rosbag2
 //! folder with `metadata.yaml` and its `.mcap` files), or a ROS 1 `.bag` (format 2.0).
-//! Messages are streamed from a memory map, one chunk at a time, so memory does not grow
-//! with the recording.
+//! Messages are streamed chunk by chunk (an MCAP file through a small read buffer, its
+//! chunks decompressed a few at a time on all cores; a ROS 1 bag from a memory map), so
+//! memory does not grow with the recording.
 
 use crate::ros1;
 use crate::wire::{normalise_type, Encoding};
