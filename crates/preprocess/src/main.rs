@@ -130,15 +130,19 @@ struct Args {
     quiet: QuietArg,
 }
 
-fn parse_origin(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s
-        .split(',')
+/// Comma-separated numbers.
+fn numbers(s: &str) -> Result<Vec<f64>, String> {
+    s.split(',')
         .map(|x| {
             x.trim()
                 .parse::<f64>()
                 .map_err(|_| format!("bad number {x:?} in {s}"))
         })
-        .collect::<Result<_, _>>()?;
+        .collect()
+}
+
+fn parse_origin(s: &str) -> Result<[f64; 3], String> {
+    let v = numbers(s)?;
     match v.as_slice() {
         &[lat, lon, alt] if lat.abs() <= 90.0 && lon.abs() <= 180.0 && alt.is_finite() => {
             Ok([lat, lon, alt])
@@ -150,14 +154,7 @@ fn parse_origin(s: &str) -> Result<[f64; 3], String> {
 }
 
 fn parse_extrinsic(s: &str) -> Result<[f64; 7], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|x| {
-            x.trim()
-                .parse::<f64>()
-                .map_err(|_| format!("bad number {x:?} in {s}"))
-        })
-        .collect::<Result<_, _>>()?;
+    let v = numbers(s)?;
     let v: [f64; 7] = v
         .try_into()
         .map_err(|_| format!("expected X,Y,Z,QX,QY,QZ,QW (7 numbers), got {s}"))?;

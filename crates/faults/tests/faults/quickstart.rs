@@ -29,6 +29,41 @@ fn sh_blocks(md: &str) -> Vec<String> {
     blocks
 }
 
+/// Run the document's blocks after the first (the settings), with `settings` in its
+/// place; the commands' stderr. Every setting the document defines must be given here:
+/// a new one would otherwise run at its real-data value.
+fn run_blocks(blocks: &[String], settings: &[(&str, String)]) -> String {
+    for line in blocks[0].lines().filter(|l| !l.trim().is_empty()) {
+        let name = line.split('=').next().unwrap().trim();
+        assert!(
+            settings.iter().any(|(n, _)| *n == name),
+            "the settings block defines {name}, which this test does not set"
+        );
+    }
+    let mut script = String::from("set -euo pipefail\n");
+    for (name, value) in settings {
+        script += &format!("{name}='{value}'\n");
+    }
+    script += &blocks[1..].concat();
+    let path = format!(
+        "{}:{}",
+        bin_dir().display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let run = Command::new("bash")
+        .arg("-c")
+        .arg(&script)
+        .env("PATH", path)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr).into_owned();
+    assert!(
+        run.status.success(),
+        "the quickstart's commands failed:\n{stderr}"
+    );
+    stderr
+}
+
 #[test]
 fn the_parser_takes_sh_blocks_only() {
     let md = "text\n```sh\na=1\n```\n```shell\nnot run\n```\n```sh\nb\nc\n```\n";
@@ -81,36 +116,7 @@ fn the_kitti_quickstart_runs_on_a_synthetic_world_in_the_kitti_layout() {
         ("LIDAR_INPUT", "64x32".into()),
         ("EPOCHS", "2".into()),
     ];
-    // Every setting the document defines is given here: a new one would otherwise run
-    // at its real-data value.
-    for line in blocks[0].lines().filter(|l| !l.trim().is_empty()) {
-        let name = line.split('=').next().unwrap().trim();
-        assert!(
-            settings.iter().any(|(n, _)| *n == name),
-            "the settings block defines {name}, which this test does not set"
-        );
-    }
-    let mut script = String::from("set -euo pipefail\n");
-    for (name, value) in &settings {
-        script += &format!("{name}='{value}'\n");
-    }
-    script += &blocks[1..].concat();
-    let path = format!(
-        "{}:{}",
-        bin_dir().display(),
-        std::env::var("PATH").unwrap_or_default()
-    );
-    let run = Command::new("bash")
-        .arg("-c")
-        .arg(&script)
-        .env("PATH", path)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "the quickstart's commands failed:\n{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    run_blocks(&blocks, &settings);
 
     // What the document says each step leaves.
     for f in ["frames/03.mcap", "frames/08.mcap", "run/config.json"] {
@@ -200,34 +206,7 @@ fn the_rosbag_quickstart_runs_on_two_synthetic_bags() {
         ("LIDAR_INPUT", "64x32".into()),
         ("EPOCHS", "2".into()),
     ];
-    for line in blocks[0].lines().filter(|l| !l.trim().is_empty()) {
-        let name = line.split('=').next().unwrap().trim();
-        assert!(
-            settings.iter().any(|(n, _)| *n == name),
-            "the settings block defines {name}, which this test does not set"
-        );
-    }
-    let mut script = String::from("set -euo pipefail\n");
-    for (name, value) in &settings {
-        script += &format!("{name}='{value}'\n");
-    }
-    script += &blocks[1..].concat();
-    let path = format!(
-        "{}:{}",
-        bin_dir().display(),
-        std::env::var("PATH").unwrap_or_default()
-    );
-    let run = Command::new("bash")
-        .arg("-c")
-        .arg(&script)
-        .env("PATH", path)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(
-        run.status.success(),
-        "the quickstart's commands failed:\n{stderr}"
-    );
+    let stderr = run_blocks(&blocks, &settings);
     assert!(
         stderr.contains(&format!("{frames} paired within 50 ms")),
         "{stderr}"
