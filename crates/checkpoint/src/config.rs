@@ -1,9 +1,9 @@
 //! `config.json` and `metrics.jsonl` of a run directory.
 
-use liploc_core::atomic::write_atomic;
 use liploc_core::format::FormatTag;
 use liploc_core::provenance::InputHash;
 use liploc_core::{Error, Result};
+use liploc_io::atomic::write_atomic;
 use liploc_model::transforms::InputConfig;
 use liploc_model::{ModelConfig, Temperature};
 use serde::{Deserialize, Serialize};
@@ -359,7 +359,7 @@ impl CheckpointConfig {
     /// Read `RUN/config.json`, refusing another format or version.
     pub fn read(run_dir: &Path) -> Result<Self> {
         let path = run_dir.join("config.json");
-        let text = liploc_core::error::read_text(&path)?;
+        let text = liploc_io::error::read_text(&path)?;
         let v: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| Error::invalid(&path, format!("not JSON: {e}")))?;
         let found = v["format"].as_str().unwrap_or("none");
@@ -389,7 +389,7 @@ impl EpochMetrics {
     /// Read `RUN/metrics.jsonl`.
     pub fn read_all(run_dir: &Path) -> Result<Vec<EpochMetrics>> {
         let path = run_dir.join("metrics.jsonl");
-        liploc_core::error::read_text(&path)?
+        liploc_io::error::read_text(&path)?
             .lines()
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())

@@ -1,8 +1,8 @@
 //! `RUN/state/`: what `--resume` needs, one directory per completed epoch, renamed into
 //! place whole; `state/latest` names the newest and older ones are removed.
 
-use liploc_core::atomic::write_atomic;
 use liploc_core::{Error, Result};
+use liploc_io::atomic::write_atomic;
 use std::path::{Path, PathBuf};
 
 /// A state directory: named files (the trainer's model and optimiser records, its
@@ -18,7 +18,7 @@ impl StateDir {
         let name = format!("epoch-{epoch:04}");
         let state_dir = run_dir.join("state");
         let tmp = state_dir.join(format!(".{name}.tmp-{}", std::process::id()));
-        liploc_core::atomic::remove_stale_temporaries(&state_dir, &format!(".{name}.tmp-"));
+        liploc_io::atomic::remove_stale_temporaries(&state_dir, &format!(".{name}.tmp-"));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
         for (file, bytes) in files {
@@ -41,7 +41,7 @@ impl StateDir {
 
     /// The directory `RUN/state/latest` points to.
     pub fn latest(run_dir: &Path) -> Result<StateDir> {
-        let latest = liploc_core::error::read_text(&run_dir.join("state/latest"))?;
+        let latest = liploc_io::error::read_text(&run_dir.join("state/latest"))?;
         let dir = run_dir.join("state").join(latest.trim());
         if !dir.is_dir() {
             return Err(Error::invalid(
@@ -53,7 +53,7 @@ impl StateDir {
     }
 
     pub fn read(&self, file: &str) -> Result<Vec<u8>> {
-        liploc_core::error::read_file(&self.dir.join(file))
+        liploc_io::error::read_file(&self.dir.join(file))
     }
 }
 

@@ -33,7 +33,7 @@ pub fn load_checkpoint<B: Backend>(
 ) -> Result<Checkpoint<B>> {
     let config = CheckpointConfig::read(run_dir)?;
     let path = run_dir.join(weights);
-    let bytes = liploc_core::error::read_file(&path)?;
+    let bytes = liploc_io::error::read_file(&path)?;
     let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(&path, e))?;
     let (model, report) = load_from(
         LipLoc::<B>::new(&config.train.model, device),

@@ -261,13 +261,13 @@ impl fmt::Display for UsageError {
 impl std::error::Error for UsageError {}
 
 /// A usage error as an `anyhow::Error` (exit code 2).
-/// Take `out`'s writer lock for `tool` (see `liploc_core::lock`), saying on stderr when
+/// Take `out`'s writer lock for `tool` (see `liploc_io::lock`), saying on stderr when
 /// it was taken over from a process that died. Hold the result until the output is done.
 pub fn lock_output(
     out: &std::path::Path,
     tool: &str,
-) -> anyhow::Result<liploc_core::lock::OutputLock> {
-    let lock = liploc_core::lock::OutputLock::acquire(out, tool)?;
+) -> anyhow::Result<liploc_io::lock::OutputLock> {
+    let lock = liploc_io::lock::OutputLock::acquire(out, tool)?;
     if let Some(warning) = lock.takeover_warning() {
         eprintln!("{tool}: warning: {warning}");
     }

@@ -31,7 +31,7 @@ pub fn install() {
             if between_steps && !REQUESTED.swap(true, Ordering::SeqCst) {
                 continue;
             }
-            liploc_core::atomic::exit_removing_temporaries(128 + signal);
+            liploc_io::atomic::exit_removing_temporaries(128 + signal);
         }
     });
 }

@@ -3,11 +3,11 @@
 //! pose); header metadata: modality, dataset, sequence, normalised, ground axes,
 //! checkpoint hash, frames-file hash, provenance.
 
-use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::names::Named;
 use crate::provenance::Provenance;
 use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
+use liploc_io::error::{Error, Result};
 use safetensors::tensor::Dtype;
 use std::collections::HashMap;
 use std::path::Path;

@@ -2,7 +2,7 @@
 //! (`liploc.frames/1`). Readers accept their own version and older ones they know,
 //! and refuse newer ones with a message that says what was found and what is expected.
 
-use crate::error::{Error, Result};
+use liploc_io::error::{Error, Result};
 use std::path::Path;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

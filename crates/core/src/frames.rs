@@ -7,14 +7,14 @@
 //! calibration files travel as attachments. Chunks are zstd-compressed with CRCs, and
 //! the summary section indexes chunks, messages, metadata and attachments.
 
-use crate::atomic::AtomicFile;
-use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::foxglove::{self, PoseInFrame, RawImage, Schema};
 pub use crate::images::{RangeImage, RgbImage};
 use crate::mcap_out::{mcap_error as mcap_err, McapOut};
 use crate::pose::Pose;
 use crate::provenance::Provenance;
+use liploc_io::atomic::AtomicFile;
+use liploc_io::error::{Error, Result};
 use prost::Message as _;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};

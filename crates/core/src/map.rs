@@ -13,11 +13,11 @@
 //! (the run's model config, JSON), `normalized`, `ground_axes`, `provenance`.
 
 use crate::embeddings::{gather_rows, refuse_non_finite};
-use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::pose::Pose;
 use crate::provenance::Provenance;
 use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
+use liploc_io::error::{Error, Result};
 use safetensors::tensor::Dtype;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;

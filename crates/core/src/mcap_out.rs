@@ -2,9 +2,9 @@
 //! CRCs, Foxglove protobuf schemas (each added once), one channel per topic, messages
 //! stamped with their time, and a metadata record naming the format and version.
 
-use crate::error::{Error, Result};
 use crate::format::FormatTag;
 use crate::foxglove::Schema;
+use liploc_io::error::{Error, Result};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};

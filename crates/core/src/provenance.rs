@@ -1,7 +1,7 @@
 //! Provenance: how an artifact was made. Tool name and version, the resolved
 //! parameters, and a content hash (blake3) of every input.
 
-use crate::error::{Error, Result};
+use liploc_io::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::io::Read;
 use std::path::Path;

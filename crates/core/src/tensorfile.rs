@@ -1,9 +1,9 @@
 //! Small safetensors helpers shared by the embeddings and top-K formats: typed tensors
 //! in, typed vectors out, shapes checked, format tag in the header metadata.
 
-use crate::atomic::AtomicFile;
-use crate::error::{Error, Result};
 use crate::format::FormatTag;
+use liploc_io::atomic::AtomicFile;
+use liploc_io::error::{Error, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::borrow::Cow;
 use std::collections::HashMap;

@@ -1,7 +1,8 @@
 //! KITTI calibration files: `key: n n n ...` lines (`calib.txt`, `calib_velo_to_cam.txt`,
 //! `calib_cam_to_cam.txt`, KITTI-360's `perspective.txt` and `calib_cam_to_velo.txt`).
 
-use liploc_core::{error::read_text, Error, Result};
+use liploc_core::{Error, Result};
+use liploc_io::error::read_text;
 use nalgebra::{Matrix3x4, Matrix4};
 use std::collections::BTreeMap;
 use std::path::Path;

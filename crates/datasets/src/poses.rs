@@ -1,7 +1,8 @@
 //! Pose files: KITTI odometry (`poses/XX.txt`, 12 numbers a line, one line per frame),
 //! KITTI-360 (`poses.txt`, frame number + 12 numbers), and KITTI raw OXTS records.
 
-use liploc_core::{error::read_text, Error, Pose, Result};
+use liploc_core::{Error, Pose, Result};
+use liploc_io::error::read_text;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use std::collections::BTreeMap;
 use std::path::Path;

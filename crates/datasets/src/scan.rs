@@ -1,8 +1,8 @@
 //! Loading one frame's files: a Velodyne scan and a camera PNG.
 
-use liploc_core::error::read_file;
 use liploc_core::frames::RgbImage;
 use liploc_core::{Error, Result};
+use liploc_io::error::read_file;
 use std::path::Path;
 
 /// A scan as read from a `.bin`: finite (x, y, z, reflectance) points, and how many

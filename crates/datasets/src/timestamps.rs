@@ -1,7 +1,8 @@
 //! Timestamps: KITTI odometry `times.txt` (seconds since the sequence start) and the KITTI
 //! raw / KITTI-360 `timestamps.txt` (`2011-09-26 13:02:25.951199337`, UTC).
 
-use liploc_core::{error::read_text, Error, Result};
+use liploc_core::{Error, Result};
+use liploc_io::error::read_text;
 use std::path::Path;
 
 /// Seconds-per-line file -> nanoseconds.

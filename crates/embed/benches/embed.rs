@@ -42,6 +42,8 @@ fn bench(arch: &str, input: [usize; 2], batch: usize, reps: usize) {
 }
 
 fn main() {
+    // The kernels' setup, as the stage binaries make it.
+    liploc_kernels::setup();
     bench("resnet_nano", [64, 160], 32, 5);
     bench("vit_small_patch16_224", [224, 224], 8, 2);
 }

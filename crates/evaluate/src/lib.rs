@@ -1,9 +1,9 @@
 //! The report of liploc-evaluate (`liploc.report/1`) and its tables. Recall itself is
-//! [`liploc_core::recall`], shared with liploc-train's validation.
+//! [`liploc_metrics::recall`], shared with liploc-train's validation.
 
 use serde::{Deserialize, Serialize};
 
-pub use liploc_core::recall::{recall_at_k, Distance, Recall};
+pub use liploc_metrics::recall::{recall_at_k, Distance, Recall};
 
 pub mod strip;
 

@@ -4,15 +4,15 @@
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use liploc_cli::{one_of, usage, QuietArg};
-use liploc_core::atomic::write_atomic;
 use liploc_core::embeddings::{Embeddings, Modality, TopK};
 use liploc_core::frames::FramesReader;
 use liploc_core::names::Named;
-use liploc_core::plot::{line_plot_svg, Series};
 use liploc_core::provenance::{hash_file, InputHash};
 use liploc_evaluate::{
     combined_table, recall_at_k, strip, DirectionReport, Distance, Report, MAX_K, REPORT_FORMAT,
 };
+use liploc_io::atomic::write_atomic;
+use liploc_metrics::plot::{line_plot_svg, Series};
 use std::path::{Path, PathBuf};
 
 #[derive(Parser, Debug)]
@@ -257,7 +257,7 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
         return Ok(());
     }
     let report = out.join("report.json");
-    let is_report = liploc_core::atomic::holds_format(out, "report.json", "liploc.report");
+    let is_report = liploc_io::atomic::holds_format(out, "report.json", "liploc.report");
     if is_report {
         return Ok(());
     }
@@ -406,7 +406,7 @@ fn run_evaluate(a: Args, p: Paths) -> anyhow::Result<String> {
     };
     // Built in a fresh directory, then swapped in whole: at every instant one complete
     // report is at --out.
-    liploc_core::atomic::write_dir(&p.out, |tmp| -> anyhow::Result<()> {
+    liploc_io::atomic::write_dir(&p.out, |tmp| -> anyhow::Result<()> {
         write_atomic(
             &tmp.join("report.json"),
             serde_json::to_string_pretty(&report)?.as_bytes(),

@@ -11,7 +11,7 @@ use clap::builder::PossibleValuesParser;
 use clap::Parser;
 use liploc_checkpoint::{load_checkpoint, BEST_WEIGHTS, WEIGHT_FILES};
 use liploc_cli::usage;
-use liploc_core::atomic::write_atomic;
+use liploc_io::atomic::write_atomic;
 use liploc_model::transforms::CameraNormalise;
 use liploc_model::weights::{to_pth, to_safetensors, NOT_IN_RELEASE};
 use liploc_model::CpuBackend;

@@ -63,7 +63,7 @@ fn main() -> Result<()> {
     let md = report::markdown(&outcomes, &cases, &command, &a.machine)
         .replace(&a.work.display().to_string(), "$WORK");
     match &a.report {
-        Some(path) => liploc_core::atomic::write_atomic(path, md.as_bytes())?,
+        Some(path) => liploc_io::atomic::write_atomic(path, md.as_bytes())?,
         None => print!("{md}"),
     }
     if !report::all_clean(&outcomes, &cases) {

@@ -10,7 +10,8 @@
 //! written by OpenCV's `FileStorage` (`%YAML:1.0`). [`MeiCalibration::parse`] reads that
 //! form; [`MeiCalibration::to_yaml`] writes it (the synthetic world's files).
 
-use liploc_core::{error::read_text, Error, Result};
+use liploc_core::{Error, Result};
+use liploc_io::error::read_text;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -86,7 +86,7 @@ fn run(a: Args) -> anyhow::Result<()> {
     model.camera_input = hw(a.camera_input_size);
     model.lidar_input = hw(a.lidar_input_size);
     model.validate().map_err(usage)?;
-    let bytes = liploc_core::error::read_file(&a.weights)?;
+    let bytes = liploc_io::error::read_file(&a.weights)?;
     let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(&a.weights, e))?;
     let device = Default::default();
     let (loaded, report) = load_from(LipLoc::<CpuBackend>::new(&model, &device), &source, "", "");
@@ -136,9 +136,9 @@ fn run(a: Args) -> anyhow::Result<()> {
         model_blake3: hash_bytes(&weights),
         data_parallel: None,
     };
-    liploc_core::atomic::write_dir(&a.out, |dir| -> liploc_core::Result<()> {
-        liploc_core::atomic::write_atomic(&dir.join(BEST_WEIGHTS), &weights)?;
-        liploc_core::atomic::write_atomic(&dir.join(LAST_WEIGHTS), &weights)?;
+    liploc_io::atomic::write_dir(&a.out, |dir| -> liploc_core::Result<()> {
+        liploc_io::atomic::write_atomic(&dir.join(BEST_WEIGHTS), &weights)?;
+        liploc_io::atomic::write_atomic(&dir.join(LAST_WEIGHTS), &weights)?;
         config.write(dir)
     })
     .with_context(|| format!("writing {}", a.out.display()))?;

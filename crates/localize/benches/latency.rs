@@ -145,6 +145,8 @@ fn bench_model(arch: &str, input: [usize; 2], rule: CameraResize, reps: usize) {
 }
 
 fn main() {
+    // The kernels' setup, as the stage binaries make it.
+    liploc_kernels::setup();
     println!("liploc-localize latency per query, embedding included");
     bench_model("resnet_nano", [64, 160], CameraResize::Antialias, 5);
     bench_model(

@@ -99,7 +99,7 @@ fn check_replaceable(out: &Path) -> anyhow::Result<()> {
     if !out.exists() {
         return Ok(());
     }
-    if liploc_core::atomic::holds_format(out, RECORD_FILE, LOCALIZATION_FORMAT.name) {
+    if liploc_io::atomic::holds_format(out, RECORD_FILE, LOCALIZATION_FORMAT.name) {
         return Ok(());
     }
     Err(usage(format!(
@@ -276,7 +276,7 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     };
 
     // Everything goes into a fresh directory beside --out, moved into place whole.
-    let summary = liploc_core::atomic::write_dir(&a.out, |tmp| {
+    let summary = liploc_io::atomic::write_dir(&a.out, |tmp| {
         write_outputs(tmp, &map, &queries, &results, record)
     })?;
     if !a.quiet.quiet {

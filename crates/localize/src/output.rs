@@ -15,14 +15,14 @@
 //!   summary.
 
 use crate::{estimate, Candidate, Queries};
-use liploc_core::error::{Error, Result};
 use liploc_core::format::FormatTag;
 use liploc_core::foxglove::{self, PosesInFrame, Schema, Timestamp};
 use liploc_core::map::{Map, MapDrive};
 use liploc_core::mcap_out::McapOut;
 use liploc_core::pose::Pose;
 use liploc_core::provenance::Provenance;
-use liploc_core::recall::Distance;
+use liploc_io::error::{Error, Result};
+use liploc_metrics::recall::Distance;
 use prost::Message as _;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;

@@ -3,13 +3,13 @@
 
 use burn::tensor::backend::Backend;
 use liploc_checkpoint::Checkpoint;
-use liploc_core::error::read_file;
 use liploc_core::frames::{FramesReader, RgbImage};
 use liploc_core::names::{parse_named, Named};
 use liploc_core::pose::Pose;
 use liploc_core::provenance::{hash_bytes, hash_file, CombinedHash, InputHash};
 use liploc_core::{Error, Result};
 use liploc_datasets::CameraInput;
+use liploc_io::error::read_file;
 use liploc_resize::{resize_rgb8, CameraResize};
 use liploc_rosbag::camera;
 use liploc_rosbag::wire::header_of;

@@ -3,8 +3,67 @@
 //! pairs. Their settings are part of [`crate::transforms::InputConfig`]; the input
 //! pipeline (`transforms::camera_input`) applies them in training only.
 
-use crate::transforms::{CameraAugment, CoarseDropout};
 use liploc_core::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraAugment {
+    /// Brightness, contrast, saturation jitter amplitude (0.5: factors in [0.5, 1.5]).
+    pub jitter: f32,
+    /// Hue shift amplitude in turns (0.05 = +-18 deg).
+    pub hue: f32,
+    /// Gamma drawn from [1/g, g].
+    pub gamma: f32,
+    pub greyscale_p: f32,
+    /// Affine: scale in [1 - s, 1 + s], shift up to `shift` of the size.
+    pub scale: f32,
+    pub shift: f32,
+}
+
+impl CameraAugment {
+    pub const NONE: CameraAugment = CameraAugment {
+        jitter: 0.0,
+        hue: 0.0,
+        gamma: 1.0,
+        greyscale_p: 0.0,
+        scale: 0.0,
+        shift: 0.0,
+    };
+    /// liploc's strong camera set (lighting is what fails to transfer between drives).
+    pub const STRONG: CameraAugment = CameraAugment {
+        jitter: 0.5,
+        hue: 0.05,
+        gamma: 1.5,
+        greyscale_p: 0.2,
+        scale: 0.08,
+        shift: 0.06,
+    };
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CoarseDropout {
+    pub p: f32,
+    pub max_holes: usize,
+    /// Hole side range in pixels at 224 px input (scaled with the input size).
+    pub min_px_at_224: f32,
+    pub max_px_at_224: f32,
+}
+
+impl CoarseDropout {
+    /// The release: p = 0.9, up to 5 holes of 50..100 px.
+    pub const RELEASE: CoarseDropout = CoarseDropout {
+        p: 0.9,
+        max_holes: 5,
+        min_px_at_224: 50.0,
+        max_px_at_224: 100.0,
+    };
+    pub const NONE: CoarseDropout = CoarseDropout {
+        p: 0.0,
+        max_holes: 0,
+        min_px_at_224: 0.0,
+        max_px_at_224: 0.0,
+    };
+}
 
 pub(crate) fn coarse_dropout(x: &mut [f32], h: usize, w: usize, cd: &CoarseDropout, rng: &mut Rng) {
     if cd.max_holes == 0 || !rng.chance(cd.p as f64) {
@@ -173,8 +232,6 @@ pub fn mirror_rows(x: &mut [f32], w: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::transforms::{camera_input, InputConfig};
-    use liploc_core::frames::RgbImage;
 
     #[test]
     fn a_shadow_darkens_the_band_below_its_edge_only() {
@@ -218,34 +275,6 @@ mod tests {
             let want = if want[p / 5][p % 5] { b * 0.5 } else { b };
             assert_eq!(a, want, "value {i}");
         }
-    }
-
-    #[test]
-    fn shadows_are_drawn_within_their_ranges_and_only_when_asked() {
-        let mut rng = Rng::new(3);
-        for _ in 0..200 {
-            let s = Shadow::draw(&mut rng);
-            let width = s.right - s.left;
-            assert!((0.2..=0.7).contains(&width) && s.left >= 0.0 && s.right <= 1.0 + 1e-6);
-            assert!((0.3..=1.0).contains(&s.edge_left) && (0.3..=1.0).contains(&s.edge_right));
-            assert!((0.35..=0.75).contains(&s.darkness));
-        }
-        // Without shadows the augmented input is what it was; with p = 1 it is darker.
-        let img = RgbImage {
-            width: 20,
-            height: 8,
-            data: vec![200; 20 * 8 * 3],
-        };
-        let mut cfg = InputConfig::liploc();
-        cfg.camera_augment = CameraAugment::NONE;
-        cfg.coarse_dropout = CoarseDropout::NONE;
-        let plain = camera_input(&img, [8, 20], &cfg, Some(&mut Rng::new(9)));
-        cfg.camera_shadows = 1.0;
-        let shaded = camera_input(&img, [8, 20], &cfg, Some(&mut Rng::new(9)));
-        let darker = plain.iter().zip(&shaded).filter(|(a, b)| b < a).count();
-        assert!(darker > 0 && plain.iter().zip(&shaded).all(|(a, b)| b <= a));
-        let unaugmented = camera_input(&img, [8, 20], &cfg, None);
-        assert_eq!(unaugmented, plain);
     }
 
     #[test]

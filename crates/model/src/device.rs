@@ -43,7 +43,10 @@ pub trait BackendTask {
 /// [`check_cuda`] accepted it): the one place where a binary picks its backend.
 pub fn on_backend<T: BackendTask>(cuda: Option<usize>, task: T) -> T::Output {
     match cuda {
-        None => task.run::<crate::CpuBackend>(&Default::default()),
+        None => {
+            liploc_kernels::setup();
+            task.run::<crate::CpuBackend>(&Default::default())
+        }
         #[cfg(feature = "cuda")]
         Some(index) => {
             task.run::<burn::backend::Cuda>(&burn::backend::cuda::CudaDevice::new(index))
@@ -64,7 +67,10 @@ pub trait DevicesTask {
 /// in `cuda` (each accepted by [`check_cuda`]).
 pub fn on_devices<T: DevicesTask>(cuda: Option<&[usize]>, replicas: usize, task: T) -> T::Output {
     match cuda {
-        None => task.run::<crate::CpuBackend>(&vec![Default::default(); replicas]),
+        None => {
+            liploc_kernels::setup();
+            task.run::<crate::CpuBackend>(&vec![Default::default(); replicas])
+        }
         #[cfg(feature = "cuda")]
         Some(indices) => {
             let devices: Vec<_> = indices

@@ -8,7 +8,6 @@
 pub mod augment;
 pub mod config;
 pub mod device;
-pub mod fused;
 pub mod loss;
 pub mod model;
 pub mod netvlad;
@@ -22,5 +21,4 @@ pub mod weights;
 pub use config::{Backbone, LossKind, ModelConfig, Pooling, RangePrediction, Temperature};
 pub use model::LipLoc;
 
-pub type CpuBackend = burn::backend::Flex;
-pub type CpuTrainBackend = burn::backend::Autodiff<CpuBackend>;
+pub use liploc_kernels::{CpuBackend, CpuTrainBackend};

@@ -5,6 +5,7 @@
 
 use crate::config::{Backbone, ModelConfig, Pooling, Temperature};
 use crate::netvlad::NetVlad;
+use crate::pool::l2_normalize;
 use crate::resnet::ResNet;
 use crate::vit::Vit;
 use burn::module::{Module, Param};
@@ -80,7 +81,7 @@ impl<B: Backend> ImageEncoder<B> {
             _ => unreachable!("an encoder has a backbone"),
         };
         match &self.fc {
-            Some(fc) => crate::fused::linear(fc, features),
+            Some(fc) => liploc_kernels::linear(fc, features),
             None => features,
         }
     }
@@ -98,24 +99,14 @@ impl<B: Backend> ProjectionHead<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        use crate::fused::{gelu, linear};
+        use liploc_kernels::{gelu, linear};
         let projected = linear(&self.projection, x);
         let x = self
             .dropout
             .forward(linear(&self.fc, gelu(projected.clone())));
         // burn's LayerNorm default epsilon, which the head was built with.
-        crate::fused::layer_norm(&self.layer_norm, x + projected, 1e-5)
+        liploc_kernels::layer_norm(&self.layer_norm, x + projected, 1e-5)
     }
-}
-
-pub fn l2_normalize<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
-    let norm = x
-        .clone()
-        .powf_scalar(2.0)
-        .sum_dim(1)
-        .sqrt()
-        .clamp_min(1e-12);
-    x / norm
 }
 
 impl<B: Backend> LipLoc<B> {
@@ -161,7 +152,7 @@ impl<B: Backend> LipLoc<B> {
         let range = self
             .range_head_camera
             .as_ref()
-            .map(|head| crate::fused::linear(head, features.clone()));
+            .map(|head| liploc_kernels::linear(head, features.clone()));
         (self.camera_head(features, normalize), range)
     }
 

@@ -8,15 +8,15 @@
 //! whole L2-normalised again: a K * C vector per image. Unlike an average it keeps which
 //! kind of local structure sits in the image, which place recognition needs.
 
-use crate::fused::linear;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Distribution, Tensor};
+use liploc_kernels::linear;
 
 /// Intra-normalisation's floor on a norm (an all-zero residual stays zero), as
-/// [`crate::model::l2_normalize`]'s.
+/// [`crate::pool::l2_normalize`]'s.
 const NORM_EPS: f32 = 1e-12;
 
 #[derive(Module, Debug)]
@@ -54,7 +54,7 @@ impl<B: Backend> NetVlad<B> {
         let mass = a.sum_dim(1).reshape([b, k, 1]);
         let centres = self.centroids.val().reshape([1, k, c]);
         let v = weighted - centres * mass;
-        crate::model::l2_normalize(normalize_last(v).reshape([b, k * c]))
+        crate::pool::l2_normalize(normalize_last(v).reshape([b, k * c]))
     }
 }
 

@@ -27,6 +27,17 @@ pub fn global_pool<B: Backend>(x: Tensor<B, 4>, pooling: Pooling) -> Tensor<B, 2
     }
 }
 
+/// Each row scaled to unit length (a zero row stays zero).
+pub fn l2_normalize<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
+    let norm = x
+        .clone()
+        .powf_scalar(2.0)
+        .sum_dim(1)
+        .sqrt()
+        .clamp_min(1e-12);
+    x / norm
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

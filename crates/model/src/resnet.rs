@@ -3,13 +3,13 @@
 //! 2048-d features.
 
 use crate::config::{Pooling, ResNetConfig};
-use crate::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, conv2d, max_pool2d};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
+use liploc_kernels::{batch_norm, batch_norm_add_relu, batch_norm_relu, conv2d, max_pool2d};
 
 #[derive(Module, Debug)]
 pub struct Bottleneck<B: Backend> {

@@ -1,8 +1,8 @@
 //! Input transforms, on plain buffers (worker threads run them, not the device):
 //! resize to the model input, scale to [0, 1], normalise (ImageNet's mean/std, or each
-//! image's own); range images through the release's 8-bit rendering first. The settings
-//! of training augmentation live here ([`InputConfig`]); the augmentations themselves are
-//! in [`crate::augment`].
+//! image's own); range images through the release's 8-bit rendering first. [`InputConfig`]
+//! holds the training augmentation's settings; the augmentations, and their own settings'
+//! types, are in [`crate::augment`].
 
 use liploc_core::frames::{RangeImage, RgbImage};
 use liploc_core::rng::Rng;
@@ -10,7 +10,7 @@ use liploc_lidar::{render_u8, EmptyPixel};
 use serde::{Deserialize, Serialize};
 
 use crate::augment::{affine, camera_photometric, coarse_dropout};
-pub use crate::augment::{mirror_rows, Shadow};
+pub use crate::augment::{mirror_rows, CameraAugment, CoarseDropout, Shadow};
 
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
@@ -24,40 +24,6 @@ pub enum RangeRendering {
     ReleaseZeroEmpty,
     /// Metres / 50 as a float, no 8-bit rounding; empty 0.
     Metres,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct CameraAugment {
-    /// Brightness, contrast, saturation jitter amplitude (0.5: factors in [0.5, 1.5]).
-    pub jitter: f32,
-    /// Hue shift amplitude in turns (0.05 = +-18 deg).
-    pub hue: f32,
-    /// Gamma drawn from [1/g, g].
-    pub gamma: f32,
-    pub greyscale_p: f32,
-    /// Affine: scale in [1 - s, 1 + s], shift up to `shift` of the size.
-    pub scale: f32,
-    pub shift: f32,
-}
-
-impl CameraAugment {
-    pub const NONE: CameraAugment = CameraAugment {
-        jitter: 0.0,
-        hue: 0.0,
-        gamma: 1.0,
-        greyscale_p: 0.0,
-        scale: 0.0,
-        shift: 0.0,
-    };
-    /// liploc's strong camera set (lighting is what fails to transfer between drives).
-    pub const STRONG: CameraAugment = CameraAugment {
-        jitter: 0.5,
-        hue: 0.05,
-        gamma: 1.5,
-        greyscale_p: 0.2,
-        scale: 0.08,
-        shift: 0.06,
-    };
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -75,31 +41,6 @@ impl LidarAugment {
         roll_px: 0,
         range_jitter: 0.0,
         point_dropout: 0.0,
-    };
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct CoarseDropout {
-    pub p: f32,
-    pub max_holes: usize,
-    /// Hole side range in pixels at 224 px input (scaled with the input size).
-    pub min_px_at_224: f32,
-    pub max_px_at_224: f32,
-}
-
-impl CoarseDropout {
-    /// The release: p = 0.9, up to 5 holes of 50..100 px.
-    pub const RELEASE: CoarseDropout = CoarseDropout {
-        p: 0.9,
-        max_holes: 5,
-        min_px_at_224: 50.0,
-        max_px_at_224: 100.0,
-    };
-    pub const NONE: CoarseDropout = CoarseDropout {
-        p: 0.0,
-        max_holes: 0,
-        min_px_at_224: 0.0,
-        max_px_at_224: 0.0,
     };
 }
 
@@ -376,6 +317,34 @@ pub fn lidar_input(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shadows_are_drawn_within_their_ranges_and_only_when_asked() {
+        let mut rng = Rng::new(3);
+        for _ in 0..200 {
+            let s = Shadow::draw(&mut rng);
+            let width = s.right - s.left;
+            assert!((0.2..=0.7).contains(&width) && s.left >= 0.0 && s.right <= 1.0 + 1e-6);
+            assert!((0.3..=1.0).contains(&s.edge_left) && (0.3..=1.0).contains(&s.edge_right));
+            assert!((0.35..=0.75).contains(&s.darkness));
+        }
+        // Without shadows the augmented input is what it was; with p = 1 it is darker.
+        let img = RgbImage {
+            width: 20,
+            height: 8,
+            data: vec![200; 20 * 8 * 3],
+        };
+        let mut cfg = InputConfig::liploc();
+        cfg.camera_augment = CameraAugment::NONE;
+        cfg.coarse_dropout = CoarseDropout::NONE;
+        let plain = camera_input(&img, [8, 20], &cfg, Some(&mut Rng::new(9)));
+        cfg.camera_shadows = 1.0;
+        let shaded = camera_input(&img, [8, 20], &cfg, Some(&mut Rng::new(9)));
+        let darker = plain.iter().zip(&shaded).filter(|(a, b)| b < a).count();
+        assert!(darker > 0 && plain.iter().zip(&shaded).all(|(a, b)| b <= a));
+        let unaugmented = camera_input(&img, [8, 20], &cfg, None);
+        assert_eq!(unaugmented, plain);
+    }
 
     #[test]
     fn per_image_standardisation_by_hand_and_under_a_change_of_light() {

@@ -5,13 +5,12 @@
 //! (the same output as timm's, without the work whose results it drops).
 
 use crate::config::VitConfig;
-use crate::fused::{attention, conv2d, gelu, layer_norm, linear, tokens};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Distribution, Tensor};
+use liploc_kernels::{attention, conv2d, gelu, layer_norm, linear, tokens};
 
 #[derive(Module, Debug)]
 pub struct PatchEmbed<B: Backend> {
@@ -62,9 +61,7 @@ impl<B: Backend> Attention<B> {
     /// `[B, N, C]` -> `[B, Q, C]`: the first `queries` tokens' outputs.
     fn forward(&self, x: Tensor<B, 3>, queries: usize) -> Tensor<B, 3> {
         let h = self.heads;
-        let out = attention(linear(&self.qkv, x), h, queries, |qkv| {
-            attention_unfused(qkv, h, queries)
-        });
+        let out = attention(linear(&self.qkv, x), h, queries);
         linear(&self.proj, out)
     }
 }
@@ -85,24 +82,6 @@ impl<B: Backend> Block<B> {
         let hidden = linear(&self.mlp.fc1, layer_norm(&self.norm2, x.clone(), LN_EPS));
         x + linear(&self.mlp.fc2, gelu(hidden))
     }
-}
-
-/// Multi-head attention from `[B, N, 3C]` to `[B, Q, C]` (the first `queries` tokens
-/// attending) by burn's tensor operations (the reference the fused CPU kernel is tested
-/// against, and the path of every other backend).
-pub fn attention_unfused<B: Backend>(qkv: Tensor<B, 3>, h: usize, queries: usize) -> Tensor<B, 3> {
-    let [b, n, c3] = qkv.dims();
-    let c = c3 / 3;
-    let dh = c / h;
-    // [B, N, 3C] -> [3, B, H, N, Dh]
-    let qkv = qkv.reshape([b, n, 3, h, dh]).permute([2, 0, 3, 1, 4]);
-    let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
-    let q = q.narrow(2, 0, queries);
-    let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
-    let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
-    let scale = (dh as f64).powf(-0.5);
-    let attn = softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
-    attn.matmul(v).swap_dims(1, 2).reshape([b, queries, c])
 }
 
 /// The product FLOPs (2 m k n each) of one image's training step, forward and both

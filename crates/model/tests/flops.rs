@@ -5,7 +5,7 @@
 use burn::nn::conv::Conv2dConfig;
 use burn::nn::LinearConfig;
 use burn::tensor::{Distribution, Tensor};
-use liploc_model::fused::{conv2d, linear, product_flops};
+use liploc_kernels::{conv2d, linear, product_flops};
 use liploc_model::vit::{class_token_savings, Vit};
 use liploc_model::{Backbone, CpuTrainBackend as Ad, ModelConfig};
 

@@ -9,11 +9,12 @@
 use liploc_core::frames::{Frame, FramesMeta, FramesWriter, RgbImage};
 use liploc_core::names::Named;
 use liploc_core::provenance::{hash_bytes, hash_file, CombinedHash, Provenance};
-use liploc_core::{error::read_file, Error, Result};
+use liploc_core::{Error, Result};
 pub use liploc_datasets::preprocessing::PreprocessParams;
 pub use liploc_datasets::CameraInput;
 use liploc_datasets::{decode_image, parse_scan, FrameSource, Sequence};
 use liploc_fisheye::{MeiCalibration, PairMapper};
+use liploc_io::error::read_file;
 use liploc_lidar::project;
 use liploc_resize::resize_rgb8;
 pub use liploc_resize::CameraResize;

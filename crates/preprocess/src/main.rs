@@ -3,10 +3,10 @@
 use anyhow::Context;
 use clap::Parser;
 use liploc_cli::{one_of, progress_bar, usage, ImageSize, QuietArg, Shard, ThreadsArg};
-use liploc_core::atomic::write_atomic;
 use liploc_core::frames::FramesReader;
 use liploc_core::names::Named;
 use liploc_datasets::{open_fisheye, open_sequence, DatasetKind, MissingFisheye};
+use liploc_io::atomic::write_atomic;
 use liploc_lidar::{render_u8, EmptyPixel, ProjectionParams};
 use liploc_preprocess::rosbag::{run_bag, BagOptions, LidarModel};
 use liploc_preprocess::{run, CameraInput, CameraResize, PreprocessParams, Selection};

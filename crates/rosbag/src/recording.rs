@@ -6,32 +6,10 @@
 
 use crate::ros1;
 use crate::wire::{normalise_type, Encoding};
+pub use crate::wire::{RawMessage, Topic};
 use liploc_core::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-
-/// One topic of a recording.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Topic {
-    pub name: String,
-    /// Normalised (`sensor_msgs/PointCloud2`).
-    pub msg_type: String,
-    pub count: u64,
-    /// `None` for an encoding liploc cannot decode (named in [`Topic::encoding_name`]).
-    pub encoding: Option<Encoding>,
-    pub encoding_name: String,
-}
-
-/// One message as stored: its topic, the recorder's log time and the encoded bytes.
-pub struct RawMessage<'a> {
-    pub topic: &'a str,
-    pub msg_type: &'a str,
-    pub encoding: Encoding,
-    pub log_time_ns: u64,
-    pub data: &'a [u8],
-    /// The file it came from (rosbag2 folders hold several).
-    pub file: &'a Path,
-}
 
 pub struct Recording {
     pub path: PathBuf,

@@ -1,8 +1,8 @@
 //! ROS 1 bags (format 2.0) through the `rosbag` crate: topics from the index section,
 //! messages chunk by chunk (each chunk decompressed on its own, bz2 or lz4).
 
-use crate::recording::{RawMessage, Topic};
 use crate::wire::{normalise_type, Encoding};
+use crate::wire::{RawMessage, Topic};
 use liploc_core::{Error, Result};
 use rosbag::{ChunkRecord, IndexRecord, MessageRecord, RosBag};
 use std::collections::{BTreeMap, HashMap};

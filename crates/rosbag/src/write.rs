@@ -3,8 +3,8 @@
 //! lines), messages in CDR. liploc-synth writes its drives this way, and the tests.
 
 use crate::wire::to_cdr;
-use liploc_core::atomic::AtomicFile;
 use liploc_core::{Error, Result};
+use liploc_io::atomic::AtomicFile;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

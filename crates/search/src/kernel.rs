@@ -16,6 +16,7 @@ pub const QUERY_TILE: usize = 6;
 pub fn scores(queries: &[&[f32]], blocks: &[f32], dim: usize, out: &mut [f32]) {
     assert!(queries.len() <= QUERY_TILE && queries.iter().all(|q| q.len() == dim));
     assert!(blocks.len().is_multiple_of(LANES * dim));
+    assert!(out.len() >= queries.len() * (blocks.len() / dim.max(1)));
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
@@ -45,6 +46,10 @@ fn scores_portable(queries: &[&[f32]], blocks: &[f32], dim: usize, out: &mut [f3
 
 /// Two blocks (16 vectors) against 6 queries: 12 accumulators, each dimension one load of
 /// each block and a broadcast of each query's value, 12 FMAs.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; [`scores`]'s assertions hold (at most [`QUERY_TILE`] queries
+/// of `dim` values, whole blocks, room in `out` for every query's row).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn scores_fma(queries: &[&[f32]], blocks: &[f32], dim: usize, out: &mut [f32]) {

@@ -1,8 +1,8 @@
 //! Writing a drive in the KITTI odometry (+ SemanticKITTI poses) or KITTI-360 layout.
 
 use crate::sensors::{t_cam0_from_velo, FisheyeCamera, Intrinsics, CAM2_OFFSET_M};
-use liploc_core::atomic::write_atomic;
 use liploc_core::Result;
+use liploc_io::atomic::write_atomic;
 use nalgebra::{Matrix3x4, Matrix4};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

@@ -24,8 +24,8 @@ pub mod world;
 
 use drive::{trajectory, DriveParams};
 use layout::{frame_paths, png_bytes, scan_bytes, write_sequence_files, Layout, SequenceFiles};
-use liploc_core::atomic::write_atomic;
 use liploc_core::{Error, Result};
+use liploc_io::atomic::write_atomic;
 use rayon::prelude::*;
 use rng::{hash, unit, Rng};
 use sensors::{lidar_scan, render_camera, Intrinsics, LidarParams, Lighting, Rig, CAM2_OFFSET_M};

@@ -166,7 +166,7 @@ pub struct BagDrive<'a> {
 }
 
 fn decode_png(path: &Path) -> Result<image::RgbImage> {
-    let bytes = liploc_core::error::read_file(path)?;
+    let bytes = liploc_io::error::read_file(path)?;
     image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
         .map(|i| i.into_rgb8())
         .map_err(|e| Error::invalid(path, format!("cannot decode PNG: {e}")))

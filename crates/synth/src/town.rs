@@ -572,3 +572,41 @@ impl Town {
         World::new(objects, self.ground.clone())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::Target;
+
+    #[test]
+    fn grid_walk_finds_the_same_hits_as_testing_every_object() {
+        for style in [Style::Downtown, Style::Suburb] {
+            let town = Town::generate(TownParams {
+                blocks: 3,
+                ..TownParams::new(5, style)
+            });
+            let world = town.world(0);
+            let mut rng = Rng::new(9);
+            let (x1, y1) = (
+                *town.ground.xs.last().unwrap(),
+                *town.ground.ys.last().unwrap(),
+            );
+            for _ in 0..3000 {
+                let o = V3::new(
+                    rng.range(-20.0, x1 + 20.0),
+                    rng.range(-20.0, y1 + 20.0),
+                    rng.range(0.2, 30.0),
+                );
+                let d = V3::new(rng.normal(), rng.normal(), rng.normal() * 0.5).normalized();
+                let (a, b) = (
+                    world.trace(o, d, 150.0),
+                    world.trace_brute_force(o, d, 150.0),
+                );
+                assert_eq!(a.target, b.target, "ray from {o:?} along {d:?}");
+                assert!((a.t - b.t).abs() < 1e-9);
+                let blocked = b.target != Target::Sky && b.t < 150.0;
+                assert_eq!(world.occluded(o, d, 150.0), blocked);
+            }
+        }
+    }
+}

@@ -155,6 +155,7 @@ fn gradient_all_reduce() {
 
 fn main() {
     liploc_cli::keep_freed_memory();
+    liploc_kernels::setup();
     let dir = tempfile::tempdir().expect("temp dir");
     let frames = dir.path().join("f.mcap");
     liploc_testkit::frames_file(&frames, 96, 3, true);

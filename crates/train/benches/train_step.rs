@@ -24,7 +24,7 @@ fn selected(arch: &str) -> bool {
         .is_none_or(|only| only.split(',').any(|a| a == arch))
 }
 
-/// The CPU step with the fused kernels (liploc_model::fused), and, with
+/// The CPU step with the fused kernels (liploc_kernels), and, with
 /// LIPLOC_BENCH_UNFUSED=1, also without them (burn's modules) in the same run.
 fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps: usize) {
     if !selected(arch) {
@@ -56,7 +56,7 @@ fn bench(arch: &str, camera: [usize; 2], lidar: [usize; 2], batch: usize, steps:
         if fused {
             run()
         } else {
-            liploc_model::fused::with_burn_modules(run)
+            liploc_kernels::with_burn_modules(run)
         }
     }
 }
@@ -100,9 +100,9 @@ fn bench_on<B: AutodiffBackend>(
     // Warm-up, then the median step: this machine's other load comes and goes. The
     // warm-up's products are the step's FLOPs as the fused kernels count them (none on
     // other backends).
-    let before = liploc_model::fused::product_flops();
+    let before = liploc_kernels::product_flops();
     (model, _) = step(model, &mut opt, &mc, &b, lrs, device);
-    let flops = liploc_model::fused::product_flops() - before;
+    let flops = liploc_kernels::product_flops() - before;
     if flops > 0 {
         println!("counted {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {:.2} GFLOP/step", flops as f64 / 1e9);
     }
@@ -225,7 +225,7 @@ fn sgemm_peak(threads: usize, reps: usize) -> f64 {
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
-        liploc_model::fused::sgemm(N, N, N, &a, &b, &mut c, threads);
+        liploc_kernels::sgemm(N, N, N, &a, &b, &mut c, threads);
         best = best.min(t.elapsed().as_secs_f64());
     }
     assert!(c[N + 1].is_finite());
@@ -235,6 +235,7 @@ fn sgemm_peak(threads: usize, reps: usize) -> f64 {
 fn main() {
     // The allocator policy the stage binaries run under.
     liploc_cli::keep_freed_memory();
+    liploc_kernels::setup();
     if std::env::var("LIPLOC_BENCH_DEVICE").as_deref() == Ok("cuda") {
         #[cfg(feature = "cuda")]
         return gpu();

@@ -14,7 +14,6 @@
 //! The run directory it writes is `liploc.checkpoint/1`, defined in
 //! [`liploc_checkpoint`].
 
-pub mod adamw;
 pub mod average;
 pub mod config;
 pub mod data;
@@ -39,9 +38,9 @@ use burn::tensor::backend::AutodiffBackend;
 use liploc_checkpoint::{
     model_bytes, CheckpointConfig, DataParallel, BEST_WEIGHTS, CHECKPOINT_FORMAT, LAST_WEIGHTS,
 };
-use liploc_core::atomic::write_atomic;
 use liploc_core::provenance::{hash_bytes, hash_file, InputHash};
 use liploc_core::{Error, Result};
+use liploc_io::atomic::write_atomic;
 use liploc_model::{LipLoc, LossKind, Temperature};
 use std::path::Path;
 use std::sync::Arc;
@@ -102,7 +101,7 @@ pub fn train_parallel<B: AutodiffBackend>(
     let writes = layout.node_rank() == 0;
     // One writer per run directory; a lock left by a killed run is taken over.
     let lock = match writes {
-        true => Some(liploc_core::lock::OutputLock::acquire(out, "liploc-train")?),
+        true => Some(liploc_io::lock::OutputLock::acquire(out, "liploc-train")?),
         false => None,
     };
     if let Some(warning) = lock.as_ref().and_then(|w| w.takeover_warning()) {
@@ -392,7 +391,7 @@ fn end_epoch<B: AutodiffBackend>(
         best_metric: best.reported(state.best_metric),
         best_metric_name: best.name().into(),
         best_epoch: state.best_epoch,
-        model_blake3: hash_bytes(&liploc_core::error::read_file(&out.join(BEST_WEIGHTS))?),
+        model_blake3: hash_bytes(&liploc_io::error::read_file(&out.join(BEST_WEIGHTS))?),
         data_parallel: (world > 1).then(|| DataParallel {
             replicas: world,
             nodes: run.layout.nodes.as_ref().map_or(1, |n| n.count),

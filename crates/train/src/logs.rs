@@ -2,9 +2,9 @@
 //! run directory's `metrics.jsonl`, `loss.svg` and `lr.svg`.
 
 use liploc_checkpoint::EpochMetrics;
-use liploc_core::atomic::write_atomic;
-use liploc_core::plot::{line_plot_svg, Series};
 use liploc_core::Result;
+use liploc_io::atomic::write_atomic;
+use liploc_metrics::plot::{line_plot_svg, Series};
 use std::path::Path;
 
 /// Callbacks the binary uses for progress and messages (the library never prints).

@@ -2,10 +2,10 @@
 //! (camera encoder, LiDAR encoder, heads) under PyTorch's ReduceLROnPlateau, or a cosine
 //! decay over the run.
 
-use crate::adamw::FusedAdamW;
 use burn::optim::adaptor::OptimizerAdaptor;
 use burn::tensor::backend::AutodiffBackend;
 use liploc_checkpoint::{LrSchedule, TrainConfig};
+use liploc_kernels::FusedAdamW;
 use liploc_model::LipLoc;
 use serde::{Deserialize, Serialize};
 

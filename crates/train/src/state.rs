@@ -66,7 +66,7 @@ pub fn load_init<B: Backend>(model: LipLoc<B>, init: &InitWeights) -> Result<Lip
         (&init.lidar, "encoder_lidar.model."),
     ] {
         let Some(file) = file else { continue };
-        let bytes = liploc_core::error::read_file(file)?;
+        let bytes = liploc_io::error::read_file(file)?;
         let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(file, e))?;
         let (m, report) = load_from(model, &source, module_prefix, "");
         // A release checkpoint has no logit_scale: it keeps its initial value.

@@ -1,10 +1,10 @@
 //! Validation after each epoch: loss, in-batch top-1, collapse measure, and recall@1 at
-//! 20 m through the one recall implementation ([`liploc_core::recall`]).
+//! 20 m through the one recall implementation ([`liploc_metrics::recall`]).
 
 use burn::tensor::backend::Backend;
 use liploc_checkpoint::TrainConfig;
-use liploc_core::recall::{recall_at_k, Distance};
 use liploc_core::Result;
+use liploc_metrics::recall::{recall_at_k, Distance};
 use liploc_model::{LipLoc, LossKind};
 use std::sync::Arc;
 

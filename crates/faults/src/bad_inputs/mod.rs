@@ -120,10 +120,7 @@ pub fn run_all(p: &Pipeline, dir: &Path) -> Result<Vec<CaseOutcome>> {
         match setup {
             Setup::None => {}
             Setup::HeldLock(ref out) => {
-                first_writer = Some(liploc_core::lock::OutputLock::acquire(
-                    out,
-                    "liploc-faults",
-                )?)
+                first_writer = Some(liploc_io::lock::OutputLock::acquire(out, "liploc-faults")?)
             }
             Setup::FileSizeLimit(bytes) => limit_file_size(&mut command, bytes),
         }

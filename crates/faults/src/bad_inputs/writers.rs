@@ -99,7 +99,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Setup)>> {
     let d = cx.case_dir()?;
     let report = d.join("report");
     std::fs::write(
-        liploc_core::lock::lock_path(&report),
+        liploc_io::lock::lock_path(&report),
         "liploc-evaluate (pid 4194300, host gone, started 0 s after the epoch)",
     )?;
     cases.push((

@@ -1,5 +1,5 @@
 //! liploc-model's integration tests in one binary (each part instantiates the model and
-//! burn's autodiff, so one binary is compiled and linked instead of two).
+//! burn's autodiff, so one binary is compiled and linked, not one per file).
 
-mod fused;
 mod model;
+mod vit_shortcut;

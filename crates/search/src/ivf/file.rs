@@ -2,8 +2,8 @@
 //! file it indexes (see docs/formats.md).
 
 use super::{scan_space, train, IvfIndex, IvfParams, Store, IVF_FORMAT, LANES};
-use liploc_core::error::{Error, Result};
 use liploc_core::tensorfile::{write_tensor_file, TensorData, TensorFile};
+use liploc_io::error::{Error, Result};
 use safetensors::Dtype;
 use std::collections::HashMap;
 use std::path::Path;

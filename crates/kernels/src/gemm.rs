@@ -7,6 +7,17 @@
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// gemm's one process-wide setting, made by [`crate::setup`] before the first product: it
+/// packs the operand its microkernel broadcasts from (for a row-major output, the left
+/// one: a linear layer's input, an attention's queries) in every product of more than 16
+/// output columns. By default it packed it only past 2048 columns and otherwise broadcast
+/// each value from its own row, a stride apart. The packing copies values, so the same
+/// bits without it; a ViT-S step took 0.94 of the time (median of 9 alternating pairs of
+/// runs; ResNet-50 unchanged, docs/results/train-speed.md).
+pub(crate) fn pack_every_operand() {
+    gemm::set_rhs_packing_threshold(1);
+}
+
 /// Floating-point operations of every product since the process began (2 m k n each).
 static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
 
@@ -130,15 +141,6 @@ fn uncounted_product(
     unsafe { product_at(m, k, n, alpha, views, c.as_mut_ptr(), rsc, into, threads) }
 }
 
-/// Set once, before the first product: gemm packs the operand its microkernel broadcasts
-/// from (for a row-major output, the left one: a linear layer's input, an attention's
-/// queries) in every product of more than 16 output columns. By default it packed it
-/// only past 2048 columns and otherwise broadcast each value from its own row, a stride
-/// apart. The packing copies values, so the same bits; a ViT-S step took 0.94 of the time
-/// (median of 9 alternating pairs of runs; ResNet-50 unchanged, docs/results/train-speed.md).
-/// The setting is gemm's, so it holds for the whole process.
-static PACK_EVERY_OPERAND: std::sync::Once = std::sync::Once::new();
-
 /// The `gemm` call behind every product, on raw views.
 ///
 /// # Safety
@@ -166,7 +168,6 @@ unsafe fn product_at(
         }
         return;
     }
-    PACK_EVERY_OPERAND.call_once(|| gemm::set_rhs_packing_threshold(1));
     gemm::gemm(
         m,
         n,
@@ -408,6 +409,7 @@ pub(crate) mod tests {
             2,
         );
         assert_eq!(c, [2.0; 4]);
+        crate::setup();
         assert_eq!(gemm::get_rhs_packing_threshold(), 1);
     }
 

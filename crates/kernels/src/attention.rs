@@ -13,6 +13,7 @@ use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::tensor::activation::softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Shape, Tensor};
 use rayon::prelude::*;
@@ -23,13 +24,8 @@ use std::sync::Arc;
 /// the result `[B, Q, C]` with the heads side by side, `softmax(q k^T * Dh^-0.5) v` for the
 /// first `queries` (Q) tokens' queries against all N keys. On the CPU backends every
 /// head's products run on strided views of `qkv` (no permuted copies) and the backward is
-/// one pass per head; elsewhere `unfused` computes it.
-pub fn attention<B: Backend>(
-    qkv: Tensor<B, 3>,
-    heads: usize,
-    queries: usize,
-    unfused: impl FnOnce(Tensor<B, 3>) -> Tensor<B, 3>,
-) -> Tensor<B, 3> {
+/// one pass per head; elsewhere burn's tensor operations compute it.
+pub fn attention<B: Backend>(qkv: Tensor<B, 3>, heads: usize, queries: usize) -> Tensor<B, 3> {
     let [b, n, c3] = qkv.dims();
     assert!(
         (1..=n).contains(&queries),
@@ -49,8 +45,26 @@ pub fn attention<B: Backend>(
             let (out, _) = attention_forward(&data, dims, false);
             cpu_tensor(out, Shape::new([b, queries, dims.c]))
         }
-        Route::Burn(t) => unfused(t),
+        Route::Burn(t) => unfused(t, heads, queries),
     }
+}
+
+/// Multi-head attention from `[B, N, 3C]` to `[B, Q, C]` (the first `queries` tokens
+/// attending) by burn's tensor operations: the path of every other backend (and of
+/// [`crate::with_burn_modules`], the reference the fused kernel is tested against).
+fn unfused<B: Backend>(qkv: Tensor<B, 3>, h: usize, queries: usize) -> Tensor<B, 3> {
+    let [b, n, c3] = qkv.dims();
+    let c = c3 / 3;
+    let dh = c / h;
+    // [B, N, 3C] -> [3, B, H, N, Dh]
+    let qkv = qkv.reshape([b, n, 3, h, dh]).permute([2, 0, 3, 1, 4]);
+    let q = qkv.clone().narrow(0, 0, 1).reshape([b, h, n, dh]);
+    let q = q.narrow(2, 0, queries);
+    let k = qkv.clone().narrow(0, 1, 1).reshape([b, h, n, dh]);
+    let v = qkv.narrow(0, 2, 1).reshape([b, h, n, dh]);
+    let scale = (dh as f64).powf(-0.5);
+    let attn = softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
+    attn.matmul(v).swap_dims(1, 2).reshape([b, queries, c])
 }
 
 wide!(pub(crate) fn softmax_rows = softmax_rows_inline(s: &mut [f32], n: usize));

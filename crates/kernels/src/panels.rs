@@ -143,6 +143,10 @@ pub(crate) unsafe fn par_product(
 
 /// Columns `c0..c0 + 16` of rows `pc..pc + kc` of `B`, row after row (zeros past the
 /// last column).
+///
+/// # Safety
+/// `b` reaches rows `pc..pc + kc` and columns `c0..n` inside its allocation; `panel`
+/// holds at least `kc x 16` values.
 unsafe fn pack_b(panel: &mut [f32], b: View, pc: usize, kc: usize, c0: usize, n: usize) {
     let width = NR.min(n - c0);
     for (p, row) in panel.chunks_exact_mut(NR).take(kc).enumerate() {
@@ -159,6 +163,10 @@ unsafe fn pack_b(panel: &mut [f32], b: View, pc: usize, kc: usize, c0: usize, n:
 
 /// Rows `ic..ic + mc` of columns `pc..pc + kc` of `A`, in strips of 6 rows, column after
 /// column (zeros past the last row).
+///
+/// # Safety
+/// `a` reaches rows `ic..m.min(ic + mc)` and columns `pc..pc + kc` inside its allocation;
+/// `panel` holds at least `mc` rounded up to 6, times `kc`, values.
 unsafe fn pack_a(panel: &mut [f32], a: View, ic: usize, mc: usize, pc: usize, kc: usize, m: usize) {
     for strip in 0..mc.div_ceil(MR) {
         let dst = panel.as_mut_ptr().add(strip * MR * kc);
@@ -198,7 +206,7 @@ unsafe fn pack_a(panel: &mut [f32], a: View, ic: usize, mc: usize, pc: usize, kc
 
 /// The columns of an 8 x 8 block given by its rows: pairs, then quads, then halves.
 #[target_feature(enable = "avx2")]
-unsafe fn transpose_8x8(r: [__m256; 8]) -> [__m256; 8] {
+fn transpose_8x8(r: [__m256; 8]) -> [__m256; 8] {
     let t0 = _mm256_unpacklo_ps(r[0], r[1]);
     let t1 = _mm256_unpackhi_ps(r[0], r[1]);
     let t2 = _mm256_unpacklo_ps(r[2], r[3]);
@@ -228,6 +236,10 @@ unsafe fn transpose_8x8(r: [__m256; 8]) -> [__m256; 8] {
 }
 
 /// Eight values from each of six rows, written column after column (48 values at `dst`).
+///
+/// # Safety
+/// The CPU has AVX2; each of `rows` points at eight readable values, `dst` at 48
+/// writable ones no other thread touches.
 #[target_feature(enable = "avx2")]
 unsafe fn transpose_6x8(rows: [*const f32; MR], dst: *mut f32) {
     let zero = _mm256_setzero_ps();
@@ -247,6 +259,11 @@ unsafe fn transpose_6x8(rows: [*const f32; MR], dst: *mut f32) {
 
 /// `C[i, j] (=|+=) sum_p a[p, i] b[p, j]` over a `rows x cols` corner of a 6 x 16 tile,
 /// from panels `kc` deep.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; the panels hold `kc` rows of 6 (`a`) and 16 (`b`) values;
+/// `rows x cols` values of `C` from its pointer, `rsc` apart, lie in an allocation no
+/// other thread touches while it runs.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_6x16(

@@ -7,14 +7,14 @@
 //! one pass, in place where the buffers are not shared, and keeps burn's state record, so
 //! saved optimiser states load either way. Other backends get burn's `AdamW` itself.
 
+use crate::cpu::{downcast, overwritable, same, values_mut};
+use crate::CpuBackend;
 use burn::backend::flex::FlexTensor;
 use burn::optim::{
     AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, LearningRate, SimpleOptimizer,
 };
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorPrimitive};
-use liploc_model::fused::cpu::{downcast, overwritable, same, values_mut};
-use liploc_model::CpuBackend;
 use rayon::prelude::*;
 
 /// AdamW (PyTorch's decoupled weight decay; no AMSGrad, no cautious decay).
@@ -86,7 +86,7 @@ fn update(c: Coefficients, first: bool, p: &mut [f32], g: &[f32], m: &mut [f32],
 /// lane by lane, so the same bits.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
-unsafe fn update_chunk_avx(
+fn update_chunk_avx(
     c: Coefficients,
     first: bool,
     p: &mut [f32],
@@ -223,11 +223,11 @@ impl<B: Backend> SimpleOptimizer<B> for FusedAdamW {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::CpuTrainBackend as Ad;
     use burn::nn::{Linear, LinearConfig};
     use burn::optim::adaptor::OptimizerAdaptor;
     use burn::optim::{GradientsParams, Optimizer};
     use burn::tensor::TensorData;
-    use liploc_model::CpuTrainBackend as Ad;
 
     fn values<const D: usize>(t: Tensor<Ad, D>) -> Vec<f32> {
         t.into_data().into_vec().unwrap()

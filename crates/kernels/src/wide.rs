@@ -18,7 +18,7 @@ macro_rules! wide {
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
                 #[target_feature(enable = "avx2")]
-                unsafe fn avx2($($arg: $ty),*) -> $ret {
+                fn avx2($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
                 // SAFETY: this CPU has AVX2, just checked.

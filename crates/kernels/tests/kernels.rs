@@ -1,13 +1,15 @@
-//! The fused LayerNorm and BatchNorm against burn's own modules on the CPU training
-//! backend, on random inputs: outputs, and the gradients of input, scale and shift under
-//! a random upstream gradient; and BatchNorm's running statistics.
+//! Every kernel against burn's own modules and tensor operations on the CPU training
+//! backend, on random inputs: outputs, and the gradients of input and parameters under a
+//! random upstream gradient (LayerNorm, BatchNorm and its ReLU / residual variants,
+//! attention, Linear, GELU, conv2d, the ViT's tokens, max pooling); BatchNorm's running
+//! statistics; the inference backend's forwards.
 
 use burn::module::{AutodiffModule, Param};
 use burn::nn::{BatchNormConfig, LayerNormConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Distribution, Tensor};
-use liploc_model::fused::{batch_norm, batch_norm_add_relu, batch_norm_relu, layer_norm};
-use liploc_model::{CpuBackend, CpuTrainBackend as Ad};
+use liploc_kernels::{batch_norm, batch_norm_add_relu, batch_norm_relu, layer_norm};
+use liploc_kernels::{CpuBackend, CpuTrainBackend as Ad};
 
 fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &str) {
     let (a, b) = (
@@ -204,8 +206,7 @@ fn norms_on_the_inference_backend_match_burn() {
 
 #[test]
 fn attention_matches_burn_in_values_and_gradients() {
-    use liploc_model::fused::attention;
-    use liploc_model::vit::attention_unfused;
+    use liploc_kernels::{attention, with_burn_modules};
     let device = Default::default();
     // (batch, tokens, width, heads): ViT-like, odd token counts, one head; every token
     // attending, the class token alone, and the first three.
@@ -216,12 +217,11 @@ fn attention_matches_burn_in_values_and_gradients() {
             let up = Tensor::<Ad, 3>::random([b, q, c], Distribution::Normal(0.0, 1.0), &device);
             let run = |fused: bool| {
                 let x = x0.clone().detach().require_grad();
+                // burn's tensor operations are the reference.
                 let y = if fused {
-                    attention(x.clone(), h, q, |_| {
-                        panic!("the CPU training backend is fused")
-                    })
+                    attention(x.clone(), h, q)
                 } else {
-                    attention_unfused(x.clone(), h, q)
+                    with_burn_modules(|| attention(x.clone(), h, q))
                 };
                 let grads = (y.clone() * up.clone()).sum().backward();
                 (y.inner(), x.grad(&grads).unwrap())
@@ -232,10 +232,10 @@ fn attention_matches_burn_in_values_and_gradients() {
             close(flat(a.1), flat(r.1), 1e-4, "d qkv");
             // Inference on the CPU takes the fused forward too.
             let xi = x0.clone().inner();
-            let yi = attention(xi.clone(), h, q, |_| panic!("the CPU backend is fused"));
+            let yi = attention(xi.clone(), h, q);
             close(
                 flat(yi),
-                flat(attention_unfused(xi, h, q)),
+                flat(with_burn_modules(|| attention(xi, h, q))),
                 1e-5,
                 "inference",
             );
@@ -246,7 +246,7 @@ fn attention_matches_burn_in_values_and_gradients() {
 #[test]
 fn linear_and_gelu_match_burn_in_values_and_gradients() {
     use burn::nn::LinearConfig;
-    use liploc_model::fused::{gelu, linear};
+    use liploc_kernels::{gelu, linear};
     let device = Default::default();
     // A 3-D input (tokens) and a 2-D one (pooled features), sizes off the SIMD widths.
     let l3 = LinearConfig::new(37, 53).init::<Ad>(&device);
@@ -314,7 +314,7 @@ fn linear_and_gelu_match_burn_in_values_and_gradients() {
 fn conv2d_matches_burn_in_values_and_gradients() {
     use burn::nn::conv::Conv2dConfig;
     use burn::nn::PaddingConfig2d;
-    use liploc_model::fused::conv2d;
+    use liploc_kernels::conv2d;
     let device = Default::default();
     // (cin, cout, kernel, stride, padding, bias, input h x w): ResNet's 3x3, a 5x5 and a
     // one-column image at stride 1 (the output as large as the input), strided 3x3,
@@ -400,7 +400,7 @@ fn conv2d_matches_burn_in_values_and_gradients() {
 
 #[test]
 fn token_assembly_matches_burn_in_values_and_gradients() {
-    use liploc_model::fused::{tokens, tokens_unfused};
+    use liploc_kernels::{tokens, tokens_unfused};
     let device = Default::default();
     // (batch, width, patch grid): the second's position embedding (106 x 40) spans more
     // than one of the backward's blocks of 4096 sums.
@@ -453,7 +453,7 @@ fn token_assembly_matches_burn_in_values_and_gradients() {
 fn max_pooling_matches_burn_in_values_and_gradients() {
     use burn::nn::pool::MaxPool2dConfig;
     use burn::nn::PaddingConfig2d;
-    use liploc_model::fused::max_pool2d;
+    use liploc_kernels::max_pool2d;
     let device = Default::default();
     // (input, kernel, stride, padding): a ResNet stem's pool on odd and even sizes, one
     // without padding, one with windows that overlap more.
@@ -499,59 +499,5 @@ fn max_pooling_matches_burn_in_values_and_gradients() {
             0.0,
             "inference",
         );
-    }
-}
-
-#[test]
-fn the_class_token_alone_through_the_last_block_changes_no_value_or_gradient() {
-    use liploc_model::config::Backbone;
-    use liploc_model::fused::with_burn_modules;
-    use liploc_model::vit::Vit;
-    let device = Default::default();
-    // Two blocks: one over every token, then the last one (4 heads, width 64).
-    let Backbone::Vit(v) = liploc_model::ModelConfig::new("vit_demo").unwrap().backbone else {
-        unreachable!()
-    };
-    assert_eq!(v.depth, 2);
-    let vit = Vit::<Ad>::new(&v, [16, 24], &device);
-    let x = Tensor::<Ad, 4>::random([3, 3, 16, 24], Distribution::Normal(0.0, 1.0), &device);
-    let up = Tensor::<Ad, 2>::random([3, v.width], Distribution::Normal(0.0, 1.0), &device);
-    let run = |shortcut: bool| {
-        let y = if shortcut {
-            vit.forward(x.clone())
-        } else {
-            vit.forward_every_token(x.clone())
-        };
-        let grads = (y.clone() * up.clone()).sum().backward();
-        let (first, last) = (&vit.blocks[0], &vit.blocks[1]);
-        let g = |p: &Param<Tensor<Ad, 2>>| flat(p.val().grad(&grads).unwrap());
-        let g1 = |p: &Param<Tensor<Ad, 1>>| flat(p.val().grad(&grads).unwrap());
-        let g3 = |p: &Param<Tensor<Ad, 3>>| flat(p.val().grad(&grads).unwrap());
-        let conv = flat(vit.patch_embed.proj.weight.val().grad(&grads).unwrap());
-        let named = vec![
-            ("cls token", g3(&vit.cls_token)),
-            ("position embedding", g3(&vit.pos_embed)),
-            ("patch embedding", conv),
-            ("first qkv", g(&first.attn.qkv.weight)),
-            ("first fc2", g(&first.mlp.fc2.weight)),
-            ("last qkv", g(&last.attn.qkv.weight)),
-            ("last qkv bias", g1(last.attn.qkv.bias.as_ref().unwrap())),
-            ("last proj", g(&last.attn.proj.weight)),
-            ("last fc1", g(&last.mlp.fc1.weight)),
-            ("last norm1", g1(&last.norm1.gamma)),
-            ("final norm", g1(&vit.norm.gamma)),
-        ];
-        (y.inner(), named)
-    };
-    for burn_modules in [false, true] {
-        let ((ys, gs), (yf, gf)) = if burn_modules {
-            with_burn_modules(|| (run(true), run(false)))
-        } else {
-            (run(true), run(false))
-        };
-        close(flat(ys), flat(yf), 1e-5, "embedding");
-        for ((what, a), (_, b)) in gs.into_iter().zip(gf) {
-            close(a, b, 1e-4, what);
-        }
     }
 }

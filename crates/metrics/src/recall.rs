@@ -18,7 +18,7 @@ pub enum Distance {
     ThreeD,
 }
 
-crate::named!(
+liploc_core::named!(
     Distance,
     "distance",
     Ground => "ground",
@@ -141,7 +141,7 @@ mod tests {
 
     #[test]
     fn distances_are_named_once() {
-        crate::names::assert_names_round_trip::<Distance>();
+        liploc_core::names::assert_names_round_trip::<Distance>();
     }
 
     #[test]
