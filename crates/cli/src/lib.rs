@@ -170,18 +170,7 @@ fn positive_speed(s: &str) -> Result<f32, String> {
 }
 
 /// `--index`: how liploc-retrieve and liploc-localize search.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Index {
-    Exact,
-    Ivf,
-}
-
-liploc_core::named!(
-    Index,
-    "index",
-    Exact => "exact": "blocked exact matrix product",
-    Ivf => "ivf": "approximate (inverted file of k-means cells), cosine only, for very large maps",
-);
+pub use liploc_search::IndexKind as Index;
 
 /// The approximate index's flags (liploc-retrieve, liploc-localize).
 #[derive(clap::Args, Debug, Clone)]
@@ -213,6 +202,31 @@ impl IvfArgs {
             half: self.half,
             ..liploc_search::IvfParams::default()
         }
+    }
+
+    /// The index `--index` and these flags name, by `similarity`; an IVF index saved at
+    /// `--index-file` (else `default_file`) must index the database `identity()` names.
+    pub fn spec(
+        &self,
+        kind: Index,
+        similarity: liploc_search::Similarity,
+        default_file: Option<PathBuf>,
+        identity: impl FnOnce() -> liploc_core::Result<String>,
+    ) -> liploc_core::Result<liploc_search::IndexSpec> {
+        let file = self.index_file.clone().or(default_file);
+        let saved = match (kind, file) {
+            (Index::Ivf, Some(path)) => Some(liploc_search::SavedIndex {
+                path,
+                identity: identity()?,
+            }),
+            _ => None,
+        };
+        Ok(liploc_search::IndexSpec {
+            kind,
+            similarity,
+            ivf: self.params(),
+            saved,
+        })
     }
 }
 
@@ -434,11 +448,6 @@ mod tests {
         assert_eq!(cpu_name_in(info), "AMD EPYC 7B13 (family 25)");
         assert_eq!(cpu_name_in("model name : Xeon\n"), "Xeon");
         assert_eq!(cpu_name_in(""), "unknown CPU");
-    }
-
-    #[test]
-    fn indexes_are_named_once() {
-        liploc_core::names::assert_names_round_trip::<Index>();
     }
 
     #[test]

@@ -7,8 +7,9 @@ use liploc_core::names::Named;
 use liploc_core::{Error, Result};
 use std::path::Path;
 
-/// `8` -> `08`; other names unchanged.
-fn normalise(sequence: &str) -> String {
+/// A KITTI sequence's folder name: `8` -> `08` (the datasets' two digits); other names
+/// unchanged. The one rule for liploc-synth's layout and this reader.
+pub fn sequence_name(sequence: &str) -> String {
     match sequence.parse::<u32>() {
         Ok(n) if sequence.len() <= 2 => format!("{n:02}"),
         _ => sequence.to_string(),
@@ -17,8 +18,13 @@ fn normalise(sequence: &str) -> String {
 
 pub(crate) fn open(kind: DatasetKind, root: &Path, sequence: &str) -> Result<Sequence> {
     let layout = kind.name();
-    let id = normalise(sequence);
     let sequences = root.join("sequences");
+    // A folder of exactly the given name wins (a layout that kept `0`), else the rule's.
+    let id = if sequences.join(sequence).is_dir() {
+        sequence.to_string()
+    } else {
+        sequence_name(sequence)
+    };
     require_dir(
         root,
         layout,

@@ -13,7 +13,7 @@ use liploc_core::{Error, Result};
 use std::path::{Path, PathBuf};
 
 /// `0`, `0000`, `2013_05_28_drive_0000_sync` -> `2013_05_28_drive_0000_sync`.
-pub(crate) fn drive_name(sequence: &str) -> String {
+pub fn drive_name(sequence: &str) -> String {
     if let Ok(n) = sequence.parse::<u32>() {
         return format!("2013_05_28_drive_{n:04}_sync");
     }

@@ -26,7 +26,8 @@ pub mod preprocessing;
 mod scan;
 pub mod timestamps;
 
-pub use kitti360::{open_fisheye, FISHEYE_CAMERAS};
+pub use kitti::sequence_name as kitti_sequence_name;
+pub use kitti360::{drive_name as kitti360_drive_name, open_fisheye, FISHEYE_CAMERAS};
 pub use scan::{decode_image, parse_scan, read_image, read_image_size, read_scan, Scan};
 
 use liploc_core::names::Named;

@@ -43,6 +43,10 @@ pub enum Error {
     /// Stopped by a signal at a point the work can resume from (the message says how).
     #[error("{0}")]
     Stopped(String),
+    /// The work failed while it ran, through no file and no flag (a loss that diverged, a
+    /// worker or replica that stopped): exit 1, not a usage error.
+    #[error("{0}")]
+    Failed(String),
 }
 
 /// A full disk (or quota, or file-size limit) says what to do about it.

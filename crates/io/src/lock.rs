@@ -69,13 +69,14 @@ impl OutputLock {
             }
             let previous = holder_of(&mut file);
             let took_over = (!previous.is_empty()).then_some(previous);
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
             let me = format!(
-                "{tool} (pid {}, host {}, started {} s after the epoch)",
+                "{tool} (pid {}, host {}, started {})",
                 std::process::id(),
                 hostname(),
-                std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs())
+                utc_time(now)
             );
             file.set_len(0).map_err(|e| Error::io(&path, e))?;
             file.rewind().map_err(|e| Error::io(&path, e))?;
@@ -123,6 +124,27 @@ fn holder_of(file: &mut File) -> String {
     text.trim().to_string()
 }
 
+/// Seconds since 1970 as `2026-12-24 03:31:07 UTC` (the proleptic Gregorian calendar:
+/// days to a civil date as in Howard Hinnant's `civil_from_days`).
+fn utc_time(unix_s: u64) -> String {
+    let (days, secs) = ((unix_s / 86_400) as i64, unix_s % 86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1_460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year}-{month:02}-{day:02} {:02}:{:02}:{:02} UTC",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
+}
+
 fn hostname() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|h| h.trim().to_string())
@@ -150,10 +172,20 @@ mod tests {
             msg.contains(&format!("pid {}", std::process::id())),
             "{msg}"
         );
+        assert!(msg.contains(" UTC)") && !msg.contains("epoch"), "{msg}");
         drop(first);
         assert!(!dir.path().join("report.lock").exists());
         let again = OutputLock::acquire(&out, "liploc-evaluate").unwrap();
         assert_eq!(again.took_over, None);
+    }
+
+    #[test]
+    fn start_times_read_as_dates() {
+        // `date -u -d @N`: the epoch, a leap day, a century's end and this code's year.
+        assert_eq!(utc_time(0), "1970-01-01 00:00:00 UTC");
+        assert_eq!(utc_time(951_782_400), "2000-02-29 00:00:00 UTC");
+        assert_eq!(utc_time(4_102_444_799), "2099-12-31 23:59:59 UTC");
+        assert_eq!(utc_time(1_798_083_067), "2026-12-24 03:31:07 UTC");
     }
 
     #[test]

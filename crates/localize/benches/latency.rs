@@ -119,9 +119,8 @@ fn bench_model(arch: &str, input: [usize; 2], rule: CameraResize, reps: usize) {
         });
         let queries = ck.encode_cameras(&images, &device);
         let params = |length| SearchParams {
-            k: 5,
             sequence_length: length,
-            sequence_speeds: vec![1.0],
+            ..SearchParams::top(5)
         };
         let search = median(51, || {
             std::hint::black_box(index.search(&queries, &params(1)));

@@ -20,7 +20,7 @@ use liploc_core::map::Map;
 use liploc_core::pose::Pose;
 use liploc_core::{Error, Result};
 pub use liploc_search::SearchParams;
-use liploc_search::{ExactIndex, IvfIndex, Rows, Similarity};
+use liploc_search::{open_index, Database, Index, IndexSpec, Rows, Similarity};
 use std::path::Path;
 
 /// Refuse a map that was not made by this checkpoint's weights, or whose embeddings do
@@ -70,47 +70,37 @@ pub struct Candidate {
     pub score: f32,
 }
 
-/// A map made ready for many searches: an exact index over its vectors (normalised once
-/// for cosine), or a saved IVF index of them, returning only entries with a pose (exact:
-/// fusing along each mapping drive).
+/// A map made ready for many searches through liploc-search's one interface (an exact
+/// index over its vectors, fusing along each mapping drive, or a saved IVF index of
+/// them), returning only entries with a pose.
 pub struct MapIndex<'a> {
     pub map: &'a Map,
-    search: Search,
-}
-
-enum Search {
-    Exact(ExactIndex),
-    Ivf { index: IvfIndex, nprobe: usize },
+    index: Box<dyn Index>,
 }
 
 impl<'a> MapIndex<'a> {
-    pub fn new(map: &'a Map, similarity: Similarity) -> Self {
-        let rows = Rows {
-            data: &map.vectors,
+    /// The index `spec` names over `map`; `vectors()` gives the map's vectors when the
+    /// index needs them (a saved IVF index does not: the map may be read without them).
+    pub fn open(
+        map: &'a Map,
+        spec: &IndexSpec,
+        vectors: impl FnOnce() -> Result<Vec<f32>>,
+        log: impl Fn(&str),
+    ) -> Result<Self> {
+        let database = Database {
             dim: map.dim,
+            allowed: Some(map.poses.iter().map(Option::is_some).collect()),
+            drive_of: Some(&map.drive_of),
         };
-        let allowed = map.poses.iter().map(Option::is_some).collect();
-        let index = ExactIndex::new(rows, similarity, Some(allowed)).with_drives(&map.drive_of);
-        MapIndex {
-            map,
-            search: Search::Exact(index),
-        }
+        let index = open_index(spec, database, vectors, log)?;
+        Ok(MapIndex { map, index })
     }
 
-    /// Search through `index` (built by [`ivf_of_map`] from this map), scanning `nprobe`
-    /// cells a query; single frames only, by cosine.
-    pub fn with_ivf(map: &'a Map, index: IvfIndex, nprobe: usize) -> Result<Self> {
-        if index.dim() != map.dim {
-            return Err(Error::Usage(format!(
-                "the index holds {}-d vectors, the map {}-d",
-                index.dim(),
-                map.dim
-            )));
-        }
-        Ok(MapIndex {
-            map,
-            search: Search::Ivf { index, nprobe },
-        })
+    /// An exact index over `map` (read with its vectors).
+    pub fn new(map: &'a Map, similarity: Similarity) -> Self {
+        let spec = IndexSpec::exact(similarity);
+        Self::open(map, &spec, || Ok(map.vectors.clone()), |_| {})
+            .expect("an exact index opens from the map's vectors")
     }
 
     /// The top-`k` map entries of each query (queries in order, one drive; fusion
@@ -121,13 +111,7 @@ impl<'a> MapIndex<'a> {
             data: queries,
             dim: self.map.dim,
         };
-        let n = match &self.search {
-            Search::Exact(index) => index.search(queries, params, None),
-            Search::Ivf { index, nprobe } => {
-                assert_eq!(params.sequence_length, 1, "an IVF index fuses no sequences");
-                index.search(queries, params.k, *nprobe, None)
-            }
-        };
+        let n = self.index.search(queries, params, None);
         let k = n.k.max(1);
         n.index
             .chunks(k)
@@ -144,16 +128,6 @@ impl<'a> MapIndex<'a> {
             })
             .collect()
     }
-}
-
-/// An IVF index of a map's entries with a pose (the map read with its vectors).
-pub fn ivf_of_map(map: &Map, params: &liploc_search::IvfParams) -> IvfIndex {
-    let allowed: Vec<bool> = map.poses.iter().map(Option::is_some).collect();
-    let rows = Rows {
-        data: &map.vectors,
-        dim: map.dim,
-    };
-    IvfIndex::build(rows, Some(&allowed), params)
 }
 
 /// The estimated pose of a query: its best candidate's (every candidate has one).
@@ -209,11 +183,7 @@ mod tests {
         let posed = [true, true, false, true, true, true, true, true];
         let m = map(vectors.clone(), dim, vec![0; 8], &posed);
         let queries = vec![1.0, -2.0, 0.5, 3.0, 3.0, -1.0];
-        let params = SearchParams {
-            k: 3,
-            sequence_length: 1,
-            sequence_speeds: vec![1.0],
-        };
+        let params = SearchParams::top(3);
         let got = MapIndex::new(&m, Similarity::Cosine).search(&queries, &params);
         let allowed: Vec<bool> = posed.to_vec();
         let want = liploc_search::search(
@@ -268,9 +238,9 @@ mod tests {
         let vectors: Vec<f32> = [e(1), e(0), e(1), e(1), e(1), e(0)].concat();
         let queries = [e(0), e(1)].concat();
         let params = SearchParams {
-            k: 6,
             sequence_length: 2,
             sequence_speeds: vec![1.0],
+            ..SearchParams::top(6)
         };
         let score_of_row_3 = |drive_of: Vec<usize>| {
             let m = map(vectors.clone(), 2, drive_of, &[true; 6]);

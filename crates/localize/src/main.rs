@@ -15,10 +15,10 @@ use liploc_localize::output::{
 };
 use liploc_localize::{
     bag_camera_topic, camera_input, check_map, embed_bag, embed_frames, embed_images, image_files,
-    ivf_of_map, CameraPrep, MapIndex, Queries, SearchParams,
+    CameraPrep, MapIndex, Queries, SearchParams,
 };
 use liploc_model::device::{check_cuda, on_backend, BackendTask};
-use liploc_search::{IvfIndex, Similarity};
+use liploc_search::Similarity;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -131,12 +131,12 @@ impl BackendTask for Localize<'_> {
 fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> anyhow::Result<()> {
     let started = Instant::now();
     // Each input's errors name the flag that gave it (the error itself names the file).
-    if a.index == Index::Ivf && a.similarity != Similarity::Cosine {
-        return Err(usage("--index ivf searches by cosine only"));
-    }
-    if a.index == Index::Ivf && a.sequence.sequence_length > 1 {
-        return Err(usage("--sequence-length above 1 needs --index exact"));
-    }
+    let params = SearchParams {
+        k: a.k as usize,
+        sequence_length: a.sequence.sequence_length as usize,
+        sequence_speeds: a.sequence.sequence_speeds.clone(),
+        nprobe: a.ivf.nprobe,
+    };
     let read_started = Instant::now();
     let (map, identity) = match a.index {
         Index::Exact => (Map::read(&a.map).context("--map")?, String::new()),
@@ -144,30 +144,31 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         Index::Ivf => Map::read_entries(&a.map).context("--map")?,
     };
     let map_read_s = read_started.elapsed().as_secs_f64();
+    // A saved IVF index lives beside the map unless --index-file says otherwise.
+    let mut beside_map = a.map.clone().into_os_string();
+    beside_map.push(".ivf");
+    let spec = a.ivf.spec(
+        a.index,
+        a.similarity,
+        Some(PathBuf::from(beside_map)),
+        || Ok(identity),
+    )?;
+    spec.check(&params)?;
     let ck: Checkpoint<B> =
         load_checkpoint(&a.checkpoint, &a.weights, device).context("--checkpoint")?;
     check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
     let open_started = Instant::now();
-    let index = match a.index {
-        Index::Exact => MapIndex::new(&map, a.similarity),
-        Index::Ivf => {
-            let path = a.ivf.index_file.clone().unwrap_or_else(|| {
-                let mut name = a.map.clone().into_os_string();
-                name.push(".ivf");
-                PathBuf::from(name)
-            });
-            let params = a.ivf.params();
-            let build = || Ok(ivf_of_map(&Map::read(&a.map)?, &params));
-            let log = |line: &str| {
-                if !a.quiet.quiet {
-                    eprintln!("{line}");
-                }
-            };
-            let ivf = IvfIndex::open_or_build(&path, &identity, &params, build, log)
-                .context("--index-file")?;
-            MapIndex::with_ivf(&map, ivf, a.ivf.nprobe)?
+    let log = |line: &str| {
+        if !a.quiet.quiet {
+            eprintln!("{line}");
         }
     };
+    let vectors = || match a.index {
+        Index::Exact => Ok(map.vectors.clone()),
+        // Read with its vectors only when the saved index must be (re)built.
+        Index::Ivf => Ok(Map::read(&a.map)?.vectors),
+    };
+    let index = MapIndex::open(&map, &spec, vectors, log).context("--index-file")?;
     let open_s = open_started.elapsed().as_secs_f64() + map_read_s;
     let config = a.checkpoint.join("config.json");
     let prep = CameraPrep::from_preprocessing(&ck.config.preprocessing, &config)?;
@@ -214,11 +215,6 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     };
     let embed_s = embed_started.elapsed().as_secs_f64();
     bar.finish_and_clear();
-    let params = SearchParams {
-        k: a.k as usize,
-        sequence_length: a.sequence.sequence_length as usize,
-        sequence_speeds: a.sequence.sequence_speeds.clone(),
-    };
     let search_started = Instant::now();
     let results = index.search(&queries.vectors, &params);
     let search_s = search_started.elapsed().as_secs_f64();

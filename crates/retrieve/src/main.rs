@@ -8,7 +8,7 @@ use liploc_core::embeddings::{Embeddings, TopK};
 use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::tensorfile::TensorFile;
-use liploc_search::{ExactIndex, IvfIndex, Rows, SearchParams, Similarity};
+use liploc_search::{open_index, Database, Rows, SearchParams, Similarity};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -83,9 +83,18 @@ fn run(a: &Args) -> anyhow::Result<String> {
             d.checkpoint_hash
         );
     }
-    if a.k == 0 {
-        return Err(usage("--k must be at least 1"));
-    }
+    let length = a.sequence.sequence_length as usize;
+    let speeds = &a.sequence.sequence_speeds;
+    let params = SearchParams {
+        k: a.k,
+        sequence_length: length,
+        sequence_speeds: speeds.clone(),
+        nprobe: a.ivf.nprobe,
+    };
+    let spec = a.ivf.spec(a.index, a.similarity, None, || {
+        Ok(TensorFile::open(&a.database, EMBEDDINGS_FORMAT)?.identity())
+    })?;
+    spec.check(&params)?;
     let allowed: Vec<bool> = d
         .positions
         .iter()
@@ -125,12 +134,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
         data: &q.vectors,
         dim: q.dim,
     };
-    let length = a.sequence.sequence_length as usize;
-    let speeds = &a.sequence.sequence_speeds;
     if length > 1 {
-        if a.index == Index::Ivf {
-            return Err(usage("--sequence-length above 1 needs --index exact"));
-        }
         for (e, path) in [(&q, &a.query), (&d, &a.database)] {
             if e.frames.windows(2).any(|w| w[0] >= w[1]) {
                 bail!(
@@ -140,47 +144,20 @@ fn run(a: &Args) -> anyhow::Result<String> {
             }
         }
     }
-    let result = match (a.index, a.similarity) {
-        (Index::Exact, sim) => {
-            let params = SearchParams {
-                k: a.k,
-                sequence_length: length,
-                sequence_speeds: speeds.clone(),
-            };
-            // The index takes the database's vectors over: held once.
-            let index =
-                ExactIndex::from_vectors(std::mem::take(&mut d.vectors), d.dim, sim, Some(allowed));
-            index.search(qr, &params, exclude.as_deref())
-        }
-        (Index::Ivf, Similarity::Cosine) => {
-            let dr = Rows {
-                data: &d.vectors,
-                dim: d.dim,
-            };
-            let params = a.ivf.params();
-            let build = || IvfIndex::build(dr, Some(&allowed), &params);
-            let build_saved = || Ok(build());
-            let index = match &a.ivf.index_file {
-                Some(path) => {
-                    let identity = TensorFile::open(&a.database, EMBEDDINGS_FORMAT)?.identity();
-                    let log = |line: &str| {
-                        if !a.quiet.quiet {
-                            eprintln!("{line}");
-                        }
-                    };
-                    IvfIndex::open_or_build(path, &identity, &params, build_saved, log)
-                        .context("--index-file")?
-                }
-                None => build(),
-            };
-            index.search(qr, a.k, a.ivf.nprobe, exclude.as_deref())
-        }
-        (Index::Ivf, Similarity::Dot) => {
-            return Err(usage(
-                "--index ivf searches by cosine only; use --similarity cosine or --index exact",
-            ))
+    let database = Database {
+        dim: d.dim,
+        allowed: Some(allowed),
+        drive_of: None,
+    };
+    let log = |line: &str| {
+        if !a.quiet.quiet {
+            eprintln!("{line}");
         }
     };
+    // The index takes the database's vectors over: held once.
+    let index = open_index(&spec, database, || Ok(std::mem::take(&mut d.vectors)), log)
+        .context("--index-file")?;
+    let result = index.search(qr, &params, exclude.as_deref());
     let mut provenance = Provenance::new(
         "liploc-retrieve",
         env!("CARGO_PKG_VERSION"),
@@ -196,11 +173,7 @@ fn run(a: &Args) -> anyhow::Result<String> {
         query_hash: hash_file(&a.query)?,
         database_hash: hash_file(&a.database)?,
         similarity: a.similarity.name().into(),
-        method: match (a.index, length) {
-            (Index::Ivf, _) => format!("ivf (nprobe {})", a.ivf.nprobe),
-            (Index::Exact, 1) => "exact".into(),
-            (Index::Exact, l) => format!("exact, sequence of {l}"),
-        },
+        method: index.method(&params),
         exclude_self: a.exclude_self,
         provenance,
     };

@@ -8,12 +8,14 @@ use crate::{l2_normalized, search_sequence, Neighbours, Rows, SequenceRule, Simi
 
 /// How an index is searched: `k` results per query; with `sequence_length` above 1,
 /// sequence fusion over that many query frames at each of `sequence_speeds` (see
-/// [`crate::sequence`]).
+/// [`crate::sequence`]; exact only); `nprobe` cells per query (IVF only).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SearchParams {
     pub k: usize,
     pub sequence_length: usize,
     pub sequence_speeds: Vec<f32>,
+    /// Cells an IVF index scans per query (the exact index reads every row).
+    pub nprobe: usize,
 }
 
 impl SearchParams {
@@ -23,6 +25,7 @@ impl SearchParams {
             k,
             sequence_length: 1,
             sequence_speeds: vec![1.0],
+            nprobe: crate::DEFAULT_NPROBE,
         }
     }
 }
@@ -85,6 +88,10 @@ impl ExactIndex {
 
     pub fn len(&self) -> usize {
         self.vectors.len() / self.dim.max(1)
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
     }
 
     pub fn is_empty(&self) -> bool {
@@ -154,9 +161,9 @@ mod tests {
             let drive_of: Vec<usize> = (0..nd).map(|r| r / 150).collect();
             let index = index.with_drives(&drive_of);
             let params = SearchParams {
-                k: 5,
                 sequence_length: 4,
                 sequence_speeds: vec![1.0, 1.5],
+                ..SearchParams::top(5)
             };
             let starts = crate::drive_starts(&drive_of);
             let rule = SequenceRule {

@@ -7,10 +7,12 @@
 use rayon::prelude::*;
 
 mod index;
+mod interface;
 mod ivf;
 mod kernel;
 mod sequence;
 pub use index::{ExactIndex, SearchParams};
+pub use interface::{open_index, Database, Index, IndexKind, IndexSpec, SavedIndex};
 pub use ivf::{IvfIndex, IvfParams, DEFAULT_NPROBE, IVF_FORMAT};
 pub use sequence::{drive_starts, search_sequence, SequenceRule};
 

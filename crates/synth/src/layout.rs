@@ -50,27 +50,21 @@ fn top3x4(m: &Matrix4<f64>) -> Matrix3x4<f64> {
     m.fixed_view::<3, 4>(0, 0).into_owned()
 }
 
-/// KITTI-360 drive folder name of a sequence number.
-pub fn kitti360_drive(seq: &str) -> String {
-    match seq.parse::<u32>() {
-        Ok(n) => format!("2013_05_28_drive_{n:04}_sync"),
-        Err(_) => seq.to_string(),
-    }
-}
-
 /// Where one frame's files go.
 pub fn frame_paths(layout: Layout, root: &Path, seq: &str, index: u64) -> (PathBuf, PathBuf) {
     match layout {
         // A bag's frames are staged in the KITTI layout first.
         Layout::Kitti | Layout::Rosbag => {
-            let dir = root.join("sequences").join(seq);
+            let dir = root
+                .join("sequences")
+                .join(liploc_datasets::kitti_sequence_name(seq));
             (
                 dir.join(format!("velodyne/{index:06}.bin")),
                 dir.join(format!("image_2/{index:06}.png")),
             )
         }
         Layout::Kitti360 => {
-            let drive = kitti360_drive(seq);
+            let drive = liploc_datasets::kitti360_drive_name(seq);
             (
                 root.join(format!(
                     "data_3d_raw/{drive}/velodyne_points/data/{index:010}.bin"
@@ -85,7 +79,7 @@ pub fn frame_paths(layout: Layout, root: &Path, seq: &str, index: u64) -> (PathB
 
 /// Where one frame's fisheye images go (KITTI-360): `image_02` (left), `image_03` (right).
 pub fn fisheye_paths(root: &Path, seq: &str, index: u64) -> [PathBuf; 2] {
-    let drive = kitti360_drive(seq);
+    let drive = liploc_datasets::kitti360_drive_name(seq);
     ["image_02", "image_03"]
         .map(|c| root.join(format!("data_2d_raw/{drive}/{c}/data_rgb/{index:010}.png")))
 }
@@ -147,7 +141,10 @@ pub fn write_sequence_files(f: &SequenceFiles) -> Result<()> {
     let velo_from_cam0 = tr.try_inverse().expect("rigid");
     match f.layout {
         Layout::Kitti | Layout::Rosbag => {
-            let dir = f.root.join("sequences").join(f.seq);
+            let dir = f
+                .root
+                .join("sequences")
+                .join(liploc_datasets::kitti_sequence_name(f.seq));
             let k = f.intrinsics;
             let p = |b: [f64; 3]| row_line(&k.projection(b));
             // Cameras 0..3 of the KITTI rig: 0 and 1 grey (0.54 m baseline), 2 and 3 colour.
@@ -174,13 +171,16 @@ pub fn write_sequence_files(f: &SequenceFiles) -> Result<()> {
             std::fs::create_dir_all(f.root.join("poses"))
                 .map_err(|e| liploc_core::Error::io(f.root, e))?;
             write_atomic(
-                &f.root.join("poses").join(format!("{}.txt", f.seq)),
+                &f.root.join("poses").join(format!(
+                    "{}.txt",
+                    liploc_datasets::kitti_sequence_name(f.seq)
+                )),
                 poses.as_bytes(),
             )?;
             write_atomic(&dir.join("poses.txt"), poses.as_bytes())?;
         }
         Layout::Kitti360 => {
-            let drive = kitti360_drive(f.seq);
+            let drive = liploc_datasets::kitti360_drive_name(f.seq);
             let k = f.intrinsics;
             let calib_dir = f.root.join("calibration");
             let perspective = format!(

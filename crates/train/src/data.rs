@@ -519,7 +519,7 @@ impl Iterator for InOrder {
                 Ok((i, b)) => {
                     self.pending.insert(i, b);
                 }
-                Err(_) => return Some(Err(Error::Usage("data loader workers stopped".into()))),
+                Err(_) => return Some(Err(Error::Failed("data loader workers stopped".into()))),
             }
         }
     }

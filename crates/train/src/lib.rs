@@ -261,7 +261,7 @@ fn epochs<B: AutodiffBackend>(
                     unreachable!("two values agreed")
                 };
                 if failed > 0.0 {
-                    return Err(Error::Usage(format!(
+                    return Err(Error::Failed(format!(
                         "data-parallel replica {}: rank 0 could not finish epoch {epoch} (its error says why)",
                         p.rank
                     )));
@@ -598,7 +598,7 @@ fn train_epoch<B: AutodiffBackend>(
                 };
                 let batch = batch?;
                 if failed > 0.0 {
-                    return Err(Error::Usage(format!(
+                    return Err(Error::Failed(format!(
                         "data-parallel replica {}: another replica could not read its shard of step {steps} (its error says why)",
                         p.rank
                     )));
@@ -611,7 +611,7 @@ fn train_epoch<B: AutodiffBackend>(
         };
         model = m;
         if !value.is_finite() {
-            return Err(Error::Usage(format!(
+            return Err(Error::Failed(format!(
                 "loss became {value} at epoch {epoch} step {steps}; lower the learning rates"
             )));
         }

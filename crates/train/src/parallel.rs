@@ -119,11 +119,11 @@ pub fn start_orchestrator(port: u16) -> Result<()> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .map_err(|e| Error::Usage(format!("the orchestrator's runtime: {e}")))?;
+        .map_err(|e| Error::Failed(format!("the orchestrator's runtime: {e}")))?;
     std::thread::Builder::new()
         .name("liploc-orchestrator".into())
         .spawn(move || runtime.block_on(collective::start_global_orchestrator(port)))
-        .map_err(|e| Error::Usage(format!("the orchestrator's thread: {e}")))?;
+        .map_err(|e| Error::Failed(format!("the orchestrator's thread: {e}")))?;
     Ok(())
 }
 

@@ -100,7 +100,7 @@ pub(super) fn cases(cx: &Ctx) -> Result<Vec<(Case, Setup)>> {
     let report = d.join("report");
     std::fs::write(
         liploc_io::lock::lock_path(&report),
-        "liploc-evaluate (pid 4194300, host gone, started 0 s after the epoch)",
+        "liploc-evaluate (pid 4194300, host gone, started 1970-01-01 00:00:00 UTC)",
     )?;
     cases.push((
         Case {
