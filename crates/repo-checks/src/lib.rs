@@ -53,3 +53,20 @@ pub fn reachable(g: &BTreeMap<String, CrateNode>, from: &str) -> BTreeSet<String
     }
     seen
 }
+
+/// Every `.rs` file below `dir`, in no particular order.
+pub fn rust_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for entry in std::fs::read_dir(&d).expect("a readable folder").flatten() {
+            let p = entry.path();
+            if p.is_dir() {
+                todo.push(p);
+            } else if p.extension().is_some_and(|e| e == "rs") {
+                out.push(p);
+            }
+        }
+    }
+    out
+}

@@ -10,25 +10,13 @@ fn crates_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
-    for entry in std::fs::read_dir(dir).unwrap().flatten() {
-        let p = entry.path();
-        if p.is_dir() {
-            rust_files(&p, out);
-        } else if p.extension().is_some_and(|e| e == "rs") {
-            out.push(p);
-        }
-    }
-}
-
 /// Each crate folder's name and its `src/` files.
 fn sources() -> Vec<(String, Vec<PathBuf>)> {
     let mut out = Vec::new();
     for entry in std::fs::read_dir(crates_dir()).unwrap().flatten() {
         let src = entry.path().join("src");
         if src.is_dir() {
-            let mut files = Vec::new();
-            rust_files(&src, &mut files);
+            let mut files = liploc_repo_checks::rust_files(&src);
             files.sort();
             out.push((entry.file_name().to_string_lossy().into_owned(), files));
         }

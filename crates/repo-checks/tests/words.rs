@@ -54,17 +54,6 @@ fn uses_debug(format: &str) -> bool {
     false
 }
 
-fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
-    for entry in std::fs::read_dir(dir).unwrap().flatten() {
-        let p = entry.path();
-        if p.is_dir() {
-            rust_files(&p, out);
-        } else if p.extension().is_some_and(|e| e == "rs") {
-            out.push(p);
-        }
-    }
-}
-
 #[test]
 fn the_rule_finds_debug_formatting() {
     assert!(uses_debug("{:?}") && uses_debug("a {x:?} b") && uses_debug("{:#?}"));
@@ -84,7 +73,7 @@ fn no_printed_line_formats_with_debug() {
     for entry in std::fs::read_dir(&crates).unwrap().flatten() {
         let src = entry.path().join("src");
         if src.is_dir() {
-            rust_files(&src, &mut files);
+            files.extend(liploc_repo_checks::rust_files(&src));
         }
     }
     assert!(files.len() > 50, "found only {} source files", files.len());
