@@ -71,7 +71,7 @@ bench-scale:
 	  rm -f $(SCALE)/$$n/database.npy; \
 	done
 	(head -1 $(SCALE)/results.jsonl; echo; python3 scripts/scale/table.py $(SCALE)/results.jsonl) > $(SCALE)/table.md
-	$(CARGO) build --release -p liploc-faults -p liploc-localize --bins
+	$(CARGO) build --release -p liploc-measure -p liploc-localize --bins
 	(echo; $(BIN)/liploc-memory --bin $(BIN) --frames $(MEMORY_FRAMES) --checkpoint $(MEMORY_RUN) \
 	  --large-map $(lastword $(SCALE_SIZES)) --work $(SCALE)/localize) >> $(SCALE)/table.md
 	cat $(SCALE)/table.md
@@ -97,7 +97,7 @@ memory:
 
 # liploc-preprocess --dataset rosbag on synthetic ROS 2 bags of about 0.2 and 2 GiB.
 memory-rosbag:
-	$(CARGO) build --release -p liploc-faults -p liploc-synth -p liploc-preprocess --bins
+	$(CARGO) build --release -p liploc-measure -p liploc-synth -p liploc-preprocess --bins
 	$(BIN)/liploc-memory --bin $(BIN) --bag-frames 90,900 --work $(WORK)/memory-rosbag
 
 check-manifests:

@@ -183,7 +183,7 @@ pub struct IvfArgs {
     pub nprobe: usize,
     /// Principal directions the IVF cells are scanned in, the best candidates then ranked
     /// by the full vectors (0: scan the full vectors).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = liploc_search::DEFAULT_REDUCE)]
     pub reduce: usize,
     /// Store the IVF index's vectors as half floats (half the memory).
     #[arg(long)]

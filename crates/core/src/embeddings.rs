@@ -6,6 +6,7 @@
 use crate::format::FormatTag;
 use crate::names::Named;
 use crate::provenance::Provenance;
+use crate::shards::gather_rows;
 use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
 use liploc_io::error::{Error, Result};
 use safetensors::tensor::Dtype;
@@ -174,62 +175,51 @@ impl Embeddings {
 
     /// Concatenate shards of one sequence and modality (from one checkpoint), sorted by frame.
     pub fn merge(parts: Vec<(std::path::PathBuf, Embeddings)>) -> Result<Embeddings> {
-        let mut iter = parts.into_iter();
-        let (first_path, mut out) = iter
-            .next()
-            .ok_or_else(|| Error::Usage("nothing to merge".into()))?;
-        for (path, e) in iter {
-            for (what, a, b) in [
-                (
-                    "modality",
-                    out.modality.name().to_string(),
-                    e.modality.name().to_string(),
-                ),
-                ("sequence", out.sequence.clone(), e.sequence.clone()),
-                (
-                    "checkpoint",
-                    out.checkpoint_hash.clone(),
-                    e.checkpoint_hash.clone(),
-                ),
-                ("dimension", out.dim.to_string(), e.dim.to_string()),
-            ] {
-                if a != b {
-                    return Err(Error::invalid(
-                        &path,
-                        format!(
-                            "cannot merge with {}: {what} {b} vs {a}",
-                            first_path.display()
-                        ),
-                    ));
-                }
-            }
-            out.vectors.extend_from_slice(&e.vectors);
-            out.frames.extend_from_slice(&e.frames);
-            out.positions.extend_from_slice(&e.positions);
-            out.frames_hashes.extend(e.frames_hashes);
-        }
-        let mut order: Vec<usize> = (0..out.len()).collect();
-        order.sort_by_key(|&i| out.frames[i]);
-        if order
-            .windows(2)
-            .any(|w| out.frames[w[0]] == out.frames[w[1]])
-        {
-            return Err(Error::Usage("shards overlap: a frame appears twice".into()));
-        }
-        out.vectors = gather_rows(&out.vectors, out.dim, &order);
-        out.frames = gather_rows(&out.frames, 1, &order);
-        out.positions = gather_rows(&out.positions, 1, &order);
-        Ok(out)
+        crate::shards::merge(parts)
     }
 }
 
-/// The `width`-wide rows of `rows` in the order `order` (merged shards put in order).
-pub(crate) fn gather_rows<T: Copy>(rows: &[T], width: usize, order: &[usize]) -> Vec<T> {
-    order
-        .iter()
-        .flat_map(|&i| &rows[i * width..(i + 1) * width])
-        .copied()
-        .collect()
+impl crate::shards::Sharded for Embeddings {
+    type Key = i64;
+    fn rows(&self) -> usize {
+        self.len()
+    }
+    fn mismatch(&self, first: &Self) -> Option<String> {
+        [
+            (
+                "modality",
+                first.modality.name().to_string(),
+                self.modality.name().to_string(),
+            ),
+            ("sequence", first.sequence.clone(), self.sequence.clone()),
+            (
+                "checkpoint",
+                first.checkpoint_hash.clone(),
+                self.checkpoint_hash.clone(),
+            ),
+            ("dimension", first.dim.to_string(), self.dim.to_string()),
+        ]
+        .into_iter()
+        .find(|(_, a, b)| a != b)
+        .map(|(what, a, b)| format!("{what} {b} vs {a}"))
+    }
+    fn append(&mut self, e: Self) {
+        self.vectors.extend_from_slice(&e.vectors);
+        self.frames.extend_from_slice(&e.frames);
+        self.positions.extend_from_slice(&e.positions);
+        self.frames_hashes.extend(e.frames_hashes);
+    }
+    fn key(&self, row: usize) -> i64 {
+        self.frames[row]
+    }
+    fn describe(&self, row: usize) -> String {
+        format!("frame {}", self.frames[row])
+    }
+    fn reorder(&mut self, order: &[usize]) {
+        self.vectors = gather_rows(&self.vectors, self.dim, order);
+        self.frames = gather_rows(&self.frames, 1, order);
+        self.positions = gather_rows(&self.positions, 1, order);
+    }
 }
 
 /// An embeddings file being written row block by row block ([`Embeddings::stream_to`]).

@@ -36,6 +36,7 @@ pub mod names;
 pub mod pose;
 pub mod provenance;
 pub mod rng;
+mod shards;
 pub mod tensorfile;
 
 pub use liploc_io::{Error, Result};

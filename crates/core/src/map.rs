@@ -12,10 +12,11 @@
 //! frames_blake3}`), `checkpoint_hash` (blake3 of the weights that made it), `model`
 //! (the run's model config, JSON), `normalized`, `ground_axes`, `provenance`.
 
-use crate::embeddings::{gather_rows, refuse_non_finite};
+use crate::embeddings::refuse_non_finite;
 use crate::format::FormatTag;
 use crate::pose::Pose;
 use crate::provenance::Provenance;
+use crate::shards::gather_rows;
 use crate::tensorfile::{write_tensor_file, TensorData, TensorFile, TensorStream};
 use liploc_io::error::{Error, Result};
 use safetensors::tensor::Dtype;
@@ -121,51 +122,11 @@ impl Map {
     /// shard replaced by the number of shards merged.
     pub fn merge(parts: Vec<(std::path::PathBuf, Map)>) -> Result<Map> {
         let shards = parts.len();
-        let mut iter = parts.into_iter();
-        let (first_path, mut out) = iter
-            .next()
-            .ok_or_else(|| Error::Usage("nothing to merge".into()))?;
-        for (path, m) in iter {
-            let differs = [
-                ("drives", m.drives != out.drives),
-                ("checkpoint", m.checkpoint_hash != out.checkpoint_hash),
-                ("dimension", m.dim != out.dim),
-                ("model", m.model != out.model),
-                ("normalisation", m.normalized != out.normalized),
-                ("ground axes", m.ground_axes != out.ground_axes),
-            ];
-            if let Some((what, _)) = differs.iter().find(|(_, d)| *d) {
-                return Err(Error::invalid(
-                    &path,
-                    format!(
-                        "cannot merge with {}: another map's {what} (shards of one map come from one checkpoint over the same drives)",
-                        first_path.display()
-                    ),
-                ));
-            }
-            out.vectors.extend_from_slice(&m.vectors);
-            out.frames.extend_from_slice(&m.frames);
-            out.drive_of.extend_from_slice(&m.drive_of);
-            out.poses.extend_from_slice(&m.poses);
-        }
-        let mut order: Vec<usize> = (0..out.len()).collect();
-        order.sort_by_key(|&i| (out.drive_of[i], out.frames[i]));
-        if let Some(w) = order.windows(2).find(|w| {
-            (out.drive_of[w[0]], out.frames[w[0]]) == (out.drive_of[w[1]], out.frames[w[1]])
-        }) {
-            return Err(Error::Usage(format!(
-                "shards overlap: frame {} of drive {} appears twice",
-                out.frames[w[0]], out.drives[out.drive_of[w[0]]].sequence
-            )));
-        }
+        let mut out = crate::shards::merge(parts)?;
         if let Some(p) = out.provenance.parameters.as_object_mut() {
             p.insert("shard".into(), serde_json::Value::Null);
             p.insert("merged_shards".into(), shards.into());
         }
-        out.vectors = gather_rows(&out.vectors, out.dim, &order);
-        out.frames = gather_rows(&out.frames, 1, &order);
-        out.drive_of = gather_rows(&out.drive_of, 1, &order);
-        out.poses = gather_rows(&out.poses, 1, &order);
         Ok(out)
     }
 
@@ -365,6 +326,47 @@ impl MapStream {
             ));
         }
         self.stream.commit()
+    }
+}
+
+impl crate::shards::Sharded for Map {
+    type Key = (usize, i64);
+    fn rows(&self) -> usize {
+        self.len()
+    }
+    fn mismatch(&self, first: &Self) -> Option<String> {
+        [
+            ("drives", self.drives != first.drives),
+            ("checkpoint", self.checkpoint_hash != first.checkpoint_hash),
+            ("dimension", self.dim != first.dim),
+            ("model", self.model != first.model),
+            ("normalisation", self.normalized != first.normalized),
+            ("ground axes", self.ground_axes != first.ground_axes),
+        ]
+        .into_iter()
+        .find(|(_, differs)| *differs)
+        .map(|(what, _)| {
+            format!("another map's {what} (shards of one map come from one checkpoint over the same drives)")
+        })
+    }
+    fn append(&mut self, m: Self) {
+        self.vectors.extend_from_slice(&m.vectors);
+        self.frames.extend_from_slice(&m.frames);
+        self.drive_of.extend_from_slice(&m.drive_of);
+        self.poses.extend_from_slice(&m.poses);
+    }
+    fn key(&self, row: usize) -> (usize, i64) {
+        (self.drive_of[row], self.frames[row])
+    }
+    fn describe(&self, row: usize) -> String {
+        let drive = &self.drives[self.drive_of[row]].sequence;
+        format!("frame {} of drive {drive}", self.frames[row])
+    }
+    fn reorder(&mut self, order: &[usize]) {
+        self.vectors = gather_rows(&self.vectors, self.dim, order);
+        self.frames = gather_rows(&self.frames, 1, order);
+        self.drive_of = gather_rows(&self.drive_of, 1, order);
+        self.poses = gather_rows(&self.poses, 1, order);
     }
 }
 

@@ -28,7 +28,9 @@ pub mod timestamps;
 
 pub use kitti::sequence_name as kitti_sequence_name;
 pub use kitti360::{drive_name as kitti360_drive_name, open_fisheye, FISHEYE_CAMERAS};
-pub use scan::{decode_image, parse_scan, read_image, read_image_size, read_scan, Scan};
+pub use scan::{
+    decode_image, decode_image_as, parse_scan, read_image, read_image_size, read_scan, Scan,
+};
 
 use liploc_core::names::Named;
 use liploc_core::{Error, Pose, Result};

@@ -59,14 +59,26 @@ pub fn read_image(path: &Path) -> Result<RgbImage> {
 
 /// Decode the bytes of a PNG read from `path` (named in errors) to RGB8.
 pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage> {
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
-        .map_err(|e| Error::invalid(path, format!("cannot decode PNG: {e}")))?;
-    // Camera images of these datasets are 8-bit; a deeper PNG is not one of them.
+    decode_image_as(path, bytes, image::ImageFormat::Png)
+}
+
+/// Decode the bytes of an 8-bit image of `format` (PNG, JPEG) read from `path` (named in
+/// errors) to RGB8, grey and alpha converted: camera images of the datasets and of a
+/// user's folder alike.
+pub fn decode_image_as(path: &Path, bytes: &[u8], format: image::ImageFormat) -> Result<RgbImage> {
+    let name = match format {
+        image::ImageFormat::Png => "PNG",
+        image::ImageFormat::Jpeg => "JPEG",
+        _ => "image",
+    };
+    let img = image::load_from_memory_with_format(bytes, format)
+        .map_err(|e| Error::invalid(path, format!("cannot decode {name}: {e}")))?;
+    // Camera images are 8-bit; a deeper image is not one of them.
     if img.color().bytes_per_pixel() / img.color().channel_count() != 1 {
         return Err(Error::invalid(
             path,
             format!(
-                "a {:?} PNG; camera images are 8 bits per channel",
+                "a {:?} {name}; camera images are 8 bits per channel",
                 img.color()
             ),
         ));

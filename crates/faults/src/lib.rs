@@ -10,16 +10,10 @@
 //!   that reads it: the exit code must be 1 (2 for usage), the message must name the file,
 //!   and nothing may appear at the output path.
 //!
-//! - [`memory`]: peak resident memory of the streaming stages as the frames file grows
-//!   (`liploc-memory`); [`large_map`]: liploc-localize's start-up, latency and memory on a
-//!   city-sized map (`liploc-memory --large-map N`).
-//!
 //! [`report`] turns both into `docs/results/reliability.md`.
 
 pub mod bad_inputs;
 pub mod kills;
-pub mod large_map;
-pub mod memory;
 pub mod pipeline;
 pub mod report;
 

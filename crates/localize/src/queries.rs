@@ -139,28 +139,7 @@ fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage> {
         .ok()
         .filter(|f| matches!(f, image::ImageFormat::Png | image::ImageFormat::Jpeg))
         .ok_or_else(|| Error::invalid(path, "not a PNG or JPEG image"))?;
-    let name = if format == image::ImageFormat::Png {
-        "PNG"
-    } else {
-        "JPEG"
-    };
-    let img = image::load_from_memory_with_format(bytes, format)
-        .map_err(|e| Error::invalid(path, format!("cannot decode {name}: {e}")))?;
-    if img.color().bytes_per_pixel() / img.color().channel_count() != 1 {
-        return Err(Error::invalid(
-            path,
-            format!(
-                "a {:?} image; camera images are 8 bits per channel",
-                img.color()
-            ),
-        ));
-    }
-    let img = img.into_rgb8();
-    Ok(RgbImage {
-        width: img.width(),
-        height: img.height(),
-        data: img.into_raw(),
-    })
+    liploc_datasets::decode_image_as(path, bytes, format)
 }
 
 /// Where a query came from.

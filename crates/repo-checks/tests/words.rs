@@ -3,7 +3,7 @@
 //! (`{:?}`, `{x:?}`, `{:#?}`), which shows `Some(..)`, braces and field names. Read from
 //! the sources of every crate's `src/`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// The format string of each `println!` / `eprintln!` in `text` (escapes dropped), with
 /// the line number of the macro.

@@ -30,6 +30,9 @@ use std::sync::Arc;
 /// cells) the top-1 of 99 % of queries agrees with exact search (docs/results/scale.md).
 pub const DEFAULT_NPROBE: usize = 128;
 
+/// Principal directions the cells are scanned in unless told (docs/results/scale.md).
+pub const DEFAULT_REDUCE: usize = 64;
+
 pub const IVF_FORMAT: FormatTag = FormatTag::new("liploc.ivf", 1);
 
 /// How an IVF index is built.
@@ -52,7 +55,7 @@ impl Default for IvfParams {
     fn default() -> Self {
         IvfParams {
             nlist: 0,
-            reduce: 64,
+            reduce: DEFAULT_REDUCE,
             train_per_list: 64,
             iterations: 10,
             seed: 42,

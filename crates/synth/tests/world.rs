@@ -552,3 +552,39 @@ fn fisheye_cameras_need_the_kitti360_layout_and_a_sane_scale() {
     let e = config.validate().unwrap_err().to_string();
     assert!(e.contains("--fisheye-scale 1.5"), "{e}");
 }
+
+#[test]
+fn a_sequence_is_named_by_one_rule_in_the_writer_and_the_reader() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("kitti");
+    let config = SynthConfig {
+        sequences: vec!["0".into()],
+        frames: 2,
+        ..SynthConfig::small(root.clone())
+    };
+    generate(&config, &|| {}).unwrap();
+    // `--sequences 0` writes KITTI's two digits, and the reader takes `0` or `00`.
+    assert!(root.join("sequences/00/velodyne").is_dir() && root.join("poses/00.txt").is_file());
+    assert!(!root.join("sequences/0").exists());
+    for name in ["0", "00"] {
+        let seq = open_sequence(DatasetKind::Kitti, &root, name).unwrap();
+        assert_eq!(seq.frames.len(), 2, "--sequence {name}");
+    }
+    // A layout that kept the given name (`sequences/0`) is read under that name.
+    std::fs::rename(root.join("sequences/00"), root.join("sequences/0")).unwrap();
+    std::fs::rename(root.join("poses/00.txt"), root.join("poses/0.txt")).unwrap();
+    assert_eq!(
+        open_sequence(DatasetKind::Kitti, &root, "0")
+            .unwrap()
+            .frames
+            .len(),
+        2
+    );
+    let err = open_sequence(DatasetKind::Kitti, &root, "7")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("unknown sequence '07'") && err.contains("found: 0"),
+        "{err}"
+    );
+}

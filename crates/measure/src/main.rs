@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use clap::Parser;
-use liploc_faults::memory;
+use liploc_measure::memory;
 use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
@@ -73,8 +73,8 @@ fn main() -> Result<()> {
         a.checkpoint.clone().expect("clap requires --checkpoint"),
     );
     if let Some(n) = a.large_map {
-        let runs = liploc_faults::large_map::measure(&a.bin, &frames, &checkpoint, n, &work)?;
-        print!("{}", liploc_faults::large_map::markdown(n, &runs));
+        let runs = liploc_measure::large_map::measure(&a.bin, &frames, &checkpoint, n, &work)?;
+        print!("{}", liploc_measure::large_map::markdown(n, &runs));
         return Ok(());
     }
     let peaks = memory::measure(
