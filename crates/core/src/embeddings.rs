@@ -24,8 +24,8 @@ pub enum Modality {
 crate::named!(
     Modality,
     "modality",
-    Camera => "camera",
-    Lidar => "lidar",
+    Camera => "camera": "embeddings of the camera images",
+    Lidar => "lidar": "embeddings of the LiDAR range images",
 );
 
 #[derive(Debug, Clone, PartialEq)]

@@ -1,7 +1,9 @@
 //! Closed sets of named values: a command-line choice, a field of a file. Each type lists
 //! its values once ([`Named::ALL`]) and names each ([`Named::name`]); parsing, the
 //! choices `--help` shows and the error for an unknown name all follow from that (the
-//! command-line side is `liploc_cli::one_of`).
+//! command-line side is `liploc_cli::one_of`). Ours rather than strum's or clap's
+//! `ValueEnum`: the same names serve files and flags, and the library crates stay free of
+//! clap.
 
 /// A type whose values form a closed set, each with one name.
 pub trait Named: Sized + Copy + PartialEq + Send + Sync + 'static {
@@ -11,26 +13,25 @@ pub trait Named: Sized + Copy + PartialEq + Send + Sync + 'static {
     const ALL: &'static [Self];
     /// The value's name on the command line and in files.
     fn name(self) -> &'static str;
-    /// One line for `--help` beside the name (none by default).
-    fn help(self) -> &'static str {
-        ""
-    }
+    /// One line for `--help` beside the name: what the value is.
+    fn help(self) -> &'static str;
 }
 
 /// [`Named`] (and `FromStr` through [`parse_named`]) for an enum of unit variants, each
-/// with its name and, optionally, its line of help:
+/// with its name and its line of help (a value without one does not compile, so every
+/// `Possible values:` line of `--help` says what the value is):
 ///
 /// ```
 /// #[derive(Debug, Clone, Copy, PartialEq)]
 /// enum Light { Morning, Evening }
-/// liploc_core::named!(Light, "light", Morning => "morning": "sun in the east", Evening => "evening");
+/// liploc_core::named!(Light, "light", Morning => "morning": "sun in the east", Evening => "evening": "sun in the west");
 /// assert_eq!("evening".parse::<Light>(), Ok(Light::Evening));
 /// ```
 ///
 /// A variant left out is a compile error (the matches are exhaustive), so `ALL` is complete.
 #[macro_export]
 macro_rules! named {
-    ($ty:ident, $what:literal, $($variant:ident => $name:literal $(: $help:literal)?),+ $(,)?) => {
+    ($ty:ident, $what:literal, $($variant:ident => $name:literal: $help:literal),+ $(,)?) => {
         impl $crate::names::Named for $ty {
             const WHAT: &'static str = $what;
             const ALL: &'static [Self] = &[$($ty::$variant),+];
@@ -41,7 +42,7 @@ macro_rules! named {
             }
             fn help(self) -> &'static str {
                 match self {
-                    $($ty::$variant => concat!("" $(, $help)?)),+
+                    $($ty::$variant => $help),+
                 }
             }
         }
@@ -92,7 +93,7 @@ mod tests {
         Pear,
     }
 
-    crate::named!(Fruit, "fruit", Apple => "apple", Pear => "pear": "a pear");
+    crate::named!(Fruit, "fruit", Apple => "apple": "an apple", Pear => "pear": "a pear");
 
     #[test]
     fn names_parse_and_unknown_names_are_listed() {
@@ -102,7 +103,10 @@ mod tests {
             Err("unknown fruit 'plum' (apple, pear)".to_string())
         );
         assert_names_round_trip::<Fruit>();
-        assert_eq!((Fruit::Apple.help(), Fruit::Pear.help()), ("", "a pear"));
+        assert_eq!(
+            (Fruit::Apple.help(), Fruit::Pear.help()),
+            ("an apple", "a pear")
+        );
     }
 
     #[derive(Debug, Clone, Copy, PartialEq)]
@@ -113,6 +117,9 @@ mod tests {
         const ALL: &'static [Self] = &[Shared(1), Shared(2)];
         fn name(self) -> &'static str {
             "same"
+        }
+        fn help(self) -> &'static str {
+            "two values, one name"
         }
     }
 

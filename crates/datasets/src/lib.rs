@@ -54,11 +54,11 @@ pub enum DatasetKind {
 liploc_core::named!(
     DatasetKind,
     "dataset",
-    Kitti => "kitti",
-    SemanticKitti => "semantickitti",
-    Kitti360 => "kitti360",
-    KittiRaw => "kitti-raw",
-    Rosbag => "rosbag",
+    Kitti => "kitti": "KITTI odometry: sequences/XX + poses/XX.txt",
+    SemanticKitti => "semantickitti": "SemanticKITTI: poses in sequences/XX/poses.txt",
+    Kitti360 => "kitti360": "KITTI-360: data_3d_raw, data_2d_raw, data_poses",
+    KittiRaw => "kitti-raw": "KITTI raw: <date>/<date>_drive_NNNN_sync with OXTS poses",
+    Rosbag => "rosbag": "a ROS 2 (MCAP) or ROS 1 bag given by --bag",
 );
 
 /// One frame of a sequence on disk, before loading.
@@ -175,9 +175,9 @@ pub enum CameraInput {
 liploc_core::named!(
     CameraInput,
     "camera",
-    Perspective => "perspective",
-    FisheyeRelease => "fisheye-release",
-    FisheyeCalibrated => "fisheye-calibrated",
+    Perspective => "perspective": "the front perspective camera (KITTI image_2, KITTI-360 image_00)",
+    FisheyeRelease => "fisheye-release": "KITTI-360's two fisheye cameras side by side as the release maps them (ideal equidistant lens)",
+    FisheyeCalibrated => "fisheye-calibrated": "the two fisheye cameras through their own MEI calibrations (true equirectangular)",
 );
 
 impl CameraInput {
@@ -200,8 +200,8 @@ pub enum MissingFisheye {
 liploc_core::named!(
     MissingFisheye,
     "choice for a missing fisheye image",
-    Drop => "drop",
-    Previous => "previous",
+    Drop => "drop": "drop the frame (counted)",
+    Previous => "previous": "take the frame before's image, as the release does (counted)",
 );
 
 /// Frames of a fisheye sequence that missed an image of one or both cameras.

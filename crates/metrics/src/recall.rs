@@ -21,9 +21,9 @@ pub enum Distance {
 liploc_core::named!(
     Distance,
     "distance",
-    Ground => "ground",
-    Release => "release",
-    ThreeD => "3d",
+    Ground => "ground": "ground-plane distance on the dataset's axes (KITTI camera x, z; KITTI-360 world x, y)",
+    Release => "release": "the authors' code: translation components y and z",
+    ThreeD => "3d": "full 3-D distance between the positions",
 );
 
 impl Distance {

@@ -104,9 +104,9 @@ pub enum LossKind {
 liploc_core::named!(
     LossKind,
     "loss",
-    Infonce => "infonce",
-    SoftClip => "soft-clip",
-    Triplet => "triplet",
+    Infonce => "infonce": "the paper's symmetric InfoNCE over the batch's N x N pairs",
+    SoftClip => "soft-clip": "the release's soft targets (temperature 1, unnormalised embeddings)",
+    Triplet => "triplet": "triplet margin loss, one random negative per anchor (baseline)",
 );
 
 /// How a ResNet's last feature map becomes one vector (see [`crate::pool`]).

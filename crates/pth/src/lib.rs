@@ -7,6 +7,11 @@
 //! scripts save them), and copies each floating-point tensor out as f32, honouring
 //! storage offsets and strides. Nothing in the file is executed. [`write_state_dict`]
 //! writes the same format, for `torch.load` on the PyTorch side.
+//!
+//! Ours rather than burn-store's `PytorchStore` or the `pytorch-reader` crate: both read
+//! only, and liploc-export must write `.pth` files that `torch.load(weights_only=True)`
+//! accepts; the reader stays beside the writer so each tests the other, with no further
+//! dependency in the build.
 
 pub mod pickle;
 pub mod write;

@@ -27,8 +27,8 @@ pub enum Similarity {
 liploc_core::named!(
     Similarity,
     "similarity",
-    Cosine => "cosine",
-    Dot => "dot",
+    Cosine => "cosine": "dot product of L2-normalised vectors",
+    Dot => "dot": "raw dot product (the release's similarity)",
 );
 
 /// Row-major [n, dim] matrix of vectors.

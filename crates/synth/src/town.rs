@@ -25,9 +25,9 @@ pub enum Style {
 liploc_core::named!(
     Style,
     "style",
-    Downtown => "downtown",
-    Suburb => "suburb",
-    Highway => "highway",
+    Downtown => "downtown": "short blocks, buildings up to 36 m close to the road",
+    Suburb => "suburb": "low houses set back behind lawns, fences and trees",
+    Highway => "highway": "long blocks, a wide road, few buildings far from it",
 );
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -41,9 +41,9 @@ pub enum Palette {
 liploc_core::named!(
     Palette,
     "palette",
-    Warm => "warm",
-    Cool => "cool",
-    Mixed => "mixed",
+    Warm => "warm": "facades in warm colours",
+    Cool => "cool": "facades in cool colours",
+    Mixed => "mixed": "warm and cool facades, half each",
 );
 
 /// Everything that fixes a town.
