@@ -49,6 +49,10 @@ mod max_pool;
 #[cfg(target_arch = "x86_64")]
 mod panels;
 mod reduce;
+// The kernels against burn's own modules: a module of the unit tests, so that one test
+// binary instantiates burn's autodiff for this crate, not two.
+#[cfg(test)]
+mod tests;
 mod tokens;
 mod wide;
 
