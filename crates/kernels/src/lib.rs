@@ -18,7 +18,9 @@
 //! One file a job: [`cpu`] (downcasts, buffers, the autodiff record), [`dispatch`] (which
 //! path a tensor takes), [`reduce`] (ordered sums), [`approx`] (vectorising exp and erf),
 //! [`wide`] (8-lane loops on AVX2), [`gemm`] (products), [`panels`] (the large ones), then
-//! one file per kernel.
+//! one file per kernel. Their tests against burn's own modules are in liploc-model's test
+//! binary (`crates/model/tests/model/kernels.rs`), which instantiates burn's autodiff
+//! already: a test binary of their own would compile it a second time.
 
 /// The kernels' one-time setup, made by the program that owns the backend before its first
 /// step (`liploc_model::device`'s dispatch does): the `gemm` crate's packing policy, a
@@ -49,10 +51,6 @@ mod max_pool;
 #[cfg(target_arch = "x86_64")]
 mod panels;
 mod reduce;
-// The kernels against burn's own modules: a module of the unit tests, so that one test
-// binary instantiates burn's autodiff for this crate, not two.
-#[cfg(test)]
-mod tests;
 mod tokens;
 mod wide;
 

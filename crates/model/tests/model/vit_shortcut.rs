@@ -1,28 +1,10 @@
 //! The ViT's class-token shortcut through its last block against every token's path,
 //! with the fused kernels and with burn's modules.
 
+use super::kernels::{close, flat};
 use burn::module::Param;
 use burn::tensor::{Distribution, Tensor};
-use liploc_model::{CpuBackend, CpuTrainBackend as Ad};
-
-fn flat<const D: usize>(t: Tensor<CpuBackend, D>) -> Vec<f32> {
-    t.into_data().to_vec::<f32>().unwrap()
-}
-
-/// `a` within `tol` of `b`, relative to `b`'s largest magnitude.
-fn close(a: Vec<f32>, b: Vec<f32>, tol: f32, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}");
-    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-    let worst = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0f32, f32::max);
-    assert!(
-        worst <= tol * scale,
-        "{what}: max difference {worst} (scale {scale})"
-    );
-}
+use liploc_model::CpuTrainBackend as Ad;
 
 #[test]
 fn the_class_token_alone_through_the_last_block_changes_no_value_or_gradient() {

@@ -4,14 +4,14 @@
 //! attention, Linear, GELU, conv2d, the ViT's tokens, max pooling); BatchNorm's running
 //! statistics; the inference backend's forwards.
 
-use crate::{batch_norm, batch_norm_add_relu, batch_norm_relu, layer_norm};
-use crate::{CpuBackend, CpuTrainBackend as Ad};
 use burn::module::{AutodiffModule, Param};
 use burn::nn::{BatchNormConfig, LayerNormConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Distribution, Tensor};
+use liploc_kernels::{batch_norm, batch_norm_add_relu, batch_norm_relu, layer_norm};
+use liploc_kernels::{CpuBackend, CpuTrainBackend as Ad};
 
-fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &str) {
+pub(crate) fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &str) {
     let (a, b) = (
         a.into_data().to_vec::<f32>().unwrap(),
         b.into_data().to_vec::<f32>().unwrap(),
@@ -29,7 +29,7 @@ fn close(a: Tensor<CpuBackend, 1>, b: Tensor<CpuBackend, 1>, tol: f32, what: &st
     );
 }
 
-fn flat<const D: usize>(t: Tensor<CpuBackend, D>) -> Tensor<CpuBackend, 1> {
+pub(crate) fn flat<const D: usize>(t: Tensor<CpuBackend, D>) -> Tensor<CpuBackend, 1> {
     let n = t.shape().num_elements();
     t.reshape([n])
 }
@@ -206,7 +206,7 @@ fn norms_on_the_inference_backend_match_burn() {
 
 #[test]
 fn attention_matches_burn_in_values_and_gradients() {
-    use crate::{attention, with_burn_modules};
+    use liploc_kernels::{attention, with_burn_modules};
     let device = Default::default();
     // (batch, tokens, width, heads): ViT-like, odd token counts, one head; every token
     // attending, the class token alone, and the first three.
@@ -245,8 +245,8 @@ fn attention_matches_burn_in_values_and_gradients() {
 
 #[test]
 fn linear_and_gelu_match_burn_in_values_and_gradients() {
-    use crate::{gelu, linear};
     use burn::nn::LinearConfig;
+    use liploc_kernels::{gelu, linear};
     let device = Default::default();
     // A 3-D input (tokens) and a 2-D one (pooled features), sizes off the SIMD widths.
     let l3 = LinearConfig::new(37, 53).init::<Ad>(&device);
@@ -312,9 +312,9 @@ fn linear_and_gelu_match_burn_in_values_and_gradients() {
 
 #[test]
 fn conv2d_matches_burn_in_values_and_gradients() {
-    use crate::conv2d;
     use burn::nn::conv::Conv2dConfig;
     use burn::nn::PaddingConfig2d;
+    use liploc_kernels::conv2d;
     let device = Default::default();
     // (cin, cout, kernel, stride, padding, bias, input h x w): ResNet's 3x3, a 5x5 and a
     // one-column image at stride 1 (the output as large as the input), strided 3x3,
@@ -400,7 +400,7 @@ fn conv2d_matches_burn_in_values_and_gradients() {
 
 #[test]
 fn token_assembly_matches_burn_in_values_and_gradients() {
-    use crate::{tokens, tokens_unfused};
+    use liploc_kernels::{tokens, tokens_unfused};
     let device = Default::default();
     // (batch, width, patch grid): the second's position embedding (106 x 40) spans more
     // than one of the backward's blocks of 4096 sums.
@@ -451,9 +451,9 @@ fn token_assembly_matches_burn_in_values_and_gradients() {
 
 #[test]
 fn max_pooling_matches_burn_in_values_and_gradients() {
-    use crate::max_pool2d;
     use burn::nn::pool::MaxPool2dConfig;
     use burn::nn::PaddingConfig2d;
+    use liploc_kernels::max_pool2d;
     let device = Default::default();
     // (input, kernel, stride, padding): a ResNet stem's pool on odd and even sizes, one
     // without padding, one with windows that overlap more.
