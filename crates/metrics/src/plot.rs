@@ -231,19 +231,15 @@ mod tests {
 
     #[test]
     fn a_short_count_axis_still_ticks_whole_numbers() {
+        // Three epochs; the losses in the hundreds tick on whole numbers too, so a
+        // fractional tick could only be the epoch axis's.
         let s = [Series {
             name: "loss",
-            points: vec![(1.0, 2.0), (2.0, 1.5), (3.0, 1.25)],
+            points: vec![(1.0, 300.0), (2.0, 200.0), (3.0, 150.0)],
         }];
-        let svg = line_plot_svg("loss", "epoch", "loss", &s, false);
-        let x_ticks: Vec<f64> = texts(&svg)
-            .iter()
-            .filter_map(|s| s.parse::<f64>().ok())
-            .filter(|v| (1.0..=3.0).contains(v) && v.fract() != 0.0 && *v > 1.4)
-            .collect();
-        // y ticks between 1.25 and 2 are fractional; the x axis writes none of its own.
-        assert!(!x_ticks.is_empty());
-        let t = texts(&svg);
+        let t = texts(&line_plot_svg("loss", "epoch", "loss", &s, false));
+        let ticks: Vec<f64> = t.iter().filter_map(|s| s.parse().ok()).collect();
+        assert!(ticks.iter().all(|v| v.fract() == 0.0), "{t:?}");
         for want in ["1", "2", "3"] {
             assert!(t.iter().any(|s| s == want), "x tick {want} in {t:?}");
         }

@@ -147,7 +147,7 @@ fn module_imports(files: &[PathBuf], src: &Path) -> BTreeMap<String, BTreeSet<St
         let deps = g.entry(module.clone()).or_default();
         for (at, _) in text.match_indices("crate::") {
             let before = &text[..at];
-            // `liploc_x::crate::` never occurs; `$crate::` is a macro's own path.
+            // `$crate::` is a macro's own path; `some_crate::` is another name.
             if before.ends_with('$') || before.ends_with('_') {
                 continue;
             }
