@@ -53,23 +53,26 @@ clippy:
 # Fault injection with the release binaries (the short variant runs in `make test`).
 KILLS ?= 20
 # Search at city scale (PYTHON: a Python with faiss-cpu and numpy, a check-time reference
-# only): for each of SCALE_SIZES, a generated map (docs/results/scale.md says how) and
-# 10 000 queries; liploc's exact search and IVF index beside faiss's IndexFlatIP,
+# only): for each of SCALE_SIZES and SCALE_KINDS (low: a map as low-dimensional as a
+# trained one; high: one spread over every dimension), a generated map
+# (docs/results/scale.md says how) and 10 000 queries; liploc's exact search and IVF index
+# (its own estimate of its agreement beside the measured one) beside faiss's IndexFlatIP,
 # IndexHNSWFlat and IndexIVFFlat, in one run; then liploc-localize on a map of the largest
 # size (start-up, latency, memory: the demo's run, as `make memory`); the tables go to
 # $(WORK)/scale/table.md.
-SCALE_SIZES ?= 100000 1000000
+SCALE_SIZES ?= 200000 1000000
+SCALE_KINDS ?= low high
 SCALE := $(WORK)/scale
 bench-scale:
 	$(CARGO) build --release -p liploc-search --examples
 	mkdir -p $(SCALE)
 	@echo "# $$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), family $$(grep -m1 'cpu family' /proc/cpuinfo | cut -d: -f2 | xargs), $$(nproc) threads; commit $$(git rev-parse --short HEAD)" > $(SCALE)/results.jsonl
-	for n in $(SCALE_SIZES); do \
-	  target/release/examples/scale_world $$n 10000 1 $(SCALE)/$$n && \
-	  target/release/examples/scale_bench $(SCALE)/$$n >> $(SCALE)/results.jsonl && \
-	  $(PYTHON) scripts/scale/faiss_side.py $(SCALE)/$$n $$(python3 -c "print(round(4 * $$n ** 0.5))") >> $(SCALE)/results.jsonl || exit 1; \
-	  rm -f $(SCALE)/$$n/database.npy; \
-	done
+	for n in $(SCALE_SIZES); do for kind in $(SCALE_KINDS); do \
+	  target/release/examples/scale_world $$n 10000 1 $(SCALE)/$$kind-$$n --kind $$kind && \
+	  target/release/examples/scale_bench $(SCALE)/$$kind-$$n >> $(SCALE)/results.jsonl && \
+	  $(PYTHON) scripts/scale/faiss_side.py $(SCALE)/$$kind-$$n $$(python3 -c "print(round(4 * $$n ** 0.5))") >> $(SCALE)/results.jsonl || exit 1; \
+	  rm -f $(SCALE)/$$kind-$$n/database.npy; \
+	done; done
 	(head -1 $(SCALE)/results.jsonl; echo; python3 scripts/scale/table.py $(SCALE)/results.jsonl) > $(SCALE)/table.md
 	$(CARGO) build --release -p liploc-measure -p liploc-localize --bins
 	(echo; $(BIN)/liploc-memory --bin $(BIN) --frames $(MEMORY_FRAMES) --checkpoint $(MEMORY_RUN) \

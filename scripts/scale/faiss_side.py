@@ -39,7 +39,8 @@ def main(directory, nlist):
         top1 = found[:, 0]
         near = np.linalg.norm(db_xy[np.maximum(top1, 0)] - q_xy, axis=1) <= 20.0
         print(json.dumps({
-            "side": "faiss " + faiss.__version__, "entries": len(db), "index": name, "params": params,
+            "side": "faiss " + faiss.__version__, "map": directory.rstrip("/").split("/")[-1].split("-")[0],
+            "entries": len(db), "queries": len(q), "index": name, "params": params,
             "build_s": build_s,
             "memory_mib": faiss.serialize_index(index).nbytes / 2**20,
             "qps_1_thread": qps1, "qps_all_threads": qps,

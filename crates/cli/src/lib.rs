@@ -162,6 +162,13 @@ pub struct SequenceArgs {
     pub sequence_speeds: Vec<f32>,
 }
 
+fn agreement(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 1.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a share in (0, 1]")),
+    }
+}
+
 fn positive_speed(s: &str) -> Result<f32, String> {
     match s.trim().parse::<f32>() {
         Ok(v) if v.is_finite() && v > 0.0 && v <= 16.0 => Ok(v),
@@ -172,19 +179,30 @@ fn positive_speed(s: &str) -> Result<f32, String> {
 /// `--index`: how liploc-retrieve and liploc-localize search.
 pub use liploc_search::IndexKind as Index;
 
-/// The approximate index's flags (liploc-retrieve, liploc-localize).
+/// The approximate index's flags (liploc-retrieve, liploc-localize). What is not given is
+/// chosen when the index is built: the cheapest setting whose top-1 agreement with exact
+/// search, measured on a sample, meets --target-agreement.
 #[derive(clap::Args, Debug, Clone)]
 pub struct IvfArgs {
     /// Cells of the IVF index (0: about 4 sqrt(N)).
     #[arg(long, default_value_t = 0)]
     pub nlist: usize,
-    /// Cells scanned per query (with --index ivf): more is slower and closer to exact.
-    #[arg(long, default_value_t = liploc_search::DEFAULT_NPROBE, value_parser = clap::value_parser!(u32).range(1..).map(|v| v as usize))]
-    pub nprobe: usize,
-    /// Principal directions the IVF cells are scanned in, the best candidates then ranked
-    /// by the full vectors (0: scan the full vectors).
-    #[arg(long, default_value_t = liploc_search::DEFAULT_REDUCE)]
-    pub reduce: usize,
+    /// Cells scanned per query: more is slower and closer to exact [default: chosen for
+    /// the target when the index is built, and saved with it].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..).map(|v| v as usize))]
+    pub nprobe: Option<usize>,
+    /// Principal directions the cells are scanned in, the best candidates then ranked
+    /// by the full vectors (0: scan the full vectors) [default: chosen for the target].
+    #[arg(long)]
+    pub reduce: Option<usize>,
+    /// Candidates beyond --k that a reduced scan ranks again by the full vectors
+    /// [default: chosen for the target].
+    #[arg(long)]
+    pub rerank: Option<usize>,
+    /// The share of queries whose first result must equal the exact search's: the open
+    /// settings are chosen to meet it, and a measured agreement below it is a warning.
+    #[arg(long, default_value_t = liploc_search::DEFAULT_TARGET, value_parser = agreement)]
+    pub target_agreement: f64,
     /// Store the IVF index's vectors as half floats (half the memory).
     #[arg(long)]
     pub half: bool,
@@ -199,6 +217,9 @@ impl IvfArgs {
         liploc_search::IvfParams {
             nlist: self.nlist,
             reduce: self.reduce,
+            rerank: self.rerank,
+            nprobe: self.nprobe,
+            target: self.target_agreement,
             half: self.half,
             ..liploc_search::IvfParams::default()
         }
@@ -215,7 +236,7 @@ impl IvfArgs {
     ) -> liploc_core::Result<liploc_search::IndexSpec> {
         let file = self.index_file.clone().or(default_file);
         let saved = match (kind, file) {
-            (Index::Ivf, Some(path)) => Some(liploc_search::SavedIndex {
+            (Index::Ivf | Index::Auto, Some(path)) => Some(liploc_search::SavedIndex {
                 path,
                 identity: identity()?,
             }),

@@ -20,7 +20,7 @@ use liploc_core::map::Map;
 use liploc_core::pose::Pose;
 use liploc_core::{Error, Result};
 pub use liploc_search::SearchParams;
-use liploc_search::{open_index, Database, Index, IndexSpec, Rows, Similarity};
+use liploc_search::{open_index, Database, Index, IndexSpec, Measured, Probe, Rows, Similarity};
 use std::path::Path;
 
 /// Refuse a map that was not made by this checkpoint's weights, or whose embeddings do
@@ -79,11 +79,15 @@ pub struct MapIndex<'a> {
 }
 
 impl<'a> MapIndex<'a> {
-    /// The index `spec` names over `map`; `vectors()` gives the map's vectors when the
-    /// index needs them (a saved IVF index does not: the map may be read without them).
+    /// The index `spec` names over `map` (for searches of the top `k`); `vectors()` gives
+    /// the map's vectors when the index needs them (a saved IVF index does not: the map
+    /// may be read without them). An IVF index built here chooses its settings on
+    /// `queries` ([`Probe`]; None, or too few to measure on: the map's own entries).
     pub fn open(
         map: &'a Map,
         spec: &IndexSpec,
+        k: usize,
+        queries: Option<&[f32]>,
         vectors: impl FnOnce() -> Result<Vec<f32>>,
         log: impl Fn(&str),
     ) -> Result<Self> {
@@ -92,14 +96,29 @@ impl<'a> MapIndex<'a> {
             allowed: Some(map.poses.iter().map(Option::is_some).collect()),
             drive_of: Some(&map.drive_of),
         };
-        let index = open_index(spec, database, vectors, log)?;
+        let probe = Probe {
+            k,
+            queries: queries.map(|q| {
+                let rows = Rows {
+                    data: q,
+                    dim: map.dim,
+                };
+                (rows, None)
+            }),
+        };
+        let index = open_index(spec, database, probe, vectors, log)?;
         Ok(MapIndex { map, index })
+    }
+
+    /// What an approximate index measured of itself.
+    pub fn measured(&self) -> Option<&Measured> {
+        self.index.measured()
     }
 
     /// An exact index over `map` (read with its vectors).
     pub fn new(map: &'a Map, similarity: Similarity) -> Self {
         let spec = IndexSpec::exact(similarity);
-        Self::open(map, &spec, || Ok(map.vectors.clone()), |_| {})
+        Self::open(map, &spec, 1, None, || Ok(map.vectors.clone()), |_| {})
             .expect("an exact index opens from the map's vectors")
     }
 

@@ -39,7 +39,10 @@ Writes OUT/poses.jsonl (one object per query), OUT/localization.mcap (/camera/im
 /localization/pose, /ground_truth/pose, /map/poses for Foxglove) and OUT/localization.json.\n\n\
 Large maps: --index ivf searches an approximate index of the map saved beside it (MAP.ivf, or \
 --index-file), built on the first run and memory-mapped on the next, so the map's vectors are \
-never decoded and a million-entry map opens in well under a second (docs/results/scale.md)."
+never decoded and a million-entry map opens in well under a second (docs/results/scale.md). \
+Built, it chooses its own settings for --target-agreement on a sample of the map's entries and \
+reports the agreement it measured. --index auto (the default) uses a saved index, builds one \
+where that costs less than the exact search of these queries, and searches exactly otherwise."
 )]
 struct Args {
     /// Run directory written by liploc-train (the one the map was built with).
@@ -74,7 +77,7 @@ struct Args {
     #[command(flatten)]
     sequence: SequenceArgs,
     /// Search method.
-    #[arg(long, default_value = "exact", value_parser = one_of::<Index>())]
+    #[arg(long, default_value = "auto", value_parser = one_of::<Index>())]
     index: Index,
     #[command(flatten)]
     ivf: IvfArgs,
@@ -138,50 +141,11 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         nprobe: a.ivf.nprobe,
     };
     let read_started = Instant::now();
-    let (map, identity) = match a.index {
+    let (mut map, identity) = match a.index {
         Index::Exact => (Map::read(&a.map).context("--map")?, String::new()),
-        // The vectors are searched through the saved index: not decoded.
-        Index::Ivf => Map::read_entries(&a.map).context("--map")?,
+        // The vectors are searched through a saved index: not decoded unless needed.
+        Index::Ivf | Index::Auto => Map::read_entries(&a.map).context("--map")?,
     };
-    let map_read_s = read_started.elapsed().as_secs_f64();
-    // A saved IVF index lives beside the map unless --index-file says otherwise.
-    let mut beside_map = a.map.clone().into_os_string();
-    beside_map.push(".ivf");
-    let spec = a.ivf.spec(
-        a.index,
-        a.similarity,
-        Some(PathBuf::from(beside_map)),
-        || Ok(identity),
-    )?;
-    spec.check(&params)?;
-    let ck: Checkpoint<B> =
-        load_checkpoint(&a.checkpoint, &a.weights, device).context("--checkpoint")?;
-    check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
-    let open_started = Instant::now();
-    let log = |line: &str| {
-        if !a.quiet.quiet {
-            eprintln!("{line}");
-        }
-    };
-    let vectors = || match a.index {
-        Index::Exact => Ok(map.vectors.clone()),
-        // Read with its vectors only when the saved index must be (re)built.
-        Index::Ivf => Ok(Map::read(&a.map)?.vectors),
-    };
-    let index = MapIndex::open(&map, &spec, vectors, log).context("--index-file")?;
-    let open_s = open_started.elapsed().as_secs_f64() + map_read_s;
-    let config = a.checkpoint.join("config.json");
-    let prep = CameraPrep::from_preprocessing(&ck.config.preprocessing, &config)?;
-    let camera = camera_input(&ck.config.preprocessing, &config)?;
-    if a.frames.is_none() && camera.is_fisheye() {
-        return Err(usage(format!(
-            "{} was trained on KITTI-360's {} fisheye pair; --images and --bag take single \
-             perspective images: give --frames made by liploc-preprocess --camera {}",
-            a.checkpoint.display(),
-            camera.name(),
-            camera.name()
-        )));
-    }
     let files = match &a.frames {
         Some(_) => Vec::new(),
         None => image_files(&a.images)?,
@@ -200,6 +164,42 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
         (None, Some((_, topic))) => topic.count as usize,
         (None, None) => files.len(),
     };
+    // A saved IVF index lives beside the map unless --index-file says otherwise.
+    let mut beside_map = a.map.clone().into_os_string();
+    beside_map.push(".ivf");
+    let spec = a.ivf.spec(
+        a.index,
+        a.similarity,
+        Some(PathBuf::from(beside_map)),
+        || Ok(identity),
+    )?;
+    spec.check(&params)?;
+    let posed = map.poses.iter().filter(|p| p.is_some()).count();
+    let (spec, why) = spec.resolve(&params, posed, map.dim, total);
+    if let Some(why) = &why {
+        if !a.quiet.quiet {
+            eprintln!("--index auto: {} ({why})", spec.kind.name());
+        }
+        if spec.kind == Index::Exact {
+            map = Map::read(&a.map).context("--map")?;
+        }
+    }
+    let map_read_s = read_started.elapsed().as_secs_f64();
+    let ck: Checkpoint<B> =
+        load_checkpoint(&a.checkpoint, &a.weights, device).context("--checkpoint")?;
+    check_map(&ck, &a.checkpoint, &a.weights, &map, &a.map)?;
+    let config = a.checkpoint.join("config.json");
+    let prep = CameraPrep::from_preprocessing(&ck.config.preprocessing, &config)?;
+    let camera = camera_input(&ck.config.preprocessing, &config)?;
+    if a.frames.is_none() && camera.is_fisheye() {
+        return Err(usage(format!(
+            "{} was trained on KITTI-360's {} fisheye pair; --images and --bag take single \
+             perspective images: give --frames made by liploc-preprocess --camera {}",
+            a.checkpoint.display(),
+            camera.name(),
+            camera.name()
+        )));
+    }
     let bar = progress_bar(
         Some(total as u64),
         a.quiet.quiet,
@@ -215,6 +215,29 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
     };
     let embed_s = embed_started.elapsed().as_secs_f64();
     bar.finish_and_clear();
+    // Opened once the queries are embedded: an index built here chooses its settings on
+    // them.
+    let open_started = Instant::now();
+    let log = |line: &str| {
+        if !a.quiet.quiet {
+            eprintln!("{line}");
+        }
+    };
+    let vectors = || match spec.kind {
+        // Read with its vectors only when the saved index must be (re)built.
+        Index::Ivf => Ok(Map::read(&a.map)?.vectors),
+        _ => Ok(map.vectors.clone()),
+    };
+    let index = MapIndex::open(&map, &spec, params.k, Some(&queries.vectors), vectors, log)
+        .context("--index-file")?;
+    if let Some(m) = index.measured() {
+        log(&m.summary());
+        // Seen even with --quiet: the results are not what the target asked for.
+        if let Some(w) = m.warning() {
+            eprintln!("{w}");
+        }
+    }
+    let open_s = open_started.elapsed().as_secs_f64() + map_read_s;
     let search_started = Instant::now();
     let results = index.search(&queries.vectors, &params);
     let search_s = search_started.elapsed().as_secs_f64();
@@ -231,9 +254,15 @@ fn run_on<B: burn::tensor::backend::Backend>(a: &Args, device: &B::Device) -> an
             "batch": batch,
             "camera_prep": prep,
             "index": a.index.name(),
+            "method": spec.kind.name(),
+            "index_choice": why,
             "nlist": a.ivf.nlist,
             "nprobe": a.ivf.nprobe,
+            "reduce": a.ivf.reduce,
+            "rerank": a.ivf.rerank,
+            "target_agreement": a.ivf.target_agreement,
             "half": a.ivf.half,
+            "measured": index.measured(),
         }),
     );
     provenance.inputs.push(InputHash {

@@ -8,7 +8,7 @@ use liploc_core::embeddings::{Embeddings, TopK};
 use liploc_core::names::Named;
 use liploc_core::provenance::{hash_file, Provenance};
 use liploc_core::tensorfile::TensorFile;
-use liploc_search::{open_index, Database, Rows, SearchParams, Similarity};
+use liploc_search::{open_index, Database, Probe, Rows, SearchParams, Similarity};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -16,7 +16,7 @@ use std::time::Instant;
 #[command(
     name = "liploc-retrieve",
     version,
-    about = "Exact nearest-neighbour retrieval: query embeddings against a database of embeddings",
+    about = "Nearest-neighbour retrieval, exact or through an approximate index that measures its own agreement: query embeddings against a database of embeddings",
     after_help = "Example (2D->3D: camera queries in a LiDAR map):\n  \
 liploc-retrieve --query emb/08.camera.emb.safetensors --database emb/08.lidar.emb.safetensors \\\n      \
 --k 25 --out topk/08.2d3d.topk.safetensors\n\n\
@@ -25,7 +25,7 @@ Memory: the query and database vectors once (4 bytes a dimension a frame, decode
 pages, which are handed back), and per thread one block of 256 queries x 1024 database frames of \
 scores (1 MiB) with each query's running top K. --index ivf: the database vectors once more, in cell order (2 bytes a dimension with --half), or memory-mapped from --index-file.
 
-Approximate search (--index ivf) cuts the database into --nlist cells by k-means and scans the --nprobe cells nearest each query; more probes: slower, closer to exact (docs/results/scale.md measures the trade on a million entries). With --index-file the index is saved there and read back, not rebuilt, while the database and the parameters are the same."
+Approximate search (--index ivf) cuts the database into --nlist cells by k-means and scans the --nprobe cells nearest each query. What is not given (--reduce, --rerank, --nprobe) is chosen when the index is built: 1 000 of the queries choose the cheapest setting whose top-1 agreement with the exact search meets --target-agreement, 1 000 others measure it, and the summary reports the estimate (a warning when below the target; docs/results/scale.md). --index auto (the default) searches exactly unless building and searching the index costs less, or --index-file holds an index of this database. With --index-file the index is saved there and read back, not rebuilt, while the database and the parameters are the same."
 )]
 struct Args {
     /// Query embeddings (liploc.embeddings/1).
@@ -44,7 +44,7 @@ struct Args {
     #[arg(long, default_value = "cosine", value_parser = one_of::<Similarity>())]
     similarity: Similarity,
     /// Search method.
-    #[arg(long, default_value = "exact", value_parser = one_of::<Index>())]
+    #[arg(long, default_value = "auto", value_parser = one_of::<Index>())]
     index: Index,
     #[command(flatten)]
     ivf: IvfArgs,
@@ -154,14 +154,36 @@ fn run(a: &Args) -> anyhow::Result<String> {
             eprintln!("{line}");
         }
     };
+    let (spec, why) = spec.resolve(&params, usable, d.dim, q.len());
+    if let Some(why) = &why {
+        log(&format!("--index auto: {} ({why})", spec.kind.name()));
+    }
+    // An index built here chooses its settings on a sample of these queries.
+    let probe = Probe {
+        k: a.k,
+        queries: Some((qr, exclude.as_deref())),
+    };
     // The index takes the database's vectors over: held once.
-    let index = open_index(&spec, database, || Ok(std::mem::take(&mut d.vectors)), log)
-        .context("--index-file")?;
+    let index = open_index(
+        &spec,
+        database,
+        probe,
+        || Ok(std::mem::take(&mut d.vectors)),
+        log,
+    )
+    .context("--index-file")?;
+    if let Some(m) = index.measured() {
+        log(&m.summary());
+        // Seen even with --quiet: the results are not what the target asked for.
+        if let Some(w) = m.warning() {
+            eprintln!("{w}");
+        }
+    }
     let result = index.search(qr, &params, exclude.as_deref());
     let mut provenance = Provenance::new(
         "liploc-retrieve",
         env!("CARGO_PKG_VERSION"),
-        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "method": a.index.name(), "nlist": a.ivf.nlist, "nprobe": a.ivf.nprobe, "half": a.ivf.half, "sequence_length": length, "sequence_speeds": speeds}),
+        serde_json::json!({"k": a.k, "similarity": a.similarity.name(), "exclude_self": a.exclude_self, "index": a.index.name(), "method": spec.kind.name(), "index_choice": why, "nlist": a.ivf.nlist, "nprobe": a.ivf.nprobe, "reduce": a.ivf.reduce, "rerank": a.ivf.rerank, "target_agreement": a.ivf.target_agreement, "half": a.ivf.half, "measured": index.measured(), "sequence_length": length, "sequence_speeds": speeds}),
     );
     provenance.add_input_file(&a.query)?;
     provenance.add_input_file(&a.database)?;
@@ -181,8 +203,8 @@ fn run(a: &Args) -> anyhow::Result<String> {
         .with_context(|| format!("writing {}", a.out.display()))?;
     let secs = started.elapsed().as_secs_f64();
     Ok(format!(
-        "wrote {}: {} {} queries x {} {} database frames ({} without pose skipped), k = {}, {:.2} s ({:.0} queries/s)",
-        a.out.display(), q.len(), q.modality.name(), usable, d.modality.name(), d.len() - usable, a.k, secs, q.len() as f64 / secs
+        "wrote {}: {} {} queries x {} {} database frames ({} without pose skipped), k = {}, {}, {:.2} s ({:.0} queries/s)",
+        a.out.display(), q.len(), q.modality.name(), usable, d.modality.name(), d.len() - usable, a.k, index.method(&params), secs, q.len() as f64 / secs
     ))
 }
 

@@ -2,9 +2,14 @@
 //! several probe counts, over the map and queries
 //! `scale_world` wrote. One JSON line per index and setting: build seconds, bytes held,
 //! queries/s on one thread and on all, top-1 agreement with exact search, recall@1 at
-//! 20 m. Writes the exact top-1 rows as `exact_top1.npy` for the faiss side.
+//! 20 m, and for an index that chose its own setting the agreement it estimated of itself.
+//! Writes the exact top-1 rows as `exact_top1.npy` for the faiss side.
 
-use liploc_search::{search, IvfIndex, IvfParams, Neighbours, Rows, Similarity};
+use liploc_core::names::Named;
+use liploc_search::{
+    search, IndexKind, IndexSpec, IvfIndex, IvfParams, Neighbours, Probe, Rows, SearchParams,
+    Similarity,
+};
 use std::path::Path;
 use std::time::Instant;
 
@@ -41,6 +46,8 @@ fn f64s(b: &[u8]) -> Vec<f64> {
 }
 
 struct Truth {
+    /// The map's kind (`low`, `high`): its directory's name up to a `-`.
+    map: String,
     exact_top1: Vec<i64>,
     db_xy: Vec<f64>,
     q_xy: Vec<f64>,
@@ -104,13 +111,15 @@ fn report(
     qps: f64,
     n: &Neighbours,
     t: &Truth,
+    estimated: Option<f64>,
 ) {
     println!(
         "{}",
         serde_json::json!({
-            "side": "liploc", "entries": t.db_xy.len() / 2, "index": index, "params": params, "build_s": build_s,
+            "side": "liploc", "map": t.map, "entries": t.db_xy.len() / 2, "queries": t.q_xy.len() / 2, "index": index, "params": params, "build_s": build_s,
             "memory_mib": bytes as f64 / (1 << 20) as f64, "qps_1_thread": qps1,
             "qps_all_threads": qps, "top1_agreement": t.agreement(n), "recall1_20m": t.recall_at_1(n),
+            "estimated_top1": estimated,
         })
     );
 }
@@ -127,7 +136,14 @@ fn main() {
     let (db, q) = (f32s(&db), f32s(&q));
     let dim = dshape[1];
     assert_eq!(qshape[1], dim);
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned());
     let mut truth = Truth {
+        map: name
+            .unwrap_or_default()
+            .split('-')
+            .next()
+            .unwrap_or("")
+            .to_string(),
         exact_top1: Vec::new(),
         db_xy: f64s(&read_npy(&dir.join("database_xy.npy")).1),
         q_xy: f64s(&read_npy(&dir.join("queries_xy.npy")).1),
@@ -141,14 +157,16 @@ fn main() {
             .get(at + 2)
             .map_or(64, |r| r.parse().expect("a dimension"));
         let params = IvfParams {
-            reduce,
+            reduce: Some(reduce),
+            rerank: Some(8),
+            nprobe: Some(nprobe),
             ..IvfParams::default()
         };
-        let index = IvfIndex::build(dr, None, &params);
+        let index = IvfIndex::build(dr, None, &params, &Probe::entries(K));
         println!("built in {:.1} s", t.elapsed().as_secs_f64());
         let t = Instant::now();
         for _ in 0..10 {
-            std::hint::black_box(index.search(Rows { data: &q, dim }, K, nprobe, None));
+            std::hint::black_box(index.search(Rows { data: &q, dim }, K, None, None));
         }
         println!(
             "{:.0} queries/s",
@@ -169,25 +187,87 @@ fn main() {
         .flat_map(|r| r.to_le_bytes())
         .collect();
     write_npy_i64(&dir.join("exact_top1.npy"), &top1, truth.exact_top1.len());
-    report("exact", "", 0.0, db.len() * 4, qps1, qps, &all, &truth);
-    // (reduce, half, probes): the default (64 principal directions), the full vectors,
-    // and the default in half floats.
+    report(
+        "exact",
+        "",
+        0.0,
+        db.len() * 4,
+        qps1,
+        qps,
+        &all,
+        &truth,
+        None,
+    );
+    // What `--index auto` would choose for this map and these queries.
+    let spec = IndexSpec {
+        kind: IndexKind::Auto,
+        ..IndexSpec::exact(Similarity::Cosine)
+    };
+    let (chosen, why) = spec.resolve(&SearchParams::top(K), dr.len(), dim, qshape[0]);
+    eprintln!(
+        "--index auto: {} ({})",
+        chosen.kind.name(),
+        why.unwrap_or_default()
+    );
+    // The default: every setting chosen for the target, measured on the map's entries (an
+    // index saved for queries to come) or on a sample of the queries (liploc-retrieve).
+    let qr = Rows { data: &q, dim };
+    for (name, probe) in [
+        ("ivf, chosen on map entries", Probe::entries(K)),
+        (
+            "ivf, chosen on 2 000 queries",
+            Probe {
+                k: K,
+                queries: Some((qr, None)),
+            },
+        ),
+    ] {
+        let t = Instant::now();
+        let index = IvfIndex::build(dr, None, &IvfParams::default(), &probe);
+        let build = t.elapsed().as_secs_f64();
+        let m = index.measured().expect("measured").clone();
+        eprintln!("{name}: {}", m.summary());
+        let run = |qr: Rows| index.search(qr, K, None, None);
+        let (qps, n) = rate(threads, &q, dim, run);
+        let (qps1, _) = rate(1, &q, dim, run);
+        let scan = match m.reduce {
+            0 => "full vectors".to_string(),
+            r => format!("reduce {r}, rerank k+{}", m.rerank),
+        };
+        let p = format!("nlist {}, nprobe {}, {scan}", index.nlist(), m.nprobe);
+        let estimate = Some(m.top1_agreement);
+        report(
+            name,
+            &p,
+            build,
+            index.bytes(),
+            qps1,
+            qps,
+            &n,
+            &truth,
+            estimate,
+        );
+    }
+    // Fixed settings: 64 principal directions and k + 8 ranked again (the defaults before
+    // indexes chose their own), the full vectors, and the first in half floats.
     let settings: [(usize, bool, &[usize]); 3] = [
-        (64, false, &[32, 64, 128, 256]),
-        (0, false, &[64, 128, 256]),
-        (64, true, &[64, 128]),
+        (64, false, &[32, 128, 512]),
+        (0, false, &[64, 128]),
+        (64, true, &[128]),
     ];
     for (reduce, half, probes) in settings {
         let t = Instant::now();
         let params = IvfParams {
-            reduce,
+            reduce: Some(reduce),
+            rerank: Some(8),
+            nprobe: Some(probes[0]),
             half,
             ..IvfParams::default()
         };
-        let index = IvfIndex::build(dr, None, &params);
+        let index = IvfIndex::build(dr, None, &params, &Probe::entries(K));
         let build = t.elapsed().as_secs_f64();
         for &nprobe in probes {
-            let run = |qr: Rows| index.search(qr, K, nprobe, None);
+            let run = |qr: Rows| index.search(qr, K, Some(nprobe), None);
             let (qps, n) = rate(threads, &q, dim, run);
             let (qps1, _) = rate(1, &q, dim, run);
             let kind = match (reduce, half) {
@@ -196,7 +276,7 @@ fn main() {
                 (r, true) => format!("ivf, reduce {r}, f16"),
             };
             let p = format!("nlist {}, nprobe {nprobe}", index.nlist());
-            report(&kind, &p, build, index.bytes(), qps1, qps, &n, &truth);
+            report(&kind, &p, build, index.bytes(), qps1, qps, &n, &truth, None);
         }
     }
 }

@@ -20,13 +20,18 @@
 //! every index look alike. Query drives re-drive database routes from a random frame,
 //! 0 to 2 m off the route on each axis, with their own appearance, so each has a true
 //! place within 20 m.
+//!
+//! `--kind high` writes a map that is not low-dimensional, to test what the low kind
+//! flatters: 256 Fourier features of equal weight, no lift (each feature one dimension of
+//! the embedding), appearance and frame noise in all 256 dimensions, no residual. Its
+//! drives wander through every dimension (the participation ratio of its covariance is
+//! near 256), while neighbours still lie along the routes.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 const DIM: usize = 256;
 const FRAMES_PER_DRIVE: usize = 1000;
-const LATENT: usize = 32;
 const LENGTH_SCALE: f64 = 25.0;
 const DRIVE_SCALE: f32 = 0.5;
 const FRAME_SCALE: f32 = 0.5;
@@ -61,27 +66,46 @@ impl Rng {
 /// exp(-|p - q|^2 / 2 L^2)), the weights of its dimensions and the lift into the
 /// embedding.
 struct Features {
+    latent: usize,
+    /// Add the residual spread over all dimensions (the low kind).
+    residual: bool,
     w: Vec<[f64; 2]>,
     b: Vec<f64>,
     weight: Vec<f32>,
-    /// [DIM x LATENT], row-major.
+    /// [DIM x latent], row-major; empty: none (latent = DIM).
     lift: Vec<f32>,
 }
 
 impl Features {
-    fn new(rng: &mut Rng) -> Self {
-        let w = (0..LATENT)
+    /// The low kind: 32 features of weights i^-0.5, lifted; the high kind: 256 of weight
+    /// 1, not lifted.
+    fn new(rng: &mut Rng, high: bool) -> Self {
+        let latent = if high { DIM } else { 32 };
+        let w = (0..latent)
             .map(|_| [rng.normal() / LENGTH_SCALE, rng.normal() / LENGTH_SCALE])
             .collect();
-        let b = (0..LATENT)
+        let b = (0..latent)
             .map(|_| rng.uniform() * std::f64::consts::TAU)
             .collect();
-        let weight = (1..=LATENT).map(|i| (i as f32).powf(-0.5)).collect();
-        let lift = (0..DIM * LATENT).map(|_| rng.normal() as f32).collect();
-        Features { w, b, weight, lift }
+        let weight = (1..=latent)
+            .map(|i| if high { 1.0 } else { (i as f32).powf(-0.5) })
+            .collect();
+        let lift = if high {
+            Vec::new()
+        } else {
+            (0..DIM * latent).map(|_| rng.normal() as f32).collect()
+        };
+        Features {
+            latent,
+            residual: !high,
+            w,
+            b,
+            weight,
+            lift,
+        }
     }
     fn phi(&self, p: [f64; 2], out: &mut [f32]) {
-        let s = (2.0 / LATENT as f64).sqrt();
+        let s = (2.0 / self.latent as f64).sqrt();
         for ((o, w), b) in out.iter_mut().zip(&self.w).zip(&self.b) {
             *o = (s * (w[0] * p[0] + w[1] * p[1] + b).cos()) as f32;
         }
@@ -111,24 +135,30 @@ fn route(rng: &mut Rng, side: f64) -> Vec<[f64; 2]> {
 /// Embeddings of frames at `positions`, seen under `appearance`.
 fn embed(positions: &[[f64; 2]], appearance: &[f32], f: &Features, rng: &mut Rng) -> Vec<f32> {
     let mut out = vec![0f32; positions.len() * DIM];
-    let mut z = [0f32; LATENT];
+    let mut z = vec![0f32; f.latent];
     for (p, row) in positions.iter().zip(out.chunks_exact_mut(DIM)) {
         f.phi(*p, &mut z);
-        let noise = rng.unit_vector(LATENT);
+        let noise = rng.unit_vector(f.latent);
         for (i, zi) in z.iter_mut().enumerate() {
             *zi = f.weight[i] * (*zi + DRIVE_SCALE * appearance[i] + FRAME_SCALE * noise[i]);
         }
-        for (j, e) in row.iter_mut().enumerate() {
-            *e = f.lift[j * LATENT..(j + 1) * LATENT]
-                .iter()
-                .zip(&z)
-                .map(|(a, b)| a * b)
-                .sum();
+        if f.lift.is_empty() {
+            row.copy_from_slice(&z);
+        } else {
+            for (j, e) in row.iter_mut().enumerate() {
+                *e = f.lift[j * f.latent..(j + 1) * f.latent]
+                    .iter()
+                    .zip(&z)
+                    .map(|(a, b)| a * b)
+                    .sum();
+            }
         }
-        // The residual in all 256 dimensions that a real map has beside its dominant few.
-        let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt();
-        for (e, r) in row.iter_mut().zip(rng.unit_vector(DIM)) {
-            *e += RESIDUAL * norm * r;
+        if f.residual {
+            // The residual in all 256 dimensions that a real map has beside its dominant few.
+            let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+            for (e, r) in row.iter_mut().zip(rng.unit_vector(DIM)) {
+                *e += RESIDUAL * norm * r;
+            }
         }
         let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
         row.iter_mut().for_each(|x| *x /= n);
@@ -165,9 +195,24 @@ fn as_bytes<T>(v: &[T]) -> &[u8] {
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
+    let mut args: Vec<String> = std::env::args().collect();
+    let high = match args.iter().position(|a| a == "--kind") {
+        Some(at) if at + 1 < args.len() => {
+            let kind = args.remove(at + 1);
+            args.remove(at);
+            match kind.as_str() {
+                "low" => false,
+                "high" => true,
+                other => {
+                    eprintln!("scale_world: --kind is low or high, not {other:?}");
+                    std::process::exit(2);
+                }
+            }
+        }
+        _ => false,
+    };
     if args.len() != 5 {
-        eprintln!("usage: scale_world ENTRIES QUERIES SEED OUT_DIR  (ENTRIES, QUERIES: multiples of 1000)");
+        eprintln!("usage: scale_world ENTRIES QUERIES SEED OUT_DIR [--kind low|high]  (ENTRIES, QUERIES: multiples of 1000)");
         std::process::exit(2);
     }
     let parse = |s: &str| s.parse::<usize>().expect("a number");
@@ -176,12 +221,12 @@ fn main() {
     std::fs::create_dir_all(&out).expect("out dir");
     let side = (entries as f64).sqrt() * 10.0;
     let mut rng = Rng(seed);
-    let features = Features::new(&mut rng);
+    let features = Features::new(&mut rng, high);
     let (drives, query_drives) = (entries / FRAMES_PER_DRIVE, queries / FRAMES_PER_DRIVE);
     let routes: Vec<Vec<[f64; 2]>> = (0..drives).map(|_| route(&mut rng, side)).collect();
     let mut db = Vec::with_capacity(entries * DIM);
     for r in &routes {
-        let look = rng.unit_vector(LATENT);
+        let look = rng.unit_vector(features.latent);
         db.extend(embed(r, &look, &features, &mut rng));
     }
     // Query drives follow a database route from a random frame (going on along the next
@@ -201,7 +246,7 @@ fn main() {
                 [p[0] + offset[0], p[1] + offset[1]]
             })
             .collect();
-        let look = rng.unit_vector(LATENT);
+        let look = rng.unit_vector(features.latent);
         q.extend(embed(&path, &look, &features, &mut rng));
         query_pos.extend(path);
     }

@@ -14,8 +14,9 @@ pub struct SearchParams {
     pub k: usize,
     pub sequence_length: usize,
     pub sequence_speeds: Vec<f32>,
-    /// Cells an IVF index scans per query (the exact index reads every row).
-    pub nprobe: usize,
+    /// Cells an IVF index scans per query (None: the index's own choice; the exact index
+    /// reads every row).
+    pub nprobe: Option<usize>,
 }
 
 impl SearchParams {
@@ -25,7 +26,7 @@ impl SearchParams {
             k,
             sequence_length: 1,
             sequence_speeds: vec![1.0],
-            nprobe: crate::DEFAULT_NPROBE,
+            nprobe: None,
         }
     }
 }

@@ -3,13 +3,16 @@
 //! the database's vectors. liploc-retrieve and liploc-localize call these two and do not
 //! know which kind they hold.
 
-use crate::{ExactIndex, IvfIndex, IvfParams, Neighbours, Rows, SearchParams, Similarity};
+use crate::{
+    ExactIndex, IvfIndex, IvfParams, Measured, Neighbours, Probe, Rows, SearchParams, Similarity,
+};
 use liploc_core::{Error, Result};
 use std::path::PathBuf;
 
 /// The kinds of index (`--index`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum IndexKind {
+    Auto,
     Exact,
     Ivf,
 }
@@ -17,6 +20,7 @@ pub enum IndexKind {
 liploc_core::named!(
     IndexKind,
     "index",
+    Auto => "auto": "exact unless an IVF index is saved or pays for its build (the choice and why in the summary)",
     Exact => "exact": "blocked exact matrix product",
     Ivf => "ivf": "approximate (inverted file of k-means cells), cosine only, for very large maps",
 );
@@ -43,6 +47,10 @@ pub trait Index: Send + Sync {
     ) -> Neighbours;
     /// How a search with `params` runs, in words for records (`exact, sequence of 5`).
     fn method(&self, params: &SearchParams) -> String;
+    /// What an approximate index measured of its agreement with exact search.
+    fn measured(&self) -> Option<&Measured> {
+        None
+    }
 }
 
 impl Index for ExactIndex {
@@ -91,7 +99,10 @@ impl Index for IvfIndex {
         IvfIndex::search(self, queries, params.k, params.nprobe, exclude)
     }
     fn method(&self, params: &SearchParams) -> String {
-        format!("ivf (nprobe {})", params.nprobe)
+        format!("ivf (nprobe {})", params.nprobe.unwrap_or(self.nprobe()))
+    }
+    fn measured(&self) -> Option<&Measured> {
+        IvfIndex::measured(self)
     }
 }
 
@@ -125,6 +136,9 @@ impl IndexSpec {
         if params.k == 0 {
             return refuse("--k must be at least 1");
         }
+        if params.nprobe == Some(0) {
+            return refuse("--nprobe must be at least 1");
+        }
         if self.kind == IndexKind::Ivf {
             if self.similarity != Similarity::Cosine {
                 return refuse(
@@ -134,12 +148,77 @@ impl IndexSpec {
             if params.sequence_length > 1 {
                 return refuse("--sequence-length above 1 needs --index exact");
             }
-            if params.nprobe == 0 {
-                return refuse("--nprobe must be at least 1");
-            }
         }
         Ok(())
     }
+
+    /// `--index auto` made definite for a search of `queries` queries with `params` over
+    /// `entries` entries of `dim`: the IVF index when one is saved for this map, or when
+    /// building and searching it costs less than the exact search (a model of the
+    /// multiply-adds of both, docs/results/scale.md); the exact search otherwise. Returns
+    /// why, for the summary (None: the kind was given).
+    pub fn resolve(
+        mut self,
+        params: &SearchParams,
+        entries: usize,
+        dim: usize,
+        queries: usize,
+    ) -> (IndexSpec, Option<String>) {
+        if self.kind != IndexKind::Auto {
+            return (self, None);
+        }
+        let ivf = IndexSpec {
+            kind: IndexKind::Ivf,
+            ..self.clone()
+        };
+        let (kind, why) = if ivf.check(params).is_err() {
+            let why = "the IVF index searches single frames by cosine only".to_string();
+            (IndexKind::Exact, why)
+        } else if let Some(s) = self.saved.as_ref().filter(|s| s.matches(&self.ivf)) {
+            let why = format!("the saved index {} indexes this map", s.path.display());
+            (IndexKind::Ivf, why)
+        } else {
+            let exact = exact_cost(entries, dim, queries);
+            let approximate = ivf_cost(&self.ivf, entries, dim, queries);
+            let kind = if approximate < exact {
+                IndexKind::Ivf
+            } else {
+                IndexKind::Exact
+            };
+            let why = format!(
+                "{queries} queries over {entries} entries: about {:.1e} multiply-adds exact, {:.1e} to build and search an IVF index",
+                exact, approximate
+            );
+            (kind, why)
+        };
+        self.kind = kind;
+        if kind == IndexKind::Exact {
+            self.saved = None;
+        }
+        (self, Some(why))
+    }
+}
+
+/// Multiply-adds of the exact search.
+fn exact_cost(entries: usize, dim: usize, queries: usize) -> f64 {
+    queries as f64 * entries as f64 * dim as f64
+}
+
+/// Multiply-adds of building and searching an IVF index, fitted to the build times of the
+/// scale benchmark's maps (docs/results/scale.md): k-means (the iterations over the
+/// training sample, the bounds sparing about a tenth of the products), every entry
+/// assigned to its cell, the exact answers of the measurement's 2 000 queries, the
+/// searches that choose the setting (about five exact passes of 1 000 queries), and each
+/// query's coarse search and probed cells (a sixteenth of the map at full width is typical
+/// of the chosen settings).
+fn ivf_cost(params: &IvfParams, entries: usize, dim: usize, queries: usize) -> f64 {
+    const SCANNED: f64 = 1.0 / 16.0;
+    let (n, d) = (entries as f64, dim as f64);
+    let nlist = params.lists_for(entries) as f64;
+    let sample = (params.train_per_list as f64 * nlist).min(n);
+    let kmeans = 0.9 * params.iterations as f64 * sample * nlist * d;
+    let build = kmeans + n * nlist * d + 2000.0 * n * d + 5.0 * 1000.0 * n * d;
+    build + queries as f64 * (nlist * d + SCANNED * n * d)
 }
 
 /// Where an IVF index is saved, and the identity of the database file it must index.
@@ -147,6 +226,18 @@ impl IndexSpec {
 pub struct SavedIndex {
     pub path: PathBuf,
     pub identity: String,
+}
+
+impl SavedIndex {
+    /// Whether the file holds an index of this database built with `params`.
+    pub fn matches(&self, params: &IvfParams) -> bool {
+        self.path.exists()
+            && IvfIndex::open(&self.path).is_ok_and(|saved| {
+                let get = |k: &str| saved.metadata.get(k).map(String::as_str);
+                get("indexes") == Some(&self.identity)
+                    && get("built_with") == Some(&params.describe())
+            })
+    }
 }
 
 /// The database an index is opened over (its vectors are asked for separately: a saved
@@ -162,14 +253,20 @@ pub struct Database<'a> {
 
 /// Opens the index `spec` names over `database`: an exact index from `vectors()`, or an
 /// IVF index read from its saved file, else built from `vectors()` (and saved when
-/// `spec.saved` says where). `log` hears what happened to a saved index.
+/// `spec.saved` says where), its open parameters chosen and its agreement measured on
+/// `probe`. `log` hears what happened to a saved index. `--index auto` must have been
+/// resolved ([`IndexSpec::resolve`]).
 pub fn open_index(
     spec: &IndexSpec,
     database: Database,
+    probe: Probe,
     vectors: impl FnOnce() -> Result<Vec<f32>>,
     log: impl Fn(&str),
 ) -> Result<Box<dyn Index>> {
     match spec.kind {
+        IndexKind::Auto => Err(Error::Usage(
+            "--index auto is resolved before an index is opened".into(),
+        )),
         IndexKind::Exact => {
             let index = ExactIndex::from_vectors(
                 vectors()?,
@@ -194,6 +291,7 @@ pub fn open_index(
                     rows,
                     database.allowed.as_deref(),
                     &spec.ivf,
+                    &probe,
                 ))
             };
             let index = match &spec.saved {
@@ -235,7 +333,7 @@ mod tests {
                 // Every cell probed and the full vectors scanned: the IVF index is exact.
                 ivf: IvfParams {
                     nlist: 4,
-                    reduce: 0,
+                    reduce: Some(0),
                     ..IvfParams::default()
                 },
                 saved: None,
@@ -245,10 +343,17 @@ mod tests {
                 allowed: Some(allowed.clone()),
                 drive_of: None,
             };
-            open_index(&spec, database, || Ok(db.clone()), |_| {}).unwrap()
+            open_index(
+                &spec,
+                database,
+                Probe::entries(5),
+                || Ok(db.clone()),
+                |_| {},
+            )
+            .unwrap()
         };
         let params = SearchParams {
-            nprobe: 4,
+            nprobe: Some(4),
             ..SearchParams::top(5)
         };
         let rows = Rows {
@@ -272,6 +377,66 @@ mod tests {
         assert!(a.index.iter().all(|&r| allowed[r as usize]));
         assert_eq!(ivf.method(&params), "ivf (nprobe 4)");
         assert_eq!(exact.method(&params), "exact");
+    }
+
+    #[test]
+    fn auto_takes_the_index_only_where_it_pays_or_is_saved() {
+        let auto = IndexSpec {
+            kind: IndexKind::Auto,
+            ..IndexSpec::exact(Similarity::Cosine)
+        };
+        let top = SearchParams::top(20);
+        let kind = |spec: &IndexSpec, p: &SearchParams, n: usize, q: usize| {
+            let (resolved, why) = spec.clone().resolve(p, n, 256, q);
+            (resolved.kind, why.expect("auto says why"))
+        };
+        // A demo-sized map, or 10 000 queries in 200 000 entries: the exact search costs
+        // less than building the index. Many more queries in a large map: the index pays.
+        assert_eq!(kind(&auto, &top, 700, 700).0, IndexKind::Exact);
+        assert_eq!(kind(&auto, &top, 200_000, 10_000).0, IndexKind::Exact);
+        let (large, why) = kind(&auto, &top, 1_000_000, 1_000_000);
+        assert_eq!(large, IndexKind::Ivf, "{why}");
+        assert!(why.contains("multiply-adds"), "{why}");
+        // What the index cannot serve is searched exactly, however large.
+        let fused = SearchParams {
+            sequence_length: 5,
+            ..top.clone()
+        };
+        let (k, why) = kind(&auto, &fused, 1_000_000, 1_000_000);
+        assert_eq!(k, IndexKind::Exact);
+        assert!(why.contains("single frames"), "{why}");
+        // A saved index of this database with these parameters is opened, however small
+        // the search; another database's is not.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.ivf");
+        let (dim, n) = (256, 300);
+        let db = random(n, dim, 5);
+        let saved = |identity: &str| IndexSpec {
+            saved: Some(SavedIndex {
+                path: path.clone(),
+                identity: identity.into(),
+            }),
+            ..auto.clone()
+        };
+        let ivf = IndexSpec {
+            kind: IndexKind::Ivf,
+            ..saved("map A")
+        };
+        let database = Database {
+            dim,
+            allowed: None,
+            drive_of: None,
+        };
+        open_index(&ivf, database, Probe::entries(3), || Ok(db.clone()), |_| {}).unwrap();
+        let (k, why) = kind(&saved("map A"), &top, n, 1);
+        assert_eq!(k, IndexKind::Ivf);
+        assert!(why.contains("m.ivf"), "{why}");
+        assert_eq!(kind(&saved("map B"), &top, n, 1).0, IndexKind::Exact);
+        // A definite kind is left as it is.
+        assert!(IndexSpec::exact(Similarity::Cosine)
+            .resolve(&top, n, dim, 1)
+            .1
+            .is_none());
     }
 
     #[test]
@@ -302,7 +467,13 @@ mod tests {
             allowed: None,
             drive_of: None,
         };
-        let opened = open_index(&dot, database, || panic!("vectors read"), |_| {});
+        let opened = open_index(
+            &dot,
+            database,
+            Probe::entries(3),
+            || panic!("vectors read"),
+            |_| {},
+        );
         assert!(matches!(opened, Err(Error::Usage(_))));
     }
 }

@@ -12,9 +12,16 @@
 //! `nprobe` contiguous runs of memory. Without the reduction and with `nprobe = nlist` it
 //! is the exact search. The index is written as `liploc.ivf/1` ([`file`]) and read back
 //! memory-mapped, so a large map's index opens at once and costs the pages searches touch.
+//!
+//! The reduction, the candidates ranked again and the cells probed are not guesses: at
+//! build time the index searches a sample of queries (or of its own entries) both exactly
+//! and through itself, chooses the cheapest setting whose top-1 agreement with the exact
+//! search meets a target, and records the agreement it measured ([`tune`]).
 
 mod file;
 mod train;
+mod tune;
+pub use tune::{Measured, Probe};
 
 use crate::kernel::{LANES, QUERY_TILE};
 use crate::{l2_normalized, rank_order, search, Neighbours, Rows, RunningTopK, Similarity};
@@ -26,12 +33,15 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::sync::Arc;
 
-/// Cells scanned per query unless told: on the scale benchmark's million entries (4 000
-/// cells) the top-1 of 99 % of queries agrees with exact search (docs/results/scale.md).
-pub const DEFAULT_NPROBE: usize = 128;
+/// Cells scanned per query by an index saved before indexes chose their own (such a file
+/// records no choice).
+const DEFAULT_NPROBE: usize = 128;
 
-/// Principal directions the cells are scanned in unless told (docs/results/scale.md).
-pub const DEFAULT_REDUCE: usize = 64;
+/// The top-1 agreement with exact search an index is tuned to unless told.
+pub const DEFAULT_TARGET: f64 = 0.99;
+
+/// Candidates beyond k ranked again by an index saved before indexes chose their own.
+const DEFAULT_RERANK: usize = 8;
 
 pub const IVF_FORMAT: FormatTag = FormatTag::new("liploc.ivf", 1);
 
@@ -41,8 +51,14 @@ pub struct IvfParams {
     /// Cells (0: about 4 sqrt(n), faiss's rule of thumb).
     pub nlist: usize,
     /// Principal directions the cells are scanned in (0, or not below the dimension: the
-    /// full vectors, no second ranking).
-    pub reduce: usize,
+    /// full vectors, no second ranking); None: chosen for the target.
+    pub reduce: Option<usize>,
+    /// Candidates beyond k a reduced scan keeps for the second ranking; None: chosen.
+    pub rerank: Option<usize>,
+    /// Cells a query scans unless a search says otherwise; None: chosen.
+    pub nprobe: Option<usize>,
+    /// The top-1 agreement with exact search the choices aim at.
+    pub target: f64,
     /// Training points per cell for k-means (a sample; faiss uses 256).
     pub train_per_list: usize,
     pub iterations: usize,
@@ -55,7 +71,10 @@ impl Default for IvfParams {
     fn default() -> Self {
         IvfParams {
             nlist: 0,
-            reduce: DEFAULT_REDUCE,
+            reduce: None,
+            rerank: None,
+            nprobe: None,
+            target: DEFAULT_TARGET,
             train_per_list: 64,
             iterations: 10,
             seed: 42,
@@ -77,20 +96,19 @@ impl IvfParams {
             0 => "auto".to_string(),
             n => n.to_string(),
         };
+        let given = |v: Option<usize>| v.map_or("chosen".to_string(), |v| v.to_string());
         format!(
-            "nlist {nlist}, reduce {}, {} training points per cell, {} iterations, seed {}, {} vectors",
-            self.reduce,
+            "nlist {nlist}, reduce {}, rerank {}, nprobe {}, target {}, {} training points per cell, {} iterations, seed {}, {} vectors",
+            given(self.reduce),
+            given(self.rerank),
+            given(self.nprobe),
+            self.target,
             self.train_per_list,
             self.iterations,
             self.seed,
             if self.half { "f16" } else { "f32" }
         )
     }
-}
-
-/// Candidates a query keeps from the reduced scan for the second ranking.
-fn rerank_size(k: usize) -> usize {
-    k + 8
 }
 
 /// Vectors of the index: owned, or read in place from an index file.
@@ -174,14 +192,38 @@ pub struct IvfIndex {
     full: Option<Store>,
     /// Rows of the database the index was built from (masked rows included).
     database_len: usize,
+    /// Candidates beyond k a reduced scan keeps for the second ranking.
+    rerank: usize,
+    /// Cells a search scans unless told.
+    nprobe: usize,
+    /// What the index measured of itself when built (None: a file saved before indexes
+    /// measured themselves).
+    measured: Option<Measured>,
     /// The header metadata of the file it was read from (empty when built here).
     pub metadata: HashMap<String, String>,
 }
 
-impl IvfIndex {
-    /// Build from a database (normalised here for cosine); only the `allowed` rows are
-    /// indexed (None: all).
-    pub fn build(database: Rows, allowed: Option<&[bool]>, params: &IvfParams) -> Self {
+/// What building an index learns before it lays out its cells: the entries (unit
+/// length) in cell order, the cells, and the principal directions.
+struct Cells {
+    dim: usize,
+    database_len: usize,
+    /// The indexed entries' unit vectors [n x dim], in database order.
+    vectors: Vec<f32>,
+    /// The database row of each of them.
+    kept: Vec<usize>,
+    centroids: Vec<f32>,
+    offsets: Vec<usize>,
+    /// Entry (into `vectors`) at each place of cell order.
+    order: Vec<usize>,
+    /// Principal directions, largest first [m x dim], and the share of the second moment
+    /// each holds.
+    directions: Vec<f32>,
+    variance: Vec<f64>,
+}
+
+impl Cells {
+    fn new(database: Rows, allowed: Option<&[bool]>, params: &IvfParams) -> Self {
         let dim = database.dim;
         let database_len = database.len();
         if let Some(a) = allowed {
@@ -190,7 +232,7 @@ impl IvfIndex {
         let kept: Vec<usize> = (0..database_len)
             .filter(|&r| allowed.is_none_or(|a| a[r]))
             .collect();
-        let kept_vectors: Vec<f32> = l2_normalized(
+        let vectors: Vec<f32> = l2_normalized(
             &kept
                 .iter()
                 .flat_map(|&r| database.data[r * dim..(r + 1) * dim].iter().copied())
@@ -208,20 +250,20 @@ impl IvfIndex {
         }
         let sample: Vec<f32> = pick[..want]
             .iter()
-            .flat_map(|&i| kept_vectors[i * dim..(i + 1) * dim].iter().copied())
+            .flat_map(|&i| vectors[i * dim..(i + 1) * dim].iter().copied())
             .collect();
         let centroids = if kept.is_empty() {
             vec![0.0; dim]
         } else {
             train::spherical_kmeans(&sample, dim, nlist, params.iterations, &mut rng)
         };
-        let directions = if params.reduce > 0 && params.reduce < dim && !kept.is_empty() {
-            let n = (sample.len() / dim).min(16_384);
-            train::principal_directions(&sample[..n * dim], dim, params.reduce)
+        let (directions, variance) = if kept.is_empty() {
+            (Vec::new(), Vec::new())
         } else {
-            Vec::new()
+            let n = (sample.len() / dim).min(16_384);
+            train::principal_directions(&sample[..n * dim], dim)
         };
-        let cell = train::nearest_cells(&kept_vectors, &centroids, dim);
+        let cell = train::nearest_cells(&vectors, &centroids, dim);
         // Counting sort by cell; within a cell rows stay in database order.
         let mut offsets = vec![0usize; nlist + 1];
         for &c in &cell {
@@ -236,34 +278,90 @@ impl IvfIndex {
             order[next[c]] = i;
             next[c] += 1;
         }
-        let rows: Vec<u32> = order.iter().map(|&i| kept[i] as u32).collect();
-        let in_cells: Vec<f32> = order
+        Cells {
+            dim,
+            database_len,
+            vectors,
+            kept,
+            centroids,
+            offsets,
+            order,
+            directions,
+            variance,
+        }
+    }
+
+    /// The share of the second moment the first `r` directions hold (1: the full vectors).
+    fn variance_held(&self, reduce: usize) -> f64 {
+        if reduce == 0 || reduce >= self.dim {
+            1.0
+        } else {
+            self.variance[..reduce].iter().sum()
+        }
+    }
+
+    /// The index scanning in `reduce` directions (0: the full vectors), keeping `rerank`
+    /// candidates beyond k for the second ranking, probing `nprobe` cells unless told.
+    fn index(&self, reduce: usize, rerank: usize, nprobe: usize, half: bool) -> IvfIndex {
+        let dim = self.dim;
+        let reduce = if reduce >= dim { 0 } else { reduce };
+        let directions = self.directions[..reduce * dim].to_vec();
+        let in_cells: Vec<f32> = self
+            .order
             .iter()
-            .flat_map(|&i| kept_vectors[i * dim..(i + 1) * dim].iter().copied())
+            .flat_map(|&i| self.vectors[i * dim..(i + 1) * dim].iter().copied())
             .collect();
-        drop(kept_vectors);
         let (scanned, full) = if directions.is_empty() {
             (in_cells, None)
         } else {
             let reduced = train::project(&in_cells, dim, &directions);
-            (reduced, Some(Store::new(in_cells, params.half)))
+            (reduced, Some(Store::new(in_cells, half)))
         };
-        let scan_dim = scanned.len() / kept.len().max(1);
-        let block_start = train::blocks_of(&offsets);
-        let blocks = train::to_blocks(&scanned, scan_dim.max(1), &offsets, &block_start);
+        let n = self.kept.len();
+        let scan_dim = scanned.len() / n.max(1);
+        let block_start = train::blocks_of(&self.offsets);
+        let blocks = train::to_blocks(&scanned, scan_dim.max(1), &self.offsets, &block_start);
         IvfIndex {
             dim,
-            scan_centroids: scan_space(&centroids, dim, &directions),
-            centroids,
+            scan_centroids: scan_space(&self.centroids, dim, &directions),
+            centroids: self.centroids.clone(),
             directions,
-            offsets,
+            offsets: self.offsets.clone(),
             block_start,
-            rows,
-            blocks: Store::new(blocks, params.half),
+            rows: self.order.iter().map(|&i| self.kept[i] as u32).collect(),
+            blocks: Store::new(blocks, half),
             full,
-            database_len,
+            database_len: self.database_len,
+            rerank,
+            nprobe,
+            measured: None,
             metadata: HashMap::new(),
         }
+    }
+}
+
+impl IvfIndex {
+    /// Build from a database (normalised here for cosine); only the `allowed` rows are
+    /// indexed (None: all). The parameters `params` leaves open are chosen for its target
+    /// on `probe`, and the agreement of the result measured there ([`Self::measured`]).
+    pub fn build(
+        database: Rows,
+        allowed: Option<&[bool]>,
+        params: &IvfParams,
+        probe: &Probe,
+    ) -> Self {
+        let cells = Cells::new(database, allowed, params);
+        tune::tuned(&cells, params, probe)
+    }
+
+    /// What the index measured of itself when it was built.
+    pub fn measured(&self) -> Option<&Measured> {
+        self.measured.as_ref()
+    }
+
+    /// Cells a search scans unless told.
+    pub fn nprobe(&self) -> usize {
+        self.nprobe
     }
 
     pub fn dim(&self) -> usize {
@@ -305,21 +403,23 @@ impl IvfIndex {
         vectors + self.rows.len() * 4 + small * 4 + self.offsets.len() * 16
     }
 
-    /// The top `k` rows of each query by cosine, scanning the `nprobe` nearest cells;
+    /// The top `k` rows of each query by cosine, scanning the `nprobe` nearest cells (None:
+    /// the index's own choice);
     /// `exclude` names one row per query never to return. Missing candidates (fewer than
     /// `k` entries in the cells scanned) are padded with -1 / -inf.
     pub fn search(
         &self,
         queries: Rows,
         k: usize,
-        nprobe: usize,
+        nprobe: Option<usize>,
         exclude: Option<&[Option<usize>]>,
     ) -> Neighbours {
         assert_eq!(queries.dim, self.dim, "dimensions differ");
+        let nprobe = nprobe.unwrap_or(self.nprobe);
         let q = l2_normalized(queries.data, self.dim);
         let scanned_q = scan_space(&q, self.dim, &self.directions);
         let reduced = !self.directions.is_empty();
-        let keep = if reduced { rerank_size(k) } else { k };
+        let keep = if reduced { k + self.rerank } else { k };
         let tops = self.scan(&scanned_q, keep, nprobe, exclude);
         let tops = if reduced {
             self.rerank(&q, tops, k)

@@ -13,7 +13,7 @@ mod kernel;
 mod sequence;
 pub use index::{ExactIndex, SearchParams};
 pub use interface::{open_index, Database, Index, IndexKind, IndexSpec, SavedIndex};
-pub use ivf::{IvfIndex, IvfParams, DEFAULT_NPROBE, DEFAULT_REDUCE, IVF_FORMAT};
+pub use ivf::{IvfIndex, IvfParams, Measured, Probe, DEFAULT_TARGET, IVF_FORMAT};
 pub use sequence::{drive_starts, search_sequence, SequenceRule};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -50,6 +50,14 @@ impl IvfIndex {
             0
         };
         metadata.insert("reduced_dim".into(), reduced.to_string());
+        metadata.insert("rerank".into(), self.rerank.to_string());
+        metadata.insert("nprobe".into(), self.nprobe.to_string());
+        if let Some(m) = &self.measured {
+            metadata.insert(
+                "measured".into(),
+                serde_json::to_string(m).expect("serialises"),
+            );
+        }
         metadata.insert(
             "vector_type".into(),
             if self.is_half() { "f16" } else { "f32" }.into(),
@@ -119,6 +127,22 @@ impl IvfIndex {
         if rows.iter().any(|&r| r < 0 || r as usize >= database_len) {
             return Err(inconsistent("a row beyond the database"));
         }
+        // Files saved before indexes chose their own settings record none: the defaults of
+        // then.
+        let setting = |key: &str, default: usize| -> Result<usize> {
+            match file.metadata.get(key) {
+                None => Ok(default),
+                Some(v) => v.parse().map_err(|_| bad(format!("bad {key} {v:?}"))),
+            }
+        };
+        let rerank = setting("rerank", super::DEFAULT_RERANK)?;
+        let nprobe = setting("nprobe", super::DEFAULT_NPROBE)?.clamp(1, nlist);
+        let measured = match file.metadata.get("measured") {
+            None => None,
+            Some(m) => Some(
+                serde_json::from_str(m).map_err(|e| bad(format!("bad measured record: {e}")))?,
+            ),
+        };
         let offsets: Vec<usize> = offsets.iter().map(|&o| o as usize).collect();
         let block_start = train::blocks_of(&offsets);
         let (directions, full) = if reduced {
@@ -163,6 +187,9 @@ impl IvfIndex {
             },
             full,
             database_len,
+            rerank,
+            nprobe,
+            measured,
             metadata: file.metadata.clone(),
         })
     }

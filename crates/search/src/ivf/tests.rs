@@ -39,12 +39,12 @@ fn probing_every_cell_is_the_exact_search() {
         nlist: 20,
         ..IvfParams::default()
     };
-    let index = IvfIndex::build(dr, Some(&allowed), &params);
+    let index = IvfIndex::build(dr, Some(&allowed), &params, &Probe::entries(5));
     assert_eq!(
         (index.nlist(), index.len()),
         (20, allowed.iter().filter(|&&a| a).count())
     );
-    let got = index.search(qr, k, 20, Some(&exclude));
+    let got = index.search(qr, k, Some(20), Some(&exclude));
     let want = search(
         qr,
         dr,
@@ -71,6 +71,7 @@ fn kmeans_finds_well_separated_clusters() {
             nlist: 8,
             ..IvfParams::default()
         },
+        &Probe::entries(5),
     );
     for c in 0..8 {
         let rows = &index.rows[index.offsets[c]..index.offsets[c + 1]];
@@ -89,10 +90,10 @@ fn more_probes_agree_more_with_exact_search() {
     let q = clustered(nq, dim, 600, 0.35, 9);
     let (qr, dr) = (Rows { data: &q, dim }, Rows { data: &d, dim });
     let exact = search(qr, dr, 5, Similarity::Cosine, None, None);
-    let index = IvfIndex::build(dr, None, &IvfParams::default());
+    let index = IvfIndex::build(dr, None, &IvfParams::default(), &Probe::entries(5));
     let agreement: Vec<f64> = [1, 4, 16, 64]
         .iter()
-        .map(|&p| top1_agreement(&index.search(qr, 5, p, None), &exact))
+        .map(|&p| top1_agreement(&index.search(qr, 5, Some(p), None), &exact))
         .collect();
     let shown: Vec<String> = agreement.iter().map(|a| format!("{a:.3}")).collect();
     eprintln!(
@@ -119,6 +120,7 @@ fn a_written_index_reads_back_mapped_and_searches_the_same() {
                 half,
                 ..IvfParams::default()
             },
+            &Probe::entries(5),
         );
         let p = dir.path().join(format!("m{half}.ivf"));
         let meta = HashMap::from([("map".to_string(), "abc".to_string())]);
@@ -127,10 +129,13 @@ fn a_written_index_reads_back_mapped_and_searches_the_same() {
         assert_eq!(back.metadata["map"], "abc");
         assert_eq!(back.is_half(), half);
         assert_eq!(back.bytes(), index.bytes());
-        let (a, b) = (index.search(qr, 3, 8, None), back.search(qr, 3, 8, None));
+        let (a, b) = (
+            index.search(qr, 3, Some(8), None),
+            back.search(qr, 3, Some(8), None),
+        );
         assert_eq!(a, b, "half {half}");
         // Every cell probed: the exact rows, and scores within half-float rounding.
-        let all = back.search(qr, 3, back.nlist(), None);
+        let all = back.search(qr, 3, Some(back.nlist()), None);
         let tol = if half { 2e-3 } else { 1e-5 };
         assert!(top1_agreement(&all, &exact) > 0.98);
         for (qi, row) in all.index.chunks(3).enumerate() {
@@ -158,7 +163,12 @@ fn a_damaged_index_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let (dim, nd) = (8, 300);
     let d = random(nd, dim, 3);
-    let index = IvfIndex::build(Rows { data: &d, dim }, None, &IvfParams::default());
+    let index = IvfIndex::build(
+        Rows { data: &d, dim },
+        None,
+        &IvfParams::default(),
+        &Probe::entries(5),
+    );
     let p = dir.path().join("m.ivf");
     index
         .write(&p, HashMap::from([("map".to_string(), "abc".to_string())]))
@@ -205,7 +215,12 @@ fn a_saved_index_is_reused_only_for_its_database_and_parameters() {
             params,
             || {
                 builds.set(builds.get() + 1);
-                Ok(IvfIndex::build(Rows { data: &d, dim }, None, params))
+                Ok(IvfIndex::build(
+                    Rows { data: &d, dim },
+                    None,
+                    params,
+                    &Probe::entries(5),
+                ))
             },
             |line| log.borrow_mut().push_str(line),
         )
@@ -223,7 +238,10 @@ fn a_saved_index_is_reused_only_for_its_database_and_parameters() {
     assert_eq!(builds.get(), 1);
     let q = random(20, dim, 9);
     let qr = Rows { data: &q, dim };
-    assert_eq!(first.search(qr, 3, 4, None), again.search(qr, 3, 4, None));
+    assert_eq!(
+        first.search(qr, 3, Some(4), None),
+        again.search(qr, 3, Some(4), None)
+    );
     // Another map, or other parameters: rebuilt (and saved over the old one).
     let (_, log) = open("map B", &params);
     assert!(log.contains("rebuilding"), "{log}");
@@ -274,13 +292,13 @@ fn a_reduced_scan_reranked_by_the_full_vectors_keeps_the_exact_neighbours() {
     for half in [false, true] {
         let params = IvfParams {
             nlist: 16,
-            reduce: 16,
+            reduce: Some(16),
             half,
             ..IvfParams::default()
         };
-        let index = IvfIndex::build(dr, None, &params);
+        let index = IvfIndex::build(dr, None, &params, &Probe::entries(5));
         assert_eq!(index.scan_dim(), 16);
-        let got = index.search(qr, k, 16, None);
+        let got = index.search(qr, k, Some(16), None);
         // Every cell probed: the scan in 16 of 96 dimensions loses almost nothing once
         // its best candidates are ranked again by the full vectors.
         let agree = top1_agreement(&got, &exact);
@@ -304,7 +322,151 @@ fn a_reduced_scan_reranked_by_the_full_vectors_keeps_the_exact_neighbours() {
         let p = dir.path().join(format!("r{half}.ivf"));
         index.write(&p, HashMap::new()).unwrap();
         let back = IvfIndex::open(&p).unwrap();
-        assert_eq!(back.search(qr, k, 4, None), index.search(qr, k, 4, None));
+        assert_eq!(
+            back.search(qr, k, Some(4), None),
+            index.search(qr, k, Some(4), None)
+        );
         assert_eq!(back.bytes(), index.bytes());
     }
+}
+
+#[test]
+fn kmeans_with_bounds_ends_where_lloyds_iterations_end() {
+    let (dim, n, nlist) = (24, 3000, 30);
+    let d = crate::l2_normalized(&clustered(n, dim, 40, 0.4, 21), dim);
+    for iterations in [1, 3, 10] {
+        let with_bounds = train::spherical_kmeans(&d, dim, nlist, iterations, &mut Rng::new(5));
+        let lloyd = train::spherical_kmeans_lloyd(&d, dim, nlist, iterations, &mut Rng::new(5));
+        let worst = with_bounds
+            .iter()
+            .zip(&lloyd)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst < 1e-5,
+            "{iterations} iterations: centres differ by {worst}"
+        );
+    }
+}
+
+/// Unit vectors spread over all `dim` dimensions, each drive a random walk (a map of high
+/// intrinsic dimension), and queries near its entries.
+fn high_dimensional(drives: usize, per: usize, dim: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let starts = random(drives, dim, seed);
+    let steps = random(drives * per, dim, seed + 1);
+    let mut map = Vec::with_capacity(drives * per * dim);
+    for d in 0..drives {
+        let mut at = starts[d * dim..(d + 1) * dim].to_vec();
+        for f in 0..per {
+            let step = &steps[(d * per + f) * dim..(d * per + f + 1) * dim];
+            at.iter_mut().zip(step).for_each(|(a, s)| *a += 0.15 * s);
+            map.extend(crate::l2_normalized(&at, dim));
+        }
+    }
+    let noise = random(drives * per, dim, seed + 2);
+    let queries: Vec<f32> = map
+        .iter()
+        .zip(&noise)
+        .map(|(m, e)| m + 0.8 * e)
+        .step_by(1)
+        .collect();
+    let queries = queries[..(drives * per / 4) * dim].to_vec();
+    (map, queries)
+}
+
+#[test]
+fn an_index_tuned_to_a_target_meets_it_and_says_how_close_it_came() {
+    let (dim, k) = (64, 10);
+    let (map, queries) = high_dimensional(400, 10, dim, 31);
+    let (qr, dr) = (
+        Rows {
+            data: &queries,
+            dim,
+        },
+        Rows { data: &map, dim },
+    );
+    let exact = search(qr, dr, k, Similarity::Cosine, None, None);
+    let probe = Probe {
+        k,
+        queries: Some((qr, None)),
+    };
+    let index = IvfIndex::build(dr, None, &IvfParams::default(), &probe);
+    let m = index
+        .measured()
+        .expect("a built index measures itself")
+        .clone();
+    assert_eq!((m.source.as_str(), m.k, m.queries), ("queries", k, 500));
+    // The map holds its variance in all 64 dimensions: no reduction to 16 or 32 holds the
+    // 80 % a second ranking needs, so the full vectors are scanned (and none ranked again).
+    assert_eq!(m.reduce, 0, "{m:?}");
+    assert_eq!(m.chosen, ["reduce", "nprobe"].map(String::from));
+    assert!(m.variance_held == 1.0 && m.nprobe < index.nlist(), "{m:?}");
+    // On every query (the sample's two halves and the rest) the agreement meets the
+    // target, and the estimate is within sampling error of it.
+    let measured = top1_agreement(&index.search(qr, k, None, None), &exact);
+    assert!(measured >= 0.98, "{measured} ({m:?})");
+    assert!(
+        (m.top1_agreement - measured).abs() <= 0.02,
+        "{m:?} vs {measured}"
+    );
+    assert!(m.met() && m.warning().is_none());
+    // Fewer probes given than the target needs: the estimate says so, and so does the
+    // warning, naming the flag.
+    let given = IvfParams {
+        nprobe: Some(1),
+        ..IvfParams::default()
+    };
+    let few = IvfIndex::build(dr, None, &given, &probe);
+    let m1 = few.measured().unwrap();
+    let at_one = top1_agreement(&few.search(qr, k, None, None), &exact);
+    assert!(
+        at_one < 0.9 && (m1.top1_agreement - at_one).abs() <= 0.05,
+        "{m1:?} vs {at_one}"
+    );
+    let warning = m1.warning().expect("below the target");
+    assert!(
+        warning.contains("--nprobe") && warning.contains("0.99"),
+        "{warning}"
+    );
+}
+
+#[test]
+fn a_low_rank_map_is_scanned_reduced_and_the_choice_survives_a_save() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dim, rank, nd, k) = (96, 6, 4000, 5);
+    let d = low_rank(nd, dim, rank, 3);
+    let dr = Rows { data: &d, dim };
+    let index = IvfIndex::build(dr, None, &IvfParams::default(), &Probe::entries(k));
+    let m = index.measured().unwrap().clone();
+    // Six directions hold nearly all of it: the scan runs in the fewest tried.
+    assert_eq!((m.reduce, m.source.as_str()), (16, "map entries"), "{m:?}");
+    assert!(m.variance_held > 0.99 && m.met(), "{m:?}");
+    let p = dir.path().join("m.ivf");
+    index.write(&p, HashMap::new()).unwrap();
+    let back = IvfIndex::open(&p).unwrap();
+    assert_eq!(back.measured(), Some(&m));
+    assert_eq!((back.nprobe(), back.rerank), (index.nprobe(), index.rerank));
+    let q = low_rank(50, dim, rank, 8);
+    let qr = Rows { data: &q, dim };
+    assert_eq!(
+        back.search(qr, k, None, None),
+        index.search(qr, k, None, None)
+    );
+}
+
+#[test]
+fn duplicate_entries_count_as_agreeing_and_all_equal_vectors_do_not_break_the_build() {
+    let dim = 8;
+    let one = random(1, dim, 4);
+    let same: Vec<f32> = one.iter().cycle().take(300 * dim).copied().collect();
+    let index = IvfIndex::build(
+        Rows { data: &same, dim },
+        None,
+        &IvfParams::default(),
+        &Probe::entries(3),
+    );
+    let m = index.measured().unwrap();
+    // Every entry ties with every other: whichever the index returns is a nearest one.
+    assert_eq!(m.top1_agreement, 1.0, "{m:?}");
+    assert_eq!(index.len(), 300);
 }

@@ -38,8 +38,15 @@ pub(super) fn to_blocks(
     out
 }
 
-/// k-means on the unit sphere: centres are normalised means; a cell left empty takes a
-/// random member of the largest cell, so every centre serves.
+/// k-means on the unit sphere ([`move_centres`]), every centre serving.
+///
+/// Lloyd's iterations with Hamerly's bounds: each point keeps a lower bound on its
+/// similarity to its own centre and an upper bound on its similarity to any other. When a
+/// centre moves by `d` (Euclidean, unit vectors), a similarity to it changes by at most
+/// `d`, so the bounds widen by the drifts; a point whose lower bound still exceeds its upper
+/// keeps its cell without a product. Only the others are scored again, so the result is
+/// Lloyd's (the same cells, the same centres) at a fraction of the products once the
+/// centres settle; an iteration in which no point changed cell ends it.
 pub(super) fn spherical_kmeans(
     sample: &[f32],
     dim: usize,
@@ -51,35 +58,156 @@ pub(super) fn spherical_kmeans(
     // Seeded from part of the sample (enough that no group is missing from it).
     let seeding = n.min((4 * nlist).max(2048));
     let mut centroids = kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng);
+    let mut assign = vec![usize::MAX; n];
+    // Bounds start crossed: every point is scored in the first iteration.
+    let mut own = vec![f32::NEG_INFINITY; n];
+    let mut other = vec![f32::INFINITY; n];
+    for _ in 0..iterations {
+        let changed = rescore(sample, dim, &centroids, &mut assign, &mut own, &mut other);
+        if changed == 0 {
+            break;
+        }
+        let old = centroids.clone();
+        move_centres(sample, dim, &assign, &mut centroids, rng);
+        let drift: Vec<f32> = old
+            .chunks_exact(dim)
+            .zip(centroids.chunks_exact(dim))
+            .map(|(a, b)| {
+                a.iter()
+                    .zip(b)
+                    .map(|(x, y)| (x - y) * (x - y))
+                    .sum::<f32>()
+                    .sqrt()
+            })
+            .collect();
+        // The largest drift, and the largest among the other centres for points of the
+        // centre that drifted most.
+        let (mut first, mut second, mut top) = (0f32, 0f32, 0usize);
+        for (c, &d) in drift.iter().enumerate() {
+            if d > first {
+                (second, first, top) = (first, d, c);
+            } else if d > second {
+                second = d;
+            }
+        }
+        for r in 0..n {
+            let c = assign[r];
+            own[r] -= drift[c];
+            other[r] += if c == top { second } else { first };
+        }
+    }
+    centroids
+}
+
+/// Each centre moved to the normalised mean of its points; an empty cell's to a random
+/// member of the largest cell.
+fn move_centres(
+    points: &[f32],
+    dim: usize,
+    assign: &[usize],
+    centroids: &mut [f32],
+    rng: &mut Rng,
+) {
+    let (n, nlist) = (assign.len(), centroids.len() / dim);
+    let mut sums = vec![0f64; nlist * dim];
+    let mut counts = vec![0usize; nlist];
+    for (r, &c) in assign.iter().enumerate() {
+        counts[c] += 1;
+        for (s, v) in sums[c * dim..(c + 1) * dim]
+            .iter_mut()
+            .zip(&points[r * dim..])
+        {
+            *s += *v as f64;
+        }
+    }
+    for c in 0..nlist {
+        if counts[c] == 0 {
+            let largest = (0..nlist).max_by_key(|&c| counts[c]).expect("cells");
+            let members: Vec<usize> = (0..n).filter(|&r| assign[r] == largest).collect();
+            let r = members[rng.below(members.len())];
+            centroids[c * dim..(c + 1) * dim].copy_from_slice(&points[r * dim..(r + 1) * dim]);
+            continue;
+        }
+        for (dst, s) in centroids[c * dim..(c + 1) * dim]
+            .iter_mut()
+            .zip(&sums[c * dim..])
+        {
+            *dst = *s as f32;
+        }
+    }
+    crate::l2_normalize(centroids, dim);
+}
+
+/// Scores again the points whose bounds no longer prove their cell (all at first):
+/// their nearest centre, the similarity to it and to the second nearest. Returns how many
+/// points changed cell.
+fn rescore(
+    points: &[f32],
+    dim: usize,
+    centroids: &[f32],
+    assign: &mut [usize],
+    own: &mut [f32],
+    other: &mut [f32],
+) -> usize {
+    // The margin covers rounding in the products and drifts.
+    const MARGIN: f32 = 1e-5;
+    let unsure: Vec<usize> = (0..assign.len())
+        .filter(|&r| own[r] - MARGIN <= other[r])
+        .collect();
+    if unsure.is_empty() {
+        return 0;
+    }
+    let rows: Vec<f32> = unsure
+        .iter()
+        .flat_map(|&r| points[r * dim..(r + 1) * dim].iter().copied())
+        .collect();
+    let k = 2.min(centroids.len() / dim);
+    let nn = search(
+        Rows { data: &rows, dim },
+        Rows {
+            data: centroids,
+            dim,
+        },
+        k,
+        Similarity::Dot,
+        None,
+        None,
+    );
+    let mut changed = 0;
+    for (i, &r) in unsure.iter().enumerate() {
+        let best = nn.index[i * k] as usize;
+        changed += usize::from(best != assign[r]);
+        assign[r] = best;
+        own[r] = nn.score[i * k];
+        other[r] = if k > 1 {
+            nn.score[i * k + 1]
+        } else {
+            f32::NEG_INFINITY
+        };
+    }
+    changed
+}
+
+/// Plain Lloyd's iterations (every point scored every time): what the bounds must equal.
+#[cfg(test)]
+pub(super) fn spherical_kmeans_lloyd(
+    sample: &[f32],
+    dim: usize,
+    nlist: usize,
+    iterations: usize,
+    rng: &mut Rng,
+) -> Vec<f32> {
+    let n = sample.len() / dim;
+    let seeding = n.min((4 * nlist).max(2048));
+    let mut centroids = kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng);
+    let mut previous: Option<Vec<usize>> = None;
     for _ in 0..iterations {
         let assign = nearest_cells(sample, &centroids, dim);
-        let mut sums = vec![0f64; nlist * dim];
-        let mut counts = vec![0usize; nlist];
-        for (r, &c) in assign.iter().enumerate() {
-            counts[c] += 1;
-            for (s, v) in sums[c * dim..(c + 1) * dim]
-                .iter_mut()
-                .zip(&sample[r * dim..])
-            {
-                *s += *v as f64;
-            }
+        if previous.as_ref() == Some(&assign) {
+            break;
         }
-        for c in 0..nlist {
-            if counts[c] == 0 {
-                let largest = (0..nlist).max_by_key(|&c| counts[c]).expect("cells");
-                let members: Vec<usize> = (0..n).filter(|&r| assign[r] == largest).collect();
-                let r = members[rng.below(members.len())];
-                centroids[c * dim..(c + 1) * dim].copy_from_slice(&sample[r * dim..(r + 1) * dim]);
-                continue;
-            }
-            for (dst, s) in centroids[c * dim..(c + 1) * dim]
-                .iter_mut()
-                .zip(&sums[c * dim..])
-            {
-                *dst = *s as f32;
-            }
-        }
-        crate::l2_normalize(&mut centroids, dim);
+        move_centres(sample, dim, &assign, &mut centroids, rng);
+        previous = Some(assign);
     }
     centroids
 }
@@ -135,10 +263,11 @@ pub(super) fn nearest_cells(vectors: &[f32], centroids: &[f32], dim: usize) -> V
     nn.index.iter().map(|&c| c as usize).collect()
 }
 
-/// The `r` principal directions of unit vectors (eigenvectors of their second moment,
-/// largest first) as rows [r x dim]: projecting queries and entries on them keeps the
-/// dot products that rank neighbours as well as any rank-`r` map can.
-pub(super) fn principal_directions(sample: &[f32], dim: usize, r: usize) -> Vec<f32> {
+/// The principal directions of unit vectors (eigenvectors of their second moment,
+/// largest first) as rows [dim x dim], and the share of the moment each holds: projecting
+/// queries and entries on the first `r` keeps the dot products that rank neighbours as
+/// well as any rank-`r` map can.
+pub(super) fn principal_directions(sample: &[f32], dim: usize) -> (Vec<f32>, Vec<f64>) {
     let n = sample.len() / dim;
     let moment = sample
         .par_chunks(dim * 1024)
@@ -165,7 +294,8 @@ pub(super) fn principal_directions(sample: &[f32], dim: usize, r: usize) -> Vec<
     let eig = m.symmetric_eigen();
     let mut order: Vec<usize> = (0..dim).collect();
     order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
-    order[..r]
+    let total: f64 = eig.eigenvalues.iter().map(|v| v.max(0.0)).sum();
+    let directions = order
         .iter()
         .flat_map(|&k| {
             eig.eigenvectors
@@ -174,7 +304,12 @@ pub(super) fn principal_directions(sample: &[f32], dim: usize, r: usize) -> Vec<
                 .map(|&v| v as f32)
                 .collect::<Vec<_>>()
         })
-        .collect()
+        .collect();
+    let share = order
+        .iter()
+        .map(|&k| eig.eigenvalues[k].max(0.0) / total.max(f64::MIN_POSITIVE))
+        .collect();
+    (directions, share)
 }
 
 /// `rows` [n x dim] projected on `directions` [r x dim]: [n x r].
