@@ -177,7 +177,15 @@ fn the_ivf_index_is_saved_and_reused() {
             .output()
             .unwrap()
     };
-    assert!(run(&[], "d", "exact.topk").status.success());
+    let exact_run = run(&[], "d", "exact.topk");
+    let log = String::from_utf8_lossy(&exact_run.stderr).to_string();
+    // --index auto (the default): 20 queries in 200 frames are searched exactly, and it
+    // says why.
+    assert!(
+        exact_run.status.success()
+            && log.contains("--index auto: exact (20 queries over 200 entries"),
+        "{log}"
+    );
     let ivf = [
         "--index",
         "ivf",
@@ -207,6 +215,39 @@ fn the_ivf_index_is_saved_and_reused() {
     );
     assert_eq!(exact.index, approx.index);
     assert_eq!(approx.method, "ivf (nprobe 8)");
+    // The index measured itself (20 queries are too few: on its own entries) and the
+    // estimate is in the summary and the provenance.
+    assert!(
+        log.contains("IVF index: top-1 agreement with exact search 1.000")
+            && log.contains("estimated on 100 map entries"),
+        "{log}"
+    );
+    let measured = &approx.provenance.parameters["measured"];
+    assert_eq!(measured["top1_agreement"], 1.0, "{measured}");
+    assert_eq!(measured["nprobe"], 8, "{measured}");
+    // A given setting below the target: a warning, even with --quiet.
+    let few = run(
+        &[
+            "--index",
+            "ivf",
+            "--nlist",
+            "8",
+            "--nprobe",
+            "1",
+            "--target-agreement",
+            "1",
+            "--quiet",
+        ],
+        "d",
+        "few.topk",
+    );
+    let log = String::from_utf8_lossy(&few.stderr).to_string();
+    assert!(
+        few.status.success()
+            && log.starts_with("warning: the IVF index's estimated top-1 agreement")
+            && log.contains("given --nprobe"),
+        "{log}"
+    );
     let again = run(&args, "d", "ivf2.topk");
     let log = String::from_utf8_lossy(&again.stderr).to_string();
     assert!(log.contains("read the saved index"), "{log}");

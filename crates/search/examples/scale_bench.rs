@@ -149,7 +149,8 @@ fn main() {
         q_xy: f64s(&read_npy(&dir.join("queries_xy.npy")).1),
     };
     let dr = Rows { data: &db, dim };
-    // `--profile-ivf NPROBE`: the IVF search alone, searched ten times (for a profiler).
+    // `--profile-ivf NPROBE [REDUCE]`: the build (measured on the queries, as
+    // liploc-retrieve does) and the IVF search alone, searched ten times (for a profiler).
     if let Some(at) = args.iter().position(|a| a == "--profile-ivf") {
         let nprobe: usize = args[at + 1].parse().expect("a probe count");
         let t = Instant::now();
@@ -162,8 +163,20 @@ fn main() {
             nprobe: Some(nprobe),
             ..IvfParams::default()
         };
-        let index = IvfIndex::build(dr, None, &params, &Probe::entries(K));
+        let qr = Rows { data: &q, dim };
+        let index = IvfIndex::build(
+            dr,
+            None,
+            &params,
+            &Probe {
+                k: K,
+                queries: Some((qr, None)),
+            },
+        );
         println!("built in {:.1} s", t.elapsed().as_secs_f64());
+        if let Some(m) = index.measured() {
+            println!("{}", m.summary());
+        }
         let t = Instant::now();
         for _ in 0..10 {
             std::hint::black_box(index.search(Rows { data: &q, dim }, K, None, None));

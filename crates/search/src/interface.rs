@@ -205,9 +205,9 @@ fn exact_cost(entries: usize, dim: usize, queries: usize) -> f64 {
 }
 
 /// Multiply-adds of building and searching an IVF index, fitted to the build times of the
-/// scale benchmark's maps (docs/results/scale.md): k-means (the iterations over the
-/// training sample, the bounds sparing about a tenth of the products), every entry
-/// assigned to its cell, the exact answers of the measurement's 2 000 queries, the
+/// scale benchmark's maps (docs/results/scale.md): k-means (its seeding, and about three
+/// passes over every centre: two full passes, which keep each point's 16 nearest, and the
+/// cheap iterations between), every entry assigned to its cell, the exact answers of the measurement's 2 000 queries, the
 /// searches that choose the setting (about five exact passes of 1 000 queries), and each
 /// query's coarse search and probed cells (a sixteenth of the map at full width is typical
 /// of the chosen settings).
@@ -216,7 +216,8 @@ fn ivf_cost(params: &IvfParams, entries: usize, dim: usize, queries: usize) -> f
     let (n, d) = (entries as f64, dim as f64);
     let nlist = params.lists_for(entries) as f64;
     let sample = (params.train_per_list as f64 * nlist).min(n);
-    let kmeans = 0.9 * params.iterations as f64 * sample * nlist * d;
+    let seeding = (4.0 * nlist).max(2048.0).min(sample) * nlist * d;
+    let kmeans = seeding + 3.0 * sample * nlist * d;
     let build = kmeans + n * nlist * d + 2000.0 * n * d + 5.0 * 1000.0 * n * d;
     build + queries as f64 * (nlist * d + SCANNED * n * d)
 }

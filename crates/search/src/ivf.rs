@@ -220,6 +220,9 @@ struct Cells {
     /// each holds.
     directions: Vec<f32>,
     variance: Vec<f64>,
+    /// Seconds of k-means and the directions, and of assigning every entry its cell.
+    train_s: f64,
+    assign_s: f64,
 }
 
 impl Cells {
@@ -252,6 +255,7 @@ impl Cells {
             .iter()
             .flat_map(|&i| vectors[i * dim..(i + 1) * dim].iter().copied())
             .collect();
+        let started = std::time::Instant::now();
         let centroids = if kept.is_empty() {
             vec![0.0; dim]
         } else {
@@ -263,7 +267,9 @@ impl Cells {
             let n = (sample.len() / dim).min(16_384);
             train::principal_directions(&sample[..n * dim], dim)
         };
+        let train_s = started.elapsed().as_secs_f64();
         let cell = train::nearest_cells(&vectors, &centroids, dim);
+        let assign_s = started.elapsed().as_secs_f64() - train_s;
         // Counting sort by cell; within a cell rows stay in database order.
         let mut offsets = vec![0usize; nlist + 1];
         for &c in &cell {
@@ -288,6 +294,8 @@ impl Cells {
             order,
             directions,
             variance,
+            train_s,
+            assign_s,
         }
     }
 

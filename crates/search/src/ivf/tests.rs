@@ -330,14 +330,31 @@ fn a_reduced_scan_reranked_by_the_full_vectors_keeps_the_exact_neighbours() {
     }
 }
 
+/// Mean cosine of the points to their nearest centre (what spherical k-means raises).
+fn cohesion(points: &[f32], centroids: &[f32], dim: usize) -> f64 {
+    let nn = search(
+        Rows { data: points, dim },
+        Rows {
+            data: centroids,
+            dim,
+        },
+        1,
+        Similarity::Dot,
+        None,
+        None,
+    );
+    nn.score.iter().map(|&s| s as f64).sum::<f64>() / nn.score.len() as f64
+}
+
 #[test]
-fn kmeans_with_bounds_ends_where_lloyds_iterations_end() {
-    let (dim, n, nlist) = (24, 3000, 30);
+fn kmeans_between_full_passes_ends_where_lloyds_iterations_end() {
+    let (dim, n) = (24, 3000);
     let d = crate::l2_normalized(&clustered(n, dim, 40, 0.4, 21), dim);
+    // With no more cells than candidates, every iteration is Lloyd's.
     for iterations in [1, 3, 10] {
-        let with_bounds = train::spherical_kmeans(&d, dim, nlist, iterations, &mut Rng::new(5));
-        let lloyd = train::spherical_kmeans_lloyd(&d, dim, nlist, iterations, &mut Rng::new(5));
-        let worst = with_bounds
+        let ours = train::spherical_kmeans(&d, dim, 12, iterations, &mut Rng::new(5));
+        let lloyd = train::spherical_kmeans_lloyd(&d, dim, 12, iterations, &mut Rng::new(5));
+        let worst = ours
             .iter()
             .zip(&lloyd)
             .map(|(a, b)| (a - b).abs())
@@ -347,6 +364,12 @@ fn kmeans_with_bounds_ends_where_lloyds_iterations_end() {
             "{iterations} iterations: centres differ by {worst}"
         );
     }
+    // With many more, the cells are as tight as Lloyd's (within a thousandth of cosine).
+    let ours = train::spherical_kmeans(&d, dim, 120, 10, &mut Rng::new(5));
+    let lloyd = train::spherical_kmeans_lloyd(&d, dim, 120, 10, &mut Rng::new(5));
+    let (a, b) = (cohesion(&d, &ours, dim), cohesion(&d, &lloyd, dim));
+    eprintln!("cohesion: {a:.5} between full passes, {b:.5} Lloyd's");
+    assert!(a > b - 1e-3, "{a} vs {b}");
 }
 
 /// Unit vectors spread over all `dim` dimensions, each drive a random walk (a map of high
@@ -444,6 +467,7 @@ fn a_low_rank_map_is_scanned_reduced_and_the_choice_survives_a_save() {
     let p = dir.path().join("m.ivf");
     index.write(&p, HashMap::new()).unwrap();
     let back = IvfIndex::open(&p).unwrap();
+    // The record survives the file bit for bit.
     assert_eq!(back.measured(), Some(&m));
     assert_eq!((back.nprobe(), back.rerank), (index.nprobe(), index.rerank));
     let q = low_rank(50, dim, rank, 8);

@@ -38,15 +38,21 @@ pub(super) fn to_blocks(
     out
 }
 
+/// Centres a point is scored against between the passes that score it against all.
+const CANDIDATES: usize = 16;
+/// The iterations that score every point against every centre: the first, and one once
+/// the centres have made their largest moves (they move most in the first few).
+const FULL_PASSES: [usize; 2] = [0, 3];
+
 /// k-means on the unit sphere ([`move_centres`]), every centre serving.
 ///
-/// Lloyd's iterations with Hamerly's bounds: each point keeps a lower bound on its
-/// similarity to its own centre and an upper bound on its similarity to any other. When a
-/// centre moves by `d` (Euclidean, unit vectors), a similarity to it changes by at most
-/// `d`, so the bounds widen by the drifts; a point whose lower bound still exceeds its upper
-/// keeps its cell without a product. Only the others are scored again, so the result is
-/// Lloyd's (the same cells, the same centres) at a fraction of the products once the
-/// centres settle; an iteration in which no point changed cell ends it.
+/// Lloyd's iterations, except that between full passes ([`FULL_PASSES`]) a point is
+/// scored only against the [`CANDIDATES`] centres that were nearest it at the last full
+/// pass: after the first iterations the centres move little, and a point's nearest centre
+/// is nearly always among them, so most iterations cost a sixteenth of a pass over every
+/// centre or less (with at most [`CANDIDATES`] cells they are exactly Lloyd's). An iteration in
+/// which no point changed cell ends it. The index measures the cells it gets
+/// ([`super::tune`]), so a cell a point missed costs probes, not silent accuracy.
 pub(super) fn spherical_kmeans(
     sample: &[f32],
     dim: usize,
@@ -58,43 +64,48 @@ pub(super) fn spherical_kmeans(
     // Seeded from part of the sample (enough that no group is missing from it).
     let seeding = n.min((4 * nlist).max(2048));
     let mut centroids = kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng);
+    let m = CANDIDATES.min(nlist);
+    let mut candidates: Vec<i64> = Vec::new();
     let mut assign = vec![usize::MAX; n];
-    // Bounds start crossed: every point is scored in the first iteration.
-    let mut own = vec![f32::NEG_INFINITY; n];
-    let mut other = vec![f32::INFINITY; n];
-    for _ in 0..iterations {
-        let changed = rescore(sample, dim, &centroids, &mut assign, &mut own, &mut other);
+    for iteration in 0..iterations {
+        let next: Vec<usize> = if FULL_PASSES.contains(&iteration) {
+            let nn = search(
+                Rows { data: sample, dim },
+                Rows {
+                    data: &centroids,
+                    dim,
+                },
+                m,
+                Similarity::Dot,
+                None,
+                None,
+            );
+            candidates = nn.index;
+            candidates.chunks(m).map(|c| c[0] as usize).collect()
+        } else {
+            candidates
+                .par_chunks(m)
+                .zip(sample.par_chunks(dim))
+                .map(|(cells, point)| {
+                    // Best first, ties to the lower centre (as the full pass).
+                    let mut best = (f32::NEG_INFINITY, usize::MAX);
+                    for &c in cells {
+                        let c = c as usize;
+                        let s = crate::dot(point, &centroids[c * dim..(c + 1) * dim]);
+                        if s > best.0 || (s == best.0 && c < best.1) {
+                            best = (s, c);
+                        }
+                    }
+                    best.1
+                })
+                .collect()
+        };
+        let changed = next.iter().zip(&assign).filter(|(a, b)| a != b).count();
+        assign = next;
         if changed == 0 {
             break;
         }
-        let old = centroids.clone();
         move_centres(sample, dim, &assign, &mut centroids, rng);
-        let drift: Vec<f32> = old
-            .chunks_exact(dim)
-            .zip(centroids.chunks_exact(dim))
-            .map(|(a, b)| {
-                a.iter()
-                    .zip(b)
-                    .map(|(x, y)| (x - y) * (x - y))
-                    .sum::<f32>()
-                    .sqrt()
-            })
-            .collect();
-        // The largest drift, and the largest among the other centres for points of the
-        // centre that drifted most.
-        let (mut first, mut second, mut top) = (0f32, 0f32, 0usize);
-        for (c, &d) in drift.iter().enumerate() {
-            if d > first {
-                (second, first, top) = (first, d, c);
-            } else if d > second {
-                second = d;
-            }
-        }
-        for r in 0..n {
-            let c = assign[r];
-            own[r] -= drift[c];
-            other[r] += if c == top { second } else { first };
-        }
     }
     centroids
 }
@@ -138,57 +149,7 @@ fn move_centres(
     crate::l2_normalize(centroids, dim);
 }
 
-/// Scores again the points whose bounds no longer prove their cell (all at first):
-/// their nearest centre, the similarity to it and to the second nearest. Returns how many
-/// points changed cell.
-fn rescore(
-    points: &[f32],
-    dim: usize,
-    centroids: &[f32],
-    assign: &mut [usize],
-    own: &mut [f32],
-    other: &mut [f32],
-) -> usize {
-    // The margin covers rounding in the products and drifts.
-    const MARGIN: f32 = 1e-5;
-    let unsure: Vec<usize> = (0..assign.len())
-        .filter(|&r| own[r] - MARGIN <= other[r])
-        .collect();
-    if unsure.is_empty() {
-        return 0;
-    }
-    let rows: Vec<f32> = unsure
-        .iter()
-        .flat_map(|&r| points[r * dim..(r + 1) * dim].iter().copied())
-        .collect();
-    let k = 2.min(centroids.len() / dim);
-    let nn = search(
-        Rows { data: &rows, dim },
-        Rows {
-            data: centroids,
-            dim,
-        },
-        k,
-        Similarity::Dot,
-        None,
-        None,
-    );
-    let mut changed = 0;
-    for (i, &r) in unsure.iter().enumerate() {
-        let best = nn.index[i * k] as usize;
-        changed += usize::from(best != assign[r]);
-        assign[r] = best;
-        own[r] = nn.score[i * k];
-        other[r] = if k > 1 {
-            nn.score[i * k + 1]
-        } else {
-            f32::NEG_INFINITY
-        };
-    }
-    changed
-}
-
-/// Plain Lloyd's iterations (every point scored every time): what the bounds must equal.
+/// Plain Lloyd's iterations (every point scored against every centre every time).
 #[cfg(test)]
 pub(super) fn spherical_kmeans_lloyd(
     sample: &[f32],

@@ -68,6 +68,22 @@ pub struct Measured {
     pub chosen: Vec<String>,
     /// Settings searched while choosing.
     pub settings_tried: usize,
+    /// Where the build's time went (absent in files saved before it was recorded).
+    #[serde(default)]
+    pub seconds: BuildSeconds,
+}
+
+/// Seconds of each part of an index's build.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BuildSeconds {
+    /// k-means on the training sample and the principal directions.
+    pub train: f64,
+    /// Every entry assigned to its nearest cell.
+    pub assign: f64,
+    /// The exact search of the measurement's sample.
+    pub exact: f64,
+    /// The searches that chose the setting, and the final layout and estimate.
+    pub choose: f64,
 }
 
 impl Measured {
@@ -94,9 +110,11 @@ impl Measured {
                 self.target
             )
         };
+        let t = &self.seconds;
         format!(
-            "IVF index: top-1 agreement with exact search {:.3}, recall@{} {:.3} (estimated on {} {}); nprobe {}, {scan}; {how}",
-            self.top1_agreement, self.k, self.recall_at_k, self.queries, self.source, self.nprobe
+            "IVF index: top-1 agreement with exact search {:.3}, recall@{} {:.3} (estimated on {} {}); nprobe {}, {scan}; {how}; built in {:.1} s (k-means {:.1}, cells {:.1}, exact answers {:.1}, choice {:.1})",
+            self.top1_agreement, self.k, self.recall_at_k, self.queries, self.source, self.nprobe,
+            t.train + t.assign + t.exact + t.choose, t.train, t.assign, t.exact, t.choose
         )
     }
 
@@ -108,6 +126,8 @@ impl Measured {
         let given: Vec<&str> = ["reduce", "rerank", "nprobe"]
             .into_iter()
             .filter(|p| !self.chosen.iter().any(|c| c == p))
+            // Nothing is ranked again when the full vectors are scanned.
+            .filter(|p| *p != "rerank" || self.reduce > 0)
             .collect();
         let advice = if given.is_empty() {
             "no setting met it (the best found is used)".to_string()
@@ -123,6 +143,12 @@ impl Measured {
             self.top1_agreement, self.target
         ))
     }
+}
+
+/// `x` to six decimals: a number JSON writes in few digits reads back as the same bits,
+/// so a record read from a saved index writes out as it was first written.
+fn six(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
 }
 
 /// Queries with the exact search's answers.
@@ -263,7 +289,9 @@ pub(super) fn tuned(cells: &Cells, params: &IvfParams, probe: &Probe) -> IvfInde
         );
     }
     let k = probe.k.clamp(1, n);
+    let started = std::time::Instant::now();
     let (choose, measure, source) = samples(cells, probe, k, params.seed);
+    let exact_s = started.elapsed().as_secs_f64();
     // Chosen to meet the target by one standard error of the choosing half, so that the
     // measuring half's estimate is not below it by sampling alone half the time.
     let t = params.target;
@@ -319,6 +347,9 @@ pub(super) fn tuned(cells: &Cells, params: &IvfParams, probe: &Probe) -> IvfInde
                     failed = p;
                     continue;
                 }
+                if params.nprobe.is_some() {
+                    failed = p;
+                }
                 // Met at p, not at `failed`: narrow the gap by bisection.
                 let mut met = p;
                 while met - failed > (met / 8).max(1) {
@@ -354,14 +385,20 @@ pub(super) fn tuned(cells: &Cells, params: &IvfParams, probe: &Probe) -> IvfInde
         queries: measure.len(),
         k,
         target: params.target,
-        top1_agreement: top1,
-        recall_at_k: recall,
+        top1_agreement: six(top1),
+        recall_at_k: six(recall),
         reduce,
         rerank,
         nprobe,
-        variance_held: cells.variance_held(reduce),
+        variance_held: six(cells.variance_held(reduce)),
         chosen,
         settings_tried: tried,
+        seconds: BuildSeconds {
+            train: six(cells.train_s),
+            assign: six(cells.assign_s),
+            exact: six(exact_s),
+            choose: six(started.elapsed().as_secs_f64() - exact_s),
+        },
     });
     index
 }
