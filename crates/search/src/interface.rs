@@ -154,7 +154,7 @@ impl IndexSpec {
 
     /// `--index auto` made definite for a search of `queries` queries with `params` over
     /// `entries` entries of `dim`: the IVF index when one is saved for this map, or when
-    /// building and searching it costs less than the exact search (a model of the
+    /// building and searching it costs under half the exact search (a model of the
     /// multiply-adds of both, docs/results/scale.md); the exact search otherwise. Returns
     /// why, for the summary (None: the kind was given).
     pub fn resolve(
@@ -180,7 +180,9 @@ impl IndexSpec {
         } else {
             let exact = exact_cost(entries, dim, queries);
             let approximate = ivf_cost(&self.ivf, entries, dim, queries);
-            let kind = if approximate < exact {
+            // The build's cost varies about twofold with the map (a low-dimensional one has
+            // more widths to choose from), so the index is taken at under half.
+            let kind = if 2.0 * approximate < exact {
                 IndexKind::Ivf
             } else {
                 IndexKind::Exact
@@ -207,10 +209,10 @@ fn exact_cost(entries: usize, dim: usize, queries: usize) -> f64 {
 /// Multiply-adds of building and searching an IVF index, fitted to the build times of the
 /// scale benchmark's maps (docs/results/scale.md): k-means (its seeding, and about three
 /// passes over every centre: two full passes, which keep each point's 16 nearest, and the
-/// cheap iterations between), every entry assigned to its cell, the exact answers of the measurement's 2 000 queries, the
-/// searches that choose the setting (about five exact passes of 1 000 queries), and each
-/// query's coarse search and probed cells (a sixteenth of the map at full width is typical
-/// of the chosen settings).
+/// cheap iterations between), every entry assigned to its cell, the exact answers of the
+/// measurement's 2 000 queries, the searches that choose the setting (about one exact pass
+/// of 1 000 queries), and each query's coarse search and probed cells (a sixteenth of the
+/// map at full width is typical of the chosen settings).
 fn ivf_cost(params: &IvfParams, entries: usize, dim: usize, queries: usize) -> f64 {
     const SCANNED: f64 = 1.0 / 16.0;
     let (n, d) = (entries as f64, dim as f64);
@@ -218,7 +220,7 @@ fn ivf_cost(params: &IvfParams, entries: usize, dim: usize, queries: usize) -> f
     let sample = (params.train_per_list as f64 * nlist).min(n);
     let seeding = (4.0 * nlist).max(2048.0).min(sample) * nlist * d;
     let kmeans = seeding + 3.0 * sample * nlist * d;
-    let build = kmeans + n * nlist * d + 2000.0 * n * d + 5.0 * 1000.0 * n * d;
+    let build = kmeans + n * nlist * d + 2000.0 * n * d + 1000.0 * n * d;
     build + queries as f64 * (nlist * d + SCANNED * n * d)
 }
 
@@ -391,10 +393,10 @@ mod tests {
             let (resolved, why) = spec.clone().resolve(p, n, 256, q);
             (resolved.kind, why.expect("auto says why"))
         };
-        // A demo-sized map, or 10 000 queries in 200 000 entries: the exact search costs
+        // A demo-sized map, or 1 000 queries in 200 000 entries: the exact search costs
         // less than building the index. Many more queries in a large map: the index pays.
         assert_eq!(kind(&auto, &top, 700, 700).0, IndexKind::Exact);
-        assert_eq!(kind(&auto, &top, 200_000, 10_000).0, IndexKind::Exact);
+        assert_eq!(kind(&auto, &top, 200_000, 1_000).0, IndexKind::Exact);
         let (large, why) = kind(&auto, &top, 1_000_000, 1_000_000);
         assert_eq!(large, IndexKind::Ivf, "{why}");
         assert!(why.contains("multiply-adds"), "{why}");

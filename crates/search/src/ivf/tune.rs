@@ -326,6 +326,10 @@ pub(super) fn tuned(cells: &Cells, params: &IvfParams, probe: &Probe) -> IvfInde
             (_, Some(e)) => vec![e],
             (_, None) => RERANKS.to_vec(),
         };
+        // Not even one probe of this width can beat the best found: not laid out.
+        if best.is_some_and(|b| reranks.iter().all(|&e| cost(r, e, 1) >= b.0)) {
+            continue;
+        }
         let mut index = cells.index(r, 0, 1, false);
         for extra in reranks {
             index.rerank = extra;
