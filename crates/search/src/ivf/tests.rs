@@ -494,3 +494,28 @@ fn duplicate_entries_count_as_agreeing_and_all_equal_vectors_do_not_break_the_bu
     assert_eq!(m.top1_agreement, 1.0, "{m:?}");
     assert_eq!(index.len(), 300);
 }
+
+#[test]
+fn a_map_of_a_few_entries_is_measured_without_failing() {
+    let dim = 4;
+    for n in [1, 2, 3] {
+        let d = random(n, dim, 40 + n as u64);
+        let index = IvfIndex::build(
+            Rows { data: &d, dim },
+            None,
+            &IvfParams::default(),
+            &Probe::entries(5),
+        );
+        let m = index.measured().expect("measured");
+        // k no larger than the map, one cell an entry; the top-1 target met (with one
+        // entry there is nothing to find without itself: nothing missed).
+        assert_eq!((m.k, index.nlist()), (n, n), "{m:?}");
+        assert_eq!(m.top1_agreement, 1.0, "{m:?}");
+        assert!((0.0..=1.0).contains(&m.recall_at_k) && (n > 1 || m.recall_at_k == 1.0));
+        let q = random(2, dim, 9);
+        let got = index.search(Rows { data: &q, dim }, n, Some(n), None);
+        let mut rows: Vec<i64> = got.index[..n].to_vec();
+        rows.sort();
+        assert_eq!(rows, (0..n as i64).collect::<Vec<_>>());
+    }
+}

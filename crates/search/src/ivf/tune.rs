@@ -195,7 +195,12 @@ fn agreement(truth: &Neighbours, got: &Neighbours) -> (f64, f64) {
     let queries = truth.index.len() / k.max(1);
     (
         same as f64 / queries.max(1) as f64,
-        found as f64 / wanted.max(1) as f64,
+        // Nothing to find (a one-entry map searched without itself): nothing missed.
+        if wanted == 0 {
+            1.0
+        } else {
+            found as f64 / wanted as f64
+        },
     )
 }
 
