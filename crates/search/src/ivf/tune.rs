@@ -111,8 +111,14 @@ impl Measured {
             )
         };
         let t = &self.seconds;
+        // Entries lie nearer their neighbours than a query of another drive does.
+        let caveat = if self.source == "map entries" {
+            ", optimistic for queries of other drives"
+        } else {
+            ""
+        };
         format!(
-            "IVF index: top-1 agreement with exact search {:.3}, recall@{} {:.3} (estimated on {} {}); nprobe {}, {scan}; {how}; built in {:.1} s (k-means {:.1}, cells {:.1}, exact answers {:.1}, choice {:.1})",
+            "IVF index: top-1 agreement with exact search {:.3}, recall@{} {:.3} (estimated on {} {}{caveat}); nprobe {}, {scan}; {how}; built in {:.1} s (k-means {:.1}, cells {:.1}, exact answers {:.1}, choice {:.1})",
             self.top1_agreement, self.k, self.recall_at_k, self.queries, self.source, self.nprobe,
             t.train + t.assign + t.exact + t.choose, t.train, t.assign, t.exact, t.choose
         )
