@@ -303,10 +303,11 @@ pub(super) fn tuned(cells: &Cells, params: &IvfParams, probe: &Probe) -> IvfInde
     let started = std::time::Instant::now();
     let (choose, measure, source) = samples(cells, probe, k, params.seed);
     let exact_s = started.elapsed().as_secs_f64();
-    // Chosen to meet the target by one standard error of the choosing half, so that the
-    // measuring half's estimate is not below it by sampling alone half the time.
+    // Chosen to meet the target by two standard errors of the choosing half, so that the
+    // agreement over all queries is rarely below it by sampling alone (with one, the low
+    // scale map's measured 0.989 against 0.991 estimated: docs/results/scale.md).
     let t = params.target;
-    let target = (t + (t * (1.0 - t) / choose.len() as f64).sqrt()).min(1.0);
+    let target = (t + 2.0 * (t * (1.0 - t) / choose.len() as f64).sqrt()).min(1.0);
     let reductions: Vec<usize> = match fixed_reduce {
         Some(r) => vec![r],
         None => REDUCTIONS
