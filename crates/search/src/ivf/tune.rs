@@ -113,7 +113,7 @@ impl Measured {
         let t = &self.seconds;
         // Entries lie nearer their neighbours than a query of another drive does.
         let caveat = if self.source == "map entries" {
-            ", optimistic for queries of other drives"
+            ", optimistic: queries of other drives can agree far less"
         } else {
             ""
         };
