@@ -8,7 +8,7 @@
 #   make bench-vs-torch PYTHON=...  the training step and inference side by side with PyTorch, with ratios
 #   make gpu-carry                CUDA builds of liploc-train and its step bench + a frames file, in target/gpu-carry (scripts/gpu/check.sh runs them)
 #   make memory                   peak memory of the streaming stages against input size -> docs/results/memory.md
-#   make bench-scale PYTHON=...   search at 100 000 and 1 000 000 entries beside faiss -> $(WORK)/scale/table.md
+#   make bench-scale PYTHON=...   search at 200 000 and 1 000 000 entries (two map kinds) beside faiss -> $(WORK)/scale/table.md
 #   make build | bench | check-manifests | fmt | clippy | clean
 #   make help                     this list
 #   make faults                   SIGKILL and SIGTERM every stage 20 times each, bad-input catalogue -> docs/results/reliability.md
