@@ -61,9 +61,7 @@ pub(super) fn spherical_kmeans(
     rng: &mut Rng,
 ) -> Vec<f32> {
     let n = sample.len() / dim;
-    // Seeded from part of the sample (enough that no group is missing from it).
-    let seeding = n.min((4 * nlist).max(2048));
-    let mut centroids = kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng);
+    let mut centroids = seed_centres(sample, dim, nlist, rng);
     let m = CANDIDATES.min(nlist);
     let mut candidates: Vec<i64> = Vec::new();
     let mut assign = vec![usize::MAX; n];
@@ -108,6 +106,13 @@ pub(super) fn spherical_kmeans(
         move_centres(sample, dim, &assign, &mut centroids, rng);
     }
     centroids
+}
+
+/// The first centres: k-means++ on part of the sample (enough that no group is missing
+/// from it).
+fn seed_centres(sample: &[f32], dim: usize, nlist: usize, rng: &mut Rng) -> Vec<f32> {
+    let seeding = (sample.len() / dim).min((4 * nlist).max(2048));
+    kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng)
 }
 
 /// Each centre moved to the normalised mean of its points; an empty cell's to a random
@@ -158,9 +163,7 @@ pub(super) fn spherical_kmeans_lloyd(
     iterations: usize,
     rng: &mut Rng,
 ) -> Vec<f32> {
-    let n = sample.len() / dim;
-    let seeding = n.min((4 * nlist).max(2048));
-    let mut centroids = kmeans_plus_plus(&sample[..seeding * dim], dim, nlist, rng);
+    let mut centroids = seed_centres(sample, dim, nlist, rng);
     let mut previous: Option<Vec<usize>> = None;
     for _ in 0..iterations {
         let assign = nearest_cells(sample, &centroids, dim);
