@@ -342,6 +342,20 @@ pub struct CheckpointConfig {
     /// The replicas the run trained on, when more than one (absent: one device).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub data_parallel: Option<DataParallel>,
+    /// The trained run this one started from (`liploc-train --from`: adapted to the
+    /// mapped area), absent for a run trained from its initial weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_run: Option<BaseRun>,
+}
+
+/// The run an adapted run started from: where it was, and which weights it had then.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BaseRun {
+    pub run: PathBuf,
+    /// BLAKE3 of the base run's `model.safetensors`, the adapted run's initial weights.
+    pub model_blake3: String,
+    /// The epochs the base run had trained.
+    pub epochs: usize,
 }
 
 /// A data-parallel run's layout, as its last epoch ran.

@@ -22,7 +22,7 @@ mod state;
 mod weights;
 
 pub use config::{
-    CheckpointConfig, CrossDrive, DataParallel, EpochMetrics, LrSchedule, ResumeChange,
+    BaseRun, CheckpointConfig, CrossDrive, DataParallel, EpochMetrics, LrSchedule, ResumeChange,
     TrainConfig, CHECKPOINT_FORMAT,
 };
 pub use state::StateDir;

@@ -2,7 +2,7 @@
 //! place whole; `state/latest` names the newest and older ones are removed.
 
 use liploc_core::{Error, Result};
-use liploc_io::atomic::write_atomic;
+use liploc_io::atomic::{write_atomic, write_dir};
 use std::path::{Path, PathBuf};
 
 /// A state directory: named files (the trainer's model and optimiser records, its
@@ -17,16 +17,13 @@ impl StateDir {
     pub fn write(run_dir: &Path, epoch: usize, files: &[(&str, Vec<u8>)]) -> Result<StateDir> {
         let name = format!("epoch-{epoch:04}");
         let state_dir = run_dir.join("state");
-        let tmp = state_dir.join(format!(".{name}.tmp-{}", std::process::id()));
-        liploc_io::atomic::remove_stale_temporaries(&state_dir, &format!(".{name}.tmp-"));
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        for (file, bytes) in files {
-            write_atomic(&tmp.join(file), bytes)?;
-        }
         let final_dir = state_dir.join(&name);
-        let _ = std::fs::remove_dir_all(&final_dir);
-        std::fs::rename(&tmp, &final_dir).map_err(|e| Error::io(&final_dir, e))?;
+        // The same mechanism as every directory output: built beside, renamed in whole.
+        write_dir(&final_dir, |tmp| {
+            files
+                .iter()
+                .try_for_each(|(file, bytes)| write_atomic(&tmp.join(file), bytes))
+        })?;
         write_atomic(&state_dir.join("latest"), name.as_bytes())?;
         if let Ok(entries) = std::fs::read_dir(&state_dir) {
             for e in entries.flatten() {
@@ -79,5 +76,26 @@ mod tests {
         std::fs::write(run.path().join("state/latest"), "epoch-0009").unwrap();
         let err = StateDir::latest(run.path()).err().unwrap().to_string();
         assert!(err.contains("epoch-0009"), "{err}");
+    }
+
+    #[test]
+    fn a_failed_write_leaves_the_last_state_and_no_temporary() {
+        let run = tempfile::tempdir().unwrap();
+        StateDir::write(run.path(), 1, &[("a.bin", vec![1])]).unwrap();
+        // A file in a folder that does not exist cannot be written.
+        let failed = StateDir::write(run.path(), 2, &[("a.bin", vec![2]), ("no/b.bin", vec![])]);
+        assert!(failed.is_err());
+        let s = StateDir::latest(run.path()).unwrap();
+        assert!(s.dir.ends_with("state/epoch-0001"));
+        assert_eq!(s.read("a.bin").unwrap(), vec![1]);
+        let names: Vec<String> = std::fs::read_dir(run.path().join("state"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+        assert!(
+            names.iter().all(|n| n == "latest" || n == "epoch-0001"),
+            "{names:?}"
+        );
     }
 }

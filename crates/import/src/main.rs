@@ -135,6 +135,7 @@ fn run(a: Args) -> anyhow::Result<()> {
         best_epoch: 0,
         model_blake3: hash_bytes(&weights),
         data_parallel: None,
+        base_run: None,
     };
     liploc_io::atomic::write_dir(&a.out, |dir| -> liploc_core::Result<()> {
         liploc_io::atomic::write_atomic(&dir.join(BEST_WEIGHTS), &weights)?;

@@ -123,6 +123,7 @@ pub fn untrained_run(cfg: &TrainConfig, frames: &[PathBuf], out: &Path) {
         best_epoch: 0,
         model_blake3: liploc_core::provenance::hash_bytes(&bytes),
         data_parallel: None,
+        base_run: None,
     }
     .write(out)
     .unwrap();

@@ -1,18 +1,14 @@
-//! `liploc-train`'s flags and how they become a training config: the recipe's defaults,
-//! then each flag over them; with `--resume`, the run's own config (only `--epochs` may
-//! change).
+//! `liploc-train`'s flags. What they mean for a run is in [`request`] (flags over the
+//! defaults of a [`recipe`]); the data-parallel ones are in [`replicas`].
 
-use anyhow::Context;
 use clap::builder::PossibleValuesParser;
 use clap::Parser;
 
-use liploc_checkpoint::{CheckpointConfig, CrossDrive, LrSchedule};
-use liploc_cli::{one_of, usage, Device, ImageSize, QuietArg};
-use liploc_model::transforms::{
-    CameraAugment, CameraNormalise, CoarseDropout, InputConfig, LidarAugment,
-};
-use liploc_model::{Backbone, LossKind, ModelConfig, Pooling, RangePrediction, Temperature};
-use liploc_train::{InitWeights, Start, TrainConfig, TrainData};
+use liploc_checkpoint::LrSchedule;
+use liploc_cli::{one_of, Device, ImageSize, QuietArg};
+use liploc_model::transforms::{CameraAugment, CameraNormalise, LidarAugment};
+use liploc_model::{Backbone, LossKind};
+use recipe::Recipe;
 use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
@@ -23,7 +19,8 @@ use std::path::PathBuf;
     after_help = "Examples:\n  \
 liploc-train --frames frames/kitti-03.mcap frames/kitti-04.mcap --out runs/exp_large\n  \
 liploc-train --frames f.mcap --out runs/demo --model resnet_micro --camera-input-size 160x64 --lidar-input-size 160x32 --epochs 8\n  \
-liploc-train --resume runs/exp_large           # continue after the last completed epoch\n\n\
+liploc-train --resume runs/exp_large           # continue after the last completed epoch\n  \
+liploc-train --from runs/exp_large --frames frames/map-drive.mcap --out runs/exp_large-here   # adapt to the mapped area\n\n\
 --recipe liploc (default): InfoNCE, L2-normalised, learnable temperature, strong camera augmentation.\n\
 --recipe release: the authors' soft targets, temperature 1, unnormalised, coarse dropout only.\n\
 --recipe unseen: liploc's loss and model for places never trained on: no camera augmentation, weights\n  \
@@ -47,6 +44,12 @@ pub struct Args {
     /// --epochs may differ, and its frames files must be unchanged).
     #[arg(long, value_name = "DIR")]
     resume: Option<PathBuf>,
+    /// Adapt this trained run to the place of --frames (the drive that made the map, its
+    /// camera and LiDAR pairs; poses are not needed): the run's model, input sizes, loss,
+    /// temperature and transforms, its best weights as the start, and a short schedule
+    /// (--epochs 10 at a tenth of its learning rates unless given).
+    #[arg(long, value_name = "RUN", conflicts_with_all = ["resume", "config", "recipe", "model"])]
+    from: Option<PathBuf>,
     /// Start over in --out even if it holds an earlier run (its files are removed).
     #[arg(long, conflicts_with = "resume")]
     force: bool,
@@ -199,24 +202,9 @@ pub struct Args {
     pub quiet: QuietArg,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Recipe {
-    Liploc,
-    Release,
-    Unseen,
-}
-
-liploc_core::named!(
-    Recipe,
-    "recipe",
-    Liploc => "liploc": "InfoNCE, L2-normalised embeddings, learnable temperature, strong camera augmentation",
-    Release => "release": "the authors' soft targets, temperature 1, unnormalised, coarse dropout only",
-    Unseen => "unseen": "liploc's for places never trained on: no camera augmentation, weights averaged over the last quarter of the epochs, a quarter of the pairs across drives of one place (with --shared-world)",
-);
-
 /// `--pooling`: the kinds of [`Pooling`], whose parameters come from their own flags.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum PoolingArg {
+pub(crate) enum PoolingArg {
     Average,
     Gem,
     Netvlad,
@@ -231,7 +219,7 @@ liploc_core::named!(
 );
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Augment {
+pub(crate) enum Augment {
     None,
     Dropout,
     Strong,
@@ -247,7 +235,7 @@ liploc_core::named!(
     Camera => "camera": "the strong camera set only",
 );
 
-fn parse_camera_augment(s: &str) -> Option<CameraAugment> {
+pub(crate) fn parse_camera_augment(s: &str) -> Option<CameraAugment> {
     let v: Vec<f32> = s
         .split(',')
         .map(|x| x.trim().parse().ok())
@@ -270,7 +258,7 @@ fn parse_camera_augment(s: &str) -> Option<CameraAugment> {
     in_range.then_some(a)
 }
 
-fn parse_lidar_augment(s: &str) -> Option<LidarAugment> {
+pub(crate) fn parse_lidar_augment(s: &str) -> Option<LidarAugment> {
     let v: Vec<&str> = s.split(',').collect();
     let [roll, jitter, dropout] = v[..] else {
         return None;
@@ -309,291 +297,11 @@ fn fraction(s: &str) -> Result<f64, String> {
     }
 }
 
-/// What a `liploc-train` command asks for: the run's settings, where it goes, and how it
-/// starts.
-pub struct Request {
-    pub cfg: TrainConfig,
-    pub out: PathBuf,
-    pub start: Start,
-    pub data: TrainData,
-    pub init: InitWeights,
-}
-
-/// The request of these flags (reads a --config, --frames-list or the resumed run's config).
-pub fn request(a: &Args) -> anyhow::Result<Request> {
-    if a.camera_input.is_some() || a.lidar_input.is_some() {
-        eprintln!("liploc-train: warning: --camera-input / --lidar-input (HxW) are deprecated; use --camera-input-size / --lidar-input-size (WxH)");
-    }
-    let (cfg, out, start, data) = if let Some(dir) = &a.resume {
-        let (cfg, data) = resume_config(a, dir)?;
-        (cfg, dir.clone(), Start::Resume, data)
-    } else {
-        let mut frames = a.frames.clone();
-        if let Some(list) = &a.frames_list {
-            let text = std::fs::read_to_string(list)
-                .with_context(|| format!("reading {}", list.display()))?;
-            let v: Vec<PathBuf> = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a JSON list of paths", list.display()))?;
-            frames.extend(v);
-        }
-        if frames.is_empty() {
-            return Err(usage(
-                "no training frames: give --frames FILE.mcap ... or --resume RUN_DIR",
-            ));
-        }
-        let out = a
-            .out
-            .clone()
-            .ok_or_else(|| usage("--out RUN_DIR is required (or --resume RUN_DIR)"))?;
-        // A missing file is named with its flag before anything starts.
-        for (flag, files) in [("--frames", &frames), ("--val-frames", &a.val_frames)] {
-            for f in files {
-                std::fs::metadata(f)
-                    .map_err(|e| liploc_core::Error::io(f, e))
-                    .context(flag)?;
-            }
-        }
-        let data = TrainData {
-            train_files: frames,
-            val_files: a.val_frames.clone(),
-        };
-        let start = if a.force { Start::Replace } else { Start::New };
-        (build_config(a)?, out, start, data)
-    };
-    let init = InitWeights {
-        camera: a.init_camera.clone(),
-        lidar: a.init_lidar.clone(),
-        full: a.init_release.clone(),
-    };
-    Ok(Request {
-        cfg,
-        out,
-        start,
-        data,
-        init,
-    })
-}
-
-fn base_config(a: &Args) -> anyhow::Result<TrainConfig> {
-    Ok(match &a.config {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not JSON", p.display()))?;
-            serde_json::from_value(v.get("train").cloned().unwrap_or(v))
-                .with_context(|| format!("{} is not a training config", p.display()))?
-        }
-        None => match a.recipe.unwrap_or(Recipe::Liploc) {
-            Recipe::Liploc => TrainConfig::new(
-                ModelConfig::new(model_name(a)).ok_or_else(|| usage("unknown model"))?,
-                InputConfig::liploc(),
-            ),
-            Recipe::Release => {
-                let mut c = TrainConfig::new(
-                    ModelConfig::release(model_name(a)).ok_or_else(|| usage("unknown model"))?,
-                    InputConfig::release(),
-                );
-                c.input.camera_augment = CameraAugment::NONE;
-                c
-            }
-            Recipe::Unseen => {
-                let mut c = TrainConfig::new(
-                    ModelConfig::new(model_name(a)).ok_or_else(|| usage("unknown model"))?,
-                    InputConfig::liploc(),
-                );
-                (c.input.camera_augment, c.input.coarse_dropout) =
-                    (CameraAugment::NONE, CoarseDropout::NONE);
-                c
-            }
-        },
-    })
-}
-
-fn model_name(a: &Args) -> &str {
-    a.model.as_deref().unwrap_or("vit_small_patch16_224")
-}
-
-fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
-    let mut cfg = base_config(a)?;
-    apply_flags(&mut cfg, a)?;
-    let unseen = a.recipe == Some(Recipe::Unseen);
-    if !a.shared_world.is_empty() && a.cross_drive.is_none() && !unseen {
-        return Err(usage(
-            "--shared-world is for cross-drive pairs: give --cross-drive P (or --recipe unseen)",
-        ));
-    }
-    if unseen {
-        // What the recipe derives from the epochs and the worlds, unless a flag set it.
-        if a.average_from.is_none() {
-            cfg.average_from = Some((cfg.epochs - cfg.epochs / 4).max(1));
-        }
-        if a.cross_drive.is_none() && !a.shared_world.is_empty() {
-            cfg.cross_drive = Some(cross_drive(UNSEEN_CROSS_DRIVE, &a.shared_world));
-        }
-        cfg.check().map_err(usage)?;
-    }
-    Ok(cfg)
-}
-
-/// The unseen recipe's share of cross-drive pairs.
-const UNSEEN_CROSS_DRIVE: f32 = 0.25;
-
-/// Cross-drive pairs: `share` of the pairs, partners within the drives of each world.
-fn cross_drive(share: f32, worlds: &[String]) -> CrossDrive {
-    CrossDrive {
-        share,
-        worlds: worlds
-            .iter()
-            .map(|w| w.split(',').map(|s| s.trim().to_string()).collect())
-            .collect(),
-        radius_m: CrossDrive::DEFAULT_RADIUS_M,
-        max_heading_deg: CrossDrive::DEFAULT_MAX_HEADING_DEG,
-    }
-}
-
-/// The run's own config with the flags applied; refused when anything but --epochs
-/// would change (a resumed run repeats the run it continues).
-fn resume_config(a: &Args, run: &std::path::Path) -> anyhow::Result<(TrainConfig, TrainData)> {
-    let fixed = [
-        (!a.frames.is_empty(), "--frames"),
-        (a.frames_list.is_some(), "--frames-list"),
-        (!a.val_frames.is_empty(), "--val-frames"),
-        (a.out.is_some(), "--out"),
-        (a.config.is_some(), "--config"),
-        (a.model.is_some(), "--model"),
-        (a.recipe.is_some(), "--recipe"),
-        (!a.shared_world.is_empty(), "--shared-world"),
-        (a.init_camera.is_some(), "--init-camera"),
-        (a.init_lidar.is_some(), "--init-lidar"),
-        (a.init_release.is_some(), "--init-release"),
-    ];
-    if let Some((_, flag)) = fixed.iter().find(|(given, _)| *given) {
-        return Err(usage(format!(
-            "{flag} cannot be given with --resume: {} fixes it (start a new run to change it)",
-            run.join("config.json").display()
-        )));
-    }
-    let previous = CheckpointConfig::read(run).context("--resume")?;
-    let mut cfg = previous.train.clone();
-    apply_flags(&mut cfg, a)?;
-    if let Some(change) = cfg.resume_change(&previous.train) {
-        return Err(usage(format!(
-            "--resume {}: a flag says {change}; only --epochs may change",
-            run.display()
-        )));
-    }
-    let data = TrainData {
-        train_files: previous.train_files,
-        val_files: previous.val_files,
-    };
-    Ok((cfg, data))
-}
-
-/// The flags that override single settings.
-fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
-    if let Some(l) = a.loss {
-        cfg.model.loss = l;
-    }
-    if let Some(t) = a.temperature {
-        cfg.model.temperature = Temperature::Fixed { t };
-    }
-    macro_rules! set {
-        ($field:expr, $value:expr) => {
-            if let Some(v) = $value {
-                $field = v;
-            }
-        };
-    }
-    set!(cfg.epochs, a.epochs);
-    set!(cfg.batch_size, a.batch);
-    set!(
-        cfg.model.camera_input,
-        a.camera_input_size.or(a.camera_input).map(ImageSize::hw)
-    );
-    set!(
-        cfg.model.lidar_input,
-        a.lidar_input_size.or(a.lidar_input).map(ImageSize::hw)
-    );
-    set!(cfg.lr_camera, a.lr_camera);
-    set!(cfg.lr_lidar, a.lr_lidar);
-    set!(cfg.lr_head, a.lr_head);
-    set!(cfg.weight_decay_encoders, a.weight_decay);
-    set!(cfg.model.dropout, a.head_dropout);
-    set!(cfg.lr_schedule, a.lr_schedule);
-    set!(cfg.seed, a.seed);
-    set!(cfg.val_fraction, a.val_fraction);
-    set!(cfg.workers, a.workers);
-    set!(cfg.cache_mb, a.cache_mb);
-    if a.max_steps.is_some() {
-        cfg.max_steps_per_epoch = a.max_steps;
-    }
-    match a.pooling {
-        None => {}
-        Some(PoolingArg::Average) => cfg.model.pooling = Pooling::Average,
-        Some(PoolingArg::Gem) => cfg.model.pooling = Pooling::Gem { p: a.gem_p },
-        Some(PoolingArg::Netvlad) => {
-            cfg.model.pooling = Pooling::Netvlad {
-                clusters: a.vlad_clusters,
-            }
-        }
-    }
-    if a.average_from.is_some() {
-        cfg.average_from = a.average_from;
-    }
-    if let Some(weight) = a.range_prediction {
-        cfg.model.range_prediction = Some(RangePrediction {
-            weight,
-            cell: RangePrediction::DEFAULT_CELL,
-        });
-    }
-    if a.batch_drives.is_some() {
-        cfg.batch_drives = a.batch_drives;
-    }
-    if a.positive_radius.is_some() {
-        cfg.positive_radius_m = a.positive_radius;
-    }
-    if let Some(share) = a.cross_drive {
-        cfg.cross_drive = Some(cross_drive(share, &a.shared_world));
-    }
-    if let Some(s) = &a.lidar_augment {
-        cfg.input.lidar_augment = parse_lidar_augment(s).ok_or_else(|| {
-            usage(format!(
-                "--lidar-augment '{s}': want roll_px,range_jitter,point_dropout, e.g. 8,0.01,0.05"
-            ))
-        })?;
-    }
-    if let Some(p) = a.mirror {
-        cfg.input.mirror = p;
-    }
-    if let Some(p) = a.camera_shadows {
-        cfg.input.camera_shadows = p;
-    }
-    if let Some(n) = a.camera_normalise {
-        cfg.input.camera_normalise = n;
-    }
-    let (camera, dropout) = match a.augment {
-        None => (cfg.input.camera_augment, cfg.input.coarse_dropout),
-        Some(Augment::None) => (CameraAugment::NONE, CoarseDropout::NONE),
-        Some(Augment::Dropout) => (CameraAugment::NONE, CoarseDropout::RELEASE),
-        Some(Augment::Strong) => (CameraAugment::STRONG, CoarseDropout::RELEASE),
-        Some(Augment::Camera) => (CameraAugment::STRONG, CoarseDropout::NONE),
-    };
-    (cfg.input.camera_augment, cfg.input.coarse_dropout) = (camera, dropout);
-    if let Some(s) = &a.camera_augment {
-        cfg.input.camera_augment = parse_camera_augment(s).ok_or_else(|| {
-            usage(format!(
-                "--camera-augment '{s}': want six numbers >= 0, jitter,hue,gamma,grey,scale,shift \
-                 with hue <= 0.5, gamma >= 1, grey <= 1, e.g. 0.5,0.05,1.5,0.2,0.08,0.06"
-            ))
-        })?;
-    }
-    cfg.check().map_err(usage)?;
-    Ok(())
-}
-
+pub mod recipe;
 mod replicas;
+pub mod request;
 pub use replicas::{coordinator_port, ReplicaArgs};
+pub use request::{request, Request};
 
 #[cfg(test)]
 mod tests;

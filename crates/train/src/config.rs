@@ -1,7 +1,7 @@
 //! What a run is asked to do, checked before anything is written: the data files, that
 //! they were preprocessed alike, and that a resumed run keeps its configuration.
 
-use liploc_checkpoint::{CheckpointConfig, TrainConfig};
+use liploc_checkpoint::{BaseRun, CheckpointConfig, TrainConfig, BEST_WEIGHTS};
 use liploc_core::json::{differing_key, lookup};
 use liploc_core::provenance::hash_file;
 use liploc_core::{Error, Result};
@@ -151,4 +151,36 @@ pub fn check_resumable(out: &Path, cfg: &TrainConfig) -> Result<()> {
             out.display()
         ))),
     }
+}
+
+/// The trained run this one goes on from: `base` (a new run adapted from it), or what a
+/// resumed run recorded. Its frames must have been preprocessed as the base run's were:
+/// the weights learnt that input.
+pub fn base_run(
+    base: Option<&Path>,
+    out: &Path,
+    start: Start,
+    preprocessing: &serde_json::Value,
+) -> Result<Option<BaseRun>> {
+    if start == Start::Resume {
+        return Ok(CheckpointConfig::read(out)?.base_run);
+    }
+    let Some(dir) = base else {
+        return Ok(None);
+    };
+    let config = CheckpointConfig::read(dir)?;
+    if let Some(differs) = differing_key(&config.preprocessing, preprocessing) {
+        return Err(Error::Usage(format!(
+            "the frames were preprocessed otherwise than those {} trained on ({differs}: {} vs {}); \
+             preprocess them alike",
+            dir.display(),
+            lookup(preprocessing, &differs),
+            lookup(&config.preprocessing, &differs)
+        )));
+    }
+    Ok(Some(BaseRun {
+        run: dir.to_path_buf(),
+        model_blake3: hash_file(&dir.join(BEST_WEIGHTS))?,
+        epochs: config.epoch,
+    }))
 }

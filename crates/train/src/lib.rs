@@ -31,12 +31,13 @@ pub use logs::{Observer, Silent};
 pub use parallel::{Layout, Nodes, Peer};
 pub use schedule::{optimizers, Optimizers, Plateau};
 pub use state::{InitWeights, ResumeState};
-pub use step::{parallel_step, step};
+pub use step::step;
 
 use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::AutodiffBackend;
 use liploc_checkpoint::{
-    model_bytes, CheckpointConfig, DataParallel, BEST_WEIGHTS, CHECKPOINT_FORMAT, LAST_WEIGHTS,
+    model_bytes, BaseRun, CheckpointConfig, DataParallel, BEST_WEIGHTS, CHECKPOINT_FORMAT,
+    LAST_WEIGHTS,
 };
 use liploc_core::provenance::{hash_bytes, hash_file, InputHash};
 use liploc_core::{Error, Result};
@@ -113,16 +114,10 @@ pub fn train_parallel<B: AutodiffBackend>(
     if start == Start::Resume {
         config::check_resumable(out, cfg)?;
     }
-    let run = Run::open(cfg, data, out, layout, obs)?;
+    let run = Run::open(cfg, data, out, layout, (init, start), obs)?;
     let begun = begin::<B>(cfg, out, init, start, &devices[0], writes)?;
-    if world == 1 {
-        return epochs(&run, begun, None, &devices[0], obs);
-    }
-    // burn initialises a parameter on its first use, from the backend's one generator, and
-    // a clone of an uninitialised parameter initialises apart: the replicas' threads would
-    // draw at once, in no fixed order. Drawn here, in the modules' order, before any clone,
-    // every replica starts from the same weights and a run repeats itself.
-    let _ = liploc_model::weights::named_tensors::<B, _>(&begun.model);
+    // This process's other devices (none on one device) each run a replica on a thread of
+    // its own; the first device's runs here. One device is a world of one replica.
     std::thread::scope(|scope| {
         let followers: Vec<_> = devices
             .iter()
@@ -132,18 +127,14 @@ pub fn train_parallel<B: AutodiffBackend>(
                 let replica = begun.replica(device);
                 let run = &run;
                 scope.spawn(move || {
-                    let _abort = parallel::AbortOnPanic;
                     let peer = Peer::join::<B>(layout, k, device)?;
-                    let done = epochs(run, replica, Some(&peer), device, &mut Silent);
-                    peer.finish::<B>();
-                    done
+                    epochs(run, replica, &peer, device, &mut Silent)
                 })
             })
             .collect();
-        let _abort = parallel::AbortOnPanic;
         let peer = Peer::join::<B>(layout, 0, &devices[0])?;
-        let done = epochs(&run, begun, Some(&peer), &devices[0], obs);
-        peer.finish::<B>();
+        let done = epochs(&run, begun, &peer, &devices[0], obs);
+        drop(peer);
         let others = followers
             .into_iter()
             .map(|f| f.join().expect("a replica's thread panicked"));
@@ -164,6 +155,7 @@ struct Run<'a> {
     val_set: Arc<FrameSet>,
     inputs: Vec<InputHash>,
     best: Criterion,
+    base_run: Option<BaseRun>,
 }
 
 impl<'a> Run<'a> {
@@ -172,9 +164,11 @@ impl<'a> Run<'a> {
         data: &'a TrainData,
         out: &'a Path,
         layout: &'a Layout,
+        (init, start): (&InitWeights, Start),
         obs: &mut dyn Observer,
     ) -> Result<Self> {
         let (preprocessing, axes) = config::common_preprocessing(&data.all_files())?;
+        let base_run = config::base_run(init.run.as_deref(), out, start, &preprocessing)?;
         let (train_set, val_set) = open_sets(cfg, data, obs)?;
         let inputs = data
             .all_files()
@@ -198,36 +192,31 @@ impl<'a> Run<'a> {
             val_set,
             inputs,
             best,
+            base_run,
         })
     }
 }
 
-/// One replica's epochs from its state on: train, then (rank 0) validate and write the
-/// epoch; with a `peer`, in step with the other replicas.
+/// The algorithm, as one replica runs it from its state on, in step with the others:
+/// per epoch, one pass over the training batches, then (rank 0) validation and the
+/// epoch's files, whose outcome the other replicas follow.
 fn epochs<B: AutodiffBackend>(
     run: &Run,
     begun: Begun<B>,
-    peer: Option<&Peer>,
+    peer: &Peer,
     device: &B::Device,
     obs: &mut dyn Observer,
 ) -> Result<Vec<EpochMetrics>> {
     let Begun {
-        mut model,
+        model,
         mut opt,
         mut state,
         mut average,
     } = begun;
-    if let Some(p) = peer {
-        model = p.same_weights(model)?;
-    }
+    let mut model = peer.same_weights(model)?;
     let (cfg, out) = (run.cfg, run.out);
     for epoch in state.epoch..cfg.epochs {
-        let stop = obs.should_stop();
-        let stop = match peer {
-            Some(p) => p.agree::<B>(&[stop as u8 as f32], device)?[0] > 0.0,
-            None => stop,
-        };
-        if stop {
+        if stop_agreed::<B>(peer, obs, device)? {
             return Err(stopped(out, epoch));
         }
         let started = Instant::now();
@@ -254,42 +243,59 @@ fn epochs<B: AutodiffBackend>(
             pairs_per_s: pairs as f64 / started.elapsed().as_secs_f64(),
             started,
         };
-        match peer {
-            Some(p) if p.rank > 0 => {
-                // Rank 0's validation loss (its plateau step), and whether it wrote the epoch.
-                let [val_loss, failed] = p.agree::<B>(&[0.0, 0.0], device)?[..] else {
-                    unreachable!("two values agreed")
-                };
-                if failed > 0.0 {
-                    return Err(Error::Failed(format!(
-                        "data-parallel replica {}: rank 0 could not finish epoch {epoch} (its error says why)",
-                        p.rank
-                    )));
-                }
-                let (patience, factor) = (cfg.plateau_patience, cfg.plateau_factor);
-                state.plateau.step(val_loss as f64, patience, factor);
-                state.epoch = epoch + 1;
-            }
-            _ => {
-                let done = end_epoch(
-                    run,
-                    &model,
-                    &opt,
-                    &mut state,
-                    &mut average,
-                    train,
-                    device,
-                    obs,
-                );
-                if let Some(p) = peer {
-                    let val_loss = done.as_ref().map_or(0.0, |m| m.val_loss as f32);
-                    p.agree::<B>(&[val_loss, done.is_err() as u8 as f32], device)?;
-                }
-                obs.epoch_end(&done?);
-            }
+        if peer.rank == 0 {
+            let done = end_epoch(
+                run,
+                &model,
+                &opt,
+                &mut state,
+                &mut average,
+                train,
+                device,
+                obs,
+            );
+            // The others' plateau step is rank 0's, and they stop when it could not save.
+            let val_loss = done.as_ref().map_or(0.0, |m| m.val_loss as f32);
+            peer.agree::<B>(&[val_loss, done.is_err() as u8 as f32], device)?;
+            obs.epoch_end(&done?);
+        } else {
+            follow_epoch_end::<B>(peer, cfg, &mut state, epoch, device)?;
         }
     }
     Ok(state.history)
+}
+
+/// Whether any replica was asked to stop (rank 0's observer holds the signal handler).
+fn stop_agreed<B: AutodiffBackend>(
+    peer: &Peer,
+    obs: &mut dyn Observer,
+    device: &B::Device,
+) -> Result<bool> {
+    Ok(peer.agree::<B>(&[obs.should_stop() as u8 as f32], device)?[0] > 0.0)
+}
+
+/// A replica other than rank 0 at the end of `epoch`: takes rank 0's validation loss (its
+/// plateau step), and stops when rank 0 could not write the epoch.
+fn follow_epoch_end<B: AutodiffBackend>(
+    peer: &Peer,
+    cfg: &TrainConfig,
+    state: &mut ResumeState,
+    epoch: usize,
+    device: &B::Device,
+) -> Result<()> {
+    let [val_loss, failed] = peer.agree::<B>(&[0.0, 0.0], device)?[..] else {
+        unreachable!("two values agreed")
+    };
+    if failed > 0.0 {
+        return Err(Error::Failed(format!(
+            "data-parallel replica {}: rank 0 could not finish epoch {epoch} (its error says why)",
+            peer.rank
+        )));
+    }
+    let (patience, factor) = (cfg.plateau_patience, cfg.plateau_factor);
+    state.plateau.step(val_loss as f64, patience, factor);
+    state.epoch = epoch + 1;
+    Ok(())
 }
 
 /// An epoch's training figures, for its metrics.
@@ -397,6 +403,7 @@ fn end_epoch<B: AutodiffBackend>(
             nodes: run.layout.nodes.as_ref().map_or(1, |n| n.count),
             negatives: "gathered".into(),
         }),
+        base_run: run.base_run.clone(),
     }
     .write(out)?;
     logs::write_logs(out, &state.history)?;
@@ -486,6 +493,11 @@ impl<B: AutodiffBackend> Begun<B> {
     /// Another replica's start on `device`: the same weights, optimiser state and schedule
     /// (the weight average is rank 0's alone).
     fn replica(&self, device: &B::Device) -> Self {
+        // burn initialises a parameter on its first use, from the backend's one generator,
+        // and a clone of an uninitialised parameter initialises apart: the replicas' threads
+        // would draw at once, in no fixed order. Drawn here, in the modules' order, before
+        // the first clone, every replica starts from the same weights and a run repeats.
+        let _ = liploc_model::weights::named_tensors::<B, _>(&self.model);
         Begun {
             model: self.model.clone().fork(device),
             opt: self.opt.clone(),
@@ -543,7 +555,7 @@ fn train_epoch<B: AutodiffBackend>(
     epoch: usize,
     lrs: [f64; 3],
     device: &B::Device,
-    peer: Option<&Peer>,
+    peer: &Peer,
     obs: &mut dyn Observer,
 ) -> Result<Option<(LipLoc<B>, f64, usize)>> {
     let started = Instant::now();
@@ -576,10 +588,10 @@ fn train_epoch<B: AutodiffBackend>(
     };
     obs.epoch_start(epoch, batches.len());
     let (mut loss_sum, mut steps, mut pairs) = (0.0, 0usize, 0usize);
-    let shard = peer.map_or(Shard::WHOLE, |p| Shard {
-        index: p.rank,
-        count: p.world,
-    });
+    let shard = Shard {
+        index: peer.rank,
+        count: peer.world,
+    };
     for batch in prefetch(
         train_set.clone(),
         batches,
@@ -588,27 +600,22 @@ fn train_epoch<B: AutodiffBackend>(
         cfg.prefetch,
         shard,
     ) {
-        let (m, value) = match peer {
-            None => step(model, opt, &cfg.model, &batch?, lrs, device),
-            Some(p) => {
-                // All replicas go on only if every one read its shard and none was stopped.
-                let (failed, stop) = (batch.is_err() as u8 as f32, obs.should_stop() as u8 as f32);
-                let [failed, stop] = p.agree::<B>(&[failed, stop], device)?[..] else {
-                    unreachable!("two values agreed")
-                };
-                let batch = batch?;
-                if failed > 0.0 {
-                    return Err(Error::Failed(format!(
-                        "data-parallel replica {}: another replica could not read its shard of step {steps} (its error says why)",
-                        p.rank
-                    )));
-                }
-                if stop > 0.0 {
-                    return Ok(None);
-                }
-                parallel_step(model, opt, &cfg.model, &batch, lrs, device, p)?
-            }
+        // All replicas go on only if every one read its shard and none was stopped.
+        let (failed, stop) = (batch.is_err() as u8 as f32, obs.should_stop() as u8 as f32);
+        let [failed, stop] = peer.agree::<B>(&[failed, stop], device)?[..] else {
+            unreachable!("two values agreed")
         };
+        let batch = batch?;
+        if failed > 0.0 {
+            return Err(Error::Failed(format!(
+                "data-parallel replica {}: another replica could not read its shard of step {steps} (its error says why)",
+                peer.rank
+            )));
+        }
+        if stop > 0.0 {
+            return Ok(None);
+        }
+        let (m, value) = step(model, opt, &cfg.model, &batch, lrs, device, peer)?;
         model = m;
         if !value.is_finite() {
             return Err(Error::Failed(format!(
@@ -619,9 +626,10 @@ fn train_epoch<B: AutodiffBackend>(
         steps += 1;
         pairs += cfg.batch_size;
         obs.step(value, pairs as f64 / started.elapsed().as_secs_f64());
-        if peer.is_none() && obs.should_stop() {
-            return Ok(None);
-        }
+    }
+    // A stop asked for during the last step abandons the epoch, as during any other.
+    if stop_agreed::<B>(peer, obs, device)? {
+        return Ok(None);
     }
     Ok(Some((model, loss_sum / steps.max(1) as f64, pairs)))
 }

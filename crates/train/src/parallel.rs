@@ -127,25 +127,20 @@ pub fn start_orchestrator(port: u16) -> Result<()> {
     Ok(())
 }
 
-/// Held by every replica's thread: a replica that panics takes the process with it
-/// (abort, after the panic's message), since the others wait in the collective for it
-/// and would wait forever.
-pub struct AbortOnPanic;
-
-impl Drop for AbortOnPanic {
-    fn drop(&mut self) {
-        if std::thread::panicking() {
-            std::process::abort();
-        }
-    }
-}
-
-/// One replica's handle on the collective, on backend `B` (the autodiff backend; the
-/// collective itself runs on its inner backend).
+/// One replica's handle on the collective. A run on one device is a world of one
+/// ([`Peer::solo`]), whose collective operations are identities, so the training loop
+/// has one path for any number of replicas.
+///
+/// Dropped, it leaves the collective; dropped by a panicking replica of a larger world, it
+/// takes the process with it (abort, after the panic's message), since the others wait in
+/// the collective for it and would wait forever.
 pub struct Peer {
     pub rank: usize,
     pub world: usize,
-    id: PeerId,
+    /// `None` in a world of one.
+    id: Option<PeerId>,
+    /// Leaves the collective of the backend the peer joined on.
+    leave: fn(PeerId),
 }
 
 fn failed(what: &str, e: CollectiveError) -> Error {
@@ -158,10 +153,24 @@ fn failed(what: &str, e: CollectiveError) -> Error {
 }
 
 impl Peer {
+    /// The one replica of a run on one device.
+    pub fn solo() -> Peer {
+        Peer {
+            rank: 0,
+            world: 1,
+            id: None,
+            leave: |_| {},
+        }
+    }
+
     /// Registers replica `k` of this process on `device`; returns once every replica of
     /// the run (all nodes) has registered. burn-collective keeps one server per backend
-    /// and process, so a process runs one data-parallel training at a time.
+    /// and process, so a process runs one data-parallel training at a time. A layout of
+    /// one replica registers nothing: its peer is [`Peer::solo`].
     pub fn join<B: AutodiffBackend>(layout: &Layout, k: usize, device: &B::Device) -> Result<Peer> {
+        if layout.world() == 1 {
+            return Ok(Peer::solo());
+        }
         let rank = layout.rank(k);
         let id = PeerId::from(rank as u32);
         collective::register::<B::InnerBackend>(id, device.clone(), layout.config()?)
@@ -169,18 +178,19 @@ impl Peer {
         Ok(Peer {
             rank,
             world: layout.world(),
-            id,
+            id: Some(id),
+            leave: |id| {
+                let _ = collective::finish_collective::<B::InnerBackend>(id);
+            },
         })
     }
 
-    /// Leaves the collective (after the last epoch, or on the way out).
-    pub fn finish<B: AutodiffBackend>(&self) {
-        let _ = collective::finish_collective::<B::InnerBackend>(self.id);
-    }
-
     fn sum<B: Backend, const D: usize>(&self, t: Tensor<B, D>) -> Result<Tensor<B, D>> {
+        let Some(id) = self.id else {
+            return Ok(t);
+        };
         let summed =
-            collective::all_reduce::<B>(self.id, t.into_primitive().tensor(), ReduceOperation::Sum)
+            collective::all_reduce::<B>(id, t.into_primitive().tensor(), ReduceOperation::Sum)
                 .map_err(|e| failed("all-reduce", e))?;
         Ok(Tensor::from_primitive(TensorPrimitive::Float(summed)))
     }
@@ -191,6 +201,9 @@ impl Peer {
         values: &[f32],
         device: &B::Device,
     ) -> Result<Vec<f32>> {
+        if self.id.is_none() {
+            return Ok(values.to_vec());
+        }
         let t = Tensor::<B::InnerBackend, 1>::from_data(TensorData::from(values), device);
         let summed = self.sum(t)?.into_data().convert::<f32>();
         Ok(summed.to_vec::<f32>().expect("float data"))
@@ -200,6 +213,9 @@ impl Peer {
     /// [n x world, D]: this replica's rows as they came (so backward reaches them), the
     /// others' as constants.
     pub fn gather<B: AutodiffBackend>(&self, local: Tensor<B, 2>) -> Result<Tensor<B, 2>> {
+        if self.id.is_none() {
+            return Ok(local);
+        }
         let [n, d] = local.dims();
         let (start, total) = (self.rank * n, self.world * n);
         let own = local.clone().inner();
@@ -225,6 +241,9 @@ impl Peer {
         model: &M,
         mut g: GradientsParams,
     ) -> Result<GradientsParams> {
+        if self.id.is_none() {
+            return Ok(g);
+        }
         let mut flat = Flatten::<B> {
             grads: &mut g,
             parts: vec![],
@@ -248,6 +267,9 @@ impl Peer {
     /// `model` with rank 0's weights (BatchNorm statistics included), so that replicas
     /// built apart (processes on other nodes) start as one.
     pub fn same_weights<B: AutodiffBackend>(&self, model: LipLoc<B>) -> Result<LipLoc<B>> {
+        if self.id.is_none() {
+            return Ok(model);
+        }
         let (mut named, _) = named_tensors::<B, _>(&model);
         let device = model.logit_scale.device();
         // BTreeMap order: the same tensors in the same order on every replica.
@@ -267,6 +289,18 @@ impl Peer {
         let (model, report) = load_from(model, &TensorSource::from_named(&named), "", "");
         assert!(report.is_complete(), "a model's own weights fit it");
         Ok(model)
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let Some(id) = self.id else {
+            return;
+        };
+        if std::thread::panicking() {
+            std::process::abort();
+        }
+        (self.leave)(id);
     }
 }
 

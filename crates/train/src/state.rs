@@ -49,17 +49,36 @@ impl Default for ResumeState {
 }
 
 /// Initial weights for the encoders (timm checkpoints) or the whole model (a release
-/// checkpoint), as `.safetensors` or `.pth`.
+/// checkpoint), as `.safetensors` or `.pth`; or a trained run to go on from.
 #[derive(Debug, Clone, Default)]
 pub struct InitWeights {
     pub camera: Option<PathBuf>,
     pub lidar: Option<PathBuf>,
     pub full: Option<PathBuf>,
+    /// A trained run directory whose best weights (`model.safetensors`) are the start:
+    /// every weight, the learnt temperature and the BatchNorm statistics included.
+    pub run: Option<PathBuf>,
 }
 
 /// `model` with the initial weights loaded; weights that do not fit are refused.
 pub fn load_init<B: Backend>(model: LipLoc<B>, init: &InitWeights) -> Result<LipLoc<B>> {
     let mut model = model;
+    if let Some(run) = &init.run {
+        let file = run.join(liploc_checkpoint::BEST_WEIGHTS);
+        let bytes = liploc_io::error::read_file(&file)?;
+        let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(&file, e))?;
+        let (m, report) = load_from(model, &source, "", "");
+        if !report.is_complete() {
+            return Err(Error::invalid(
+                &file,
+                format!(
+                    "does not fit the model its config.json describes: {}",
+                    report.problems()
+                ),
+            ));
+        }
+        model = m;
+    }
     for (file, module_prefix) in [
         (&init.full, ""),
         (&init.camera, "encoder_camera.model."),

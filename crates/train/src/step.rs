@@ -127,22 +127,6 @@ pub fn loss_parts<B: Backend>(
     })
 }
 
-/// One optimisation step: forward both encoders, loss, backward, AdamW per group
-/// (camera encoder, LiDAR encoder, heads). Returns the updated model and the loss.
-pub fn step<B: AutodiffBackend>(
-    model: LipLoc<B>,
-    opt: &mut Optimizers<B>,
-    cfg: &ModelConfig,
-    batch: &Batch,
-    lrs: [f64; 3],
-    device: &B::Device,
-) -> (LipLoc<B>, f64) {
-    let (l, _, _) = batch_loss(&model, cfg, batch, device);
-    let value = to_vec(l.clone())[0] as f64;
-    let groups = gradient_groups(l, &model);
-    (update(model, opt, lrs, groups), value)
-}
-
 /// Backward of `loss`, its gradients parted into the three AdamW groups: camera encoder,
 /// LiDAR encoder, heads.
 fn gradient_groups<B: AutodiffBackend>(
@@ -167,11 +151,13 @@ fn update<B: AutodiffBackend>(
     opt.heads.step(lrs[2], model, heads)
 }
 
-/// [`step`] of one data-parallel replica on its shard: the pair terms over every
-/// replica's embeddings, the sample terms over its own weighted by its share, the
+/// One optimisation step of one replica on its shard of the batch (the whole batch in a
+/// world of one): forward both encoders; the pair terms of the loss over every replica's
+/// embeddings, the sample terms over its own weighted by its share; backward; the
 /// gradients summed over the replicas (the temperature's excepted: the pair terms give it
-/// the whole batch's on every replica). Returns the model and the whole batch's loss.
-pub fn parallel_step<B: AutodiffBackend>(
+/// the whole batch's on every replica); AdamW per group (camera encoder, LiDAR encoder,
+/// heads). Returns the updated model and the whole batch's loss.
+pub fn step<B: AutodiffBackend>(
     model: LipLoc<B>,
     opt: &mut Optimizers<B>,
     cfg: &ModelConfig,

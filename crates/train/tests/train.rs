@@ -5,7 +5,9 @@ use liploc_model::weights::named_tensors;
 use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
 use liploc_testkit::{frames_file, tiny_config};
 use liploc_train::data::{make_batch, BatchSpec, FrameSet};
-use liploc_train::{optimizers, step, train, InitWeights, Silent, Start, TrainConfig, TrainData};
+use liploc_train::{
+    optimizers, step, train, InitWeights, Peer, Silent, Start, TrainConfig, TrainData,
+};
 use std::path::{Path, PathBuf};
 
 /// Burn's CPU backend has one process-wide RNG (seeded by `train`); tests that train
@@ -62,7 +64,16 @@ fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
     let (before, _) = named_tensors::<B, _>(&model);
     let mut opt = optimizers::<B>(&cfg);
     let lrs = [cfg.lr_camera, cfg.lr_lidar, cfg.lr_head]; // 1e-5, 1e-4, 1e-3 (release)
-    let (model, first_loss) = step(model, &mut opt, &cfg.model, &batch, lrs, &device);
+    let (model, first_loss) = step(
+        model,
+        &mut opt,
+        &cfg.model,
+        &batch,
+        lrs,
+        &device,
+        &Peer::solo(),
+    )
+    .unwrap();
     let deltas = group_deltas(&before, &model);
     let max_of = |prefix: &str| {
         deltas
@@ -90,7 +101,16 @@ fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
     cfg_fast.lr_lidar = 1e-3;
     let mut last = first_loss;
     for _ in 0..40 {
-        let (m, l) = step(model, &mut opt, &cfg_fast.model, &batch, [1e-3; 3], &device);
+        let (m, l) = step(
+            model,
+            &mut opt,
+            &cfg_fast.model,
+            &batch,
+            [1e-3; 3],
+            &device,
+            &Peer::solo(),
+        )
+        .unwrap();
         model = m;
         last = l;
     }
@@ -425,7 +445,17 @@ fn range_prediction_adds_its_weighted_error_and_training_lowers_it() {
     let e_start = error(&model.valid());
     let mut opt = optimizers::<B>(&cfg);
     for _ in 0..30 {
-        model = step(model, &mut opt, &cfg.model, &batch, [1e-3; 3], &device).0;
+        model = step(
+            model,
+            &mut opt,
+            &cfg.model,
+            &batch,
+            [1e-3; 3],
+            &device,
+            &Peer::solo(),
+        )
+        .unwrap()
+        .0;
     }
     let e_end = error(&model.valid());
     assert!(e_end < 0.5 * e_start, "range error {e_start} -> {e_end}");
@@ -541,4 +571,111 @@ fn a_missing_input_names_its_flag_and_file_once() {
         ),
     );
     assert!(!run.exists());
+}
+
+#[test]
+fn an_adapted_run_starts_from_its_base_runs_weights_and_names_it() {
+    let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let (map, other) = (dir.path().join("map.mcap"), dir.path().join("other.mcap"));
+    frames_file(&map, 12, 3, true);
+    frames_file(&other, 12, 4, false);
+    let cfg = tiny_config();
+    let base = dir.path().join("base");
+    run(&cfg, std::slice::from_ref(&map), &base, false).unwrap();
+    let base_config = liploc_checkpoint::CheckpointConfig::read(&base).unwrap();
+
+    // Every weight of the base run's model.safetensors, as the checkpoint loader reads it.
+    let from_base = InitWeights {
+        run: Some(base.clone()),
+        ..Default::default()
+    };
+    let device = Default::default();
+    let loaded =
+        liploc_train::state::load_init(LipLoc::<B>::new(&cfg.model, &device), &from_base).unwrap();
+    let expected = liploc_checkpoint::load_checkpoint::<B>(&base, "model.safetensors", &device)
+        .unwrap()
+        .model;
+    let (a, _) = named_tensors::<B, _>(&loaded);
+    let (b, _) = named_tensors::<B, _>(&expected);
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    assert!(
+        a.iter().all(|(k, t)| t.data == b[k].data),
+        "a weight differs"
+    );
+
+    // At learning rate 0 the adapted run keeps the base run's learnt temperature (a fresh
+    // model would start at 1 / 0.07).
+    let mut still = cfg.clone();
+    (still.lr_camera, still.lr_lidar, still.lr_head, still.epochs) = (0.0, 0.0, 0.0, 1);
+    let data = TrainData {
+        train_files: vec![map.clone()],
+        val_files: vec![],
+    };
+    let adapted = dir.path().join("adapted");
+    let history = train::<B>(
+        &still,
+        &data,
+        &adapted,
+        &from_base,
+        Start::New,
+        &device,
+        &mut Silent,
+    )
+    .unwrap();
+    let base_scale = base_config.best_epoch;
+    let base_history: Vec<liploc_train::EpochMetrics> =
+        std::fs::read_to_string(base.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+    assert_eq!(history[0].logit_scale, base_history[base_scale].logit_scale);
+    assert!((history[0].logit_scale - 1.0 / 0.07).abs() > 1e-3);
+    let recorded = liploc_checkpoint::CheckpointConfig::read(&adapted)
+        .unwrap()
+        .base_run
+        .expect("an adapted run names its base run");
+    assert_eq!(recorded.run, base);
+    assert_eq!(recorded.epochs, base_config.epoch);
+    assert_eq!(
+        recorded.model_blake3,
+        liploc_core::provenance::hash_file(&base.join("model.safetensors")).unwrap()
+    );
+    // A resumed adapted run still names it.
+    still.epochs = 2;
+    train::<B>(
+        &still,
+        &data,
+        &adapted,
+        &InitWeights::default(),
+        Start::Resume,
+        &device,
+        &mut Silent,
+    )
+    .unwrap();
+    let again = liploc_checkpoint::CheckpointConfig::read(&adapted).unwrap();
+    assert_eq!(again.base_run, Some(recorded));
+
+    // Frames preprocessed otherwise than the base run's are refused, naming what differs.
+    let data = TrainData {
+        train_files: vec![other],
+        val_files: vec![],
+    };
+    let err = train::<B>(
+        &still,
+        &data,
+        &dir.path().join("r"),
+        &from_base,
+        Start::New,
+        &device,
+        &mut Silent,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("preprocessed otherwise") && err.contains("crop"),
+        "{err}"
+    );
+    assert!(!dir.path().join("r/config.json").exists());
 }

@@ -1,6 +1,8 @@
 //! The flags' parsing and the configs they build.
 
+use super::request::build_config;
 use super::*;
+use liploc_model::transforms::CoarseDropout;
 
 #[test]
 fn choices_are_named_once() {
@@ -219,4 +221,65 @@ fn nodes_come_from_flags_or_from_slurm() {
         let err = layout(args, env).unwrap_err().to_string();
         assert!(err.contains(says), "{args:?}: {err}");
     }
+}
+
+#[test]
+fn from_a_run_takes_its_model_and_a_short_schedule() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("map.mcap");
+    liploc_testkit::frames_file(&frames, 12, 1, true);
+    let mut base_cfg = liploc_testkit::tiny_config();
+    base_cfg.epochs = 40;
+    let base = dir.path().join("base");
+    liploc_testkit::untrained_run(&base_cfg, std::slice::from_ref(&frames), &base);
+    let out = dir.path().join("adapted");
+    let argv = |extra: &[&str]| {
+        let mut v = vec!["liploc-train", "--from", base.to_str().unwrap()];
+        v.extend([
+            "--frames",
+            frames.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        v.extend(extra);
+        Args::try_parse_from(v)
+    };
+    let r = request(&argv(&[]).unwrap()).unwrap();
+    assert_eq!(r.cfg.model, base_cfg.model);
+    assert_eq!(r.cfg.input, base_cfg.input);
+    assert_eq!(r.cfg.epochs, 10);
+    assert_eq!(r.cfg.lr_camera, base_cfg.lr_camera * 0.1);
+    assert_eq!(r.cfg.lr_head, base_cfg.lr_head * 0.1);
+    assert_eq!(r.init.run.as_deref(), Some(base.as_path()));
+    // Flags that do not change the model still win.
+    let r = request(&argv(&["--epochs", "3", "--lr-head", "1e-5"]).unwrap()).unwrap();
+    assert_eq!((r.cfg.epochs, r.cfg.lr_head), (3, 1e-5));
+    // Those that would change it are refused, naming the flag.
+    let e = request(&argv(&["--camera-input-size", "64x32"]).unwrap())
+        .err()
+        .expect("refused");
+    assert_eq!(liploc_cli::exit_code(&e), 2);
+    assert!(
+        e.to_string()
+            .contains("--camera-input-size cannot be given with --from"),
+        "{e}"
+    );
+    assert!(argv(&["--model", "resnet_nano"]).is_err());
+    // A directory that is not a run says so.
+    let e = request(
+        &Args::try_parse_from(
+            ["liploc-train", "--from", dir.path().to_str().unwrap()]
+                .into_iter()
+                .chain([
+                    "--frames",
+                    frames.to_str().unwrap(),
+                    "--out",
+                    out.to_str().unwrap(),
+                ]),
+        )
+        .unwrap(),
+    )
+    .err()
+    .expect("refused");
+    assert!(format!("{e:#}").contains("config.json"), "{e:#}");
 }

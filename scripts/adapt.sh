@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Adaptation to the mapped area, measured: a trained run, the frames of the drive that made
+# the map and those of a later query drive; recall@1 at 20 m of the query drive against the
+# map drive, 2D->3D (camera -> LiDAR map) and 3D->2D, with the trained run as it is and
+# after `liploc-train --from RUN --frames MAP` (the map drive's own camera and LiDAR pairs,
+# no poses used). Prints a markdown table row per model and the adaptation's seconds.
+#
+#   scripts/adapt.sh NAME BASE_RUN MAP.mcap QUERY.mcap OUT [liploc-train flags for the adaptation]
+#   e.g. scripts/adapt.sh demo work/demo/run work/demo/frames-0.mcap work/demo/frames-1.mcap work/adapt
+#
+# Settings (variables): BIN. A second call with the same OUT and NAME reuses what exists.
+set -euo pipefail
+BIN=${BIN:-target/release}
+[ $# -ge 5 ] || { echo "usage: $0 NAME BASE_RUN MAP.mcap QUERY.mcap OUT [liploc-train flags]" >&2; exit 2; }
+name=$1 base=$2 map=$3 query=$4 out=$5
+shift 5
+mkdir -p "$out"
+adapted=$out/$name.adapted
+if [ ! -f "$adapted/model.safetensors" ]; then
+  start=$(date +%s.%N)
+  "$BIN/liploc-train" --from "$base" --frames "$map" --out "$adapted" --force -q "$@"
+  python3 -c 'import sys; print("%.1f" % (float(sys.argv[2]) - float(sys.argv[1])))' "$start" "$(date +%s.%N)" > "$adapted.seconds"
+fi
+r1() { python3 -c 'import json, sys; print("%.3f" % json.load(open(sys.argv[1]))["directions"][0]["recall"]["recall"][0])' "$1/report.json"; }
+score() { # run tag -> "R@1 2D->3D | R@1 3D->2D"
+  local run=$1 tag=$2 e=$out/$name.$2 row=()
+  mkdir -p "$e"
+  for dir in 2d3d:camera:lidar 3d2d:lidar:camera; do
+    IFS=: read -r d qm dm <<< "$dir"
+    [ -f "$e/q.$qm.emb.safetensors" ] || "$BIN/liploc-embed" --checkpoint "$run" --frames "$query" --modality "$qm" --out "$e/q.$qm.emb.safetensors" -q
+    [ -f "$e/m.$dm.emb.safetensors" ] || "$BIN/liploc-embed" --checkpoint "$run" --frames "$map" --modality "$dm" --out "$e/m.$dm.emb.safetensors" -q
+    "$BIN/liploc-retrieve" --query "$e/q.$qm.emb.safetensors" --database "$e/m.$dm.emb.safetensors" --k 25 --index exact --out "$e/$d.topk.safetensors" -q
+    "$BIN/liploc-evaluate" --topk "$e/$d.topk.safetensors" --query "$e/q.$qm.emb.safetensors" --database "$e/m.$dm.emb.safetensors" \
+      --out "$e/report-$d" --name "$name $tag" --query-frames "$query" --database-frames "$map" -q
+    row+=("$(r1 "$e/report-$d")")
+  done
+  echo "${row[0]} | ${row[1]}"
+}
+echo "| $name | R@1 2D->3D | R@1 3D->2D |"
+echo "| --- | ---: | ---: |"
+echo "| trained run | $(score "$base" base) |"
+echo "| adapted on the map drive ($(cat "$adapted.seconds") s) | $(score "$adapted" adapted) |"
