@@ -82,8 +82,12 @@ mod tests {
     fn a_failed_write_leaves_the_last_state_and_no_temporary() {
         let run = tempfile::tempdir().unwrap();
         StateDir::write(run.path(), 1, &[("a.bin", vec![1])]).unwrap();
-        // A file in a folder that does not exist cannot be written.
-        let failed = StateDir::write(run.path(), 2, &[("a.bin", vec![2]), ("no/b.bin", vec![])]);
+        // A file below a file cannot be written.
+        let failed = StateDir::write(
+            run.path(),
+            2,
+            &[("a.bin", vec![2]), ("a.bin/b.bin", vec![])],
+        );
         assert!(failed.is_err());
         let s = StateDir::latest(run.path()).unwrap();
         assert!(s.dir.ends_with("state/epoch-0001"));

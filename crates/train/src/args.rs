@@ -47,7 +47,8 @@ pub struct Args {
     /// Adapt this trained run to the place of --frames (the drive that made the map, its
     /// camera and LiDAR pairs; poses are not needed): the run's model, input sizes, loss,
     /// temperature and transforms, its best weights as the start, and a short schedule
-    /// (--epochs 10 at a tenth of its learning rates unless given).
+    /// unless flags say otherwise: 30 epochs averaged over the last third, its learning
+    /// rates but the camera encoder's at a hundredth (docs/results/adaptation.md).
     #[arg(long, value_name = "RUN", conflicts_with_all = ["resume", "config", "recipe", "model"])]
     from: Option<PathBuf>,
     /// Start over in --out even if it holds an earlier run (its files are removed).

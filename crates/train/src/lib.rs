@@ -15,11 +15,11 @@
 //! [`liploc_checkpoint`].
 
 pub mod average;
+/// The data loader, its own crate: frames files -> batches on worker threads.
+pub use liploc_batches as data;
 pub mod config;
-pub mod data;
 pub mod logs;
 pub mod parallel;
-pub mod partners;
 pub mod schedule;
 pub mod state;
 pub mod step;

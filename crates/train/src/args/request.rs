@@ -147,10 +147,13 @@ fn cross_drive(share: f32, worlds: &[String]) -> CrossDrive {
     }
 }
 
-/// Adaptation's schedule over the base run's settings: few epochs, at a fraction of the
-/// base run's learning rates, so that the model learns the place and keeps what it knew.
-const ADAPT_EPOCHS: usize = 10;
-const ADAPT_LR_FACTOR: f64 = 0.1;
+/// Adaptation's schedule over the base run's settings (measured on the generalisation
+/// benchmark's held-out towns, docs/results/adaptation.md): 30 epochs, weights averaged
+/// over the last third; the LiDAR encoder and the heads at the base run's rates, the
+/// camera encoder at a hundredth of its rate. The map drive shows the place under one
+/// light: a camera encoder taught on it forgets other light, which later queries have.
+const ADAPT_EPOCHS: usize = 30;
+const ADAPT_CAMERA_LR_FACTOR: f64 = 0.01;
 
 /// The config of a run adapted from `base`: the base run's model and transforms, the
 /// adaptation schedule, then the flags that do not change the model.
@@ -181,9 +184,7 @@ fn adapted_config(a: &Args, base: &std::path::Path) -> anyhow::Result<TrainConfi
     }
     let mut cfg = CheckpointConfig::read(base).context("--from")?.train;
     cfg.epochs = ADAPT_EPOCHS;
-    cfg.lr_camera *= ADAPT_LR_FACTOR;
-    cfg.lr_lidar *= ADAPT_LR_FACTOR;
-    cfg.lr_head *= ADAPT_LR_FACTOR;
+    cfg.lr_camera *= ADAPT_CAMERA_LR_FACTOR;
     // The base run's data-dependent settings: the map drive is one drive, maybe unposed.
     (cfg.average_from, cfg.cross_drive, cfg.batch_drives) = (None, None, None);
     (cfg.positive_radius_m, cfg.max_steps_per_epoch) = (None, None);
@@ -193,6 +194,10 @@ fn adapted_config(a: &Args, base: &std::path::Path) -> anyhow::Result<TrainConfi
             "--shared-world is for cross-drive pairs: give --cross-drive P",
         ));
     }
+    if a.average_from.is_none() {
+        cfg.average_from = Some((cfg.epochs - cfg.epochs / 3).max(1));
+    }
+    cfg.check().map_err(usage)?;
     Ok(cfg)
 }
 

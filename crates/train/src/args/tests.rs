@@ -247,13 +247,20 @@ fn from_a_run_takes_its_model_and_a_short_schedule() {
     let r = request(&argv(&[]).unwrap()).unwrap();
     assert_eq!(r.cfg.model, base_cfg.model);
     assert_eq!(r.cfg.input, base_cfg.input);
-    assert_eq!(r.cfg.epochs, 10);
-    assert_eq!(r.cfg.lr_camera, base_cfg.lr_camera * 0.1);
-    assert_eq!(r.cfg.lr_head, base_cfg.lr_head * 0.1);
+    assert_eq!(r.cfg.epochs, 30);
+    assert_eq!(r.cfg.average_from, Some(20), "the last third of 30 epochs");
+    assert_eq!(r.cfg.lr_camera, base_cfg.lr_camera * 0.01);
+    assert_eq!(r.cfg.lr_lidar, base_cfg.lr_lidar);
+    assert_eq!(r.cfg.lr_head, base_cfg.lr_head);
     assert_eq!(r.init.run.as_deref(), Some(base.as_path()));
-    // Flags that do not change the model still win.
-    let r = request(&argv(&["--epochs", "3", "--lr-head", "1e-5"]).unwrap()).unwrap();
-    assert_eq!((r.cfg.epochs, r.cfg.lr_head), (3, 1e-5));
+    // Flags that do not change the model still win, and the average follows --epochs.
+    let r = request(&argv(&["--epochs", "9", "--lr-head", "1e-5"]).unwrap()).unwrap();
+    assert_eq!(
+        (r.cfg.epochs, r.cfg.lr_head, r.cfg.average_from),
+        (9, 1e-5, Some(6))
+    );
+    let r = request(&argv(&["--average-from", "2"]).unwrap()).unwrap();
+    assert_eq!(r.cfg.average_from, Some(2));
     // Those that would change it are refused, naming the flag.
     let e = request(&argv(&["--camera-input-size", "64x32"]).unwrap())
         .err()

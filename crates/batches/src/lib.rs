@@ -3,12 +3,14 @@
 //! augmentation. Frames are held decoded in memory up to a cache budget; beyond it they
 //! are read by frame number through the MCAP index.
 
-use crate::partners::{headings, names_sequence, partners, Place};
+mod partners;
+
 use liploc_checkpoint::CrossDrive;
 use liploc_core::frames::{Frame, FramesReader};
 use liploc_core::rng::{hash, Rng};
 use liploc_core::{Error, Result};
 use liploc_model::transforms::{camera_input, lidar_input, mirror_rows, InputConfig};
+use partners::{headings, names_sequence, partners, Place};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::mpsc::{sync_channel, Receiver};

@@ -1,8 +1,8 @@
 //! Batches from frames files: triplet negatives, the validation split, mirrored pairs and
 //! cross-drive partners, each as the batch builder makes them.
 
+use liploc_batches::{make_batch, BatchSpec, FrameSet};
 use liploc_testkit::{frames_file, frames_file_at, frames_file_of, tiny_config};
-use liploc_train::data::{make_batch, BatchSpec, FrameSet};
 use std::path::PathBuf;
 
 /// A drive that comes back: frame i and frame i + 20 are the same place. Triplet negatives
@@ -22,7 +22,7 @@ fn triplet_negatives_are_far_from_the_anchor_on_a_loop() {
     let ground = |p: [f64; 3], q: [f64; 3]| ((p[0] - q[0]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
     for i in 0..40 {
         for key in 0..20u64 {
-            let j = liploc_train::data::negative_for(&set, i, &[key, 1, 2]);
+            let j = liploc_batches::negative_for(&set, i, &[key, 1, 2]);
             let d = ground(positions[i], positions[j]);
             assert!(d > 20.0, "anchor {i} negative {j} at {d:.1} m");
         }
