@@ -200,9 +200,6 @@ pub struct Batch {
     pub positions: Vec<Option<[f64; 3]>>,
     /// Multi-positive InfoNCE's [n, n] 0/1 mask (see [`positive_mask`]), when asked for.
     pub positives: Option<Vec<f32>>,
-    /// Every member's position on the ground plane, the whole batch's (all replicas'), where
-    /// it has a pose: what keeps a place out of its own extra negatives.
-    pub ground: Vec<Option<[f64; 2]>>,
 }
 
 #[derive(Clone)]
@@ -269,13 +266,6 @@ pub fn make_shard(
         positives: spec
             .positive_radius_m
             .map(|r| positive_mask(set, members, r)),
-        ground: members
-            .iter()
-            .map(|&i| {
-                let [a, b] = set.ground_axes;
-                set.samples[i].position.map(|p| [p[a], p[b]])
-            })
-            .collect(),
     };
     for k in slots {
         let i = members[k];

@@ -59,11 +59,6 @@ pub struct TrainConfig {
     /// the same place (absent in configs from before the setting: every pair its own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cross_drive: Option<CrossDrive>,
-    /// Extra negatives of the InfoNCE loss: this many of the epoch's latest earlier
-    /// embeddings of each modality (a cross-batch memory; absent in configs from before
-    /// the setting: none).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub negative_memory: Option<usize>,
 }
 
 /// The learning-rate schedule.
@@ -139,7 +134,6 @@ impl TrainConfig {
             batch_drives: None,
             average_from: None,
             cross_drive: None,
-            negative_memory: None,
         }
     }
 }
@@ -203,20 +197,6 @@ impl TrainConfig {
         }
         if let Some(c) = &self.cross_drive {
             c.check()?;
-        }
-        if self.negative_memory.is_some()
-            && (self.model.loss != liploc_model::LossKind::Infonce
-                || self.positive_radius_m.is_some())
-        {
-            return Err(format!(
-                "a negative memory needs the infonce loss with one positive per row, not {:?}{}",
-                self.model.loss,
-                if self.positive_radius_m.is_some() {
-                    " with a positive radius"
-                } else {
-                    ""
-                }
-            ));
         }
         if let Some(r) = self.positive_radius_m {
             if !(r >= 0.0 && r.is_finite()) {

@@ -3,9 +3,6 @@
 //!
 //! - InfoNCE (paper): logits = s * L C^T; mean of the row-wise and column-wise cross
 //!   entropy with the diagonal as target.
-//! - InfoNCE with extra negatives (a cross-batch memory): each row's logits also hold
-//!   its similarities to M embeddings of the other modality from earlier batches, whose
-//!   targets are 0; with M = 0, InfoNCE.
 //! - Multi-positive InfoNCE: the same, but every pair marked positive (frames of one
 //!   drive within a radius of each other, which are near duplicates of one place) shares
 //!   the target of its row: row i's target is uniform over its positives, so consecutive
@@ -42,36 +39,6 @@ pub fn infonce<B: Backend>(
     let target = eye::<B>(n, &logits.device());
     let l = soft_cross_entropy(logits.clone(), target.clone()).mean();
     let c = soft_cross_entropy(logits.transpose(), target).mean();
-    (l + c).div_scalar(2.0)
-}
-
-/// [`infonce`] with extra negatives: `lidar_negatives` and `camera_negatives` ([M, D],
-/// constants, earlier batches' embeddings) widen the LiDAR->camera rows to the N batch
-/// cameras and the M extra ones, and the camera->LiDAR rows likewise; the targets stay
-/// the batch's diagonal. `mask` ([N, M]) is added to the extra logits: -1e4 takes one out.
-pub fn infonce_with_negatives<B: Backend>(
-    lidar: Tensor<B, 2>,
-    camera: Tensor<B, 2>,
-    scale: Tensor<B, 1>,
-    lidar_negatives: Tensor<B, 2>,
-    camera_negatives: Tensor<B, 2>,
-    mask: Tensor<B, 2>,
-) -> Tensor<B, 1> {
-    let [n, _] = lidar.dims();
-    let m = camera_negatives.dims()[0];
-    let device = lidar.device();
-    let s = scale.unsqueeze_dim::<2>(1);
-    let cameras = Tensor::cat(vec![camera.clone(), camera_negatives], 0);
-    let lidars = Tensor::cat(vec![lidar.clone(), lidar_negatives], 0);
-    let bias = Tensor::cat(vec![Tensor::zeros([n, n], &device), mask], 1);
-    let to_camera = lidar.matmul(cameras.transpose()) * s.clone() + bias.clone();
-    let to_lidar = camera.matmul(lidars.transpose()) * s + bias;
-    let target = Tensor::cat(
-        vec![eye::<B>(n, &device), Tensor::zeros([n, m], &device)],
-        1,
-    );
-    let l = soft_cross_entropy(to_camera, target.clone()).mean();
-    let c = soft_cross_entropy(to_lidar, target).mean();
     (l + c).div_scalar(2.0)
 }
 

@@ -14,7 +14,7 @@ use liploc_core::rng::Rng;
 use liploc_model::transforms::InputConfig;
 use liploc_model::{CpuTrainBackend, LipLoc, ModelConfig};
 use liploc_train::data::Batch;
-use liploc_train::{optimizers, step, NegativeMemory, Peer, TrainConfig};
+use liploc_train::{optimizers, step, Peer, TrainConfig};
 use std::time::Instant;
 
 /// Whether `arch` is timed: LIPLOC_BENCH_ONLY=a,b names the only ones.
@@ -101,17 +101,7 @@ fn bench_on<B: AutodiffBackend>(
     // warm-up's products are the step's FLOPs as the fused kernels count them (none on
     // other backends).
     let before = liploc_kernels::product_flops();
-    (model, _) = step(
-        model,
-        &mut opt,
-        &mc,
-        &b,
-        lrs,
-        device,
-        &Peer::solo(),
-        &mut NegativeMemory::new(None),
-    )
-    .expect("one device");
+    (model, _) = step(model, &mut opt, &mc, &b, lrs, device, &Peer::solo()).expect("one device");
     let flops = liploc_kernels::product_flops() - before;
     if flops > 0 {
         println!("counted {arch:<24} camera {camera:?} lidar {lidar:?} batch {batch:>2}: {:.2} GFLOP/step", flops as f64 / 1e9);
@@ -126,17 +116,8 @@ fn bench_on<B: AutodiffBackend>(
     let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
         let t = Instant::now();
-        (model, _) = step(
-            model,
-            &mut opt,
-            &mc,
-            &b,
-            lrs,
-            device,
-            &Peer::solo(),
-            &mut NegativeMemory::new(None),
-        )
-        .expect("one device");
+        (model, _) =
+            step(model, &mut opt, &mc, &b, lrs, device, &Peer::solo()).expect("one device");
         times.push(t.elapsed().as_secs_f64());
     }
     times.sort_by(f64::total_cmp);

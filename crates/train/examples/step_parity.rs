@@ -14,7 +14,7 @@ use liploc_model::transforms::InputConfig;
 use liploc_model::weights::{load_from, to_safetensors, TensorSource};
 use liploc_model::{CpuBackend, CpuTrainBackend as B, LipLoc, ModelConfig};
 use liploc_train::data::Batch;
-use liploc_train::{optimizers, step, NegativeMemory, Peer};
+use liploc_train::{optimizers, step, Peer};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -75,17 +75,8 @@ fn run(a: &[String]) -> Res<()> {
     };
     let mut opt = optimizers::<B>(&tc);
     let lrs = [tc.lr_camera, tc.lr_lidar, tc.lr_head];
-    let (model, loss) = step(
-        model,
-        &mut opt,
-        &cfg,
-        &batch,
-        lrs,
-        &device,
-        &Peer::solo(),
-        &mut NegativeMemory::new(None),
-    )
-    .expect("one device");
+    let (model, loss) =
+        step(model, &mut opt, &cfg, &batch, lrs, &device, &Peer::solo()).expect("one device");
     let out = Path::new(out);
     std::fs::write(out.join("loss.txt"), format!("{loss:.9}\n")).map_err(|e| e.to_string())?;
     let after = to_safetensors::<CpuBackend, _>(&model.valid(), &[], HashMap::new());

@@ -164,11 +164,6 @@ pub struct Args {
     /// day), a frame within 3 m heading the same way; needs --shared-world.
     #[arg(long, value_name = "P", value_parser = probability, requires = "shared_world")]
     cross_drive: Option<f32>,
-    /// Extra negatives of the InfoNCE loss: the epoch's latest N earlier embeddings of
-    /// each modality beside the batch's own (a cross-batch memory; a small CPU batch holds
-    /// few negatives), e.g. 256.
-    #[arg(long, value_name = "N")]
-    negative_memory: Option<usize>,
     /// Sequences whose poses share one world frame, the drives of one town, named as
     /// liploc-preprocess --sequence takes them (10 or 2013_05_28_drive_0010_sync), e.g.
     /// --shared-world 10,20 --shared-world 11,21; repeat per town.

@@ -31,7 +31,7 @@ pub use logs::{Observer, Silent};
 pub use parallel::{Layout, Nodes, Peer};
 pub use schedule::{optimizers, Optimizers, Plateau};
 pub use state::{InitWeights, ResumeState};
-pub use step::{step, NegativeMemory};
+pub use step::step;
 
 use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::AutodiffBackend;
@@ -587,7 +587,6 @@ fn train_epoch<B: AutodiffBackend>(
         epoch,
     };
     obs.epoch_start(epoch, batches.len());
-    let mut memory = NegativeMemory::new(cfg.negative_memory);
     let (mut loss_sum, mut steps, mut pairs) = (0.0, 0usize, 0usize);
     let shard = Shard {
         index: peer.rank,
@@ -616,16 +615,7 @@ fn train_epoch<B: AutodiffBackend>(
         if stop > 0.0 {
             return Ok(None);
         }
-        let (m, value) = step(
-            model,
-            opt,
-            &cfg.model,
-            &batch,
-            lrs,
-            device,
-            peer,
-            &mut memory,
-        )?;
+        let (m, value) = step(model, opt, &cfg.model, &batch, lrs, device, peer)?;
         model = m;
         if !value.is_finite() {
             return Err(Error::Failed(format!(

@@ -6,8 +6,7 @@ use liploc_model::{CpuTrainBackend as B, LipLoc, ModelConfig};
 use liploc_testkit::{frames_file, tiny_config};
 use liploc_train::data::{make_batch, BatchSpec, FrameSet};
 use liploc_train::{
-    optimizers, step, train, InitWeights, NegativeMemory, Peer, Silent, Start, TrainConfig,
-    TrainData,
+    optimizers, step, train, InitWeights, Peer, Silent, Start, TrainConfig, TrainData,
 };
 use std::path::{Path, PathBuf};
 
@@ -73,7 +72,6 @@ fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
         lrs,
         &device,
         &Peer::solo(),
-        &mut NegativeMemory::new(None),
     )
     .unwrap();
     let deltas = group_deltas(&before, &model);
@@ -111,7 +109,6 @@ fn one_step_moves_each_group_by_its_learning_rate_and_steps_reduce_the_loss() {
             [1e-3; 3],
             &device,
             &Peer::solo(),
-            &mut NegativeMemory::new(None),
         )
         .unwrap();
         model = m;
@@ -456,7 +453,6 @@ fn range_prediction_adds_its_weighted_error_and_training_lowers_it() {
             [1e-3; 3],
             &device,
             &Peer::solo(),
-            &mut NegativeMemory::new(None),
         )
         .unwrap()
         .0;
@@ -682,38 +678,4 @@ fn an_adapted_run_starts_from_its_base_runs_weights_and_names_it() {
         "{err}"
     );
     assert!(!dir.path().join("r/config.json").exists());
-}
-
-#[test]
-fn a_negative_memory_changes_the_loss_and_a_run_with_it_resumes_as_it_went_on() {
-    let _turn = BACKEND_RNG.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("f.mcap");
-    frames_file(&path, 24, 2, true);
-    let files = vec![path];
-    let plain = run(&tiny_config(), &files, &dir.path().join("plain"), false).unwrap();
-    let mut cfg = tiny_config();
-    cfg.negative_memory = Some(16);
-    let whole = run(&cfg, &files, &dir.path().join("a"), false).unwrap();
-    // The first step has no memory yet; the later ones compare more negatives, whose
-    // loss is higher.
-    assert!(
-        whole[0].train_loss > plain[0].train_loss + 1e-3,
-        "{whole:?} vs {plain:?}"
-    );
-    let mut first = cfg.clone();
-    first.epochs = 1;
-    run(&first, &files, &dir.path().join("b"), false).unwrap();
-    let resumed = run(&cfg, &files, &dir.path().join("b"), true).unwrap();
-    for (a, b) in whole.iter().zip(&resumed) {
-        assert_eq!(a.train_loss, b.train_loss, "epoch {}", a.epoch);
-        assert_eq!(a.val_loss, b.val_loss, "epoch {}", a.epoch);
-    }
-    // Another loss cannot take the memory.
-    let mut wrong = cfg.clone();
-    wrong.model.loss = liploc_model::LossKind::SoftClip;
-    let err = run(&wrong, &files, &dir.path().join("c"), false)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("negative memory"), "{err}");
 }

@@ -125,56 +125,6 @@ fn multi_positive_infonce_equals_direct_computation() {
 }
 
 #[test]
-fn infonce_with_negatives_equals_direct_computation() {
-    // Three pairs and two earlier embeddings of each modality: every row's softmax runs
-    // over the 3 batch partners and the 2 extra negatives, its target its own partner.
-    let l = [[1.0f32, 0.0], [0.6, 0.8], [-0.5, 0.5]];
-    let c = [[0.9f32, 0.1], [0.0, 1.0], [-1.0, 0.2]];
-    let (ml, mc) = ([[0.8f32, 0.6], [0.0, -1.0]], [[1.0f32, 0.0], [0.3, -0.9]]);
-    let s = 2.5f64;
-    let dot = |a: &[f32; 2], b: &[f32; 2]| (a[0] * b[0] + a[1] * b[1]) as f64;
-    let direction = |anchors: &[[f32; 2]; 3], partners: &[[f32; 2]; 3], extra: &[[f32; 2]; 2]| {
-        (0..3)
-            .map(|i| {
-                let row: Vec<f64> = partners
-                    .iter()
-                    .chain(extra)
-                    .map(|p| s * dot(&anchors[i], p))
-                    .collect();
-                -log_softmax_row(&row)[i]
-            })
-            .sum::<f64>()
-            / 3.0
-    };
-    let expected = (direction(&l, &c, &mc) + direction(&c, &l, &ml)) / 2.0;
-    let dev = Default::default();
-    let scale = Tensor::<B, 1>::from_floats([s as f32], &dev);
-    let unmasked = || Tensor::<B, 2>::zeros([3, 2], &dev);
-    let got = scalar(loss::infonce_with_negatives(
-        t2(&l),
-        t2(&c),
-        scale.clone(),
-        t2(&ml),
-        t2(&mc),
-        unmasked(),
-    ));
-    assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
-    // The negatives raise the loss; masked out, it is InfoNCE.
-    let plain = scalar(loss::infonce(t2(&l), t2(&c), scale.clone()));
-    assert!(got > plain + 1e-3, "{got} vs {plain}");
-    let all_out = Tensor::<B, 2>::full([3, 2], -1e4, &dev);
-    let none = scalar(loss::infonce_with_negatives(
-        t2(&l),
-        t2(&c),
-        scale,
-        t2(&ml),
-        t2(&mc),
-        all_out,
-    ));
-    assert!((none - plain).abs() < 1e-5, "{none} vs {plain}");
-}
-
-#[test]
 fn losses_equal_direct_computation() {
     let l = [[1.0f32, 0.0], [0.6, 0.8], [-0.5, 0.5]];
     let c = [[0.9f32, 0.1], [0.0, 1.0], [-1.0, 0.2]];

@@ -303,9 +303,6 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     if a.positive_radius.is_some() {
         cfg.positive_radius_m = a.positive_radius;
     }
-    if a.negative_memory.is_some() {
-        cfg.negative_memory = a.negative_memory.filter(|&n| n > 0);
-    }
     if let Some(share) = a.cross_drive {
         cfg.cross_drive = Some(cross_drive(share, &a.shared_world));
     }
