@@ -27,9 +27,9 @@ pub(crate) fn untrack(tmp: &Path) {
 /// Make a temporary with `make` and record it, under the registry's lock, so that the
 /// clean-up of [`exit_removing_temporaries`] (which holds the lock until the process is
 /// gone) finds every temporary that exists: none is made between its sweep and the exit.
-fn create_tracked<T>(tmp: &Path, make: impl FnOnce() -> std::io::Result<T>) -> Result<T> {
+fn create_tracked<T>(tmp: &Path, make: impl FnOnce() -> Result<T>) -> Result<T> {
     let mut pending = pending();
-    let made = make().map_err(|e| Error::io(tmp, e))?;
+    let made = make()?;
     pending.push(tmp.to_path_buf());
     Ok(made)
 }
@@ -75,9 +75,6 @@ impl AtomicFile {
         let name = target
             .file_name()
             .ok_or_else(|| Error::Usage(format!("not a file path: {}", target.display())))?;
-        if let Some(dir) = target.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        }
         let tmp = target.with_file_name(format!(
             "{}.tmp-{}",
             name.to_string_lossy(),
@@ -87,7 +84,16 @@ impl AtomicFile {
             target.parent().unwrap_or(Path::new(".")),
             &format!("{}.tmp-", name.to_string_lossy()),
         );
-        let file = create_tracked(&tmp, || File::create(&tmp))?;
+        // The folder too is made under the registry's lock: made outside it, it could
+        // bring back a temporary directory (a `write_dir`'s) that a signal's clean-up has
+        // just removed, and the process would exit with it left behind.
+        let parent = target.parent().filter(|d| !d.as_os_str().is_empty());
+        let file = create_tracked(&tmp, || {
+            if let Some(dir) = parent {
+                std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+            }
+            File::create(&tmp).map_err(|e| Error::io(&tmp, e))
+        })?;
         Ok(Self {
             target: target.to_path_buf(),
             tmp,
@@ -200,7 +206,9 @@ pub fn fresh_dir_beside(dest: &Path) -> Result<PathBuf> {
     remove_stale_temporaries(parent, &prefix);
     let tmp = parent.join(format!("{prefix}{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    create_tracked(&tmp, || std::fs::create_dir(&tmp))?;
+    create_tracked(&tmp, || {
+        std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))
+    })?;
     Ok(tmp)
 }
 
@@ -276,6 +284,30 @@ pub fn replace_dir(new: &Path, dest: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_waits_for_a_clean_up_before_it_makes_its_folder() {
+        // A clean-up holds the registry's lock until the process has exited; the folder of
+        // a file made meanwhile (a removed temporary directory) must not come back.
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join(".out.tmp-1");
+        let (held, seen) = (std::sync::mpsc::channel(), std::sync::mpsc::channel());
+        let watched = folder.clone();
+        let cleanup = std::thread::spawn(move || {
+            let _lock = pending();
+            held.0.send(()).unwrap();
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            seen.0.send(watched.exists()).unwrap();
+        });
+        held.1.recv().unwrap();
+        let file = AtomicFile::create(&folder.join("report.json")).unwrap();
+        cleanup.join().unwrap();
+        assert!(
+            !seen.1.recv().unwrap(),
+            "the folder was made while the lock was held"
+        );
+        drop(file);
+    }
 
     #[test]
     fn write_dir_replaces_whole_or_leaves_the_old_output() {
