@@ -13,6 +13,7 @@
 #   make help                     this list
 #   make faults                   SIGKILL and SIGTERM every stage 20 times each, bad-input catalogue -> docs/results/reliability.md
 #   make memory-rosbag            peak memory of liploc-preprocess --dataset rosbag on 0.2 and 2 GiB bags -> docs/results/memory.md
+#   make adapt-generalise         liploc-train --from on the generalisation benchmark's held-out towns -> docs/results/adaptation.md's table rows
 #
 # Intermediate files live under $(WORK)/<experiment>/<stage>; targets are files, so a
 # second run redoes only what changed.
@@ -24,7 +25,7 @@ PYTHON ?= python3
 BINARIES := $(addprefix $(BIN)/,liploc-synth liploc-preprocess liploc-train liploc-export liploc-embed liploc-retrieve liploc-evaluate liploc-localize liploc-faults)
 SYNTHETIC := $(basename $(notdir $(wildcard data-manifests/synth_*.json)))
 
-.PHONY: help test bench build fmt clippy clean demo tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults memory memory-rosbag bench-scale
+.PHONY: help test bench build fmt clippy clean demo adapt-generalise tables-synthetic check-manifests torch-parity bench-vs-torch gpu-carry faults memory memory-rosbag bench-scale
 
 # The list at the top of this file.
 help:
@@ -78,6 +79,20 @@ bench-scale:
 	(echo; $(BIN)/liploc-memory --bin $(BIN) --frames $(MEMORY_FRAMES) --checkpoint $(MEMORY_RUN) \
 	  --large-map $(lastword $(SCALE_SIZES)) --work $(SCALE)/localize) >> $(SCALE)/table.md
 	cat $(SCALE)/table.md
+
+# Adaptation to the mapped area (docs/results/adaptation.md): the 8-town base run of the
+# generalisation benchmark (the unseen recipe, 20 epochs, seed 1; its frames come from
+# `make table-synth_generalise`), then liploc-train --from on each held-out town's earlier
+# drive, scored on its later drive and at the other town.
+GEN_FRAMES ?= $(WORK)/synth_generalise/frames
+GEN_WORLDS := $(foreach t,0 1 2 3 4 5 6 7,--shared-world 1$(t),2$(t))
+adapt-generalise: build
+	AUGMENT= EPOCHS=20 FRAMES=$(GEN_FRAMES) OUT=$(WORK)/generalise BIN=$(BIN) \
+	  bash scripts/generalise.sh unseen 1 --recipe unseen $(GEN_WORLDS)
+	for t in "30 40 31 41" "31 41 30 40"; do set -- $$t; \
+	  ELSEWHERE=$(GEN_FRAMES)/$$3.mcap:$(GEN_FRAMES)/$$4.mcap BIN=$(BIN) bash scripts/adapt.sh \
+	    town-$$1 $(WORK)/generalise/unseen-s1/run $(GEN_FRAMES)/$$1.mcap $(GEN_FRAMES)/$$2.mcap $(WORK)/adapt-generalise; \
+	done
 
 faults:
 	$(CARGO) build --release --workspace --bins
