@@ -27,5 +27,6 @@ pub use config::{
 };
 pub use state::StateDir;
 pub use weights::{
-    load_checkpoint, model_bytes, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS, WEIGHT_FILES,
+    load_checkpoint, load_run_weights, model_bytes, Checkpoint, BEST_WEIGHTS, LAST_WEIGHTS,
+    WEIGHT_FILES,
 };

@@ -32,29 +32,31 @@ pub fn load_checkpoint<B: Backend>(
     device: &B::Device,
 ) -> Result<Checkpoint<B>> {
     let config = CheckpointConfig::read(run_dir)?;
-    let path = run_dir.join(weights);
-    let bytes = liploc_io::error::read_file(&path)?;
-    let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(&path, e))?;
-    let (model, report) = load_from(
-        LipLoc::<B>::new(&config.train.model, device),
-        &source,
-        "",
-        "",
-    );
+    let model = LipLoc::<B>::new(&config.train.model, device);
+    let (model, bytes) = load_run_weights(model, &run_dir.join(weights))?;
+    Ok(Checkpoint {
+        config,
+        model,
+        weights_hash: hash_bytes(&bytes),
+    })
+}
+
+/// `model` (built from a run's config) with the run's weights file `path` loaded whole,
+/// and the file's bytes; weights that do not fit are refused with the mismatching keys.
+pub fn load_run_weights<B: Backend>(model: LipLoc<B>, path: &Path) -> Result<(LipLoc<B>, Vec<u8>)> {
+    let bytes = liploc_io::error::read_file(path)?;
+    let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(path, e))?;
+    let (model, report) = load_from(model, &source, "", "");
     if !report.is_complete() {
         return Err(Error::invalid(
-            &path,
+            path,
             format!(
                 "does not fit the checkpoint's config: {}",
                 report.problems()
             ),
         ));
     }
-    Ok(Checkpoint {
-        config,
-        model,
-        weights_hash: hash_bytes(&bytes),
-    })
+    Ok((model, bytes))
 }
 
 /// The checkpoint's weights under release names, `logit_scale` included (our loader needs it;

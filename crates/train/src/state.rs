@@ -64,20 +64,8 @@ pub struct InitWeights {
 pub fn load_init<B: Backend>(model: LipLoc<B>, init: &InitWeights) -> Result<LipLoc<B>> {
     let mut model = model;
     if let Some(run) = &init.run {
-        let file = run.join(liploc_checkpoint::BEST_WEIGHTS);
-        let bytes = liploc_io::error::read_file(&file)?;
-        let source = TensorSource::from_bytes(&bytes).map_err(|e| Error::invalid(&file, e))?;
-        let (m, report) = load_from(model, &source, "", "");
-        if !report.is_complete() {
-            return Err(Error::invalid(
-                &file,
-                format!(
-                    "does not fit the model its config.json describes: {}",
-                    report.problems()
-                ),
-            ));
-        }
-        model = m;
+        let best = run.join(liploc_checkpoint::BEST_WEIGHTS);
+        model = liploc_checkpoint::load_run_weights(model, &best)?.0;
     }
     for (file, module_prefix) in [
         (&init.full, ""),
